@@ -1,0 +1,17 @@
+"""Everything about gray-value images: I/O, synthetic images, filters, pyramid, warping.
+
+Axes: images are ``[row, col]``; x = column, y = row pointing down, pixel
+centres at integer coordinates.
+"""
+
+from __future__ import annotations
+
+from .filters import gradient, prefilter, scale_space_cutoffs, sigma_for_cutoff, smooth
+from .pyramid import build_pyramid, levels_for, prolong, prolong_flow, reduce
+from .warp import symmetric_warp, warp
+
+__all__ = [
+    "smooth", "gradient", "scale_space_cutoffs", "prefilter", "sigma_for_cutoff",
+    "reduce", "build_pyramid", "prolong", "prolong_flow", "levels_for",
+    "warp", "symmetric_warp",
+]
