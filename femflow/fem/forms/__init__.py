@@ -1,0 +1,27 @@
+"""Weak forms of femflow: module-level scikit-fem forms, one per term.
+
+Every form is a ``@BilinearForm``/``@LinearForm`` function whose docstring states
+the integral it assembles.  Coefficients enter through ``w`` (keyword arguments to
+``assemble``), never through closures or globals.
+
+Scalar forms (:mod:`femflow.fem.forms.basic`): :func:`laplace`, :func:`mass`,
+:func:`source`, :func:`weighted_mass`, :func:`weighted_laplace`.
+Vector / Stokes forms (:mod:`femflow.fem.forms.stokes`): :func:`vector_laplace`,
+:func:`vector_mass`, :func:`divergence`, :func:`vector_source`, :func:`viscous`.
+"""
+
+from .basic import laplace, mass, source, weighted_laplace, weighted_mass
+from .stokes import divergence, vector_laplace, vector_mass, vector_source, viscous
+
+__all__ = [
+    "laplace",
+    "mass",
+    "source",
+    "weighted_mass",
+    "weighted_laplace",
+    "vector_laplace",
+    "vector_mass",
+    "divergence",
+    "vector_source",
+    "viscous",
+]

@@ -1,0 +1,42 @@
+"""Vector and Stokes weak forms (Taylor–Hood velocity/pressure, §5.3, App. B)."""
+
+from __future__ import annotations
+
+from skfem import BilinearForm, LinearForm
+from skfem.helpers import ddot, div, dot, grad, sym_grad
+
+__all__ = ["vector_laplace", "vector_mass", "divergence", "vector_source", "viscous"]
+
+
+@BilinearForm
+def vector_laplace(u, v, w):
+    """Vector Laplacian ``∫_Ω ∇u : ∇v dx`` (Stokes viscous term for μ = 1; sum of the
+    component stiffness terms |∇u1|² + |∇u2|² of Horn–Schunck, §3.4)."""
+    return ddot(grad(u), grad(v))
+
+
+@BilinearForm
+def vector_mass(u, v, w):
+    """Vector mass ``∫_Ω u · v dx``."""
+    return dot(u, v)
+
+
+@BilinearForm
+def viscous(u, v, w):
+    """Symmetric-gradient viscous term ``∫_Ω 2 ε(u) : ε(v) dx`` (equals the vector
+    Laplacian on divergence-free fields with Dirichlet data)."""
+    return 2.0 * ddot(sym_grad(u), sym_grad(v))
+
+
+@BilinearForm
+def divergence(u, q, w):
+    """Divergence (pressure–velocity coupling) ``∫_Ω q div u dx``; trial u vector, test q
+    scalar.  The Stokes saddle point uses ``B = -asm(divergence, basis_u, basis_p)``."""
+    return div(u) * q
+
+
+@LinearForm
+def vector_source(v, w):
+    """Vector load ``∫_Ω f · v dx`` (body force f, §5.3) with ``w['f']``: a dof vector of
+    the vector basis or quadrature values of shape ``(d, nelems, nqp)``."""
+    return dot(w["f"], v)

@@ -1,0 +1,128 @@
+"""Image-grid helpers: node ordering and cached Q1 operators on pixel grids.
+
+This module is the single place that knows the pixel <-> node ordering of
+:func:`femflow.fem.meshes.image_grid`: node ``k = row * W + col``.
+
+The Q1 stiffness and mass matrices of a regular grid are Kronecker products of
+1-D P1 matrices (exact, no quadrature error):
+``K = M1y ⊗ K1x + K1y ⊗ M1x`` and ``M = M1y ⊗ M1x``, where the slow (row) index
+comes first.  They are built once per ``(shape, spacing)`` and cached; a test checks
+that they equal scikit-fem's assembly of :func:`femflow.fem.forms.laplace` /
+:func:`~femflow.fem.forms.mass` on :func:`~femflow.fem.meshes.image_grid`.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["to_nodes", "to_grid", "GridOperators", "grid_operators", "line_operators"]
+
+
+def to_nodes(field: np.ndarray) -> np.ndarray:
+    """Pixel field ``(H, W)`` -> nodal vector ``(H*W,)`` (node ``row*W + col``).
+
+    A trailing component axis is kept: ``(H, W, c)`` -> ``(H*W, c)``.
+    """
+    a = np.asarray(field)
+    if a.ndim not in (2, 3):
+        raise ValueError(f"field must have shape (H, W) or (H, W, c), got {a.shape}")
+    return a.reshape((a.shape[0] * a.shape[1],) + a.shape[2:])
+
+
+def to_grid(x: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Nodal vector ``(H*W,)`` -> pixel field ``(H, W)`` (inverse of :func:`to_nodes`)."""
+    a = np.asarray(x)
+    H, W = (int(s) for s in shape)
+    if a.shape[0] != H * W:
+        raise ValueError(f"vector of length {a.shape[0]} does not match grid {(H, W)} "
+                         f"({H * W} nodes)")
+    return a.reshape((H, W) + a.shape[1:])
+
+
+def line_operators(n: int, spacing: float = 1.0) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """1-D P1 stiffness and mass matrices ``(K1, M1)``, each ``(n, n)``, on ``n`` nodes."""
+    if n < 2:
+        raise ValueError(f"need at least 2 nodes, got {n}")
+    h = float(spacing)
+    e = np.ones(n)
+    dk = 2.0 * e
+    dk[[0, -1]] = 1.0
+    dm = 4.0 * e
+    dm[[0, -1]] = 2.0
+    K1 = sp.diags([-e[1:], dk, -e[1:]], [-1, 0, 1], format="csr") / h
+    M1 = sp.diags([e[1:], dm, e[1:]], [-1, 0, 1], format="csr") * (h / 6.0)
+    return K1, M1
+
+
+@dataclass(frozen=True)
+class GridOperators:
+    """Q1 operators of an ``(H, W)`` pixel grid (node ``row*W + col``).
+
+    Attributes
+    ----------
+    shape : (int, int)
+    spacing : float
+    K : (H*W, H*W) scipy CSR
+        Stiffness ``∫ ∇φ_i · ∇φ_j dx`` (smoothness term, §3.4).
+    M : (H*W, H*W) scipy CSR
+        Consistent mass ``∫ φ_i φ_j dx``.
+    m_lumped : (H*W,) array
+        Row sums of M (lumped mass; pixel area weights, 1/4 at corners, 1/2 at edges).
+    """
+
+    shape: tuple[int, int]
+    spacing: float
+    K: sp.csr_matrix
+    M: sp.csr_matrix
+    m_lumped: np.ndarray
+
+
+def _freeze(A: sp.csr_matrix) -> sp.csr_matrix:
+    A.sort_indices()
+    for arr in (A.data, A.indices, A.indptr):
+        arr.flags.writeable = False
+    return A
+
+
+@functools.lru_cache(maxsize=16)
+def _grid_operators(shape: tuple[int, int], spacing: float) -> GridOperators:
+    H, W = shape
+    K1x, M1x = line_operators(W, spacing)
+    K1y, M1y = line_operators(H, spacing)
+    K = (sp.kron(M1y, K1x, format="csr") + sp.kron(K1y, M1x, format="csr")).tocsr()
+    M = sp.kron(M1y, M1x, format="csr")
+    m = np.kron(np.asarray(M1y.sum(axis=1)).ravel(), np.asarray(M1x.sum(axis=1)).ravel())
+    m.flags.writeable = False
+    return GridOperators((H, W), spacing, _freeze(K), _freeze(M), m)
+
+
+def grid_operators(shape: tuple[int, int], *, spacing: float = 1.0) -> GridOperators:
+    """Cached Q1 stiffness/mass operators of an image grid.
+
+    Parameters
+    ----------
+    shape : (int, int)
+        Image shape ``(H, W)`` (>= 2 each).
+    spacing : float, keyword-only
+        Pixel spacing Δx (> 0).
+
+    Returns
+    -------
+    GridOperators
+        Read-only matrices shared between callers (copy before modifying in place;
+        ``A = lam * ops.K + D`` creates new matrices and is fine).
+    """
+    try:
+        H, W = (int(s) for s in shape)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"shape must be a pair of ints (H, W), got {shape!r}") from exc
+    if H < 2 or W < 2:
+        raise ValueError(f"grid needs at least 2x2 pixels, got shape {(H, W)}")
+    spacing = float(spacing)
+    if not np.isfinite(spacing) or spacing <= 0:
+        raise ValueError(f"spacing must be a positive finite number, got {spacing}")
+    return _grid_operators((H, W), spacing)
