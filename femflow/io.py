@@ -1,0 +1,716 @@
+"""Result export and import: the only module that touches meshio and xarray.
+
+Formats of :func:`save_flow` / :func:`load_flow`, chosen by suffix:
+
+``.vtu``
+    VTK unstructured grid (meshio) for ParaView: a quad mesh with one point
+    per pixel at ``(x, y, z) = (col, row, 0)``; point data ``u``, ``v``,
+    ``displacement`` (3-vector ``(u, v, 0)`` for glyphs), ``magnitude``,
+    ``vorticity``, ``divergence`` (finite differences, see
+    :class:`femflow.Flow`), every ``flow.fields`` entry and ``mask`` (1 =
+    fluid) when the flow has one. Metadata are field data (UTF-8 bytes):
+    ``conventions``, ``method``, ``units``, ``femflow_info`` (JSON); the
+    conventions are also an XML comment at the top of the file.
+``.xdmf``
+    The same mesh and arrays as XDMF 3 + HDF5 (``<name>.h5`` beside the
+    ``.xdmf``); metadata are attributes of the HDF5 root group and an XML
+    comment in the ``.xdmf``.
+``.nc``
+    NetCDF-4 via xarray in the layout pivpy reads: dims ``(y, x, t)``,
+    coordinates ``x``, ``y`` in ``pix`` (pixel centres 0 … W−1, 0 … H−1,
+    y pointing down), ``t = [0]`` in ``frame``; variables ``u``, ``v`` in
+    ``pix/dt`` (displacement per frame interval), ``chc`` (validity flag,
+    1 = valid) and one variable per ``flow.fields`` entry; global attributes
+    ``conventions``, ``method``, ``units``, ``femflow_info`` (JSON),
+    ``delta_t`` (0 = unknown physical time, as in pivpy), ``files``.
+``.npz``
+    numpy archive: ``u``, ``v``, ``mask`` (if any), ``fields/<name>``,
+    ``field_names``, ``info`` (JSON), ``conventions``, ``method``, ``units``;
+    readable with ``np.load(path)`` (no pickle).
+
+Particle vectors and tracks (:func:`save_points` / :func:`load_points`) go
+to VTK ``.vtu`` (meshio; vertex cells for particles, line cells for track
+segments) or ``.vtp`` poly data (VTK's XML writer, since meshio has none).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import meshio
+import numpy as np
+import xarray as xr
+
+from .flow import CONVENTIONS, Flow
+
+__all__ = ["save_flow", "load_flow", "save_points", "load_points", "PointData",
+           "FLOW_SUFFIXES", "POINT_SUFFIXES"]
+
+log = logging.getLogger(__name__)
+
+FLOW_SUFFIXES = (".vtu", ".xdmf", ".nc", ".npz")
+POINT_SUFFIXES = (".vtu", ".vtp")
+UNITS = "px/frame"
+FORMAT = "femflow-flow-1"
+_MESH_RESERVED = ("u", "v", "displacement", "magnitude", "mask")
+_NC_RESERVED = ("u", "v", "chc", "x", "y", "t")
+
+
+# --------------------------------------------------------------------------- helpers
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def _json_default(obj):
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, (set, frozenset)):
+        return sorted(obj, key=repr)
+    if isinstance(obj, Path):
+        return str(obj)
+    return repr(obj)
+
+
+def _to_json(obj) -> str:
+    """JSON text of ``obj``; arrays become lists, other objects their repr."""
+    return json.dumps(obj, default=_json_default, allow_nan=True)
+
+
+def _suffix(path: Path, allowed: tuple[str, ...], what: str) -> str:
+    suf = path.suffix.lower()
+    if suf not in allowed:
+        raise ValueError(f"cannot {what} {path.name!r}: unknown suffix {path.suffix!r}; "
+                         f"supported: {', '.join(allowed)}")
+    return suf
+
+
+def _check_flow(flow) -> None:
+    if not isinstance(flow, Flow):
+        raise TypeError(f"expected a femflow.Flow, got {type(flow).__name__}; build one with "
+                        "femflow.Flow(u, v) or use ff.estimate(...)")
+
+
+def _field_arrays(flow: Flow, reserved: tuple[str, ...]) -> dict[str, np.ndarray]:
+    out = {}
+    for name, arr in flow.fields.items():
+        if not isinstance(name, str) or not name:
+            raise ValueError(f"field names must be non-empty strings, got {name!r}")
+        if name in reserved:
+            raise ValueError(f"flow.fields key {name!r} clashes with a reserved array name "
+                             f"({', '.join(reserved)}); rename the field")
+        a = np.asarray(arr)
+        if a.dtype == bool:
+            a = a.astype(np.uint8)
+        out[name] = a
+    return out
+
+
+def _metadata(flow: Flow) -> dict[str, str]:
+    return {
+        "conventions": CONVENTIONS,
+        "method": str(flow.info.get("method", "unknown")),
+        "units": UNITS,
+        "femflow_info": _to_json(flow.info),
+        "femflow_version": _version(),
+        "femflow_format": FORMAT,
+    }
+
+
+def _xml_comment(meta: dict[str, str]) -> str:
+    text = (f"femflow {meta['femflow_version']} result; method: {meta['method']}; "
+            f"units: {meta['units']}; conventions: {meta['conventions']}")
+    return "<!-- " + text.replace("--", "- -") + " -->\n"
+
+
+def _insert_comment(path: Path, comment: str, before: str) -> None:
+    """Insert an XML comment before the root element ``before`` (after the declaration)."""
+    text = path.read_text(encoding="utf-8")
+    i = text.find("<" + before)
+    if i < 0:  # pragma: no cover - meshio always writes the root element
+        raise RuntimeError(f"{path} has no <{before}> element")
+    path.write_text(text[:i] + comment + text[i:], encoding="utf-8")
+
+
+def _insert_vtu_field_data(path: Path, fd: dict[str, np.ndarray], comment: str) -> None:
+    """Add a ``<FieldData>`` block (integer arrays, ascii) and a comment to a meshio VTU.
+
+    meshio reads VTU field data but does not write it; VTK/ParaView and
+    meshio both read integer ``DataArray`` elements in ascii format.
+    """
+    vtk_types = {np.dtype(np.uint8): "UInt8", np.dtype(np.int64): "Int64"}
+    parts = ["<FieldData>\n"]
+    for name, a in fd.items():
+        a = np.asarray(a).ravel()
+        parts.append(f'<DataArray type="{vtk_types[a.dtype]}" Name="{name}" '
+                     f'NumberOfTuples="{a.size}" format="ascii">\n'
+                     + " ".join(map(str, a.tolist())) + "\n</DataArray>\n")
+    parts.append("</FieldData>\n")
+    text = path.read_text(encoding="utf-8")
+    i = text.find("<Piece")
+    j = text.find("<VTKFile")
+    if i < 0 or j < 0:  # pragma: no cover - meshio always writes both
+        raise RuntimeError(f"{path} is not a VTU file written by meshio")
+    path.write_text(text[:j] + comment + text[j:i] + "".join(parts) + text[i:], encoding="utf-8")
+
+
+def _str_to_bytes_array(s: str) -> np.ndarray:
+    return np.frombuffer(s.encode("utf-8"), dtype=np.uint8).copy()
+
+
+def _bytes_array_to_str(a) -> str:
+    return np.asarray(a, dtype=np.uint8).tobytes().decode("utf-8")
+
+
+def _info_from_meta(meta: dict) -> dict:
+    if "femflow_info" in meta:
+        info = json.loads(meta["femflow_info"])
+        if isinstance(info, dict):
+            return info
+    return {"method": meta.get("method", "unknown")}
+
+
+# --------------------------------------------------------------------------- mesh formats
+def _grid_mesh(flow: Flow) -> tuple[meshio.Mesh, list[str], list[str]]:
+    """Image-grid quad mesh with one point per pixel and all point data."""
+    h, w = flow.shape
+    rows, cols = np.mgrid[0:h, 0:w]
+    points = np.column_stack([cols.ravel(), rows.ravel(), np.zeros(h * w)]).astype(np.float64)
+    idx = np.arange(h * w).reshape(h, w)
+    quads = np.column_stack([idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(),
+                             idx[1:, 1:].ravel(), idx[1:, :-1].ravel()])
+    fields = _field_arrays(flow, _MESH_RESERVED)
+    pd = {
+        "u": flow.u.ravel(),
+        "v": flow.v.ravel(),
+        "displacement": np.column_stack([flow.u.ravel(), flow.v.ravel(), np.zeros(h * w)]),
+        "magnitude": flow.magnitude.ravel(),
+    }
+    derived = []
+    for name, fn in (("vorticity", flow.vorticity), ("divergence", flow.divergence)):
+        key = name if name not in fields else name + "_fd"
+        pd[key] = fn().ravel()
+        derived.append(key)
+    for name, a in fields.items():
+        pd[name] = a.ravel()
+    if flow.mask is not None:
+        pd["mask"] = np.asarray(flow.mask, dtype=np.uint8).ravel()
+    cells = [("quad", quads)] if h > 1 and w > 1 else []
+    return meshio.Mesh(points, cells, point_data=pd), list(fields), derived
+
+
+def _save_vtu(flow: Flow, path: Path, compress: bool) -> None:
+    mesh, field_names, derived = _grid_mesh(flow)
+    meta = _metadata(flow)
+    fd = {k: _str_to_bytes_array(v) for k, v in meta.items()}
+    fd["femflow_fields"] = _str_to_bytes_array(json.dumps(field_names))
+    fd["femflow_derived"] = _str_to_bytes_array(json.dumps(derived))
+    fd["femflow_shape"] = np.asarray(flow.shape, dtype=np.int64)
+    meshio.write(path, mesh, file_format="vtu", binary=True,
+                 compression="zlib" if compress else None)
+    _insert_vtu_field_data(path, fd, _xml_comment(meta))
+
+
+def _save_xdmf(flow: Flow, path: Path, compress: bool) -> None:
+    import h5py
+
+    mesh, field_names, derived = _grid_mesh(flow)
+    meta = _metadata(flow)
+    meshio.write(path, mesh, file_format="xdmf", data_format="HDF",
+                 compression="gzip" if compress else None)
+    with h5py.File(path.with_suffix(".h5"), "a") as f:
+        for k, v in meta.items():
+            f.attrs[k] = v
+        f.attrs["femflow_fields"] = json.dumps(field_names)
+        f.attrs["femflow_derived"] = json.dumps(derived)
+        f.attrs["femflow_shape"] = np.asarray(flow.shape, dtype=np.int64)
+    _insert_comment(path, _xml_comment(meta), "Xdmf")
+
+
+def _flow_from_mesh(mesh: meshio.Mesh, meta: dict, shape, path: Path) -> Flow:
+    pts = np.asarray(mesh.points, dtype=np.float64)
+    cols = np.rint(pts[:, 0]).astype(np.int64)
+    rows = np.rint(pts[:, 1]).astype(np.int64)
+    if (np.abs(pts[:, 0] - cols).max(initial=0) > 1e-6
+            or np.abs(pts[:, 1] - rows).max(initial=0) > 1e-6 or cols.min(initial=0) < 0
+            or rows.min(initial=0) < 0):
+        raise ValueError(f"{path.name}: points are not on the pixel grid (integer x = col, "
+                         "y = row ≥ 0); only image-grid results can be loaded as a Flow")
+    if shape is None:
+        shape = (int(rows.max()) + 1, int(cols.max()) + 1)
+    h, w = (int(s) for s in shape)
+    if len(pts) != h * w:
+        raise ValueError(f"{path.name}: {len(pts)} points do not fill a {h} x {w} pixel grid")
+    flat = rows * w + cols
+    if np.unique(flat).size != h * w:
+        raise ValueError(f"{path.name}: duplicate or missing pixels in the point set")
+    order = np.empty(h * w, dtype=np.int64)
+    order[flat] = np.arange(h * w)
+
+    def grid(a):
+        a = np.asarray(a)
+        if a.ndim == 2 and a.shape[1] == 1:
+            a = a[:, 0]
+        return a[order].reshape(h, w)
+
+    pd = mesh.point_data
+    if "u" in pd and "v" in pd:
+        u, v = grid(pd["u"]), grid(pd["v"])
+    elif "displacement" in pd:
+        d = np.asarray(pd["displacement"])
+        u, v = grid(d[:, 0]), grid(d[:, 1])
+    else:
+        raise ValueError(f"{path.name}: no 'u'/'v' or 'displacement' point data")
+    if "femflow_fields" in meta:
+        names = json.loads(meta["femflow_fields"])
+    else:  # a foreign file: every scalar point array that is not ours
+        skip = set(_MESH_RESERVED) | {"vorticity", "divergence"}
+        names = [k for k, a in pd.items()
+                 if k not in skip and (np.ndim(a) == 1 or np.shape(a)[1] == 1)]
+    fields = {n: grid(pd[n]).astype(np.float64) for n in names}
+    mask = grid(pd["mask"]).astype(bool) if "mask" in pd else None
+    return Flow(u, v, fields=fields, info=_info_from_meta(meta), mask=mask)
+
+
+def _load_vtu(path: Path) -> Flow:
+    mesh = meshio.read(path, file_format="vtu")
+    meta, shape = {}, None
+    for k, a in mesh.field_data.items():
+        if k == "femflow_shape":
+            shape = tuple(np.asarray(a).ravel())
+        elif np.asarray(a).dtype == np.uint8:
+            meta[k] = _bytes_array_to_str(a)
+    return _flow_from_mesh(mesh, meta, shape, path)
+
+
+def _load_xdmf(path: Path) -> Flow:
+    import h5py
+
+    mesh = meshio.read(path, file_format="xdmf")
+    meta, shape = {}, None
+    h5 = path.with_suffix(".h5")
+    if h5.exists():
+        with h5py.File(h5, "r") as f:
+            for k, a in f.attrs.items():
+                if k == "femflow_shape":
+                    shape = tuple(np.asarray(a).ravel())
+                else:
+                    meta[k] = a.decode() if isinstance(a, bytes) else str(a)
+    return _flow_from_mesh(mesh, meta, shape, path)
+
+
+# --------------------------------------------------------------------------- netCDF
+def _save_nc(flow: Flow, path: Path, compress: bool) -> None:
+    h, w = flow.shape
+    fields = _field_arrays(flow, _NC_RESERVED)
+    dims = ("y", "x", "t")
+    given = flow.mask is not None
+    chc = np.ones((h, w)) if not given else np.asarray(flow.mask, dtype=np.float64)
+    meta = _metadata(flow)
+    data_vars = {
+        "u": (dims, flow.u[:, :, None], {"units": "pix/dt", "standard_name": "u_velocity",
+                                         "long_name": "displacement along x (columns)"}),
+        "v": (dims, flow.v[:, :, None], {"units": "pix/dt", "standard_name": "v_velocity",
+                                         "long_name": "displacement along y (rows, down)"}),
+        "chc": (dims, chc[:, :, None], {"standard_name": "validity_flag",
+                                        "long_name": "1 = valid (fluid), 0 = masked",
+                                        "femflow_mask": int(given)}),
+    }
+    for name, a in fields.items():
+        data_vars[name] = (dims, np.asarray(a, dtype=np.float64)[:, :, None])
+    coords = {
+        "x": ("x", np.arange(w, dtype=np.float64), {"units": "pix",
+                                                    "long_name": "column (pixel centre)"}),
+        "y": ("y", np.arange(h, dtype=np.float64), {"units": "pix",
+                                                    "long_name": "row (pixel centre, down)"}),
+        "t": ("t", np.array([0.0]), {"units": "frame"}),
+    }
+    attrs = dict(meta)
+    attrs.update({"delta_t": 0.0, "files": []})
+    ds = xr.Dataset(data_vars=data_vars, coords=coords, attrs=attrs)
+    enc = {k: {"zlib": True, "complevel": 4} for k in data_vars} if compress else None
+    ds.to_netcdf(path, engine="h5netcdf", encoding=enc)
+
+
+def _load_nc(path: Path) -> Flow:
+    with xr.open_dataset(path, engine="h5netcdf") as ds:
+        ds = ds.load()
+    for name in ("u", "v"):
+        if name not in ds:
+            raise ValueError(f"{path.name}: no variable {name!r}; expected the pivpy layout "
+                             "(u, v, chc over dims y, x, t)")
+    if "t" in ds.dims:
+        if ds.sizes["t"] != 1:
+            raise ValueError(f"{path.name} holds {ds.sizes['t']} time steps; load_flow reads "
+                             "one: select one with xarray first (ds.isel(t=i))")
+        ds = ds.isel(t=0)
+
+    def grid(name):
+        return np.asarray(ds[name].transpose("y", "x").values, dtype=np.float64)
+
+    meta = {k: str(v) for k, v in ds.attrs.items() if isinstance(v, str)}
+    info = _info_from_meta(meta)
+    h, w = ds.sizes["y"], ds.sizes["x"]
+    xs, ys = ds["x"].values, ds["y"].values
+    if not (np.array_equal(xs, np.arange(w)) and np.array_equal(ys, np.arange(h))):
+        warnings.warn(f"{path.name}: coordinates are not the pixel grid 0..W-1, 0..H-1; the "
+                      "Flow keeps array order, the coordinates go to info['grid_x'/'grid_y']",
+                      UserWarning, stacklevel=3)
+        info["grid_x"], info["grid_y"] = xs.tolist(), ys.tolist()
+    mask = None
+    if "chc" in ds:
+        chc = grid("chc")
+        given = ds["chc"].attrs.get("femflow_mask")
+        if given is None:
+            given = not np.all(chc == 1)
+        mask = (chc == 1) if int(given) else None
+    skip = set(_NC_RESERVED) | {"mask"}
+    fields = {k: grid(k) for k in ds.data_vars if k not in skip
+              and set(ds[k].dims) == {"y", "x"}}
+    return Flow(grid("u"), grid("v"), fields=fields, info=info, mask=mask)
+
+
+# --------------------------------------------------------------------------- npz
+def _save_npz(flow: Flow, path: Path, compress: bool) -> None:
+    fields = _field_arrays(flow, ())
+    arrays = {"u": flow.u, "v": flow.v}
+    if flow.mask is not None:
+        arrays["mask"] = np.asarray(flow.mask, dtype=bool)
+    for name, a in fields.items():
+        if "/" in name:
+            raise ValueError(f"field name {name!r} must not contain '/'")
+        arrays["fields/" + name] = a
+    meta = _metadata(flow)
+    arrays["field_names"] = np.array(json.dumps(list(fields)))
+    arrays["info"] = np.array(meta.pop("femflow_info"))
+    for k, v in meta.items():
+        arrays[k] = np.array(v)
+    with open(path, "wb") as fh:
+        (np.savez_compressed if compress else np.savez)(fh, **arrays)
+
+
+def _load_npz(path: Path) -> Flow:
+    with np.load(path, allow_pickle=False) as z:
+        if "u" not in z.files or "v" not in z.files:
+            raise ValueError(f"{path.name}: not a femflow .npz (no 'u'/'v' arrays)")
+        names = json.loads(str(z["field_names"])) if "field_names" in z.files else [
+            k[len("fields/"):] for k in z.files if k.startswith("fields/")]
+        fields = {n: z["fields/" + n] for n in names}
+        info = json.loads(str(z["info"])) if "info" in z.files else {}
+        mask = z["mask"] if "mask" in z.files else None
+        return Flow(z["u"], z["v"], fields=fields, info=info, mask=mask)
+
+
+# --------------------------------------------------------------------------- public API
+def save_flow(flow: Flow, path: str | Path, *, compress: bool = True) -> Path:
+    """Write a :class:`~femflow.Flow`; the format follows the suffix.
+
+    Parameters
+    ----------
+    flow : Flow
+        The result (u, v (H, W) px/frame, fields, info, mask).
+    path : str or Path
+        Target file; suffix ``.vtu``, ``.xdmf`` (+ ``.h5`` beside it),
+        ``.nc`` or ``.npz`` (see the module docstring for each layout).
+        Every file states :data:`femflow.flow.CONVENTIONS`, the method and
+        the units ``px/frame`` in its metadata.
+    compress : bool
+        zlib/gzip-compress the arrays (all formats).
+
+    Returns
+    -------
+    Path
+        The path written.
+    """
+    _check_flow(flow)
+    path = Path(path)
+    suf = _suffix(path, FLOW_SUFFIXES, "save a flow as")
+    if not path.parent.exists():
+        raise ValueError(f"directory {str(path.parent)!r} does not exist; create it first")
+    writer = {".vtu": _save_vtu, ".xdmf": _save_xdmf, ".nc": _save_nc, ".npz": _save_npz}[suf]
+    writer(flow, path, bool(compress))
+    log.info("wrote %s (%s, %d x %d)", path, suf, *flow.shape)
+    return path
+
+
+def load_flow(path: str | Path) -> Flow:
+    """Read a flow written by :func:`save_flow` (or a pivpy-layout ``.nc``).
+
+    Parameters
+    ----------
+    path : str or Path
+        A ``.vtu``, ``.xdmf``, ``.nc`` or ``.npz`` file.
+
+    Returns
+    -------
+    Flow
+        ``u``, ``v``, ``fields`` (derived vorticity/divergence are not
+        fields and are recomputed by the Flow), ``info`` (from the JSON
+        metadata; tuples come back as lists) and ``mask``.
+    """
+    path = Path(path)
+    suf = _suffix(path, FLOW_SUFFIXES, "load a flow from")
+    if not path.exists():
+        raise FileNotFoundError(f"no such file: {path}")
+    reader = {".vtu": _load_vtu, ".xdmf": _load_xdmf, ".nc": _load_nc, ".npz": _load_npz}[suf]
+    return reader(path)
+
+
+# --------------------------------------------------------------------------- particles
+@dataclass(frozen=True)
+class PointData:
+    """Particles read back by :func:`load_points`.
+
+    Attributes
+    ----------
+    points : (N, d) float64
+        Positions in (x, y[, z]) order, px.
+    vectors : (N, d) float64 or None
+        Displacements, px/frame.
+    point_data : dict[str, ndarray]
+        Per-particle arrays ((N,) or (N, k)).
+    lines : (M, 2) int64 or None
+        Track segments as pairs of point indices.
+    info : dict
+        Metadata given to :func:`save_points` plus ``conventions``.
+    """
+
+    points: np.ndarray
+    vectors: np.ndarray | None = None
+    point_data: dict = field(default_factory=dict)
+    lines: np.ndarray | None = None
+    info: dict = field(default_factory=dict)
+
+
+def _as_points(points, name="points") -> np.ndarray:
+    p = np.asarray(points)
+    if p.dtype == bool or not (np.issubdtype(p.dtype, np.floating)
+                               or np.issubdtype(p.dtype, np.integer)):
+        raise TypeError(f"{name} must be a real array, got dtype {p.dtype}")
+    if p.ndim != 2 or p.shape[1] not in (2, 3):
+        raise ValueError(f"{name} must have shape (N, 2) or (N, 3) in (x, y[, z]) order, got "
+                         f"{p.shape}")
+    p = p.astype(np.float64)
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} contains NaN/inf; drop those particles first")
+    return p
+
+
+def _as_segments(lines, n: int) -> np.ndarray:
+    """(M, 2) int64 segments from an (M, 2) array or a list of polylines."""
+    if isinstance(lines, np.ndarray) and lines.ndim == 2:
+        segs = [lines]
+    else:
+        segs = []
+        for tr in lines:
+            t = np.asarray(tr)
+            if t.ndim != 1 or t.size < 2:
+                raise ValueError("each track must be a 1-D sequence of ≥ 2 point indices, got "
+                                 f"shape {t.shape}")
+            segs.append(np.column_stack([t[:-1], t[1:]]))
+    out = np.concatenate(segs, axis=0) if segs else np.zeros((0, 2), dtype=np.int64)
+    if out.shape[1:] != (2,) or not (np.issubdtype(out.dtype, np.integer) or out.size == 0):
+        raise ValueError(f"lines must be (M, 2) integer point-index pairs or a list of index "
+                         f"sequences, got {out.dtype} {out.shape}")
+    out = out.astype(np.int64)
+    if out.size and (out.min() < 0 or out.max() >= n):
+        raise ValueError(f"line indices must lie in [0, {n - 1}]")
+    return out
+
+
+def save_points(path: str | Path, points, vectors=None, *, point_data: dict | None = None,
+                lines=None, info: dict | None = None) -> Path:
+    """Write particles (and their displacement vectors or tracks) as VTK data.
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.vtu`` (meshio unstructured grid) or ``.vtp`` (VTK poly data).
+    points : (N, 2) or (N, 3) array
+        Positions in (x, y[, z]) order, px (x = column, y = row, down).
+    vectors : (N, d) array, optional
+        Displacements (same d), written as 3-vector ``displacement`` for
+        ParaView glyphs plus its ``magnitude``.
+    point_data : dict of (N,) or (N, k) arrays, optional
+        E.g. ``{"inlier": m.inlier, "target": m.target}``; bool arrays are
+        stored as 0/1 and come back as bool.
+    lines : (M, 2) int array or list of index sequences, optional
+        Tracks: pairs of point indices, or polylines (split into segments).
+    info : dict, optional
+        Metadata (JSON-serialisable); the conventions are always added.
+
+    Returns
+    -------
+    Path
+    """
+    path = Path(path)
+    suf = _suffix(path, POINT_SUFFIXES, "save points as")
+    p = _as_points(points)
+    n, d = p.shape
+    pts3 = np.zeros((n, 3))
+    pts3[:, :d] = p
+    pd: dict[str, np.ndarray] = {}
+    if vectors is not None:
+        vec = _as_points(vectors, "vectors")
+        if vec.shape != p.shape:
+            raise ValueError(f"vectors have shape {vec.shape}, points {p.shape}; need one "
+                             "vector per point with the same dimension")
+        v3 = np.zeros((n, 3))
+        v3[:, :d] = vec
+        pd["displacement"] = v3
+        pd["magnitude"] = np.linalg.norm(vec, axis=1)
+    bool_names = []
+    for k, a in (point_data or {}).items():
+        if k in ("displacement", "magnitude"):
+            raise ValueError(f"point_data key {k!r} is reserved; rename it")
+        a = np.asarray(a)
+        if a.shape[:1] != (n,) or a.ndim > 2:
+            raise ValueError(f"point_data[{k!r}] has shape {a.shape}; need ({n},) or ({n}, k)")
+        if a.dtype == bool:
+            a = a.astype(np.uint8)
+            bool_names.append(k)
+        pd[k] = a
+    segs = None if lines is None else _as_segments(lines, n)
+    meta = {"conventions": CONVENTIONS + "; points are (x, y[, z]) in px",
+            "femflow_version": _version(),
+            "femflow_points": json.dumps({"dim": d, "has_vectors": vectors is not None,
+                                          "bool_fields": bool_names}),
+            "femflow_info": _to_json(info or {})}
+    if suf == ".vtu":
+        cells = [("vertex", np.arange(n, dtype=np.int64)[:, None])]
+        if segs is not None and len(segs):
+            cells.append(("line", segs))
+        mesh = meshio.Mesh(pts3, cells, point_data=pd)
+        meshio.write(path, mesh, file_format="vtu", binary=True, compression="zlib")
+        _insert_vtu_field_data(path, {k: _str_to_bytes_array(v) for k, v in meta.items()},
+                               "<!-- femflow particles; conventions: "
+                               + meta["conventions"].replace("--", "- -") + " -->\n")
+    else:
+        _write_vtp(path, pts3, pd, segs, meta)
+    log.info("wrote %d points to %s", n, path)
+    return path
+
+
+def _write_vtp(path: Path, pts3, pd, segs, meta) -> None:
+    from vtkmodules.util.numpy_support import numpy_to_vtk, numpy_to_vtkIdTypeArray
+    from vtkmodules.vtkCommonCore import vtkPoints, vtkStringArray
+    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataWriter
+
+    n = len(pts3)
+    poly = vtkPolyData()
+    vp = vtkPoints()
+    vp.SetData(numpy_to_vtk(np.ascontiguousarray(pts3), deep=True))
+    poly.SetPoints(vp)
+
+    def cell_array(conn: np.ndarray, k: int) -> vtkCellArray:
+        ca = vtkCellArray()
+        offs = np.arange(0, conn.size + 1, k, dtype=np.int64)
+        ca.SetData(numpy_to_vtkIdTypeArray(offs, deep=True),
+                   numpy_to_vtkIdTypeArray(np.ascontiguousarray(conn.ravel(), np.int64),
+                                           deep=True))
+        return ca
+
+    poly.SetVerts(cell_array(np.arange(n, dtype=np.int64), 1))
+    if segs is not None and len(segs):
+        poly.SetLines(cell_array(segs, 2))
+    for k, a in pd.items():
+        arr = numpy_to_vtk(np.ascontiguousarray(a), deep=True)
+        arr.SetName(k)
+        poly.GetPointData().AddArray(arr)
+    for k, v in meta.items():
+        s = vtkStringArray()
+        s.SetName(k)
+        s.InsertNextValue(v)
+        poly.GetFieldData().AddArray(s)
+    w = vtkXMLPolyDataWriter()
+    w.SetFileName(str(path))
+    w.SetInputData(poly)
+    w.SetDataModeToBinary()
+    if w.Write() != 1:
+        raise OSError(f"VTK could not write {path}")
+
+
+def _read_vtp(path: Path):
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader
+
+    r = vtkXMLPolyDataReader()
+    r.SetFileName(str(path))
+    r.Update()
+    poly = r.GetOutput()
+    if poly is None or poly.GetPoints() is None:
+        raise ValueError(f"{path.name}: not a readable VTK poly data file")
+    pts3 = vtk_to_numpy(poly.GetPoints().GetData()).astype(np.float64)
+    pd = {}
+    pdat = poly.GetPointData()
+    for i in range(pdat.GetNumberOfArrays()):
+        a = pdat.GetArray(i)
+        pd[a.GetName()] = vtk_to_numpy(a).copy()
+    meta = {}
+    fdat = poly.GetFieldData()
+    for i in range(fdat.GetNumberOfArrays()):
+        a = fdat.GetAbstractArray(i)
+        if a.GetDataTypeAsString() == "string" and a.GetNumberOfValues():
+            meta[a.GetName()] = a.GetValue(0)
+    segs = None
+    lines = poly.GetLines()
+    if lines is not None and lines.GetNumberOfCells():
+        conn = vtk_to_numpy(lines.GetConnectivityArray()).astype(np.int64)
+        offs = vtk_to_numpy(lines.GetOffsetsArray()).astype(np.int64)
+        if not np.all(np.diff(offs) == 2):
+            raise ValueError(f"{path.name}: lines are not 2-point segments")
+        segs = conn.reshape(-1, 2)
+    return pts3, pd, segs, meta
+
+
+def load_points(path: str | Path) -> PointData:
+    """Read particles written by :func:`save_points`.
+
+    Returns
+    -------
+    PointData
+        ``points`` (N, d), ``vectors`` (N, d) or None, ``point_data``,
+        ``lines`` (M, 2) or None, ``info`` (the saved info plus
+        ``conventions``).
+    """
+    path = Path(path)
+    suf = _suffix(path, POINT_SUFFIXES, "load points from")
+    if not path.exists():
+        raise FileNotFoundError(f"no such file: {path}")
+    if suf == ".vtu":
+        mesh = meshio.read(path, file_format="vtu")
+        pts3 = np.asarray(mesh.points, dtype=np.float64)
+        pd = {k: np.asarray(a) for k, a in mesh.point_data.items()}
+        meta = {k: _bytes_array_to_str(a) for k, a in mesh.field_data.items()
+                if np.asarray(a).dtype == np.uint8}
+        segs = None
+        for block in mesh.cells:
+            if block.type == "line":
+                segs = np.asarray(block.data, dtype=np.int64)
+    else:
+        pts3, pd, segs, meta = _read_vtp(path)
+    desc = json.loads(meta.get("femflow_points", "{}"))
+    d = int(desc.get("dim", 3 if np.any(pts3[:, 2] != 0) else 2))
+    vectors = None
+    if desc.get("has_vectors", "displacement" in pd):
+        vectors = np.asarray(pd["displacement"], dtype=np.float64)[:, :d]
+    pd.pop("displacement", None)
+    pd.pop("magnitude", None)
+    for k in desc.get("bool_fields", []):
+        pd[k] = pd[k].astype(bool)
+    info = json.loads(meta.get("femflow_info", "{}"))
+    if not isinstance(info, dict):
+        info = {"info": info}
+    if "conventions" in meta:
+        info.setdefault("conventions", meta["conventions"])
+    return PointData(points=pts3[:, :d].copy(), vectors=vectors, point_data=pd,
+                     lines=segs, info=info)
+
