@@ -48,7 +48,7 @@ class AnalyticFlow:
     """Mixin with the generic parts (RK4 trajectories, grids, default mask)."""
 
     #: RK4 steps per frame interval for flows without closed-form trajectories.
-    substeps: int = 16
+    substeps: int = 8
 
     def velocity(self, x, y):  # pragma: no cover - every subclass overrides
         raise NotImplementedError

@@ -398,7 +398,7 @@ def scalar_texture_pair(shape, displacement, *, correlation_length: float = 4.0,
         Gaussian noise std in % of the maximum intensity.
     seed : int, keyword-only
     iterations : int, keyword-only
-        Maximum fixed-point iterations (stops at residual < 1e-10 px);
+        Maximum fixed-point iterations (stops when an update moves X by < 1e-9 px);
         the final residual is ``meta["inverse_residual"]``.
 
     Returns
@@ -420,7 +420,7 @@ def scalar_texture_pair(shape, displacement, *, correlation_length: float = 4.0,
         Xn, Yn = xx - dx, yy - dy
         res = float(np.max(np.hypot(Xn - X, Yn - Y)))
         X, Y = Xn, Yn
-        if res < 1e-10:
+        if res < 1e-9:
             break
     dx, dy = _eval_displacement(fn, X, Y)
     inv_res = float(np.max(np.hypot(X + dx - xx, Y + dy - yy)))
