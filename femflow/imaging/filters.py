@@ -29,7 +29,7 @@ from scipy import ndimage
 from .._validate import as_image, check_positive
 
 __all__ = ["smooth", "gradient", "scale_space_cutoffs", "prefilter", "derivative_taps",
-           "smoothing_taps", "sigma_for_cutoff"]
+           "smoothing_taps", "sigma_for_cutoff", "prefilter_taps"]
 
 #: Half-width of the size-5 FIR filters of §4.1.4.
 _RADIUS = 2
@@ -175,12 +175,38 @@ def sigma_for_cutoff(cutoff: float) -> float:
     return math.sqrt(2.0 * math.log(2.0)) / c
 
 
-def prefilter(image, cutoff: float) -> np.ndarray:
-    """Gaussian low-pass with cut-off frequency ``cutoff`` (rad/px), mirror borders.
+def prefilter_taps(cutoff: float) -> np.ndarray:
+    """Taps of the scale-space pre-filter: inverse DTFT of ``exp(-σ²ω²/2)`` on [-π, π].
 
-    σ from :func:`sigma_for_cutoff` (response 1/2 at the cut-off):
-    π/2 → σ = 0.750 px, 3π/4 → 0.500 px, 7π/8 → 0.428 px.  ``cutoff ≥ π``
-    means no filtering and returns a copy.
+    ``h_n = (1/π) ∫_0^π exp(-σ²ω²/2) cos(nω) dω`` with ``σ = sigma_for_cutoff(cutoff)``,
+    truncated to ``|n| ≤ max(4, ⌈4σ⌉)`` and normalised to sum 1 (thesis §4.1.3:
+    "an inverse Fourier transform yields the filter coefficients").  Unlike
+    a sampled Gaussian, its frequency response is 1/2 at the cut-off also
+    for the small σ (< 0.75 px) of the fine scale-space steps.
+
+    Returns
+    -------
+    (2R + 1,) float64, symmetric; ``[1.0]`` for ``cutoff ≥ π``.
+    """
+    sig = sigma_for_cutoff(cutoff)
+    if sig == 0.0:
+        return np.ones(1)
+    r = max(4, int(math.ceil(4.0 * sig)))
+    w = np.linspace(0.0, math.pi, 4097)
+    n = np.arange(-r, r + 1, dtype=np.float64)
+    resp = np.exp(-0.5 * (sig * w) ** 2)
+    h = np.trapezoid(resp[None, :] * np.cos(np.outer(n, w)), w, axis=1) / math.pi
+    return h / h.sum()
+
+
+def prefilter(image, cutoff: float) -> np.ndarray:
+    """Scale-space Gaussian low-pass with cut-off frequency ``cutoff`` (rad/px), mirror borders.
+
+    The separable filter :func:`prefilter_taps` has the response
+    ``exp(-σ²ω²/2)`` with σ from :func:`sigma_for_cutoff`, i.e. 1/2 at the
+    cut-off: π/2 → σ = 0.750 px, 3π/4 → 0.500 px, 7π/8 → 0.428 px.
+    ``cutoff ≥ π`` means no filtering and returns a copy.  Constants are
+    preserved exactly.
 
     Parameters
     ----------
@@ -192,5 +218,9 @@ def prefilter(image, cutoff: float) -> np.ndarray:
     -------
     (H, W) float64
     """
-    s = sigma_for_cutoff(cutoff)
-    return smooth(image, s)
+    a = as_image(image, allow_constant=True)
+    h = prefilter_taps(cutoff)
+    if h.size == 1:
+        return a.copy()
+    out = ndimage.correlate1d(a, h, axis=0, mode="mirror")
+    return ndimage.correlate1d(out, h, axis=1, mode="mirror")
