@@ -247,7 +247,12 @@ def load_mesh(name: str) -> MeshTri:
 
 
 def _read_msh(path: Path) -> MeshTri:
+    import contextlib
+    import io
+
     import meshio
     from skfem.io.meshio import from_meshio
 
-    return from_meshio(meshio.read(path))
+    with contextlib.redirect_stdout(io.StringIO()):  # meshio's gmsh reader prints
+        data = meshio.read(path)
+    return from_meshio(data)

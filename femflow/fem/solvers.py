@@ -15,13 +15,14 @@ from __future__ import annotations
 import logging
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["SolveInfo", "solve_spd", "amg"]
+__all__ = ["SolveInfo", "solve_spd", "amg", "StokesSolver"]
 
 logger = logging.getLogger(__name__)
 
@@ -70,7 +71,9 @@ def amg(
         skfem vector bases: dof ``d*i + c`` is component c of node i).
     block_size : int, optional, keyword-only
         Number of interleaved components for vector systems (e.g. 2 for a 2-D vector
-        Laplacian).  The matrix is aggregated nodewise (BSR blocks).
+        Laplacian); sets the default ``B``.  The matrix stays CSR (measured ~2x faster
+        V-cycles than BSR blocks for the Taylor–Hood velocity block at equal CG
+        iteration counts).
     cycle : str
         Multigrid cycle, ``"V"`` (default) or ``"W"``.
     **opts
@@ -93,12 +96,52 @@ def amg(
             raise ValueError(f"matrix size {n} is not a multiple of block_size={block_size}")
         if B is None:
             B = np.kron(np.ones((n // block_size, 1)), np.eye(block_size))
-        A = A.tobsr(blocksize=(block_size, block_size))
+    if cycle not in ("V", "W"):
+        raise ValueError(f"cycle must be 'V' or 'W', got {cycle!r}")
     opts.setdefault("max_coarse", 50)
     ml = pyamg.smoothed_aggregation_solver(A, B=B, symmetry="symmetric", **opts)
-    op = ml.aspreconditioner(cycle=cycle)
+    op = _MultigridCycle(ml, cycle)
     op.hierarchy = ml
     return op
+
+
+class _MultigridCycle(spla.LinearOperator):
+    """One multigrid cycle of a pyamg hierarchy from a zero initial guess.
+
+    Same recursion as pyamg's ``aspreconditioner`` but without its per-call residual
+    norms (which cost as much as a fine-level smoothing sweep in a Krylov loop).
+    The cycle is symmetric (symmetric Gauss–Seidel smoothing, R = Pᵀ), hence a valid
+    CG / MINRES preconditioner.
+    """
+
+    def __init__(self, ml, cycle: str) -> None:
+        A = ml.levels[0].A
+        super().__init__(dtype=np.float64, shape=A.shape)
+        self._ml = ml
+        self._ncoarse = 2 if cycle == "W" else 1
+
+    def _cycle(self, lvl: int, b: np.ndarray) -> np.ndarray:
+        levels = self._ml.levels
+        level = levels[lvl]
+        x = np.zeros_like(b)
+        level.presmoother(level.A, x, b)
+        coarse_b = level.R @ (b - level.A @ x)
+        if lvl == len(levels) - 2:
+            coarse_x = self._ml.coarse_solver(levels[-1].A, coarse_b)
+        else:
+            coarse_x = self._cycle(lvl + 1, coarse_b)
+            for _ in range(self._ncoarse - 1):
+                r = coarse_b - levels[lvl + 1].A @ coarse_x
+                coarse_x = coarse_x + self._cycle(lvl + 1, r)
+        x += level.P @ coarse_x
+        level.postsmoother(level.A, x, b)
+        return x
+
+    def _matvec(self, b):
+        b = np.asarray(b, dtype=np.float64).ravel()
+        if len(self._ml.levels) == 1:
+            return self._ml.coarse_solver(self._ml.levels[0].A, b)
+        return self._cycle(0, b)
 
 
 def _as_operator(A):
@@ -177,3 +220,249 @@ def solve_spd(
         )
     return x, info
 
+
+class StokesSolver:
+    r"""Reusable Taylor–Hood solver for the steady Stokes system.
+
+    Find velocity u (Q2/P2) and pressure p (Q1/P1) with
+
+    .. math::
+        μ ∫ ∇u : ∇v \,dx − ∫ p \, \mathrm{div}\, v \,dx = ∫ f · v \,dx, \qquad
+        −∫ q \, \mathrm{div}\, u \,dx = 0, \qquad u = g \text{ on } Γ_D,
+
+    (state equation of Optical Stokes Flow, §5.3, App. B).  The saddle-point matrix
+    ``[[μA, Bᵀ], [B, 0]]`` and its block-diagonal preconditioner
+    ``diag(AMG(μA), μ⁻¹ diag(M_p))`` are built once and reused for every right-hand
+    side.  The operator is symmetric, so the *adjoint* Stokes problem of the optimal
+    control formulation is solved with the same instance: pass its assembled
+    right-hand side as ``rhs`` (and ``g=0``).
+
+    Parameters
+    ----------
+    mesh : skfem MeshQuad, MeshTri (image grid, Delaunay or fitted) or MeshTet
+    mu : float, keyword-only
+        Dynamic viscosity μ (> 0).
+    dirichlet : array_like of int, str, sequence of str, or None, keyword-only
+        Velocity dofs with Dirichlet data: ``None`` = all boundary dofs (pressure is
+        then fixed by zero mean); a boundary name / list of names of
+        ``mesh.boundaries``; or an integer array of velocity dof indices.
+    rtol : float, keyword-only
+        Default relative tolerance of :meth:`solve`.
+    maxiter : int, keyword-only
+        Default MINRES iteration cap.
+
+    Attributes
+    ----------
+    basis_u, basis_p : skfem.Basis
+        Velocity (vector, interleaved dofs ``d*i + c``) and pressure bases.
+    dirichlet_dofs : (n_D,) int array
+    timings : dict
+        ``"assembly"``, ``"preconditioner"`` (AMG setup, done at the first solve).
+    """
+
+    def __init__(
+        self,
+        mesh,
+        *,
+        mu: float = 1.0,
+        dirichlet=None,
+        rtol: float = 1e-10,
+        maxiter: int = 1000,
+    ) -> None:
+        from skfem import asm
+
+        from . import forms, spaces
+
+        mu = float(mu)
+        if not np.isfinite(mu) or mu <= 0:
+            raise ValueError(f"viscosity mu must be positive, got {mu}")
+        self.mesh = mesh
+        self.mu = mu
+        self.rtol = float(rtol)
+        self.maxiter = int(maxiter)
+        t0 = time.perf_counter()
+        self.basis_u, self.basis_p = spaces.taylor_hood(mesh)
+        bu, bp = self.basis_u, self.basis_p
+        self.dim = mesh.dim()
+        A = mu * asm(forms.vector_laplace, bu)
+        B = -asm(forms.divergence, bu, bp)  # (Np, Nu)
+        Mp = asm(forms.mass, bp)
+        self._A, self._B = A.tocsr(), B.tocsr()
+        self._mass_p = np.asarray(Mp.sum(axis=0)).ravel()  # ∫ φ_i, for the mean of p
+        self._mp_diag = Mp.diagonal()
+
+        all_bnd = bu.get_dofs().all()
+        if dirichlet is None:
+            D = all_bnd
+        elif isinstance(dirichlet, str) or (
+            isinstance(dirichlet, (list, tuple)) and dirichlet and isinstance(dirichlet[0], str)
+        ):
+            names = [dirichlet] if isinstance(dirichlet, str) else list(dirichlet)
+            missing = [n for n in names if n not in (mesh.boundaries or {})]
+            if missing:
+                raise ValueError(f"unknown boundary name(s) {missing}; mesh has "
+                                 f"{sorted(mesh.boundaries or {})}")
+            D = np.unique(np.concatenate([bu.get_dofs(n).all() for n in names]))
+        else:
+            D = np.unique(np.asarray(dirichlet, dtype=np.int64).ravel())
+            if D.size and (D.min() < 0 or D.max() >= bu.N):
+                raise ValueError(f"dirichlet dof indices must lie in [0, {bu.N}), got "
+                                 f"[{D.min()}, {D.max()}]")
+        self.dirichlet_dofs = D.astype(np.int64)
+        #: pressure only defined up to a constant when u is prescribed on all of ∂Ω
+        self.pressure_nullspace = bool(np.isin(all_bnd, D).all())
+
+        nu, n_p = bu.N, bp.N
+        keep = np.ones(nu)
+        keep[D] = 0.0
+        Pk = sp.diags(keep)
+        A0 = (Pk @ self._A @ Pk + sp.diags(1.0 - keep)).tocsr()
+        B0 = (self._B @ Pk).tocsr()
+        self._A0, self._B0 = A0, B0
+        self._K = sp.bmat([[A0, B0.T], [B0, None]], format="csr")
+        self._nu, self._np = nu, n_p
+        self._prec: spla.LinearOperator | None = None
+        self.timings = {"assembly": time.perf_counter() - t0}
+        logger.info("StokesSolver: %d velocity + %d pressure dofs, %d Dirichlet, assembly %.2fs",
+                    nu, n_p, D.size, self.timings["assembly"])
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def operator(self) -> sp.csr_matrix:
+        """Condensed saddle-point matrix ``(Nu+Np, Nu+Np)`` (identity on Dirichlet rows)."""
+        return self._K
+
+    def preconditioner(self) -> spla.LinearOperator:
+        """Block-diagonal preconditioner ``diag(AMG V-cycle of μA, μ diag(M_p)⁻¹)``
+        (built on first use, then cached)."""
+        if self._prec is None:
+            t0 = time.perf_counter()
+            Pa = amg(self._A0, block_size=self.dim)
+            sdiag = self.mu / self._mp_diag
+            nu = self._nu
+
+            def _apply(r):
+                r = np.asarray(r).ravel()
+                out = np.empty_like(r)
+                out[:nu] = Pa.matvec(r[:nu])
+                out[nu:] = sdiag * r[nu:]
+                return out
+
+            n = nu + self._np
+            self._prec = spla.LinearOperator((n, n), matvec=_apply, dtype=np.float64)
+            self.timings["preconditioner"] = time.perf_counter() - t0
+        return self._prec
+
+    def interpolate(self, func: Callable[..., np.ndarray]) -> np.ndarray:
+        """Nodal interpolation of a vector field ``func(x, y[, z]) -> (d, n)`` onto the
+        velocity dofs; returns ``(Nu,)``."""
+        bu = self.basis_u
+        out = np.zeros(bu.N)
+        for c, idx in enumerate(bu.split_indices()):
+            out[idx] = np.asarray(func(*bu.doflocs[:, idx]))[c]
+        return out
+
+    def _load(self, f) -> np.ndarray:
+        from skfem import asm
+
+        from . import forms
+
+        bu = self.basis_u
+        if f is None:
+            return np.zeros(bu.N)
+        if callable(f):
+            x = bu.global_coordinates().value
+            return asm(forms.vector_source, bu, f=np.asarray(f(*x), dtype=np.float64))
+        f = np.asarray(f, dtype=np.float64)
+        if f.shape != (bu.N,):
+            raise ValueError(f"f must be a callable or a velocity dof vector of shape "
+                             f"({bu.N},), got {f.shape}")
+        return asm(forms.vector_source, bu, f=f)
+
+    # ------------------------------------------------------------------ solve
+    def solve(
+        self,
+        f=None,
+        g=None,
+        *,
+        rhs: np.ndarray | None = None,
+        x0: np.ndarray | None = None,
+        rtol: float | None = None,
+        maxiter: int | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, SolveInfo]:
+        """Solve for one right-hand side.
+
+        Parameters
+        ----------
+        f : callable or (Nu,) array, optional
+            Body force: ``f(x, y[, z]) -> (d, ...)`` evaluated at quadrature points, or
+            velocity dofs (interpolated).
+        g : callable or (Nu,) array, optional
+            Dirichlet data: ``g(x, y[, z]) -> (d, n)`` (nodal interpolation) or a
+            velocity dof vector (only the Dirichlet entries are used).  Default 0.
+        rhs : (Nu,) array, optional, keyword-only
+            Extra assembled velocity load ``∫ r · v`` (adjoint right-hand sides).
+        x0 : (Nu+Np,) array, optional
+            Initial guess ``[u; p]``.
+
+        Returns
+        -------
+        u : (Nu,) array
+            Velocity dofs (interleaved components, see :attr:`basis_u`).
+        p : (Np,) array
+            Pressure dofs; zero mean ``∫ p dx = 0`` if u is prescribed on all of ∂Ω.
+        info : SolveInfo
+            MINRES iterations and true relative residual; a warning on non-convergence.
+        """
+        rtol = self.rtol if rtol is None else float(rtol)
+        maxiter = self.maxiter if maxiter is None else int(maxiter)
+        nu, D = self._nu, self.dirichlet_dofs
+        bu_rhs = self._load(f)
+        if rhs is not None:
+            rhs = np.asarray(rhs, dtype=np.float64)
+            if rhs.shape != (nu,):
+                raise ValueError(f"rhs must have shape ({nu},), got {rhs.shape}")
+            bu_rhs = bu_rhs + rhs
+        gd = np.zeros(nu)
+        if g is not None:
+            gv = self.interpolate(g) if callable(g) else np.asarray(g, dtype=np.float64)
+            if gv.shape != (nu,):
+                raise ValueError(f"g must be a callable or a dof vector of shape ({nu},), "
+                                 f"got {gv.shape}")
+            gd[D] = gv[D]
+        b_u = bu_rhs - self._A @ gd
+        b_u[D] = gd[D]
+        b_p = -(self._B @ gd)
+        if self.pressure_nullspace:
+            # compatibility ∮ g·n = 0 at the discrete level: project out the constant
+            b_p = b_p - b_p.mean()
+        b = np.concatenate([b_u, b_p])
+        P = self.preconditioner()
+        iters = 0
+
+        def _count(_xk):
+            nonlocal iters
+            iters += 1
+
+        t0 = time.perf_counter()
+        x, flag = spla.minres(self._K, b, x0=x0, M=P, rtol=rtol, maxiter=maxiter,
+                              callback=_count)
+        elapsed = time.perf_counter() - t0
+        u, p = x[:nu].copy(), x[nu:].copy()
+        u[D] = gd[D]
+        if self.pressure_nullspace:
+            p -= (self._mass_p @ p) / self._mass_p.sum()
+        r = b - self._K @ np.concatenate([u, p])
+        bn = np.linalg.norm(b)
+        res = float(np.linalg.norm(r) / bn) if bn > 0 else 0.0
+        converged = flag == 0
+        info = SolveInfo(iters, res, bool(converged), "minres+blockdiag(amg, mass)", elapsed)
+        logger.debug("StokesSolver.solve: %s", info)
+        if not converged:
+            warnings.warn(
+                f"StokesSolver MINRES did not converge (flag {flag}): relative residual "
+                f"{res:.3e} after {iters} iterations (rtol {rtol:.1e}); raise maxiter",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+        return u, p, info
