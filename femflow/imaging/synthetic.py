@@ -143,8 +143,8 @@ def render_particles(shape, x, y, *, diameter=3.0, intensity=1.0,
     if n == 0:
         return out.reshape(H, W)
     sigma = d / 4.0
-    # stamps of (2R+1)² pixels reach beyond 3.5 σ of the largest particle
-    R = max(1, int(math.ceil(3.5 * sigma.max() + 0.5)))
+    # stamps of (2R+1)² pixels reach beyond 4.5 σ of the largest particle (tail mass < 1e-5)
+    R = max(1, int(math.ceil(4.0 * sigma.max() + 0.5)))
     off = np.arange(-R, R + 1)
     # only particles whose stamp touches the image
     keep = (x > -R - 1) & (x < W + R) & (y > -R - 1) & (y < H + R)
