@@ -200,13 +200,13 @@ def speed_figure(flow: Flow, path: str | Path, *, glyph_stride: int | None = Non
 
 
 # --------------------------------------------------------------------------- matplotlib
-def _new_figure(ax, shape, figsize):
+def _new_figure(ax, shape, figsize, dpi):
     if ax is not None:
         return ax.figure, ax
     h, w = shape
     if figsize is None:
         figsize = (7.0, float(np.clip(7.0 * h / w, 2.5, 10.0)))
-    fig = Figure(figsize=figsize, layout="constrained")
+    fig = Figure(figsize=figsize, dpi=dpi, layout="constrained")
     FigureCanvasAgg(fig)
     return fig, fig.add_subplot(1, 1, 1)
 
@@ -264,7 +264,7 @@ def quiver_plot(flow: Flow, path: str | Path | None = None, *, ax=None, stride: 
     flow = _check_flow(flow)
     h, w = flow.shape
     stride = _check_stride(stride, flow.shape)
-    fig, ax = _new_figure(ax, flow.shape, figsize)
+    fig, ax = _new_figure(ax, flow.shape, figsize, dpi)
     extent = (-0.5, w - 0.5, h - 0.5, -0.5)
     if background is None:
         sp = np.where(flow.mask, flow.magnitude, np.nan) if flow.mask is not None \
@@ -332,7 +332,7 @@ def error_map(err, path: str | Path | None = None, *, ax=None, title: str | None
     if vmax is None:
         vmax = float(np.percentile(e[finite], 99))
         vmax = vmax if vmax > 0 else float(e[finite].max()) or 1.0
-    fig, ax = _new_figure(ax, e.shape, figsize)
+    fig, ax = _new_figure(ax, e.shape, figsize, dpi)
     import matplotlib as mpl
 
     cm = mpl.colormaps[cmap].with_extremes(bad="lightgray")
