@@ -25,6 +25,7 @@ __all__ = ["read_image", "read_stack", "write_image"]
 log = logging.getLogger(__name__)
 
 _TIFF = {".tif", ".tiff"}
+_PILLOW = {".png", ".bmp", ".pgm", ".ppm", ".pnm", ".pbm", ".jpg", ".jpeg", ".gif"}
 #: ITU-R BT.601 luminance weights used by ``as_gray=True``.
 _LUMA = np.array([0.299, 0.587, 0.114])
 
@@ -108,9 +109,10 @@ def _read_raw(p: Path, page: int | None):
                 return tf.pages[page].asarray()
         import imageio.v3 as iio
 
+        kw = {"plugin": "pillow"} if p.suffix.lower() in _PILLOW else {}
         if page is None:
-            return [_narrow(np.asarray(f)) for f in iio.imiter(p)]
-        return _narrow(iio.imread(p) if page == 0 else iio.imread(p, index=page))
+            return [_narrow(np.asarray(f)) for f in iio.imiter(p, **kw)]
+        return _narrow(iio.imread(p, **kw) if page == 0 else iio.imread(p, index=page, **kw))
     except (IndexError, FileNotFoundError):
         raise
     except Exception as exc:  # noqa: BLE001 - re-raised with the path
