@@ -50,6 +50,7 @@ def image_grid(
     kind : {"quad", "tri"}
         ``"quad"``: ``(H-1)(W-1)`` bilinear cells (Q1/Q2); ``"tri"``: each cell split
         along its (row, col)->(row+1, col+1) diagonal into two triangles (P1/P2).
+        All cells are counter-clockwise in (x, y): ``det J > 0``.
     spacing : float
         Pixel spacing Δx (> 0); node coordinates are ``(col, row) * spacing``.
 
@@ -88,8 +89,9 @@ def image_grid(
     t = np.empty((3, 2 * k.size), dtype=np.int32)
     t[:, 0::2] = np.vstack((k, k + 1, k + W + 1))
     t[:, 1::2] = np.vstack((k, k + W + 1, k + W))
-    # MeshTri sorts each column of t (sort_t=True); skfem integrates with |det J|.
-    return MeshTri(p, t)
+    # keep the counter-clockwise order (MeshTri would sort t by default, flipping half of
+    # the triangles to negative orientation)
+    return MeshTri(p, t, sort_t=False)
 
 
 def _simplex_volumes(points: np.ndarray, simplices: np.ndarray) -> np.ndarray:
@@ -199,21 +201,21 @@ def available_meshes() -> tuple[str, ...]:
     return tuple(_GENERATORS)
 
 
-def _generate(name: str):
+def _generate(name: str, **params):
     module, func = _GENERATORS[name]
     script = MESH_DIR / f"{module}.py"
     if script.is_file():
         spec = importlib.util.spec_from_file_location(f"_femflow_meshes_{module}", script)
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)  # type: ignore[union-attr]
-        return getattr(mod, func)()
+        return getattr(mod, func)(**params)
     raise FileNotFoundError(
         f"neither {name}.msh nor the generator script {script.name} was found in {MESH_DIR}; "
         "use a source checkout of femflow (the meshes/ folder is not part of the wheel)"
     )
 
 
-def load_mesh(name: str) -> MeshTri:
+def load_mesh(name: str, **params) -> MeshTri:
     """Load a fitted domain mesh from the ``meshes/`` folder.
 
     Parameters
@@ -223,6 +225,9 @@ def load_mesh(name: str) -> MeshTri:
         origin; boundaries ``"inner"``, ``"outer"``) or ``"channel_cylinders"`` (channel
         [0, 800] x [0, 300] around two cylinders of radius 40 at (250, 150) and
         (550, 150); boundaries ``"inlet"``, ``"outlet"``, ``"walls"``, ``"cylinders"``).
+    **params
+        Generator parameters (e.g. edge length ``h``, default 10): when given, the mesh is
+        regenerated in memory instead of read from the stored file (refinement studies).
 
     Returns
     -------
@@ -236,6 +241,8 @@ def load_mesh(name: str) -> MeshTri:
     """
     if name not in _GENERATORS:
         raise ValueError(f"unknown mesh {name!r}; available: {', '.join(available_meshes())}")
+    if params:
+        return _generate(name, **params)
     path = MESH_DIR / f"{name}.msh"
     if path.is_file():
         try:

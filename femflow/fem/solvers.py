@@ -371,7 +371,7 @@ class StokesSolver:
         if f is None:
             return np.zeros(bu.N)
         if callable(f):
-            x = bu.global_coordinates().value
+            x = np.asarray(bu.global_coordinates())
             return asm(forms.vector_source, bu, f=np.asarray(f(*x), dtype=np.float64))
         f = np.asarray(f, dtype=np.float64)
         if f.shape != (bu.N,):

@@ -103,5 +103,5 @@ def at_quadrature(basis: Basis, func: Callable[..., np.ndarray]) -> np.ndarray:
     Returns an array of shape ``(nelems, nqp)`` (scalar) or ``(d, nelems, nqp)``
     (vector) to pass as a coefficient ``w`` to :mod:`femflow.fem.forms` loads.
     """
-    x = basis.global_coordinates().value  # (d, nelems, nqp)
+    x = np.asarray(basis.global_coordinates())  # (d, nelems, nqp)
     return np.asarray(func(*x), dtype=np.float64)
