@@ -214,3 +214,11 @@ def test_bad_inputs():
         render_particles((10, 10), [1.0, 2.0], [1.0])
     with pytest.raises(ValueError, match="NaN"):
         make_pair((20, 20), lambda x, y: (np.nan * x, 0 * y))
+
+
+def test_scalar_texture_correlation_length():
+    # Gaussian covariance exp(-r^2 / (2 l^2)): correlation exp(-1/2) at lag l
+    p = scalar_texture_pair((192, 192), Uniform(0.0, 0.0), correlation_length=4.0, seed=0)
+    t = p.im1 - p.im1.mean()
+    c = [(t[:, 4:] * t[:, :-4]).mean() / t.var(), (t[4:] * t[:-4]).mean() / t.var()]
+    np.testing.assert_allclose(c, math.exp(-0.5), atol=0.06)  # 256 random modes

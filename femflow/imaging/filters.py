@@ -102,12 +102,10 @@ def _pad_odd(a: np.ndarray, r: int, axis: int) -> np.ndarray:
 def _derivative_1d(a: np.ndarray, axis: int, taps: np.ndarray) -> np.ndarray:
     r = (taps.size - 1) // 2
     p = _pad_odd(a, r, axis)
-    n = a.shape[axis]
-    out = np.zeros_like(a)
-    for j, w in enumerate(taps):
-        if w != 0.0:
-            out += w * np.take(p, np.arange(j, j + n), axis=axis)
-    return out
+    out = ndimage.correlate1d(p, taps, axis=axis, mode="nearest")
+    sl = [slice(None)] * a.ndim
+    sl[axis] = slice(r, r + a.shape[axis])
+    return out[tuple(sl)]
 
 
 def gradient(image, *, sigma: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
