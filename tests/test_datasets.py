@@ -13,7 +13,7 @@ from femflow.imaging.warp import warp
 
 
 @pytest.fixture
-def data(monkeypatch):
+def data():
     try:
         return ds.data_root()
     except ds.DataUnavailable as exc:
