@@ -88,14 +88,40 @@ def _freeze(A: sp.csr_matrix) -> sp.csr_matrix:
     return A
 
 
+def _tridiag(n: int, spacing: float):
+    """COO pattern ``(rows, cols)`` of an n x n tridiagonal matrix and the data of the
+    1-D P1 stiffness ``k`` and mass ``m`` in that order."""
+    i = np.arange(n)
+    rows = np.concatenate((i[1:], i, i[:-1]))
+    cols = np.concatenate((i[:-1], i, i[1:]))
+    K1, M1 = line_operators(n, spacing)
+    return rows, cols, np.asarray(K1[rows, cols]).ravel(), np.asarray(M1[rows, cols]).ravel()
+
+
 @functools.lru_cache(maxsize=16)
 def _grid_operators(shape: tuple[int, int], spacing: float) -> GridOperators:
     H, W = shape
-    K1x, M1x = line_operators(W, spacing)
-    K1y, M1y = line_operators(H, spacing)
-    K = (sp.kron(M1y, K1x, format="csr") + sp.kron(K1y, M1x, format="csr")).tocsr()
-    M = sp.kron(M1y, M1x, format="csr")
-    m = np.kron(np.asarray(M1y.sum(axis=1)).ravel(), np.asarray(M1x.sum(axis=1)).ravel())
+    ry, cy, ky, my = _tridiag(H, spacing)
+    rx, cx, kx, mx = _tridiag(W, spacing)
+    # Kronecker products A_y ⊗ A_x share one 9-point pattern: build it once (COO -> CSR
+    # with the entry numbers as data gives the permutation), then only multiply data.
+    nx = rx.size
+    rows = np.repeat(ry, nx) * W + np.tile(rx, ry.size)
+    cols = np.repeat(cy, nx) * W + np.tile(cx, cy.size)
+    n = H * W
+    order = sp.csr_matrix((np.arange(rows.size, dtype=np.float64), (rows, cols)), shape=(n, n))
+    order.sort_indices()
+    perm = order.data.astype(np.int64)
+    indices, indptr = order.indices, order.indptr
+
+    def _csr(data):
+        A = sp.csr_matrix((data[perm], indices.copy(), indptr.copy()), shape=(n, n))
+        A.has_sorted_indices = True
+        return A
+
+    K = _csr(np.kron(my, kx) + np.kron(ky, mx))
+    M = _csr(np.kron(my, mx))
+    m = np.kron(np.bincount(ry, my, minlength=H), np.bincount(rx, mx, minlength=W))
     m.flags.writeable = False
     return GridOperators((H, W), spacing, _freeze(K), _freeze(M), m)
 

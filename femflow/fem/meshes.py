@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import importlib.util
 import logging
+import warnings
 from pathlib import Path
 from typing import Literal
 
@@ -175,8 +176,11 @@ def delaunay(points: np.ndarray, *, sliver_rtol: float = 1e-10) -> MeshTri | Mes
     used[simplices.ravel()] = True
     if not used.all():
         idx = np.flatnonzero(~used)
-        logger.warning("delaunay: %d point(s) are in no simplex (indices %s); they get no "
-                       "support in the mesh", idx.size, idx[:10].tolist())
+        msg = (f"delaunay: {idx.size} point(s) are in no simplex (indices "
+               f"{idx[:10].tolist()}); their basis functions have no support, so systems "
+               "assembled on this mesh are singular there")
+        logger.warning(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
     # orient positively (det J > 0)
     edges = pts[simplices[:, 1:]] - pts[simplices[:, [0]]]
     neg = np.linalg.det(edges) < 0
