@@ -10,8 +10,9 @@ from skfem import asm
 import femflow.fem.forms as F
 from femflow.fem import meshes, spaces
 
-OWN_FORMS = ["laplace", "mass", "source", "weighted_mass", "weighted_laplace",
-             "vector_laplace", "vector_mass", "divergence", "vector_source", "viscous"]
+OWN_FORMS = ["laplace", "mass", "source", "weighted_mass", "weighted_laplace", "advection",
+             "vector_laplace", "vector_mass", "divergence", "vector_source", "viscous",
+             "convection"]
 
 
 @pytest.fixture(scope="module", params=["quad", "tri"])
@@ -71,3 +72,29 @@ def test_vector_forms_exact(mesh):
     f = spaces.at_quadrature(bu, lambda x, y: np.array([np.ones_like(x), y]))
     assert asm(F.vector_source, bu, f=f) @ w == pytest.approx(4.5 * 2 + 8.0 / 3.0 * 3)
     assert sp.issparse(A)
+
+
+def test_advection_and_convection_exact_and_skew(mesh):
+    bs = spaces.scalar(mesh, 2)
+    bv = spaces.vector(mesh, 2)
+    ix, iy = bv.split_indices()
+    x, y = bs.doflocs
+    # rigid rotation about the domain centre (1.5, 1): divergence free, in P2/Q2
+    bx, by = -(y - 1.0), x - 1.5
+    b = np.empty(bv.N)
+    b[ix], b[iy] = bx, by
+    one = np.ones(bs.N)
+    const = np.zeros(bv.N)
+    const[ix] = 1.0  # b = (1, 0)
+    C = asm(F.advection, bs, b=bv.interpolate(const))  # same quadrature as bs
+    assert one @ C @ x**2 == pytest.approx(18.0)  # ∫ ∂x(x²) = ∫ 2x
+    Cv = asm(F.convection, bv, b=const)
+    u = np.zeros(bv.N)
+    u[ix] = x**2
+    assert np.ones(bv.N) @ Cv @ u == pytest.approx(18.0)
+    # ∫ (b·∇u) v = −∫ (b·∇v) u when div b = 0 and u, v vanish on ∂Ω
+    for basis, form, coef in ((bs, F.advection, bv.interpolate(b)), (bv, F.convection, b)):
+        A = asm(form, basis, b=coef)
+        keep = basis.complement_dofs(basis.get_dofs())
+        S = (A + A.T)[keep][:, keep]
+        assert abs(S).max() < 1e-12 * abs(A).max()

@@ -5,13 +5,21 @@ the integral it assembles.  Coefficients enter through ``w`` (keyword arguments 
 ``assemble``), never through closures or globals.
 
 Scalar forms (:mod:`femflow.fem.forms.basic`): :func:`laplace`, :func:`mass`,
-:func:`source`, :func:`weighted_mass`, :func:`weighted_laplace`.
+:func:`source`, :func:`weighted_mass`, :func:`weighted_laplace`, :func:`advection`.
 Vector / Stokes forms (:mod:`femflow.fem.forms.stokes`): :func:`vector_laplace`,
-:func:`vector_mass`, :func:`divergence`, :func:`vector_source`, :func:`viscous`.
+:func:`vector_mass`, :func:`divergence`, :func:`vector_source`, :func:`viscous`,
+:func:`convection`.
 """
 
-from .basic import laplace, mass, source, weighted_laplace, weighted_mass
-from .stokes import divergence, vector_laplace, vector_mass, vector_source, viscous
+from .basic import advection, laplace, mass, source, weighted_laplace, weighted_mass
+from .stokes import (
+    convection,
+    divergence,
+    vector_laplace,
+    vector_mass,
+    vector_source,
+    viscous,
+)
 
 __all__ = [
     "laplace",
@@ -19,9 +27,11 @@ __all__ = [
     "source",
     "weighted_mass",
     "weighted_laplace",
+    "advection",
     "vector_laplace",
     "vector_mass",
     "divergence",
     "vector_source",
     "viscous",
+    "convection",
 ]

@@ -5,7 +5,7 @@ from __future__ import annotations
 from skfem import BilinearForm, LinearForm
 from skfem.helpers import dot, grad
 
-__all__ = ["laplace", "mass", "source", "weighted_mass", "weighted_laplace"]
+__all__ = ["laplace", "mass", "source", "weighted_mass", "weighted_laplace", "advection"]
 
 
 @BilinearForm
@@ -38,3 +38,11 @@ def source(v, w):
     skfem) or quadrature-point values, e.g. ``f=func(*basis.global_coordinates())``;
     see :func:`femflow.fem.spaces.at_quadrature`."""
     return w["f"] * v
+
+
+@BilinearForm
+def advection(u, v, w):
+    """Scalar advection ``∫_Ω (b · ∇u) v dx`` with the velocity ``w['b']``: a field
+    ``basis_v.interpolate(dofs)`` of a vector basis on the same quadrature, or values
+    ``(d, nelems, nqp)`` (transport of a passive scalar or of vorticity)."""
+    return dot(w["b"], grad(u)) * v

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from skfem import BilinearForm, LinearForm
-from skfem.helpers import ddot, div, dot, grad, sym_grad
+from skfem.helpers import ddot, div, dot, grad, mul, sym_grad
 
-__all__ = ["vector_laplace", "vector_mass", "divergence", "vector_source", "viscous"]
+__all__ = ["vector_laplace", "vector_mass", "divergence", "vector_source", "viscous", "convection"]
 
 
 @BilinearForm
@@ -40,3 +40,11 @@ def vector_source(v, w):
     """Vector load ``∫_Ω f · v dx`` (body force f, §5.3) with ``w['f']``: a dof vector of
     the vector basis or quadrature values of shape ``(d, nelems, nqp)``."""
     return dot(w["f"], v)
+
+
+@BilinearForm
+def convection(u, v, w):
+    """Linearised (Oseen) convection ``∫_Ω ((b · ∇) u) · v dx`` with the advecting field
+    ``w['b']`` (vector dofs or quadrature values ``(d, nelems, nqp)``), e.g. the
+    previous iterate of a Navier–Stokes / vorticity-transport prior."""
+    return dot(mul(grad(u), w["b"]), v)
