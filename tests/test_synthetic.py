@@ -222,3 +222,14 @@ def test_scalar_texture_correlation_length():
     t = p.im1 - p.im1.mean()
     c = [(t[:, 4:] * t[:, :-4]).mean() / t.var(), (t[4:] * t[:-4]).mean() / t.var()]
     np.testing.assert_allclose(c, math.exp(-0.5), atol=0.06)  # 256 random modes
+
+
+def test_chunked_rendering_equals_sum_of_single_particles():
+    rng = np.random.default_rng(17)
+    n = 300
+    x, y = rng.uniform(-5, 69, n), rng.uniform(-5, 69, n)
+    d = np.maximum(rng.normal(10.0, 4.0, n), 2.5)  # VSJ case 07: 10 +- 4 px
+    im = render_particles((64, 64), x, y, diameter=d, intensity=0.5)
+    ref = sum(render_particles((64, 64), [a], [b], diameter=c, intensity=0.5)
+              for a, b, c in zip(x, y, d, strict=True))
+    np.testing.assert_allclose(im, ref, atol=1e-12)

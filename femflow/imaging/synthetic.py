@@ -143,11 +143,27 @@ def render_particles(shape, x, y, *, diameter=3.0, intensity=1.0,
     if n == 0:
         return out.reshape(H, W)
     sigma = d / 4.0
-    # stamps of (2R+1)² pixels reach beyond 4.5 σ of the largest particle (tail mass < 1e-5)
-    R = max(1, int(math.ceil(4.0 * sigma.max() + 0.5)))
+    # particles sorted by size and rendered in chunks: each chunk's stamps of (2R+1)² pixels
+    # reach 4.5 σ beyond its largest particle (tail mass < 1e-5), and a chunk holds at most
+    # ~2²¹ stamp pixels, so memory stays bounded for large or very different diameters
+    order = np.argsort(sigma, kind="stable")
+    x, y, sigma, i0 = x[order], y[order], sigma[order], i0[order]
+    radius = np.maximum(1, np.ceil(4.0 * sigma + 0.5)).astype(np.intp)  # non-decreasing
+    budget = 1 << 21
+    start = 0
+    while start < x.size:
+        cost = np.arange(1, x.size - start + 1) * (2 * radius[start:] + 1) ** 2
+        stop = start + max(1, int(np.searchsorted(cost, budget, side="right")))
+        sl = slice(start, stop)
+        out += _render_chunk(H, W, x[sl], y[sl], sigma[sl], i0[sl], int(radius[stop - 1]))
+        start = stop
+    return out.reshape(H, W)
+
+
+def _render_chunk(H, W, x, y, sigma, i0, R):
+    """Flattened (H·W,) sum of the pixel-integrated stamps of radius R of these particles."""
     off = np.arange(-R, R + 1)
-    # only particles whose stamp touches the image
-    keep = (x > -R - 1) & (x < W + R) & (y > -R - 1) & (y < H + R)
+    keep = (x > -R - 1) & (x < W + R) & (y > -R - 1) & (y < H + R)  # stamp touches the image
     x, y, sigma, i0 = x[keep], y[keep], sigma[keep], i0[keep]
     cols = np.rint(x).astype(np.intp)[:, None] + off
     rows = np.rint(y).astype(np.intp)[:, None] + off
@@ -159,8 +175,7 @@ def render_particles(shape, x, y, *, diameter=3.0, intensity=1.0,
     stamp = amp[:, None, None] * wy[:, :, None] * wx[:, None, :]
     ok = inside_r[:, :, None] & inside_c[:, None, :]
     flat = rows[:, :, None] * W + cols[:, None, :]
-    out += np.bincount(flat[ok], weights=stamp[ok], minlength=H * W)
-    return out.reshape(H, W)
+    return np.bincount(flat[ok], weights=stamp[ok], minlength=H * W)
 
 
 def gaussian_patch(shape, *, amplitude: float, center=None, sigma=None) -> np.ndarray:
