@@ -232,5 +232,5 @@ def test_chunked_rendering_equals_sum_of_single_particles():
     im = render_particles((64, 64), x, y, diameter=d, intensity=0.5)
     ref = sum(render_particles((64, 64), [a], [b], diameter=c, intensity=0.5)
               for a, b, c in zip(x, y, d, strict=True))
-    # equal up to the stamp truncation (4.5 sigma; a chunk uses the radius of its largest)
-    np.testing.assert_allclose(im, ref, rtol=2e-5, atol=1e-9)
+    # equal up to the stamp truncation (> 5 sigma; a chunk uses the radius of its largest)
+    np.testing.assert_allclose(im, ref, rtol=0, atol=1e-5 * im.max())

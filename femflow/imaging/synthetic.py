@@ -143,12 +143,13 @@ def render_particles(shape, x, y, *, diameter=3.0, intensity=1.0,
     if n == 0:
         return out.reshape(H, W)
     sigma = d / 4.0
-    # particles sorted by size and rendered in chunks: each chunk's stamps of (2R+1)² pixels
-    # reach 4.5 σ beyond its largest particle (tail mass < 1e-5), and a chunk holds at most
-    # ~2²¹ stamp pixels, so memory stays bounded for large or very different diameters
+    # particles sorted by size and rendered in chunks: stamps of (2R+1)² pixels around the
+    # nearest pixel with R = ceil(5 σ) of the chunk's largest particle, so every omitted pixel
+    # lies > 5 σ from its particle (value < exp(-12.5) ≈ 4e-6 of the peak); a chunk holds at
+    # most ~2²¹ stamp pixels, so memory stays bounded for large or very different diameters
     order = np.argsort(sigma, kind="stable")
     x, y, sigma, i0 = x[order], y[order], sigma[order], i0[order]
-    radius = np.maximum(1, np.ceil(4.0 * sigma + 0.5)).astype(np.intp)  # non-decreasing
+    radius = np.maximum(1, np.ceil(5.0 * sigma)).astype(np.intp)  # non-decreasing
     budget = 1 << 21
     start = 0
     while start < x.size:
