@@ -1,0 +1,272 @@
+"""Ground-truth particle sets for PTV: a 2-D impinging jet and a 3-D jet shear flow.
+
+The thesis (§4.2.3) evaluates variational PTV on the VSJ standard images
+301 (2-D impinging jet, ≈ 4,150 particles, ≤ 10 px/frame, 10 frames) and
+331 (3-D jet shear flow, ≈ 3,500 particles).  Those files are not
+redistributable, so this module builds *analogous* sets from analytic,
+divergence-free flows with known particle identities:
+
+* :func:`impinging_jet_2d` — a Gaussian jet falling onto a wall at the
+  bottom of a 256 × 256 px view and spreading sideways (stream function
+  ``ψ = F(x) G(y)``), recorded in a light sheet: particles carry an
+  out-of-plane coordinate z, an out-of-plane velocity makes some of them
+  leave or enter the sheet between frames, and the in-plane velocity varies
+  slightly across the sheet thickness, so the 2-D projection is *not*
+  exactly a smooth 2-D field — the two error sources the thesis names
+  (lost particles and "crossing" particles, Fig. 4.27).
+* :func:`jet_shear_3d` — a round swirling jet along x with a transverse
+  shear layer, in a 256³ voxel volume.
+
+Both integrate particle paths with RK4 through the steady field (so
+displacements are true Lagrangian displacements, not ``u Δt``), return
+the visible particles of each frame with their identity numbers, and
+:func:`true_targets` turns identities into the ground-truth matching.
+:func:`remove_random` deletes a fraction of the particles of a frame, as
+in Table 4.5.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.special import erf
+
+__all__ = [
+    "ParticleSet",
+    "impinging_jet_2d",
+    "jet_shear_3d",
+    "true_targets",
+    "remove_random",
+    "rigid_motion",
+]
+
+
+@dataclass(frozen=True)
+class ParticleSet:
+    """Particle positions of a sequence with known identities.
+
+    Attributes
+    ----------
+    frames : list of (N_k, d) float arrays
+        visible particle positions (x, y[, z]) of frame k.
+    ids : list of (N_k,) int arrays
+        identity of each particle; the same id in two frames is the same
+        physical particle.
+    velocity : callable
+        ``velocity(p) -> (n, d)`` steady Eulerian velocity (px/frame) at
+        positions ``p`` (n, d) (in 2-D: the in-plane velocity at z = 0).
+    shape : tuple
+        extent of the view (2-D: (H, W) in pixels; 3-D: (X, Y, Z) voxels).
+    info : dict
+        generation parameters.
+    """
+
+    frames: list
+    ids: list
+    velocity: Callable
+    shape: tuple
+    info: dict = field(default_factory=dict)
+
+    def pair(self, k1: int, k2: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return ``(points1, points2, true_target)`` for frames k1 → k2."""
+        return self.frames[k1], self.frames[k2], true_targets(self.ids[k1], self.ids[k2])
+
+
+def true_targets(ids1: np.ndarray, ids2: np.ndarray) -> np.ndarray:
+    """Ground-truth matching from particle identities.
+
+    Returns
+    -------
+    (N1,) int array: index into frame 2 of the same particle, or -1 if it
+    is not visible in frame 2.
+    """
+    ids1 = np.asarray(ids1)
+    ids2 = np.asarray(ids2)
+    order = np.argsort(ids2, kind="stable")
+    pos = np.searchsorted(ids2[order], ids1)
+    pos = np.clip(pos, 0, max(len(ids2) - 1, 0))
+    out = np.full(len(ids1), -1, dtype=np.int64)
+    if len(ids2):
+        hit = ids2[order][pos] == ids1
+        out[hit] = order[pos[hit]]
+    return out
+
+
+def remove_random(points: np.ndarray, ids: np.ndarray, fraction: float, *,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Delete a random ``fraction`` of the particles of one frame (Table 4.5)."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"fraction must be in [0, 1), got {fraction}")
+    keep = rng.random(len(points)) >= fraction
+    return points[keep], ids[keep]
+
+
+def _rk4(vel: Callable, p: np.ndarray, dt: float, nsub: int) -> np.ndarray:
+    h = dt / nsub
+    for _ in range(nsub):
+        k1 = vel(p)
+        k2 = vel(p + 0.5 * h * k1)
+        k3 = vel(p + 0.5 * h * k2)
+        k4 = vel(p + h * k3)
+        p = p + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+    return p
+
+
+# --------------------------------------------------------------------------- 2-D jet
+
+def _jet2d_velocity(*, width: float, wall: float, x0: float, sigma: float, delta: float,
+                    umax: float) -> Callable:
+    """Impinging jet from ψ = F(x) G(y): u = F G', v = -F' G (image axes, y down)."""
+    # v_jet = U exp(-(x-x0)^2 / 2σ^2) far from the wall; peak of |u| ≈ U σ √(π/2) / δ
+    c = sigma * np.sqrt(np.pi / 2.0)
+    peak_u = c / delta
+    U = umax / max(1.0, peak_u)
+
+    def vel(p: np.ndarray) -> np.ndarray:
+        x, y = p[:, 0], p[:, 1]
+        s = np.clip(wall - y, 0.0, None)
+        g = 1.0 - np.exp(-s / delta)
+        dg = -np.exp(-s / delta) / delta            # dG/dy
+        F = -U * c * erf((x - x0) / (np.sqrt(2.0) * sigma))
+        dF = -U * np.exp(-((x - x0) ** 2) / (2.0 * sigma**2))
+        return np.stack([F * dg, -dF * g], axis=1)
+
+    return vel
+
+
+def impinging_jet_2d(*, n_particles: int = 4150, n_frames: int = 10, size: int = 256,
+                     max_displacement: float = 10.0, sheet_loss: float = 0.025,
+                     depth_shear: float = 0.04, x_jet: float = 0.75, sigma_jet: float = 0.08,
+                     seed: int = 0) -> ParticleSet:
+    """2-D impinging jet in a light sheet (analogue of VSJ 301).
+
+    Parameters
+    ----------
+    n_particles : int
+        mean number of visible particles per frame in the ``size``² view.
+    n_frames : int
+        number of frames (the thesis: 10).
+    size : int
+        view is ``size × size`` px; the wall is at the bottom row.
+    max_displacement : float
+        peak in-plane speed, px/frame (the thesis: ≤ 10).
+    sheet_loss : float
+        approximate fraction of particles that leave the light sheet per
+        frame (out-of-plane motion); the same number enter.
+    depth_shear : float
+        relative change of the in-plane velocity across the sheet
+        (u(z) = u₀ (1 + depth_shear · z), z ∈ [-1, 1]) — the 3-D
+        projection effect that lets particles "cross" in 2-D.
+    seed : int
+        random seed.
+    """
+    rng = np.random.default_rng(seed)
+    W = H = float(size)
+    vel2 = _jet2d_velocity(width=W, wall=H - 0.5, x0=x_jet * W, sigma=sigma_jet * W,
+                           delta=0.18 * H, umax=max_displacement)
+    # scale to the requested peak speed (the analytic peak estimate is only approximate)
+    gx, gy = np.meshgrid(np.linspace(0, W - 1, 129), np.linspace(0, H - 1, 129))
+    g = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    peak = np.max(np.linalg.norm(vel2(g), axis=1))
+    scale = max_displacement / peak
+
+    def velocity(p: np.ndarray) -> np.ndarray:
+        return scale * vel2(p[:, :2])
+
+    # out-of-plane velocity: smooth, |w| ~ 2 sheet_loss half-thicknesses per frame
+    kx, ky = 2 * np.pi / W * 1.5, 2 * np.pi / H * 1.0
+
+    def vel3(p: np.ndarray) -> np.ndarray:
+        uv = velocity(p) * (1.0 + depth_shear * p[:, 2:3])
+        w = 4.0 * sheet_loss * np.sin(kx * p[:, 0] + 0.3) * np.cos(ky * p[:, 1] - 0.2)
+        return np.concatenate([uv, w[:, None]], axis=1)
+
+    travel = max_displacement * (n_frames - 1) + 5.0
+    lo = np.array([-travel, -travel, -1.0 - 4 * sheet_loss * n_frames])
+    hi = np.array([W + travel, H, 1.0 + 4 * sheet_loss * n_frames])
+    vol_view = W * H * 2.0
+    n_pool = int(round(n_particles * np.prod(hi - lo) / vol_view))
+    p = lo + (hi - lo) * rng.random((n_pool, 3))
+    ids = np.arange(n_pool)
+    frames, idl = [], []
+    for k in range(n_frames):
+        if k:
+            p = _rk4(vel3, p, 1.0, 8)
+        vis = ((p[:, 0] >= 0) & (p[:, 0] <= W - 1) & (p[:, 1] >= 0) & (p[:, 1] <= H - 1)
+               & (np.abs(p[:, 2]) <= 1.0))
+        frames.append(np.ascontiguousarray(p[vis, :2]))
+        idl.append(ids[vis].copy())
+    info = dict(kind="impinging-jet-2d", n_particles=n_particles, size=size,
+                max_displacement=max_displacement, sheet_loss=sheet_loss,
+                depth_shear=depth_shear, seed=seed)
+    return ParticleSet(frames=frames, ids=idl, velocity=velocity, shape=(size, size), info=info)
+
+
+# --------------------------------------------------------------------------- 3-D jet shear
+
+def jet_shear_3d(*, n_particles: int = 3500, n_frames: int = 4, size: int = 256,
+                 max_displacement: float = 6.0, seed: int = 0) -> ParticleSet:
+    """Swirling round jet along x with a transverse shear layer (analogue of VSJ 331).
+
+    Velocity (voxels/frame), with r the distance from the jet axis (y, z) =
+    (c, c), σ = 0.18·size:
+
+    ``u = U_j exp(-r²/2σ²) + U_s tanh((y - c)/ℓ)``,
+    ``(v, w) = Ω exp(-r²/2σ²) (-(z - c), y - c)``.
+
+    u depends on (y, z) only and the swirl on r only, so div u = 0.  The
+    peak speed is scaled to ``max_displacement``.
+    """
+    rng = np.random.default_rng(seed)
+    L = float(size)
+    c = 0.5 * (L - 1)
+    sig = 0.18 * L
+    ell = 0.12 * L
+    Uj, Us, Om = 1.0, 0.45, 1.2 / sig
+
+    def raw(p: np.ndarray) -> np.ndarray:
+        y, z = p[:, 1] - c, p[:, 2] - c
+        gauss = np.exp(-(y**2 + z**2) / (2 * sig**2))
+        u = Uj * gauss + Us * np.tanh(y / ell)
+        return np.stack([u, -Om * gauss * z, Om * gauss * y], axis=1)
+
+    g = np.linspace(0, L - 1, 33)
+    G = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    scale = max_displacement / np.max(np.linalg.norm(raw(G), axis=1))
+
+    def velocity(p: np.ndarray) -> np.ndarray:
+        return scale * raw(p)
+
+    travel = max_displacement * (n_frames - 1) + 5.0
+    lo = np.array([-travel, -travel, -travel])
+    hi = np.array([L + travel, L + travel, L + travel])
+    n_pool = int(round(n_particles * np.prod(hi - lo) / L**3))
+    p = lo + (hi - lo) * rng.random((n_pool, 3))
+    ids = np.arange(n_pool)
+    frames, idl = [], []
+    for k in range(n_frames):
+        if k:
+            p = _rk4(velocity, p, 1.0, 8)
+        vis = np.all((p >= 0) & (p <= L - 1), axis=1)
+        frames.append(np.ascontiguousarray(p[vis]))
+        idl.append(ids[vis].copy())
+    info = dict(kind="jet-shear-3d", n_particles=n_particles, size=size,
+                max_displacement=max_displacement, seed=seed)
+    return ParticleSet(frames=frames, ids=idl, velocity=velocity, shape=(size,) * 3, info=info)
+
+
+def rigid_motion(points: np.ndarray, *, shift=None, angle: float = 0.0,
+                 center=None) -> np.ndarray:
+    """Translate and (2-D: rotate by ``angle`` rad; 3-D: about z) a point set."""
+    p = np.asarray(points, dtype=float)
+    d = p.shape[1]
+    cen = p.mean(axis=0) if center is None else np.asarray(center, float)
+    R = np.eye(d)
+    ca, sa = np.cos(angle), np.sin(angle)
+    R[:2, :2] = [[ca, -sa], [sa, ca]]
+    out = (p - cen) @ R.T + cen
+    if shift is not None:
+        out = out + np.asarray(shift, float)
+    return out

@@ -1,0 +1,551 @@
+"""Variational particle tracking (thesis §4.2, METHODS.md §3).
+
+Energy (4.9) for particles S (frame 1, M of them) and T (frame 2) in 2-D
+or 3-D, with u = (u_1 … u_M) the per-particle displacements interpolated
+by P1 finite elements on the Delaunay mesh of S::
+
+    E(u) = Σ_i ½ d_T(S_i + u_i)²  +  λ ∫ Σ_j |∇u_j|² ds,
+
+d_T(p) = min_k |p − T_k|.  The data term is discrete and not
+differentiable; following the thesis (auxiliary variable u_aux, Cohen
+1996) it is minimised by alternating two steps:
+
+* local deformation (4.11): every particle moves a fraction α of the way
+  from S_i + u_i towards its nearest neighbour in T,
+  ``u_aux_i = u_i + α (NN_T(S_i + u_i) − S_i − u_i)``;
+* global regularisation (4.12): ``E_II(u) = Σ_{i∈inliers} ½|u_i − u_aux_i|²
+  + λ uᵀ K u`` per component, K the P1 stiffness matrix on the Delaunay
+  mesh of S, i.e. the sparse SPD system ``(D + 2λK) u = D u_aux`` with
+  D = diag(inlier).  Outliers have no data row, so they receive the
+  finite-element (harmonic) interpolation of their neighbours' field.
+
+Robust cut-off (§4.2.1): particles whose matching distance exceeds a
+threshold τ are outliers.  τ is annealed: the first iteration treats
+75 % of the particles as outliers (τ = 25 % quantile of the distances),
+every iteration admits 0.1 % more, until τ reaches the cap
+``max_distance``.  The iteration stops when the schedule is finished and
+the energy (with the cut-off potential ½ min(d, τ)²) no longer decreases.
+
+Coordinates are normalised to [0, 1] (one scale for all axes, so
+distances stay Euclidean) — λ = 0.1 and α = 0.8 are the thesis values in
+these units.  The stiffness matrix is assembled once per call; the
+system changes only through D, so the AMG preconditioner is rebuilt only
+when the inlier set has changed by more than ``rebuild_fraction`` and CG
+is warm-started from the previous iterate.
+
+The same machinery serves :func:`femflow.ptv.track_sequence` (a stack of
+pairs coupled by a temporal smoothness term).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from .._validate import check_positive, check_range
+
+__all__ = ["TrackResult", "track", "as_points", "scores"]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """Matching of frame-1 particles to frame-2 particles.
+
+    Attributes
+    ----------
+    displacement : (N, d) float array
+        displacement of every frame-1 particle in input units per frame
+        interval; for matched particles ``points2[target] − points1``,
+        for the others the regularised (interpolated) field.
+    target : (N,) int array
+        index into points2 of the match, or -1 (no match reported).
+    inlier : (N,) bool array
+        particle passed the final robust cut-off (``target >= 0``).
+    energy : list of float
+        energy (4.9) with the cut-off potential, one entry per iteration.
+    info : dict
+        iterations, converged, timings, warnings, parameters, the
+        regularised field ``field`` (N, d) and solver statistics.
+    """
+
+    displacement: np.ndarray
+    target: np.ndarray
+    inlier: np.ndarray
+    energy: list = field(default_factory=list)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def n_matches(self) -> int:
+        """Number of reported matches."""
+        return int(np.count_nonzero(self.target >= 0))
+
+
+def scores(target: np.ndarray, true_target: np.ndarray) -> dict:
+    """Yield and reliability of a matching (thesis §4.2.3).
+
+    ``E_Y = n_correct / n_true_pairs`` and ``E_R = n_correct / n_reported``.
+    Uses :func:`femflow.metrics.ptv_scores` when available.
+    """
+    try:  # one metric implementation for the package when it exists
+        from ..metrics import ptv_scores  # type: ignore[attr-defined]
+    except ImportError:
+        ptv_scores = None
+    target = np.asarray(target)
+    true_target = np.asarray(true_target)
+    if target.shape != true_target.shape:
+        raise ValueError(f"target {target.shape} and true_target {true_target.shape} differ")
+    if ptv_scores is not None:
+        res = dict(ptv_scores(target, true_target))
+        if "yield" in res and "reliability" in res:
+            return res
+    reported = target >= 0
+    true = true_target >= 0
+    correct = reported & (target == true_target)
+    n_c, n_t, n_r = int(correct.sum()), int(true.sum()), int(reported.sum())
+    return {"yield": n_c / n_t if n_t else float("nan"),
+            "reliability": n_c / n_r if n_r else float("nan"),
+            "n_correct": n_c, "n_true": n_t, "n_reported": n_r}
+
+
+def as_points(points, *, name: str, dim: int | None = None, min_points: int = 1) -> np.ndarray:
+    """Check a particle array: finite real (N, d) with d ∈ {2, 3}."""
+    if isinstance(points, (str, bytes)) or points is None:
+        raise TypeError(f"{name} must be an (N, d) array of particle positions, got "
+                        f"{type(points).__name__}; read files with femflow.ptv.load_points_file")
+    a = np.asarray(points)
+    if a.dtype == object or not (np.issubdtype(a.dtype, np.integer)
+                                 or np.issubdtype(a.dtype, np.floating)):
+        raise TypeError(f"{name} must be a real numeric array, got dtype {a.dtype}")
+    if a.ndim != 2 or a.shape[1] not in (2, 3):
+        raise ValueError(f"{name} must have shape (N, 2) or (N, 3) in (x, y[, z]) order, "
+                         f"got {a.shape}")
+    a = a.astype(np.float64)
+    bad = ~np.isfinite(a).all(axis=1)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise ValueError(f"{name} has NaN/inf coordinates at rows {idx[:10].tolist()}"
+                         f"{' ...' if idx.size > 10 else ''}; drop those particles first")
+    if dim is not None and a.shape[1] != dim:
+        raise ValueError(f"{name} is {a.shape[1]}-D but the other frame is {dim}-D; "
+                         "all frames must have the same dimension")
+    if a.shape[0] < min_points:
+        raise ValueError(f"{name} has {a.shape[0]} particles; need at least {min_points} "
+                         f"(a {a.shape[1]}-D Delaunay simplex needs {a.shape[1] + 1})")
+    return a
+
+
+# --------------------------------------------------------------------------- FEM pieces
+
+def _stiffness(points_n: np.ndarray, name: str) -> tuple[sp.csr_matrix, np.ndarray]:
+    """P1 stiffness K and lumped mass on the Delaunay mesh of the (normalised) particles."""
+    from ..fem import forms, meshes, spaces
+
+    try:
+        mesh = meshes.delaunay(points_n)
+    except ValueError as exc:
+        raise ValueError(f"{name}: {exc}") from exc
+    basis = spaces.scalar(mesh, 1)
+    K = forms.laplace.assemble(basis).tocsr()
+    lumped = np.asarray(forms.mass.assemble(basis).sum(axis=1)).ravel()
+    return K, lumped
+
+
+def _interpolation_matrix(nodes: np.ndarray, query: np.ndarray) -> tuple[sp.csr_matrix,
+                                                                         np.ndarray]:
+    """P1 (barycentric) interpolation from the Delaunay mesh of ``nodes`` to ``query``.
+
+    Returns the (n_query, n_nodes) matrix and a mask of query points inside the hull
+    (rows of points outside are zero).
+    """
+    from scipy.spatial import Delaunay
+
+    tri = Delaunay(nodes)
+    s = tri.find_simplex(query)
+    inside = s >= 0
+    d = nodes.shape[1]
+    q = query[inside]
+    T = tri.transform[s[inside]]
+    bary = np.einsum("nij,nj->ni", T[:, :d, :], q - T[:, d, :])
+    bary = np.concatenate([bary, 1.0 - bary.sum(axis=1, keepdims=True)], axis=1)
+    rows = np.repeat(np.flatnonzero(inside), d + 1)
+    cols = tri.simplices[s[inside]].ravel()
+    P = sp.csr_matrix((bary.ravel(), (rows, cols)), shape=(len(query), len(nodes)))
+    return P, inside
+
+
+class _SPDSystem:
+    """(D + 2λK + C) u = D u_aux with warm-started preconditioned CG.
+
+    ``preconditioner="jacobi"`` (default) uses diag(A)⁻¹ — cheap and, with the
+    previous iterate as warm start, the fastest on Delaunay meshes of random
+    particles (measured: fewer seconds than AMG, whose aggregation is poor for
+    the 0/1 data diagonal); ``"amg"`` uses :func:`femflow.fem.solvers.amg`,
+    rebuilt only when ``rebuild_fraction`` of the inlier flags changed.
+    """
+
+    def __init__(self, L: sp.csr_matrix, *, preconditioner: str, rebuild_fraction: float,
+                 rtol: float):
+        if preconditioner not in ("jacobi", "amg"):
+            raise ValueError(f"preconditioner must be 'jacobi' or 'amg', got {preconditioner!r}")
+        self.L = L.tocsr()
+        self.Ldiag = self.L.diagonal()
+        self.kind = preconditioner
+        self.rebuild_fraction = rebuild_fraction
+        self.rtol = rtol
+        self._M = None
+        self._mask_built: np.ndarray | None = None
+        self.n_builds = 0
+        self.cg_iterations = 0
+        self.unconverged = 0
+
+    def _precond(self, A, inlier, force=False):
+        from ..fem import solvers
+
+        if self.kind == "jacobi":
+            return sp.diags(1.0 / (self.Ldiag + inlier))
+        if (force or self._M is None
+                or np.mean(inlier != self._mask_built) > self.rebuild_fraction):
+            self._M = solvers.amg(A)
+            self._mask_built = inlier.copy()
+            self.n_builds += 1
+        return self._M
+
+    def solve(self, inlier: np.ndarray, rhs: np.ndarray, x0: np.ndarray) -> np.ndarray:
+        from ..fem import solvers
+
+        A = (sp.diags(inlier.astype(float)) + self.L).tocsr()
+        M = self._precond(A, inlier)
+        out = np.empty_like(rhs)
+        for c in range(rhs.shape[1]):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                x, info = solvers.solve_spd(A, rhs[:, c], x0=x0[:, c], M=M, rtol=self.rtol,
+                                            maxiter=20 * A.shape[0])
+            if not info.converged and self.kind == "amg":
+                M = self._precond(A, inlier, force=True)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    x, info = solvers.solve_spd(A, rhs[:, c], x0=x, M=M, rtol=self.rtol)
+            if not info.converged:
+                self.unconverged += 1
+            self.cg_iterations += info.iterations
+            out[:, c] = x
+        return out
+
+
+# --------------------------------------------------------------------------- core loop
+
+@dataclass(frozen=True)
+class _Schedule:
+    initial_outliers: float
+    inlier_step: float
+    max_fraction: float
+
+
+def _normaliser(frames: Sequence[np.ndarray]) -> tuple[np.ndarray, float]:
+    allp = np.concatenate(frames, axis=0)
+    lo = allp.min(axis=0)
+    scale = float(np.max(allp.max(axis=0) - lo))
+    if scale <= 0:
+        raise ValueError("all particles coincide; nothing to track")
+    return lo, scale
+
+
+def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness: float,
+         temporal: float, alpha: float, schedule: _Schedule, max_distance_n: float,
+         u0: list[np.ndarray], max_iter: int, min_iter: int, tol: float, patience: int,
+         unique: bool, preconditioner: str, rebuild_fraction: float, rtol: float,
+         callback: Callable | None) -> dict:
+    """Alternating minimisation for a stack of pairs (k1 → k2), optionally coupled in time."""
+    t_start = time.perf_counter()
+    timings = {"mesh_assembly": 0.0, "nn_query": 0.0, "solve": 0.0}
+    t0 = time.perf_counter()
+    srcs = [frames_n[a] for a, _ in pairs]
+    dsts = [frames_n[b] for _, b in pairs]
+    sizes = [len(s) for s in srcs]
+    offs = np.concatenate([[0], np.cumsum(sizes)])
+    n = int(offs[-1])
+    blocks, lumps = [], []
+    for k, s in enumerate(srcs):
+        K, lm = _stiffness(s, name=f"points of frame {pairs[k][0]}")
+        blocks.append(K)
+        lumps.append(lm)
+    L = 2.0 * smoothness * sp.block_diag(blocks, format="csr")
+    if temporal > 0 and len(pairs) > 1:
+        # λ_t ∫ |∂_t u|²: u^{k+1} interpolated (P1) at S^k minus u^k, lumped-mass weighted
+        rows = []
+        for k in range(len(pairs) - 1):
+            P, inside = _interpolation_matrix(srcs[k + 1], srcs[k])
+            W = sp.diags(lumps[k] * inside)
+            G = sp.hstack([sp.csr_matrix((sizes[k], offs[k])), -sp.identity(sizes[k]),
+                           sp.csr_matrix((sizes[k], offs[k + 1] - offs[k] - sizes[k])), P,
+                           sp.csr_matrix((sizes[k], n - offs[k + 2]))], format="csr")
+            rows.append((G, W))
+        C = sum(G.T @ W @ G for G, W in rows)
+        L = (L + 2.0 * temporal * C).tocsr()
+    trees = [cKDTree(t) for t in dsts]
+    timings["mesh_assembly"] = time.perf_counter() - t0
+
+    src = np.concatenate(srcs)
+    u = np.concatenate(u0)
+    system = _SPDSystem(L, preconditioner=preconditioner, rebuild_fraction=rebuild_fraction,
+                        rtol=rtol)
+    energy: list[float] = []
+    fraction = 1.0 - schedule.initial_outliers
+    tau = np.zeros(len(pairs))
+    inlier = np.zeros(n, dtype=bool)
+    nn = np.empty(n, dtype=np.int64)
+    dist = np.empty(n)
+    best = np.inf
+    stall = 0
+    converged = False
+    it = 0
+    for it in range(1, max_iter + 1):
+        t1 = time.perf_counter()
+        for k in range(len(pairs)):
+            sl = slice(offs[k], offs[k + 1])
+            dist[sl], nn[sl] = trees[k].query(src[sl] + u[sl], k=1)
+        timings["nn_query"] += time.perf_counter() - t1
+        # annealed robust cut-off, per pair
+        for k in range(len(pairs)):
+            sl = slice(offs[k], offs[k + 1])
+            q = float(np.quantile(dist[sl], min(fraction, schedule.max_fraction)))
+            tau[k] = min(q, max_distance_n)
+            inlier[sl] = dist[sl] <= tau[k]
+        tau_node = np.repeat(tau, sizes)
+        cut = 0.5 * np.minimum(dist, tau_node) ** 2
+        e = float(cut.sum() + 0.5 * np.einsum("ic,ic->", u, L @ u))
+        energy.append(e)
+        if callback is not None:
+            callback(it, _state(u, nn, inlier, offs, pairs))
+        done = fraction >= schedule.max_fraction
+        if done and it >= min_iter:
+            if e < best - tol * abs(best):
+                best, stall = e, 0
+            else:
+                stall += 1
+                if stall >= patience:
+                    converged = True
+                    break
+        elif done:
+            best = min(best, e)
+        if not inlier.any():
+            break
+        # local deformation (4.11)
+        target_pos = np.concatenate([dsts[k][nn[offs[k]:offs[k + 1]]] for k in range(len(pairs))])
+        u_aux = u + alpha * (target_pos - src - u)
+        # global regularisation (4.12)
+        t2 = time.perf_counter()
+        rhs = u_aux * inlier[:, None]
+        u = system.solve(inlier, rhs, u)
+        timings["solve"] += time.perf_counter() - t2
+        fraction += schedule.inlier_step
+
+    # final matching with the converged field
+    for k in range(len(pairs)):
+        sl = slice(offs[k], offs[k + 1])
+        dist[sl], nn[sl] = trees[k].query(src[sl] + u[sl], k=1)
+    targets, inls, disps, fields = [], [], [], []
+    for k in range(len(pairs)):
+        sl = slice(offs[k], offs[k + 1])
+        ok = dist[sl] <= max(tau[k], 0.0) if it > 0 else np.zeros(sizes[k], bool)
+        tgt = np.where(ok, nn[sl], -1)
+        if unique:
+            tgt = _resolve_conflicts(tgt, dist[sl])
+        ok = tgt >= 0
+        disp = u[sl].copy()
+        disp[ok] = dsts[k][tgt[ok]] - srcs[k][ok]
+        targets.append(tgt)
+        inls.append(ok)
+        disps.append(disp)
+        fields.append(u[sl].copy())
+    timings["total"] = time.perf_counter() - t_start
+    return dict(targets=targets, inliers=inls, disps=disps, fields=fields, energy=energy,
+                iterations=it, converged=converged, timings=timings,
+                amg_builds=system.n_builds, cg_iterations=system.cg_iterations,
+                unconverged_solves=system.unconverged, tau=tau.copy())
+
+
+def _state(u, nn, inlier, offs, pairs):
+    return [dict(field=u[offs[k]:offs[k + 1]], nearest=nn[offs[k]:offs[k + 1]],
+                 inlier=inlier[offs[k]:offs[k + 1]]) for k in range(len(pairs))]
+
+
+def _resolve_conflicts(target: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """One frame-2 particle per frame-1 particle: the closest claimant keeps it."""
+    tgt = target.copy()
+    idx = np.flatnonzero(tgt >= 0)
+    if idx.size == 0:
+        return tgt
+    order = idx[np.lexsort((dist[idx], tgt[idx]))]
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = tgt[order][1:] != tgt[order][:-1]
+    tgt[order[~first]] = -1
+    return tgt
+
+
+def _default_max_distance(points2_n: np.ndarray) -> float:
+    """Cap of the cut-off: half the median nearest-neighbour spacing of frame 2."""
+    if len(points2_n) < 2:
+        return 1.0
+    dd, _ = cKDTree(points2_n).query(points2_n, k=2)
+    return 0.5 * float(np.median(dd[:, 1]))
+
+
+def _check_params(smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
+                  max_iter):
+    check_positive(smoothness, "smoothness")
+    check_range(alpha, "alpha", 0.0, 1.0)
+    if not 0.0 < alpha <= 1.0:
+        raise ValueError(f"alpha must be in (0, 1], got {alpha}")
+    if not 0.0 <= initial_outliers < 1.0:
+        raise ValueError(f"initial_outliers must be in [0, 1), got {initial_outliers}")
+    if not 0.0 <= inlier_step <= 1.0:
+        raise ValueError(f"inlier_step must be in [0, 1], got {inlier_step}")
+    if not 0.0 < max_inlier_fraction <= 1.0:
+        raise ValueError(f"max_inlier_fraction must be in (0, 1], got {max_inlier_fraction}")
+    if int(max_iter) < 1:
+        raise ValueError(f"max_iter must be >= 1, got {max_iter}")
+
+
+def _initial(u0, n: int, d: int, scale: float, name: str) -> np.ndarray:
+    if u0 is None:
+        return np.zeros((n, d))
+    a = np.asarray(u0, dtype=float)
+    if a.shape == (d,):
+        a = np.broadcast_to(a, (n, d))
+    if a.shape != (n, d):
+        raise ValueError(f"{name} must have shape ({d},) or ({n}, {d}), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} contains NaN/inf")
+    return np.array(a, dtype=float) / scale
+
+
+def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
+          initial_outliers: float = 0.75, inlier_step: float = 0.001,
+          max_inlier_fraction: float = 1.0, max_distance: float | None = None,
+          initial_displacement=None, max_iter: int = 2000, min_iter: int = 10,
+          tol: float = 1e-7, patience: int = 5, unique: bool = True,
+          preconditioner: str = "jacobi", rebuild_fraction: float = 0.02,
+          rtol: float = 1e-6,
+          callback: Callable | None = None) -> TrackResult:
+    """Variational particle tracking between two frames (thesis §4.2).
+
+    Parameters
+    ----------
+    points1 : (M, d) array
+        particle positions S of frame 1, (x, y[, z]), d = 2 or 3; at least
+        d + 1 particles in general position (their Delaunay mesh carries the
+        smoothness prior).
+    points2 : (N, d) array
+        particle positions T of frame 2.
+    smoothness : float
+        λ of (4.9), in coordinates normalised to [0, 1] (thesis: 0.1).
+    alpha : float
+        α ∈ (0, 1] of the local deformation step (4.11) (thesis: 0.8).
+    initial_outliers : float
+        fraction of particles treated as outliers in the first iteration
+        (thesis: 0.75).
+    inlier_step : float
+        fraction of particles admitted as inliers per iteration (thesis: 0.001).
+    max_inlier_fraction : float
+        upper bound of the inlier fraction of the schedule.
+    max_distance : float, optional
+        cap of the robust cut-off τ in input units; matches farther away are
+        never reported.  Default: half the median nearest-neighbour spacing
+        of frame 2.
+    initial_displacement : (d,) or (M, d) array, optional
+        initial guess of u in input units (e.g. the mean flow or one known
+        match); needed when displacements are many particle spacings
+        everywhere (thesis: every third frame of VSJ 331).
+    max_iter, min_iter : int
+        iteration bounds.
+    tol, patience : float, int
+        stop after ``patience`` iterations without a relative energy decrease
+        of ``tol`` once the outlier schedule is finished.
+    unique : bool
+        report each frame-2 particle for at most one frame-1 particle (the
+        closest); the other claimants get target -1.
+    rebuild_fraction : float
+        rebuild the AMG preconditioner when this fraction of the inlier flags
+        changed since it was built.
+    rtol : float
+        CG tolerance of the global step.
+    callback : callable, optional
+        ``callback(iteration, state)`` with ``state[0]`` a dict of the
+        normalised ``field``, ``nearest`` index and ``inlier`` mask — for
+        yield-vs-iteration curves (Fig. 4.28).
+
+    Returns
+    -------
+    TrackResult
+
+    Raises
+    ------
+    ValueError
+        NaN coordinates, wrong shapes, mismatched dimensions, fewer than
+        d + 1 particles in frame 1, duplicate or collinear/coplanar frame-1
+        particles (degenerate Delaunay mesh), bad parameters.
+    """
+    p1 = as_points(points1, name="points1")
+    d = p1.shape[1]
+    p2 = as_points(points2, name="points2", dim=d)
+    if len(p1) < d + 1:
+        raise ValueError(f"points1 has {len(p1)} particles; a {d}-D Delaunay simplex needs at "
+                         f"least {d + 1}")
+    _check_params(smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
+                  max_iter)
+    lo, scale = _normaliser([p1, p2])
+    s_n, t_n = (p1 - lo) / scale, (p2 - lo) / scale
+    u0 = _initial(initial_displacement, len(p1), d, scale, "initial_displacement")
+    if max_distance is None:
+        tau_max = _default_max_distance(t_n)
+    else:
+        check_positive(max_distance, "max_distance")
+        tau_max = float(max_distance) / scale
+    out = _run([s_n, t_n], pairs=[(0, 1)], smoothness=smoothness, temporal=0.0, alpha=alpha,
+               schedule=_Schedule(initial_outliers, inlier_step, max_inlier_fraction),
+               max_distance_n=tau_max, u0=[u0], max_iter=int(max_iter), min_iter=int(min_iter),
+               tol=tol, patience=int(patience), unique=unique,
+               preconditioner=preconditioner, rebuild_fraction=rebuild_fraction, rtol=rtol,
+               callback=callback)
+    return _result(out, 0, scale, dict(smoothness=smoothness, alpha=alpha,
+                                        initial_outliers=initial_outliers,
+                                        inlier_step=inlier_step, max_distance=tau_max * scale,
+                                        unique=unique))
+
+
+def _result(out: dict, k: int, scale: float, params: dict) -> TrackResult:
+    warns = []
+    target = out["targets"][k]
+    if not out["converged"]:
+        msg = (f"variational PTV stopped at max_iter={out['iterations']} before the energy "
+               "stopped decreasing; raise max_iter or inlier_step")
+        warns.append(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+    if out["unconverged_solves"]:
+        msg = f"{out['unconverged_solves']} CG solves of the global step did not converge"
+        warns.append(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+    if not (target >= 0).any():
+        msg = ("no match possible: no frame-1 particle has a frame-2 particle within the "
+               "cut-off; pass initial_displacement or a larger max_distance")
+        warns.append(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+    info = dict(method="variational", iterations=out["iterations"],
+                converged=out["converged"], timings=out["timings"], warnings=warns,
+                field=out["fields"][k] * scale, options=params,
+                amg_builds=out["amg_builds"], cg_iterations=out["cg_iterations"],
+                cutoff=float(out["tau"][k] * scale), scale=scale,
+                n_matches=int((target >= 0).sum()))
+    return TrackResult(displacement=out["disps"][k] * scale, target=target,
+                       inlier=out["inliers"][k], energy=list(out["energy"]), info=info)
