@@ -137,7 +137,10 @@ def test_sinusoidal_max_two_pixels():
     u, v = Sinusoidal().velocity_field((128, 128))
     assert np.hypot(u, v).max() == pytest.approx(2.0, abs=1e-9)
     du, dv = Sinusoidal().displacement_field((128, 128))
-    assert np.hypot(du, dv).max() < 2.05
+    assert 1.95 < np.hypot(du, dv).max() < 2.0
+    lu, lv = Sinusoidal(linear=True).displacement_field((128, 128))
+    np.testing.assert_array_equal(lu, u)
+    np.testing.assert_array_equal(lv, v)
 
 
 def test_flows_are_frozen():

@@ -207,11 +207,14 @@ class Sinusoidal(AnalyticFlow):
 
     Stream function ``ψ = (A/k) sin(kx) sin(ky)``, ``k = 2π/wavelength``:
     ``u = A sin(kx) cos(ky)``, ``v = −A cos(kx) sin(ky)``; |velocity| ≤ A.
-    Vorticity ``2 A k sin(kx) sin(ky)``.  Displacement by RK4.
+    Vorticity ``2 A k sin(kx) sin(ky)``.  Displacement by RK4 along the
+    trajectories, or — with ``linear=True`` — the velocity field itself is
+    the displacement (how a synthetic pair is usually built from a field).
     """
 
     amplitude: float = 2.0
     wavelength: float = 64.0
+    linear: bool = False
 
     @property
     def k(self) -> float:
@@ -221,6 +224,11 @@ class Sinusoidal(AnalyticFlow):
         x, y = _xy(x, y)
         k, a = self.k, self.amplitude
         return a * np.sin(k * x) * np.cos(k * y), -a * np.cos(k * x) * np.sin(k * y)
+
+    def displacement(self, x, y):
+        if self.linear:
+            return self.velocity(x, y)
+        return AnalyticFlow.displacement(self, x, y)
 
     def vorticity(self, x, y):
         x, y = _xy(x, y)
