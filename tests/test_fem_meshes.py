@@ -115,6 +115,15 @@ def test_delaunay_removes_zero_volume_slivers(caplog):
         assert np.unique(m.t).size == pts.shape[0]  # every point still in a simplex
 
 
+def test_delaunay_reports_points_in_no_simplex():
+    rng = np.random.default_rng(0)
+    pts = rng.random((20, 2))
+    pts = np.vstack([pts, pts[5] + 1e-14])  # distinct, but below qhull's precision
+    with pytest.warns(RuntimeWarning, match=r"in no simplex \(indices \[20\]\)"):
+        m = meshes.delaunay(pts)
+    assert m.p.shape[1] == 21 and 20 not in m.t  # node order kept, point unused
+
+
 @pytest.mark.parametrize("name", ["annulus", "channel_cylinders"])
 def test_load_fitted_meshes(name):
     m = meshes.load_mesh(name)

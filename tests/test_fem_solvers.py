@@ -186,3 +186,18 @@ def test_stokes_non_convergence_warns_and_bad_input():
         solvers.StokesSolver(m, dirichlet=[-1])
     with pytest.raises(ValueError, match="shape"):
         S.solve(f=np.ones(3))
+
+
+def test_stokes_3d_delaunay_tets():
+    """P2–P1 on a Delaunay tet mesh: converges, weakly divergence free, zero-mean p."""
+    g = np.linspace(0.0, 1.0, 5)
+    pts = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    inner = np.all((pts > 0) & (pts < 1), axis=1)
+    pts[inner] += np.random.default_rng(1).uniform(-0.05, 0.05, (inner.sum(), 3))
+    S = solvers.StokesSolver(meshes.delaunay(pts))
+    u, p, info = S.solve(f=lambda x, y, z: np.array([np.sin(3 * y), np.cos(2 * z), x * y]))
+    assert info.converged and S.dim == 3
+    B = asm(forms.divergence, S.basis_u, S.basis_p)
+    assert np.abs(B @ u).max() < 1e-7 * np.abs(u).max()
+    mp = asm(forms.mass, S.basis_p) @ np.ones(S.basis_p.N)
+    assert abs(mp @ p) < 1e-10 * np.abs(p).max()

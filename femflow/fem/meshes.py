@@ -179,7 +179,6 @@ def delaunay(points: np.ndarray, *, sliver_rtol: float = 1e-10) -> MeshTri | Mes
         msg = (f"delaunay: {idx.size} point(s) are in no simplex (indices "
                f"{idx[:10].tolist()}); their basis functions have no support, so systems "
                "assembled on this mesh are singular there")
-        logger.warning(msg)
         warnings.warn(msg, RuntimeWarning, stacklevel=2)
     # orient positively (det J > 0)
     edges = pts[simplices[:, 1:]] - pts[simplices[:, [0]]]
