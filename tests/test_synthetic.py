@@ -234,3 +234,14 @@ def test_chunked_rendering_equals_sum_of_single_particles():
               for a, b, c in zip(x, y, d, strict=True))
     # equal up to the stamp truncation (> 5 sigma; a chunk uses the radius of its largest)
     np.testing.assert_allclose(im, ref, rtol=0, atol=1e-5 * im.max())
+
+
+def test_no_empty_borders_in_frame2_for_rotation_case_a():
+    # rotation is area preserving: frame 2 must hold the same density, also at the corners
+    p = make_pair((257, 257), Rotation.thesis_case_a(), ppp=0.05, seed=18)
+    x2, y2 = p.particles2[:, 0], p.particles2[:, 1]
+    corner = (x2 < 40) & (y2 < 40) & (x2 >= -0.5) & (y2 >= -0.5)
+    expected = 0.05 * 40.5**2
+    assert abs(corner.sum() - expected) < 4 * math.sqrt(expected)
+    inside = (x2 >= -0.5) & (x2 < 256.5) & (y2 >= -0.5) & (y2 < 256.5)
+    assert abs(inside.sum() - 0.05 * 257**2) < 4 * math.sqrt(0.05 * 257**2)

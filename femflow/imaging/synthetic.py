@@ -269,8 +269,20 @@ def make_pair(shape, displacement, *, ppp: float = 0.05, n_particles: int | None
 
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
     u, v = _eval_displacement(fn, xx, yy)
-    dmax = float(np.max(np.hypot(u, v))) if u.size else 0.0
-    margin = math.ceil(dmax + 2.0 * (dmean + 3.0 * dstd)) + 1
+    dmax = float(np.max(np.hypot(u, v)))
+    buffer = 2.0 * (dmean + 3.0 * dstd) + 1.0  # particle radius with room to spare
+    margin = math.ceil(dmax + buffer)
+    # fields that grow outwards (rotation): make sure particles from beyond the margin
+    # cannot reach the image either (check the displacement on the margin's outer edge)
+    for _ in range(3):
+        ex = np.concatenate([np.linspace(-margin, W - 1 + margin, 64), np.full(64, -margin),
+                             np.linspace(-margin, W - 1 + margin, 64), np.full(64, W - 1 + margin)])
+        ey = np.concatenate([np.full(64, -margin), np.linspace(-margin, H - 1 + margin, 64),
+                             np.full(64, H - 1 + margin), np.linspace(-margin, H - 1 + margin, 64)])
+        edge = float(np.max(np.hypot(*_eval_displacement(fn, ex, ey))))
+        if edge <= margin - buffer:
+            break
+        margin = math.ceil(edge + buffer)
     if n_particles is not None and (isinstance(n_particles, bool) or int(n_particles) < 0):
         raise ValueError(f"n_particles must be an integer ≥ 0, got {n_particles!r}")
     area_in = H * W
@@ -328,6 +340,8 @@ def make_pair(shape, displacement, *, ppp: float = 0.05, n_particles: int | None
     # new particles of frame 2: same density everywhere (inside + margin)
     k_in = int(rng.binomial(k, area_in / (area_in + area_ring))) if k else 0
     ax, ay, adia, az = seed_particles(k_in, k - k_in)
+    if sheet_thickness is not None:
+        az = az + out_of_plane  # seeded like frame-1 particles, then at their frame-2 depth
 
     im1 = render_particles((H, W), x1, y1, diameter=dia, intensity=lit(z1), background=background)
     im2 = render_particles((H, W), np.concatenate([x2[visible2], ax]),
