@@ -115,6 +115,13 @@ def test_stokes_poiseuille_with_outflow_is_exact():
     assert info.converged
     np.testing.assert_allclose(u, S.interpolate(u_exact), atol=1e-7)
     np.testing.assert_allclose(p, G * (L - S.basis_p.doflocs[0]), atol=1e-6)
+    # the same Dirichlet set given as dofs, data given as values on those dofs
+    bu = S.basis_u
+    S2 = solvers.StokesSolver(m, mu=mu, dirichlet=bu.get_dofs(["inlet", "walls"]))
+    np.testing.assert_array_equal(S2.dirichlet_dofs, S.dirichlet_dofs)
+    u2, p2, _ = S2.solve(g=S.interpolate(u_exact)[S.dirichlet_dofs])
+    np.testing.assert_allclose(u2, S.interpolate(u_exact), atol=1e-7)  # solver tolerance
+    np.testing.assert_allclose(p2, p, atol=1e-6)
 
 
 def test_stokes_reuse_identical_and_rhs_equivalence():

@@ -245,7 +245,8 @@ class StokesSolver:
     dirichlet : array_like of int, str, sequence of str, or None, keyword-only
         Velocity dofs with Dirichlet data: ``None`` = all boundary dofs (pressure is
         then fixed by zero mean); a boundary name / list of names of
-        ``mesh.boundaries``; or an integer array of velocity dof indices.
+        ``mesh.boundaries``; an integer array of velocity dof indices (of
+        ``spaces.taylor_hood(mesh)[0]``) or an skfem ``DofsView`` of that basis.
     rtol : float, keyword-only
         Default relative tolerance of :meth:`solve`.
     maxiter : int, keyword-only
@@ -304,6 +305,8 @@ class StokesSolver:
                                  f"{sorted(mesh.boundaries or {})}")
             D = np.unique(np.concatenate([bu.get_dofs(n).all() for n in names]))
         else:
+            if hasattr(dirichlet, "all") and not isinstance(dirichlet, np.ndarray):
+                dirichlet = dirichlet.all()  # skfem DofsView from basis_u.get_dofs(...)
             D = np.unique(np.asarray(dirichlet, dtype=np.int64).ravel())
             if D.size and (D.min() < 0 or D.max() >= bu.N):
                 raise ValueError(f"dirichlet dof indices must lie in [0, {bu.N}), got "
@@ -397,9 +400,10 @@ class StokesSolver:
         f : callable or (Nu,) array, optional
             Body force: ``f(x, y[, z]) -> (d, ...)`` evaluated at quadrature points, or
             velocity dofs (interpolated).
-        g : callable or (Nu,) array, optional
-            Dirichlet data: ``g(x, y[, z]) -> (d, n)`` (nodal interpolation) or a
-            velocity dof vector (only the Dirichlet entries are used).  Default 0.
+        g : callable, (Nu,) or (n_D,) array, optional
+            Dirichlet data: ``g(x, y[, z]) -> (d, n)`` (nodal interpolation), a velocity
+            dof vector (only the Dirichlet entries are used) or the values at
+            :attr:`dirichlet_dofs` in that order.  Default 0.
         rhs : (Nu,) array, optional, keyword-only
             Extra assembled velocity load ``∫ r · v`` (adjoint right-hand sides).
         x0 : (Nu+Np,) array, optional
@@ -426,10 +430,13 @@ class StokesSolver:
         gd = np.zeros(nu)
         if g is not None:
             gv = self.interpolate(g) if callable(g) else np.asarray(g, dtype=np.float64)
-            if gv.shape != (nu,):
-                raise ValueError(f"g must be a callable or a dof vector of shape ({nu},), "
-                                 f"got {gv.shape}")
-            gd[D] = gv[D]
+            if gv.shape == (nu,):
+                gd[D] = gv[D]
+            elif gv.shape == (D.size,):
+                gd[D] = gv
+            else:
+                raise ValueError(f"g must be a callable, a velocity dof vector ({nu},) or "
+                                 f"the values at dirichlet_dofs ({D.size},); got {gv.shape}")
         b_u = bu_rhs - self._A @ gd
         b_u[D] = gd[D]
         b_p = -(self._B @ gd)
