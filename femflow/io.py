@@ -169,6 +169,14 @@ def _bytes_array_to_str(a) -> str:
     return np.asarray(a, dtype=np.uint8).tobytes().decode("utf-8")
 
 
+def _h5py():
+    try:
+        import h5py
+    except ImportError as exc:  # pragma: no cover - h5py is a dependency
+        raise ImportError("the .xdmf and .nc formats need h5py (HDF5): pip install h5py") from exc
+    return h5py
+
+
 def _info_from_meta(meta: dict) -> dict:
     if "femflow_info" in meta:
         info = json.loads(meta["femflow_info"])
@@ -219,7 +227,7 @@ def _save_vtu(flow: Flow, path: Path, compress: bool) -> None:
 
 
 def _save_xdmf(flow: Flow, path: Path, compress: bool) -> None:
-    import h5py
+    h5py = _h5py()
 
     mesh, field_names, derived = _grid_mesh(flow)
     meta = _metadata(flow)
@@ -291,7 +299,7 @@ def _load_vtu(path: Path) -> Flow:
 
 
 def _load_xdmf(path: Path) -> Flow:
-    import h5py
+    h5py = _h5py()
 
     mesh = meshio.read(path, file_format="xdmf")
     meta, shape = {}, None
@@ -308,6 +316,7 @@ def _load_xdmf(path: Path) -> Flow:
 
 # --------------------------------------------------------------------------- netCDF
 def _save_nc(flow: Flow, path: Path, compress: bool) -> None:
+    _h5py()  # the h5netcdf engine needs it; fail with the fix before any work
     h, w = flow.shape
     fields = _field_arrays(flow, _NC_RESERVED)
     dims = ("y", "x", "t")
@@ -340,6 +349,7 @@ def _save_nc(flow: Flow, path: Path, compress: bool) -> None:
 
 
 def _load_nc(path: Path) -> Flow:
+    _h5py()
     with xr.open_dataset(path, engine="h5netcdf") as ds:
         ds = ds.load()
     for name in ("u", "v"):
