@@ -267,6 +267,6 @@ def test_agreement_with_openpiv_on_bundled_pair():
                        median_epsilon=0.2)
     vec = flow.info["vectors"]
     assert vec["u"].shape == uo.shape
-    d = np.hypot(vec["u"] - uo, vec["v"] - vo)
+    d = np.hypot(vec["u"] - uo, vec["v"] - vo)  # same windows, index by index
     assert np.median(d) < 0.015 and np.percentile(d, 95) < 0.2, (np.median(d),
                                                                  np.percentile(d, 95))

@@ -60,6 +60,7 @@ __all__ = [
     "normalized_median_test",
     "replace_outliers",
     "grid_to_pixels",
+    "midpoint_to_frame1",
     "PEAK_FITS",
     "S2N_METHODS",
 ]
@@ -292,11 +293,32 @@ def find_peaks(corr: np.ndarray, *, peak_fit: str = "gaussian", s2n_method: str 
 
 
 def _neighbours(f: np.ndarray) -> np.ndarray:
-    """(ny, nx, 8) stack of the 8 neighbours of each grid point (NaN outside)."""
-    p = np.pad(f, 1, constant_values=np.nan)
+    """(ny, nx, 8) stack of the 8 neighbours of each grid point.
+
+    Beyond the grid border the field is continued by linear extrapolation
+    (odd reflection, ``f[−1] = 2 f[0] − f[1]``), so a border vector sees a
+    neighbourhood consistent with a linear field instead of a one-sided one;
+    extrapolated values that would involve the centre vector itself are NaN.
+    NaN (invalid) vectors propagate into the values derived from them.
+    """
     ny, nx = f.shape
-    return np.stack([p[1 + di:1 + di + ny, 1 + dj:1 + dj + nx]
-                     for di in (-1, 0, 1) for dj in (-1, 0, 1) if di or dj], axis=-1)
+    if ny >= 2 and nx >= 2:
+        p = np.pad(f, 1, mode="reflect", reflect_type="odd")
+    else:
+        p = np.pad(f, 1, constant_values=np.nan)
+    rows = np.arange(ny)[:, None]
+    cols = np.arange(nx)[None, :]
+    out = []
+    for di in (-1, 0, 1):
+        for dj in (-1, 0, 1):
+            if not (di or dj):
+                continue
+            nb = p[1 + di:1 + di + ny, 1 + dj:1 + dj + nx].copy()
+            rout = (rows + di < 0) | (rows + di >= ny)
+            cout = (cols + dj < 0) | (cols + dj >= nx)
+            nb[(rout | (di == 0)) & (cout | (dj == 0)) & (rout | cout)] = np.nan
+            out.append(nb)
+    return np.stack(out, axis=-1)
 
 
 def normalized_median_test(u: np.ndarray, v: np.ndarray, *, threshold: float = 2.0,
@@ -306,7 +328,10 @@ def normalized_median_test(u: np.ndarray, v: np.ndarray, *, threshold: float = 2
     For each vector, with ``u_m`` the median of its 8 neighbours and
     ``r_m`` the median of the neighbour residuals ``|u_i − u_m|``, the
     normalised residual is ``r₀ = |u₀ − u_m| / (r_m + ε)``; a vector is an
-    outlier when ``sqrt(r₀,u² + r₀,v²) > threshold``.
+    outlier when ``sqrt(r₀,u² + r₀,v²) > threshold`` (the paper's Eq. 2
+    and its script).  Border vectors are tested against a linearly
+    extrapolated neighbourhood (see ``_neighbours``), so that a uniform
+    gradient is not flagged at the border of the grid.
 
     Parameters
     ----------
@@ -382,8 +407,10 @@ def grid_to_pixels(xc: np.ndarray, yc: np.ndarray, f: np.ndarray, cols: np.ndarr
     """Interpolate a vector-grid component to other positions (tensor grid).
 
     Bicubic interpolating spline through the (ny, nx) values at window
-    centres ``yc`` (rows) × ``xc`` (columns); positions outside the grid
-    take the value at the nearest grid edge (no polynomial extrapolation).
+    centres ``yc`` (rows) × ``xc`` (columns).  Positions up to one grid
+    spacing outside the outermost centres (the outer halves of the edge
+    windows) use the spline's boundary polynomial, so linear fields stay
+    exact there; farther positions take the value at that limit.
 
     Returns
     -------
@@ -399,7 +426,9 @@ def grid_to_pixels(xc: np.ndarray, yc: np.ndarray, f: np.ndarray, cols: np.ndarr
     ky = min(order, len(yc) - 1)
     kx = min(order, len(xc) - 1)
     spl = RectBivariateSpline(yc, xc, f, kx=ky, ky=kx, s=0)
-    return spl(np.clip(rows, yc[0], yc[-1]), np.clip(cols, xc[0], xc[-1]))
+    dy = yc[1] - yc[0]
+    dx = xc[1] - xc[0]
+    return spl(np.clip(rows, yc[0] - dy, yc[-1] + dy), np.clip(cols, xc[0] - dx, xc[-1] + dx))
 
 
 def _sample(coef: np.ndarray, rows: np.ndarray, cols: np.ndarray, order: int) -> np.ndarray:
@@ -407,8 +436,16 @@ def _sample(coef: np.ndarray, rows: np.ndarray, cols: np.ndarray, order: int) ->
                                    prefilter=False)
 
 
-def _midpoint_to_frame1(um: np.ndarray, vm: np.ndarray, iterations: int = 4):
-    """Fixed point d(x) = d_mid(x + d(x)/2) on the pixel grid (bilinear)."""
+def midpoint_to_frame1(um: np.ndarray, vm: np.ndarray, *, iterations: int = 4
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Move a dense midpoint field to the frame-1 pixel centres.
+
+    A vector measured with symmetric deformation at x belongs to the
+    trajectory that starts at ``x − d/2``; the frame-1 field solves the
+    fixed point ``d(x) = d_mid(x + d(x)/2)`` (bilinear sampling of the
+    (H, W) midpoint field ``um, vm``; ``iterations`` steps, each contracting
+    by ≈ |∇d|/2).
+    """
     h, w = um.shape
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     u, v = um.copy(), vm.copy()
@@ -525,8 +562,10 @@ def estimate(im1: np.ndarray, im2: np.ndarray, *, mask: np.ndarray | None = None
             midpoint = False
         elif deformation:
             if coef1 is None:
-                coef1 = ndimage.spline_filter(im1, order=order) if order > 1 else im1
-                coef2 = ndimage.spline_filter(im2, order=order) if order > 1 else im2
+                coef1 = ndimage.spline_filter(im1, order=order, mode="nearest") \
+                    if order > 1 else im1
+                coef2 = ndimage.spline_filter(im2, order=order, mode="nearest") \
+                    if order > 1 else im2
             pu = grid_to_pixels(prev[0], prev[1], prev[2], cols_all, rows_all)
             pv = grid_to_pixels(prev[0], prev[1], prev[3], cols_all, rows_all)
             yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -598,7 +637,7 @@ def estimate(im1: np.ndarray, im2: np.ndarray, *, mask: np.ndarray | None = None
     ud = grid_to_pixels(xc, yc, u, cols_all, rows_all)
     vd = grid_to_pixels(xc, yc, v, cols_all, rows_all)
     if midpoint:
-        ud, vd = _midpoint_to_frame1(ud, vd)
+        ud, vd = midpoint_to_frame1(ud, vd)
     s2n_d = grid_to_pixels(xc, yc, s2n, cols_all, rows_all, order=1)
     X, Y = np.meshgrid(xc, yc)
     vectors = dict(x=X, y=Y, u=u, v=v, s2n=s2n, valid=~invalid, masked=masked,
