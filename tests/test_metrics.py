@@ -222,3 +222,15 @@ def test_spectrum_bad_input():
         metrics.spectrum_slope(k, k**-2, 3.2, 3.8)
     with pytest.raises(ValueError, match="> 0"):
         metrics.spectrum_slope(k, k * 0, 1, 9)
+
+
+def test_spectrum_of_a_non_square_field():
+    h, w, m = 32, 64, 6
+    f = np.cos(2 * np.pi * m * np.arange(w) / w)[None, :] * np.ones((h, 1))
+    k, e = metrics.energy_spectrum(f)
+    assert k.size == w // 2 and k[0] == pytest.approx(2 * np.pi / w)
+    assert k[np.argmax(e)] == pytest.approx(2 * np.pi * m / w)
+    assert np.sum(e) * k[0] == pytest.approx(0.5, rel=1e-12)
+    g = np.cos(2 * np.pi * 3 * np.arange(h) / h)[:, None] * np.ones((1, w))  # along the rows
+    k, e = metrics.energy_spectrum(g)
+    assert k[np.argmax(e)] == pytest.approx(2 * np.pi * 3 / h)
