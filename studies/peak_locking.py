@@ -12,7 +12,9 @@ methods of the thesis avoid (their displacement is a continuous unknown).
    ramp ``u = 2 + x/W``, ``v = 2 + y/H`` (gradient 1/W px/px, so each
    window sees a nearly uniform shift and the fractional parts over the
    grid are uniform on [0, 1)).  Single pass, 32-px windows, 50 % overlap,
-   no validation; histogram of the fractional part of the measured
+   no validation, and the same with a second pass at an integer window
+   offset (no loss-of-pairs bias, so the locking shows alone); histogram of
+   the fractional part of the measured
    displacements (10 bins; uniform = no locking), peak-locking coefficient
    ``C = 1 − min(bin)/max(bin)`` (Christensen 2004; 0 = none), bias and RMS
    error per fit, for d = 2 px and d = 3 px particles.  The same with
@@ -67,7 +69,9 @@ def synthetic(*, size: int = 512, diameters=(2.0, 3.0), seed: int = 0,
     -------
     dict
         ``{(d, mode): {fit: dict(hist, C, bias, rms)}}`` with ``mode`` in
-        {"single 32", "multi 64-32-16"}; hist = counts of the fractional part
+        {"single 32", "offset 32-32" (second pass with the integer window
+        offset: no loss-of-pairs bias, pure peak locking), "multi 64-32-16"
+        (deformation)}; hist = counts of the fractional part
         of u and v together (10 bins).
     """
     from femflow.imaging.synthetic import make_pair
@@ -76,7 +80,8 @@ def synthetic(*, size: int = 512, diameters=(2.0, 3.0), seed: int = 0,
     for d in diameters:
         flow = _Ramp((size, size))
         pair = make_pair((size, size), flow, ppp=0.04, diameter=d, noise=1.0, seed=seed)
-        modes = {"single 32": dict(window_sizes=(32,))}
+        modes = {"single 32": dict(window_sizes=(32,)),
+                 "offset 32-32": dict(window_sizes=(32, 32), deformation=False)}
         if multipass:
             modes["multi 64-32-16"] = dict(window_sizes=(64, 32, 16))
         for mode, kw in modes.items():
@@ -191,7 +196,7 @@ def to_markdown(res: dict) -> str:
         lines += ["", "| over the series | " + " | ".join(cols) + " |",
                   "|---" * (len(cols) + 1) + "|"]
         for key, label in (("bias", "bias px"), ("rms", "RMS px"),
-                           ("max_abs_shift_bias", "max |mean error| of a shift px")):
+                           ("max_abs_shift_bias", "largest mean error of one shift, px")):
             lines.append(f"| {label} | " + " | ".join(
                 f"{rr['summary'][c][key]:.4f}" for c in cols) + " |")
         if rr["hs_note"]:

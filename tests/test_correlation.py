@@ -120,9 +120,9 @@ def test_normalised_correlation_is_a_coefficient():
     a = rng.random((5, 32, 32))
     corr, textured = cc.correlate_windows(a, a)
     assert textured.all()
-    assert np.allclose(corr[:, 16, 16], 1.0) and corr.max() <= 1.0 + 1e-12
+    assert np.allclose(corr[:, 16, 16], 1.0) and corr.max() <= 1.0 + 1e-6  # float32 FFT
     corr2, _ = cc.correlate_windows(a, 3.0 * a + 7.0)  # invariant to gain and offset
-    assert np.allclose(corr, corr2)
+    assert np.allclose(corr, corr2, atol=1e-6)
 
 
 def test_multipass_deformation_beats_single_pass_on_rotation():

@@ -213,10 +213,11 @@ def correlate_windows(wa: np.ndarray, wb: np.ndarray, *, weights: np.ndarray | N
     scale = sa * sb
     # an untextured window: variance below ~1e-6 of a [0, 1] gray-value range per pixel
     textured = (sa > 1e-6 * np.sqrt(count)) & (sb > 1e-6 * np.sqrt(count))
-    fa = sfft.rfft2(a, axes=axes, workers=workers)
-    fb = sfft.rfft2(b, axes=axes, workers=workers)
+    # single precision FFTs: φ needs ~1e-6 relative accuracy, float32 gives 1e-7 at half the cost
+    fa = sfft.rfft2(a.astype(np.float32), axes=axes, workers=workers)
+    fb = sfft.rfft2(b.astype(np.float32), axes=axes, workers=workers)
     corr = sfft.irfft2(np.conj(fa) * fb, s=wa.shape[-2:], axes=axes, workers=workers)
-    corr = sfft.fftshift(corr, axes=axes)
+    corr = sfft.fftshift(corr, axes=axes).astype(np.float64)
     corr = np.divide(corr, scale, out=np.zeros_like(corr), where=textured)
     return corr, textured[..., 0, 0]
 
@@ -436,24 +437,33 @@ def _sample(coef: np.ndarray, rows: np.ndarray, cols: np.ndarray, order: int) ->
                                    prefilter=False)
 
 
-def midpoint_to_frame1(um: np.ndarray, vm: np.ndarray, *, iterations: int = 4
-                       ) -> tuple[np.ndarray, np.ndarray]:
+def midpoint_to_frame1(um: np.ndarray, vm: np.ndarray, *, iterations: int = 4,
+                       step: int = 4) -> tuple[np.ndarray, np.ndarray]:
     """Move a dense midpoint field to the frame-1 pixel centres.
 
     A vector measured with symmetric deformation at x belongs to the
     trajectory that starts at ``x − d/2``; the frame-1 field solves the
     fixed point ``d(x) = d_mid(x + d(x)/2)`` (bilinear sampling of the
     (H, W) midpoint field ``um, vm``; ``iterations`` steps, each contracting
-    by ≈ |∇d|/2).
+    by ≈ |∇d|/2).  The smooth correction ``d − d_mid`` is computed on every
+    ``step``-th pixel and interpolated bilinearly to all pixels (the vector
+    spacing of PIV is ≥ 4 px, so this loses nothing).
     """
     h, w = um.shape
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    u, v = um.copy(), vm.copy()
+    rows = np.unique(np.r_[np.arange(0, h, step), h - 1]).astype(np.float64)
+    cols = np.unique(np.r_[np.arange(0, w, step), w - 1]).astype(np.float64)
+    yy, xx = np.meshgrid(rows, cols, indexing="ij")
+    u0 = um[np.ix_(rows.astype(int), cols.astype(int))]
+    v0 = vm[np.ix_(rows.astype(int), cols.astype(int))]
+    u, v = u0.copy(), v0.copy()
     for _ in range(iterations):
         coords = [yy + 0.5 * v, xx + 0.5 * u]
         u = ndimage.map_coordinates(um, coords, order=1, mode="nearest")
         v = ndimage.map_coordinates(vm, coords, order=1, mode="nearest")
-    return u, v
+    ar, ac = np.arange(h, dtype=np.float64), np.arange(w, dtype=np.float64)
+    du = RectBivariateSpline(rows, cols, u - u0, kx=1, ky=1, s=0)(ar, ac)
+    dv = RectBivariateSpline(rows, cols, v - v0, kx=1, ky=1, s=0)(ar, ac)
+    return um + du, vm + dv
 
 
 # --------------------------------------------------------------------------- estimator
