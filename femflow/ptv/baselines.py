@@ -78,7 +78,7 @@ def relaxation(points1, points2, *, max_displacement: float, neighbour_radius: f
         search radius R_m: candidates j of i satisfy |T_j − S_i| < R_m.
     neighbour_radius : float, optional
         R_n: frame-1 neighbours k of i with |S_k − S_i| < R_n reinforce
-        (default 2 R_m).
+        (default 2 R_m, or the median distance to the 6th neighbour if larger).
     tolerance : float, optional
         quasi-rigidity tolerance E: |d_ij − d_kl| < E (default 0.2 R_m,
         at least 1 unit).
@@ -100,8 +100,13 @@ def relaxation(points1, points2, *, max_displacement: float, neighbour_radius: f
     t0 = time.perf_counter()
     p1, p2 = _pair_inputs(points1, points2)
     Rm = check_positive(max_displacement, "max_displacement")
-    Rn = 2.0 * Rm if neighbour_radius is None else check_positive(neighbour_radius,
-                                                                  "neighbour_radius")
+    if neighbour_radius is None:
+        # 2 R_m, widened in sparse sets so a particle has ~6 neighbours
+        k = min(7, len(p1))
+        d6 = cKDTree(p1).query(p1, k=k)[0][:, -1] if k > 1 else np.array([0.0])
+        Rn = max(2.0 * Rm, float(np.median(d6)))
+    else:
+        Rn = check_positive(neighbour_radius, "neighbour_radius")
     E = max(0.2 * Rm, 1.0) if tolerance is None else check_positive(tolerance, "tolerance")
     M = len(p1)
     # candidate pairs (i, j)

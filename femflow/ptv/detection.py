@@ -115,8 +115,9 @@ def detect(image, *, method: str = "mask-correlation", diameter: float = 3.0,
         a fraction of the image range (default 0.1).
     min_intensity : float, optional
         mask correlation: minimum peak intensity above the background as a
-        fraction of the image range (default 0.05) — rejects correlation
-        peaks in pure noise.
+        fraction of the image range (default 0.05, raised to 5 σ of the
+        background noise estimated from the pixels below the median) —
+        rejects correlation peaks in pure noise.
     border : int
         drop particles whose integer peak lies closer than this to the
         edge (their sub-pixel fit lacks a neighbour).
@@ -139,17 +140,35 @@ def detect(image, *, method: str = "mask-correlation", diameter: float = 3.0,
         mint = 0.05 if min_intensity is None else check_positive(min_intensity,
                                                                  "min_intensity")
         corr = _ncc(im, gaussian_mask(mask_size, diameter=diameter))
-        peak = _local_maxima(corr, thr) & (im - bg > mint)
+        # robust noise level of the background (MAD of pixels below the median)
+        low = im[im <= bg]
+        noise = 1.4826 * float(np.median(bg - low)) if low.size else 0.0
+        peak = _local_maxima(corr, thr) & (im - bg > max(mint, 5.0 * noise))
         r, c = np.nonzero(peak)
         keep = _inside(r, c, im.shape, border)
         r, c = r[keep], c[keep]
         off = _gauss3(im - bg, r, c)
-        pts = np.stack([c + off[:, 0], r + off[:, 1]], axis=1)
+        pts = _merge_close(np.stack([c + off[:, 0], r + off[:, 1]], axis=1), corr[r, c])
     else:
         thr = 0.1 if threshold is None else check_positive(threshold, "threshold")
         pts = _region_growing(im, bg + thr, border)
     logger.debug("detect(%s): %d particles", method, len(pts))
     return pts
+
+
+def _merge_close(pts: np.ndarray, score: np.ndarray, radius: float = 1.0) -> np.ndarray:
+    """Drop the weaker of two detections closer than ``radius`` px (noise splits a peak)."""
+    from scipy.spatial import cKDTree
+
+    if len(pts) < 2:
+        return pts
+    pairs = cKDTree(pts).query_pairs(radius, output_type="ndarray")
+    if pairs.size == 0:
+        return pts
+    weak = np.where(score[pairs[:, 0]] < score[pairs[:, 1]], pairs[:, 0], pairs[:, 1])
+    keep = np.ones(len(pts), bool)
+    keep[weak] = False
+    return pts[keep]
 
 
 def _inside(r, c, shape, border):

@@ -136,7 +136,7 @@ def _jet2d_velocity(*, width: float, wall: float, x0: float, sigma: float, delta
     return vel
 
 
-def impinging_jet_2d(*, n_particles: int = 4150, n_frames: int = 10, size: int = 256,
+def impinging_jet_2d(*, n_particles: int = 4150, n_frames: int = 10, size: int = 768,
                      max_displacement: float = 10.0, sheet_loss: float = 0.025,
                      depth_shear: float = 0.04, x_jet: float = 0.75, sigma_jet: float = 0.08,
                      seed: int = 0) -> ParticleSet:

@@ -1,0 +1,126 @@
+"""Variational PTV (thesis §4.2): exact rigid motions, ground-truth yields, properties, errors."""
+
+import warnings
+
+import numpy as np
+import pytest
+
+import femflow as ff
+from femflow.ptv import synthetic as s
+from femflow.ptv.variational import _stiffness
+
+
+def _uniform(n=400, d=2, seed=0, extent=100.0):
+    return np.random.default_rng(seed).uniform(0, extent, (n, d))
+
+
+def test_rigid_translation_recovered_exactly():
+    p1 = _uniform()
+    shift = np.array([1.2, -0.8])               # ≈ 0.5 mean particle spacings
+    m = ff.ptv.track(p1, p1 + shift)
+    np.testing.assert_array_equal(m.target, np.arange(len(p1)))   # yield 100 %
+    np.testing.assert_allclose(m.displacement, np.broadcast_to(shift, p1.shape), atol=1e-12)
+    assert m.inlier.all() and m.info["converged"]
+
+
+def test_large_translation_needs_and_uses_an_initial_guess():
+    p1 = _uniform(seed=1)
+    shift = np.array([9.0, -6.0])               # several spacings everywhere
+    m = ff.ptv.track(p1, p1 + shift, initial_displacement=[7.5, -5.0])
+    np.testing.assert_array_equal(m.target, np.arange(len(p1)))
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_rotation_recovered_exactly(d):
+    p1 = _uniform(n=300, d=d, seed=2)
+    p2 = s.rigid_motion(p1, angle=0.04)       # up to ≈ 2.8 px at the corners
+    m = ff.ptv.track(p1, p2, inlier_step=0.003)
+    np.testing.assert_array_equal(m.target, np.arange(len(p1)))
+    np.testing.assert_allclose(m.displacement, p2 - p1, atol=1e-12)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_smoothness_matrix_is_the_p1_dirichlet_energy(d):
+    # constants cost nothing; a linear field costs exactly |grad|^2 * |hull| (P1 is exact)
+    p = _uniform(n=300, d=d, seed=3) / 100.0
+    K, lumped = _stiffness(p, "p")
+    np.testing.assert_allclose(K @ np.ones(len(p)), 0.0, atol=1e-12)
+    g = np.array([0.3, -0.7, 0.2][:d])
+    lin = p @ g + 0.1
+    np.testing.assert_allclose(lin @ K @ lin, g @ g * lumped.sum(), rtol=1e-10)
+
+
+def test_jet_shear_3d_with_10_percent_removal_yield_reliability_above_99():
+    ps = s.jet_shear_3d(n_frames=2)
+    rng = np.random.default_rng(1)
+    a, ia = s.remove_random(ps.frames[0], ps.ids[0], 0.10, rng=rng)
+    b, ib = s.remove_random(ps.frames[1], ps.ids[1], 0.10, rng=rng)
+    truth = s.true_targets(ia, ib)
+    m = ff.ptv.track(a, b, inlier_step=0.005)     # 5x the thesis step to fit the test budget
+    sc = ff.ptv.scores(m.target, truth)
+    assert sc["yield"] >= 0.99 and sc["reliability"] >= 0.99
+    # a missing partner is reported as no match, not guessed
+    lost = truth < 0
+    assert np.mean(m.target[lost] < 0) > 0.95
+
+
+def test_jet_2d_beats_nearest_neighbour_and_trackpy():
+    ps = s.impinging_jet_2d(n_frames=2)
+    p1, p2, truth = ps.pair(0, 1)
+    m = ff.ptv.track(p1, p2, inlier_step=0.005)
+    var = ff.ptv.scores(m.target, truth)
+    nn = ff.ptv.scores(ff.ptv.nearest_neighbour(p1, p2).target, truth)
+    tp = ff.ptv.scores(ff.ptv.trackpy_link(p1, p2, search_range=11.0).target, truth)
+    assert var["yield"] >= 0.96 and var["reliability"] >= 0.96
+    for other in (nn, tp):
+        assert var["yield"] > other["yield"] and var["reliability"] > other["reliability"]
+
+
+def test_energy_history_callback_and_info():
+    p1 = _uniform(n=200, seed=4)
+    p2 = s.rigid_motion(p1, angle=0.02) + 0.3
+    seen = []
+    m = ff.ptv.track(p1, p2, inlier_step=0.01, callback=lambda k, st: seen.append(k))
+    assert len(m.energy) == m.info["iterations"] == len(seen)
+    assert m.energy[-1] <= m.energy[0]
+    assert m.info["converged"] and not m.info["warnings"]
+    assert m.info["field"].shape == p1.shape
+    assert set(m.info["timings"]) >= {"mesh_assembly", "nn_query", "solve", "total"}
+
+
+def test_no_match_possible_is_reported_not_guessed():
+    p1 = _uniform(n=50, seed=5)
+    p2 = _uniform(n=50, seed=6) + 1000.0
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        m = ff.ptv.track(p1, p2, inlier_step=0.05)
+    assert (m.target == -1).all() and not m.inlier.any()
+    assert any("no match possible" in str(x.message) for x in w)
+
+
+def test_bad_input_gives_clear_errors():
+    p = _uniform(n=20)
+    with pytest.raises(ValueError, match="at least 3"):
+        ff.ptv.track(p[:2], p)
+    with pytest.raises(ValueError, match="duplicate"):
+        ff.ptv.track(np.vstack([p, p[:1]]), p)
+    line = np.c_[np.arange(10.0), 2 * np.arange(10.0)]
+    with pytest.raises(ValueError, match="collinear"):
+        ff.ptv.track(line, line + 0.1)
+    plane = np.c_[_uniform(n=20, seed=7), np.zeros(20)]
+    with pytest.raises(ValueError, match="coplanar"):
+        ff.ptv.track(plane, plane + 0.1)
+    bad = p.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        ff.ptv.track(bad, p)
+    with pytest.raises(ValueError, match="dimension"):
+        ff.ptv.track(p, np.c_[p, p[:, :1]])
+    with pytest.raises(ValueError, match="shape"):
+        ff.ptv.track(p[:, :1], p)
+    with pytest.raises(ValueError, match="alpha"):
+        ff.ptv.track(p, p, alpha=1.5)
+    with pytest.raises(ValueError, match="initial_displacement"):
+        ff.ptv.track(p, p, initial_displacement=np.zeros((3, 2)))
+    with pytest.raises(TypeError):
+        ff.ptv.track("a.csv", p)
