@@ -3,7 +3,8 @@
 Rates are fitted with ``np.polyfit(np.log(h), np.log(err), 1)`` and must lie within
 ±0.15 of the a-priori orders: P1/Q1 Poisson L2 2, H1 1; P2/Q2 Poisson L2 3; Taylor–Hood
 Stokes velocity L2 3, pressure L2 2 — on image grids (quad, tri), jittered 2-D Delaunay
-meshes and (P1 Poisson) jittered 3-D Delaunay tetrahedral meshes.  Errors are
+meshes, the fitted annulus mesh of ``meshes/`` (regenerated at edge lengths h; errors
+on the polygonal domain) and (P1 Poisson) jittered 3-D Delaunay tetrahedral meshes.  Errors are
 integrated with a high-order quadrature (skfem ``Functional``, intorder 8).
 """
 
@@ -103,10 +104,17 @@ def poisson_errors(mesh, order: int) -> tuple[float, float]:
     return np.sqrt(l2_error.assemble(eb, uh=uh)), np.sqrt(h1_error.assemble(eb, uh=uh))
 
 
+def annulus_mesh(n: int):
+    """Fitted annulus mesh (R1 = 100, R2 = 220, edge length 160/(n-1)) scaled by 1/220."""
+    h = 160.0 / (n - 1)
+    return meshes.load_mesh("annulus", h=h).scaled(1.0 / 220.0), h / 220.0
+
+
 FAMILIES_2D = {
     "grid-quad": (lambda n: grid_mesh(n, "quad")),
     "grid-tri": (lambda n: grid_mesh(n, "tri")),
     "delaunay-2d": (lambda n: delaunay_mesh(n, 2, seed=n)),
+    "annulus-fitted": annulus_mesh,
 }
 
 
@@ -178,8 +186,20 @@ def stokes_u_error(w):
 
 @Functional
 def stokes_p_error(w):
-    """∫ (p_h − p)² dx."""
-    return (w["ph"] - stokes_p(*w.x)) ** 2
+    """∫ (p_h − p + p̄)² dx, p̄ = mean of p over the mesh domain (w['pbar'])."""
+    return (w["ph"] - stokes_p(*w.x) + w["pbar"]) ** 2
+
+
+@Functional
+def stokes_p_integral(w):
+    """∫ p dx."""
+    return stokes_p(*w.x)
+
+
+@Functional
+def area(w):
+    """∫ 1 dx."""
+    return 1.0 + 0.0 * w.x[0]
 
 
 def stokes_errors(mesh):
@@ -188,15 +208,20 @@ def stokes_errors(mesh):
     assert info.converged
     bu = Basis(mesh, S.basis_u.elem, intorder=ERR_INTORDER)
     bp = Basis(mesh, S.basis_p.elem, intorder=ERR_INTORDER)
+    pbar = stokes_p_integral.assemble(bp) / area.assemble(bp)  # p_h has zero mean
     eu = np.sqrt(stokes_u_error.assemble(bu, uh=bu.interpolate(u)))
-    ep = np.sqrt(stokes_p_error.assemble(bp, ph=bp.interpolate(p)))
+    ep = np.sqrt(stokes_p_error.assemble(bp, ph=bp.interpolate(p), pbar=pbar))
     return eu, ep, info.iterations
+
+
+#: the fitted annulus uses three levels (h = 40, 20, 10) to stay inside the time budget
+STOKES_SIZES = {"annulus-fitted": (5, 9, 17)}
 
 
 @pytest.mark.parametrize("family", FAMILIES_2D)
 def test_stokes_taylor_hood_rates(family):
     hs, eu, ep = [], [], []
-    for n in (5, 9, 17, 33):
+    for n in STOKES_SIZES.get(family, (5, 9, 17, 33)):
         mesh, h = FAMILIES_2D[family](n)
         a, b, _ = stokes_errors(mesh)
         hs.append(h)
