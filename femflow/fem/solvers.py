@@ -323,7 +323,11 @@ class StokesSolver:
         keep = np.ones(nu)
         keep[D] = 0.0
         Pk = sp.diags(keep)
-        A0 = (Pk @ self._A @ Pk + sp.diags(1.0 - keep)).tocsr()
+        # Dirichlet rows: identity scaled like the interior diagonal of μA (keeps the
+        # condensed operator well scaled for any μ and h)
+        diag = self._A.diagonal()
+        self._dscale = float(diag[keep > 0].mean()) if (keep > 0).any() else 1.0
+        A0 = (Pk @ self._A @ Pk + sp.diags(self._dscale * (1.0 - keep))).tocsr()
         B0 = (self._B @ Pk).tocsr()
         self._A0, self._B0 = A0, B0
         self._K = sp.bmat([[A0, B0.T], [B0, None]], format="csr")
@@ -336,7 +340,8 @@ class StokesSolver:
     # ------------------------------------------------------------------ helpers
     @property
     def operator(self) -> sp.csr_matrix:
-        """Condensed saddle-point matrix ``(Nu+Np, Nu+Np)`` (identity on Dirichlet rows)."""
+        """Condensed saddle-point matrix ``(Nu+Np, Nu+Np)`` (scaled identity on the
+        Dirichlet rows and columns)."""
         return self._K
 
     def preconditioner(self) -> spla.LinearOperator:
@@ -442,7 +447,7 @@ class StokesSolver:
                 raise ValueError(f"g must be a callable, a velocity dof vector ({nu},) or "
                                  f"the values at dirichlet_dofs ({D.size},); got {gv.shape}")
         b_u = bu_rhs - self._A @ gd
-        b_u[D] = gd[D]
+        b_u[D] = self._dscale * gd[D]
         b_p = -(self._B @ gd)
         if self.pressure_nullspace:
             # compatibility ∮ g·n = 0 at the discrete level: project out the constant
