@@ -1,0 +1,430 @@
+"""Div-curl regularisation, first and second order (thesis §5.1, eqs. 5.4–5.6).
+
+First order (5.4), at one linearisation of the symmetric data term, for the
+*total* field u = (u, v)::
+
+    J(u) = ∫_{Ω∖Ω₀} (Ix (u − u0) + Iy (v − v0) + It)² dx
+           + α ∫ (div u)² dx + β ∫ (curl u)² dx [+ ε ∫ |∇u|² dx]
+
+Second order (5.6), with auxiliary fields ξ ≈ div u and ω ≈ curl u (the
+mollified form of ``∫ α|∇ div u|² + β|∇ curl u|²``, eq. 5.5)::
+
+    E(u, ξ, ω) = ∫_{Ω∖Ω₀} (…)² dx + λ ∫ (div u − ξ)² + (curl u − ω)² dx
+                 + μ ∫ |∇ξ|² + |∇ω|² dx [+ ε ∫ |∇u|² dx]
+
+minimised alternately (Corpetti, Mémin & Pérez 2002): the u-step is a
+first-order div-curl problem with right-hand side ``λ(Bdᵀξ + Bcᵀω)``, the
+ξ- and ω-steps are the SPD Helmholtz problems ``(λM + μK) ξ = λ Bd u``,
+``(λM + μK) ω = λ Bc u``.  Each step minimises E exactly in its block, so E
+decreases monotonically within one linearisation (CG from the previous
+iterate also decreases the quadratic energy at every iteration); the energy
+per alternation is recorded in ``info`` and a rise is reported as a warning.
+
+Discretisation: Q1 on the pixel grid, exact div/curl matrices of
+:mod:`femflow.fem.forms.divcurl`, data term with nodal (lumped) quadrature
+as in Horn–Schunck; unknowns interleaved per node for the AMG
+preconditioner, whose hierarchy is built once per pyramid level.  The
+optional ε term (default 0) is a small first-order stabiliser for regions
+without texture: D + C alone controls a Q1 field only up to a 4-dimensional
+kernel (translations, the linear field (x, −y) and the shear (y, x)).
+
+Parameters and the thesis: the thesis ran an external implementation of the
+second-order scheme with ``λ₁ = 0.5, λ₂ = 0.05`` in its own gray-value
+scaling; femflow scales gray values to [0, 1] (as for H&S, λ = 5·10⁻³), so
+the defaults here keep the thesis' ratio λ/μ = 10 and choose the magnitude
+on femflow's own turbulent pair (docs/turbulence.md gives the sweep).
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .._validate import check_positive
+from ..fem import grid as fgrid
+from ..fem import solvers
+from ..fem.forms.divcurl import grid_divcurl_operators
+from ..flow import Flow
+from ..imaging.warp import warp
+from .coarse_to_fine import Linearisation, coarse_to_fine
+from .horn_schunck import _pointwise_blocks
+
+log = logging.getLogger(__name__)
+
+__all__ = ["estimate_div_curl", "estimate_second_order", "DivCurlSolver", "SecondOrderSolver",
+           "DEFAULT_ALPHA", "DEFAULT_BETA", "DEFAULT_COUPLING", "DEFAULT_SMOOTHNESS_2ND",
+           "interleave", "nodal_div_curl"]
+
+#: first-order defaults: α ≫ β (2-D projections of incompressible flows have small div)
+DEFAULT_ALPHA = 5e-2
+DEFAULT_BETA = 2e-3
+#: second-order defaults (λ, μ of eq. 5.6), ratio λ/μ = 10 as the thesis' λ₁/λ₂
+DEFAULT_COUPLING = 2e-2
+DEFAULT_SMOOTHNESS_2ND = 2e-3
+
+
+def interleave(A: sp.spmatrix, n: int) -> sp.csr_matrix:
+    """Reorder a component-blocked ``(2n, 2n)`` matrix to node-interleaved ``(u_i, v_i)`` order."""
+    perm = np.arange(2 * n).reshape(2, n).T.ravel()  # interleaved index 2k+c -> blocked c*n+k
+    return sp.csr_matrix(A)[perm][:, perm].tocsr()
+
+
+def _interleave_cols(B: sp.spmatrix, n: int) -> sp.csr_matrix:
+    perm = np.arange(2 * n).reshape(2, n).T.ravel()
+    return sp.csr_matrix(B)[:, perm].tocsr()
+
+
+def nodal_div_curl(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Q1 divergence and curl of ``(u, v)``, L²-projected onto Q1 with the lumped mass.
+
+    Returns two ``(H, W)`` arrays ``M_L⁻¹ Bd u`` and ``M_L⁻¹ Bc u``.
+    """
+    shape = u.shape
+    ops = grid_divcurl_operators(shape)
+    m = fgrid.grid_operators(shape).m_lumped
+    x = np.concatenate([u.ravel(), v.ravel()])
+    return (ops.Bd @ x / m).reshape(shape), (ops.Bc @ x / m).reshape(shape)
+
+
+def _data(lin: Linearisation, ops_m: np.ndarray):
+    """Interleaved data-term block matrix, rhs, and the data-energy function (lumped quadrature)."""
+    shape = lin.shape
+    n = shape[0] * shape[1]
+    weight = ops_m * lin.valid.ravel()
+    blocks, rhs = _pointwise_blocks(lin, weight, False)
+    Dd = sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(2 * n, 2 * n)).tocsr()
+    ix, iy = lin.Ix.ravel(), lin.Iy.ravel()
+    r0 = (lin.Ix * lin.u0 + lin.Iy * lin.v0 - lin.It).ravel()
+
+    def energy(x):
+        x = x.reshape(n, 2)
+        return float(np.sum(weight * (ix * x[:, 0] + iy * x[:, 1] - r0) ** 2))
+
+    return Dd, rhs.ravel(), energy
+
+
+def _solve(A, b, x0, cache, key, rtol, maxiter, block_size, rebuild_ratio=2.0):
+    """AMG-CG with a hierarchy cached per level under ``key`` (rebuilt when it degrades)."""
+    rebuilt = False
+    if key not in cache:
+        cache[key] = solvers.amg(A, block_size=block_size)
+        rebuilt = True
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        x, info = solvers.solve_spd(A, b, x0=x0, M=cache[key], rtol=rtol, maxiter=maxiter)
+    ref = cache.setdefault(key + "_ref", max(info.iterations, 5))
+    if not rebuilt and (info.iterations > rebuild_ratio * ref or not info.converged):
+        cache[key] = solvers.amg(A, block_size=block_size)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            x, info2 = solvers.solve_spd(A, b, x0=x, M=cache[key], rtol=rtol, maxiter=maxiter)
+        info = solvers.SolveInfo(info.iterations + info2.iterations, info2.residual,
+                                 info2.converged, info2.method, info.time + info2.time)
+        cache[key + "_ref"] = max(info2.iterations, 5)
+    return x, info
+
+
+def _level_ops(shape, cache):
+    if "ops" not in cache:
+        n = shape[0] * shape[1]
+        dc = grid_divcurl_operators(shape)
+        g = fgrid.grid_operators(shape)
+        cache["ops"] = dict(
+            n=n, D=interleave(dc.D, n), C=interleave(dc.C, n),
+            Bd=_interleave_cols(dc.Bd, n), Bc=_interleave_cols(dc.Bc, n),
+            Kv=sp.kron(g.K, sp.eye(2), format="csr"), K=g.K, M=g.M, m=g.m_lumped)
+    return cache["ops"]
+
+
+@dataclass
+class DivCurlSolver:
+    """Per-level solve of first-order div-curl (5.4), plugged into :func:`coarse_to_fine`.
+
+    Parameters
+    ----------
+    alpha, beta : float
+        α (divergence) and β (curl) weights of (5.4).
+    stabilisation : float
+        ε of an optional ``ε ∫|∇u|²`` term (0 = pure div-curl).
+    rtol, maxiter : float, int
+        CG tolerance and iteration cap per linearisation.
+    """
+
+    alpha: float = DEFAULT_ALPHA
+    beta: float = DEFAULT_BETA
+    stabilisation: float = 0.0
+    rtol: float = 1e-6
+    maxiter: int = 500
+
+    def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
+        shape = lin.shape
+        ops = _level_ops(shape, cache)
+        if "R" not in cache:
+            R = self.alpha * ops["D"] + self.beta * ops["C"]
+            if self.stabilisation > 0:
+                R = R + self.stabilisation * ops["Kv"]
+            cache["R"] = R.tocsr()
+        Dd, rhs, _ = _data(lin, ops["m"])
+        A = (cache["R"] + Dd).tocsr()
+        x0 = np.stack([state["u"].ravel(), state["v"].ravel()], axis=1).ravel()
+        x, info = _solve(A, rhs, x0, cache, "amg", self.rtol, self.maxiter, 2)
+        x = x.reshape(-1, 2)
+        out = dict(state)
+        out["u"], out["v"] = x[:, 0].reshape(shape), x[:, 1].reshape(shape)
+        rec = {"iterations": info.iterations, "residual": info.residual,
+               "converged": info.converged}
+        if not info.converged:
+            rec["warning"] = (f"div-curl CG did not converge at level {lin.level} (cut-off "
+                              f"{lin.cutoff:.3f}): relative residual {info.residual:.2e} after "
+                              f"{info.iterations} iterations")
+        return out, rec
+
+
+@dataclass
+class SecondOrderSolver:
+    """Per-level alternating minimisation of the second-order div-curl energy (5.6).
+
+    Parameters
+    ----------
+    coupling : float
+        λ of (5.6): ties div u to ξ and curl u to ω.
+    smoothness : float
+        μ of (5.6): first-order smoothness of ξ and ω.
+    alternations : int
+        (ξ, ω)-step + u-step cycles per linearisation.
+    stabilisation : float
+        ε of an optional ``ε ∫|∇u|²`` term (0 = pure eq. 5.6).
+    rtol, maxiter : float, int
+        CG tolerance and iteration cap of each sub-solve.
+    """
+
+    coupling: float = DEFAULT_COUPLING
+    smoothness: float = DEFAULT_SMOOTHNESS_2ND
+    alternations: int = 3
+    stabilisation: float = 0.0
+    rtol: float = 1e-6
+    maxiter: int = 500
+
+    def energy_parts(self, x, xi, om, ops, data_energy) -> dict:
+        """Terms of E (5.6) at interleaved ``x`` and nodal ``ξ``, ``ω``."""
+        lam, mu = self.coupling, self.smoothness
+        du, cu = ops["Bd"] @ x, ops["Bc"] @ x
+        # ∫(div u − ξ)² = xᵀDx − 2 ξᵀBd x + ξᵀMξ  (exact Q1 integrals)
+        cpl = (x @ (ops["D"] @ x) - 2 * xi @ du + xi @ (ops["M"] @ xi)
+               + x @ (ops["C"] @ x) - 2 * om @ cu + om @ (ops["M"] @ om))
+        smo = xi @ (ops["K"] @ xi) + om @ (ops["K"] @ om)
+        parts = {"data": data_energy(x), "coupling": lam * float(cpl),
+                 "smoothness": mu * float(smo)}
+        if self.stabilisation > 0:
+            parts["stabilisation"] = self.stabilisation * float(x @ (ops["Kv"] @ x))
+        parts["total"] = sum(parts.values())
+        return parts
+
+    def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
+        shape = lin.shape
+        lam, mu = self.coupling, self.smoothness
+        ops = _level_ops(shape, cache)
+        if "Ru" not in cache:
+            R = lam * (ops["D"] + ops["C"])
+            if self.stabilisation > 0:
+                R = R + self.stabilisation * ops["Kv"]
+            cache["Ru"] = R.tocsr()
+            cache["S"] = (lam * ops["M"] + mu * ops["K"]).tocsr()
+        Dd, rhs_data, data_energy = _data(lin, ops["m"])
+        A = (cache["Ru"] + Dd).tocsr()
+        S = cache["S"]
+        x = np.stack([state["u"].ravel(), state["v"].ravel()], axis=1).ravel()
+        xi = state.get("divergence", np.zeros(shape)).ravel().copy()
+        om = state.get("vorticity", np.zeros(shape)).ravel().copy()
+        energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
+        iters, converged, resid = 0, True, 0.0
+        for _ in range(int(self.alternations)):
+            # (b) ξ- and ω-steps: (λM + μK) ξ = λ Bd u, (λM + μK) ω = λ Bc u
+            xi, i1 = _solve(S, lam * (ops["Bd"] @ x), xi, cache, "amg_s", self.rtol,
+                            self.maxiter, None)
+            om, i2 = _solve(S, lam * (ops["Bc"] @ x), om, cache, "amg_s", self.rtol,
+                            self.maxiter, None)
+            energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
+            # (a) u-step: (data + λ(D + C)) u = data rhs + λ(Bdᵀ ξ + Bcᵀ ω)
+            b = rhs_data + lam * (ops["Bd"].T @ xi + ops["Bc"].T @ om)
+            x, i3 = _solve(A, b, x, cache, "amg_u", self.rtol, self.maxiter, 2)
+            energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
+            iters += i1.iterations + i2.iterations + i3.iterations
+            converged &= i1.converged and i2.converged and i3.converged
+            resid = max(resid, i1.residual, i2.residual, i3.residual)
+        x = x.reshape(-1, 2)
+        out = dict(state)
+        out["u"], out["v"] = x[:, 0].reshape(shape), x[:, 1].reshape(shape)
+        out["divergence"], out["vorticity"] = xi.reshape(shape), om.reshape(shape)
+        e = np.array(energies)
+        rise = float(np.max(np.diff(e) / np.maximum(np.abs(e[:-1]), 1e-300), initial=0.0))
+        rec = {"iterations": iters, "residual": resid, "converged": bool(converged),
+               "energy": e.tolist(), "energy_max_relative_rise": rise}
+        msgs = []
+        if not converged:
+            msgs.append(f"second-order CG did not converge at level {lin.level} (cut-off "
+                        f"{lin.cutoff:.3f}): worst relative residual {resid:.2e}")
+        if rise > 1e-8:
+            msgs.append(f"second-order energy rose by {rise:.2e} (relative) during the "
+                        f"alternations at level {lin.level}; tighten rtol")
+        if msgs:
+            rec["warning"] = "; ".join(msgs)
+        return out, rec
+
+
+def _to_frame1(field: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Move a midpoint-grid field to the frame-1 grid: f₁(y) = f_mid(y + u₁(y)/2)."""
+    out, _ = warp(field, 0.5 * u, 0.5 * v, order=1)
+    return out
+
+
+def _common_checks(levels, max_displacement, rtol):
+    check_positive(rtol, "rtol")
+    if max_displacement is not None:
+        check_positive(max_displacement, "max_displacement")
+
+
+def _finish(res, method: str, options: dict, mask, fields: dict) -> Flow:
+    info = dict(res.info, method=method, options=options)
+    for w in info["warnings"]:
+        warnings.warn(w, RuntimeWarning, stacklevel=3)
+    return Flow(u=res.u, v=res.v, fields=fields, info=info, mask=mask)
+
+
+def estimate_div_curl(
+    im1: np.ndarray,
+    im2: np.ndarray,
+    *,
+    mask: np.ndarray | None = None,
+    alpha: float = DEFAULT_ALPHA,
+    beta: float = DEFAULT_BETA,
+    stabilisation: float = 0.0,
+    levels: int | None = None,
+    scale_space: int = 5,
+    max_displacement: float | None = None,
+    warps: int = 1,
+    backwarp: bool = True,
+    rtol: float = 1e-6,
+    maxiter: int = 500,
+    initial: dict | None = None,
+    progress=None,
+) -> Flow:
+    """First-order div-curl estimate ``∫ α (div u)² + β (curl u)²`` (thesis eq. 5.4).
+
+    Parameters
+    ----------
+    im1, im2 : (H, W) float
+        Frames jointly scaled to [0, 1] (done by :func:`femflow.estimate`).
+    mask : (H, W) bool, optional
+        True = fluid; no data term elsewhere.
+    alpha, beta : float
+        α (divergence) and β (curl) weights; α ≫ β suits 2-D projections of
+        incompressible flows.  α = β is close to Horn–Schunck with λ = α (the
+        two differ by boundary terms).
+    stabilisation : float
+        ε of an optional ``ε ∫|∇u|²`` term.
+    levels, scale_space, max_displacement, warps, backwarp, initial, progress
+        As for :func:`femflow.estimators.horn_schunck.estimate`.
+    rtol, maxiter : float, int
+        CG tolerance and iteration cap per linearisation.
+
+    Returns
+    -------
+    Flow
+        ``u, v`` (px/frame, frame-1 grid); ``fields["vorticity"]`` and
+        ``fields["divergence"]``: Q1 curl/div of the estimate (lumped
+        L² projection, 1/frame).
+    """
+    check_positive(alpha, "alpha")
+    check_positive(beta, "beta")
+    check_positive(stabilisation, "stabilisation", allow_zero=True)
+    _common_checks(levels, max_displacement, rtol)
+    solver = DivCurlSolver(alpha=float(alpha), beta=float(beta),
+                           stabilisation=float(stabilisation), rtol=float(rtol),
+                           maxiter=int(maxiter))
+    res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
+                         scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
+                         initial=initial, progress=progress)
+    div, curl = nodal_div_curl(res.u, res.v)
+    options = dict(alpha=alpha, beta=beta, stabilisation=stabilisation,
+                   levels=res.info["levels"], scale_space=scale_space,
+                   max_displacement=max_displacement, warps=warps, backwarp=backwarp,
+                   rtol=rtol, maxiter=maxiter)
+    return _finish(res, "div-curl", options, mask, {"vorticity": curl, "divergence": div})
+
+
+def estimate_second_order(
+    im1: np.ndarray,
+    im2: np.ndarray,
+    *,
+    mask: np.ndarray | None = None,
+    coupling: float = DEFAULT_COUPLING,
+    smoothness: float = DEFAULT_SMOOTHNESS_2ND,
+    alternations: int = 3,
+    stabilisation: float = 0.0,
+    levels: int | None = None,
+    scale_space: int = 5,
+    max_displacement: float | None = None,
+    warps: int = 1,
+    backwarp: bool = True,
+    rtol: float = 1e-6,
+    maxiter: int = 500,
+    initial: dict | None = None,
+    progress=None,
+) -> Flow:
+    """Second-order div-curl estimate with auxiliary ξ ≈ div u, ω ≈ curl u (thesis eq. 5.6).
+
+    Parameters
+    ----------
+    im1, im2 : (H, W) float
+        Frames jointly scaled to [0, 1].
+    mask : (H, W) bool, optional
+        True = fluid.
+    coupling : float
+        λ of (5.6).
+    smoothness : float
+        μ of (5.6) (``smoothness`` is the common option name of dense methods).
+    alternations : int
+        (ξ, ω)/u alternation cycles per linearisation (≥ 1).
+    stabilisation : float
+        ε of an optional ``ε ∫|∇u|²`` term.
+    levels, scale_space, max_displacement, warps, backwarp, initial, progress
+        As for :func:`femflow.estimators.horn_schunck.estimate`.
+    rtol, maxiter : float, int
+        CG tolerance and iteration cap of each sub-solve.
+
+    Returns
+    -------
+    Flow
+        ``u, v`` (px/frame, frame-1 grid); ``fields["vorticity"]`` = ω and
+        ``fields["divergence"]`` = ξ moved to the frame-1 grid (1/frame);
+        ``info["steps"][k]["energy"]``: E after every half-step.
+    """
+    check_positive(coupling, "coupling")
+    check_positive(smoothness, "smoothness")
+    check_positive(stabilisation, "stabilisation", allow_zero=True)
+    if isinstance(alternations, bool) or not isinstance(alternations, (int, np.integer)) \
+            or alternations < 1:
+        raise ValueError(f"alternations must be a positive integer, got {alternations!r}")
+    _common_checks(levels, max_displacement, rtol)
+    solver = SecondOrderSolver(coupling=float(coupling), smoothness=float(smoothness),
+                               alternations=int(alternations),
+                               stabilisation=float(stabilisation), rtol=float(rtol),
+                               maxiter=int(maxiter))
+    res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
+                         scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
+                         initial=initial, progress=progress)
+    if backwarp:
+        om = _to_frame1(res.state["vorticity"], res.u, res.v)
+        xi = _to_frame1(res.state["divergence"], res.u, res.v)
+    else:
+        om, xi = res.state["vorticity"].copy(), res.state["divergence"].copy()
+    options = dict(coupling=coupling, smoothness=smoothness, alternations=alternations,
+                   stabilisation=stabilisation, levels=res.info["levels"],
+                   scale_space=scale_space, max_displacement=max_displacement, warps=warps,
+                   backwarp=backwarp, rtol=rtol, maxiter=maxiter)
+    return _finish(res, "second-order", options, mask, {"vorticity": om, "divergence": xi})

@@ -1,0 +1,183 @@
+"""Tests of the div-curl forms (femflow.fem.forms.divcurl) and the first/second-order
+div-curl estimators (femflow.estimators.div_curl), thesis §5.1."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from skfem import asm
+
+import femflow as ff
+from femflow.estimators import div_curl as dcest
+from femflow.fem import spaces
+from femflow.fem.forms import divcurl as dc
+from femflow.fem.meshes import image_grid
+from femflow.imaging.synthetic import make_pair
+
+
+# --------------------------------------------------------------------------------------------
+# forms and grid matrices
+# --------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("spacing", [1.0, 0.5])
+def test_grid_matrices_equal_skfem_assembly(spacing):
+    mesh = image_grid((5, 7), spacing=spacing)
+    vb, sb = spaces.vector(mesh), spaces.scalar(mesh)
+    perm = np.concatenate([vb.nodal_dofs[0], vb.nodal_dofs[1]])  # -> component-blocked
+    ops = dc.grid_divcurl_operators((5, 7), spacing=spacing)
+    for form, A in ((dc.div_div, ops.D), (dc.curl_curl, ops.C)):
+        S = asm(form, vb)[perm][:, perm]
+        assert abs(S - A).max() < 1e-13
+    for form, A in ((dc.div_scalar, ops.Bd), (dc.curl_scalar, ops.Bc)):
+        S = asm(form, vb, sb)[:, perm]
+        assert abs(S - A).max() < 1e-13
+
+
+def test_div_curl_of_linear_fields_and_kernel():
+    H, W = 9, 11
+    ops = dc.grid_divcurl_operators((H, W))
+    y, x = np.mgrid[0:H, 0:W].astype(float)
+    # u = (x, y): div 2, curl 0; u = (−y, x): div 0, curl 2 (exact for Q1)
+    for (u, v), (d_ex, c_ex) in (((x, y), (2, 0)), ((-y, x), (0, 2))):
+        d, c = dcest.nodal_div_curl(u, v)
+        np.testing.assert_allclose(d, d_ex, atol=1e-12)
+        np.testing.assert_allclose(c, c_ex, atol=1e-12)
+        z = np.concatenate([u.ravel(), v.ravel()])
+        area = (H - 1) * (W - 1)
+        assert abs(z @ ops.D @ z - d_ex**2 * area) < 1e-9
+        assert abs(z @ ops.C @ z - c_ex**2 * area) < 1e-9
+    # kernel of D + C on Q1: translations, (x, −y) and (y, x): 4-dimensional
+    import scipy.linalg as sla
+    ev = sla.eigvalsh((ops.D + ops.C).toarray())
+    assert np.sum(ev < 1e-10) == 4 and ev[4] > 1e-4
+
+
+def test_divergence_plus_curl_close_to_laplace_for_interior_fields():
+    # (div u)² + (curl u)² = |∇u|² − 2 det ∇u; the det term is a boundary integral,
+    # so for fields vanishing near the border D + C equals the vector Laplacian.
+    from femflow.fem import grid as fgrid
+    H = W = 24
+    y, x = np.mgrid[0:H, 0:W].astype(float)
+    bump = np.exp(-((x - 11.5) ** 2 + (y - 11.5) ** 2) / 10)
+    z = np.concatenate([(bump * np.sin(x / 3)).ravel(), (bump * np.cos(y / 2)).ravel()])
+    ops = dc.grid_divcurl_operators((H, W))
+    K = fgrid.grid_operators((H, W)).K
+    n = H * W
+    lap = z[:n] @ K @ z[:n] + z[n:] @ K @ z[n:]
+    assert abs(z @ (ops.D + ops.C) @ z - lap) < 1e-6 * lap
+
+
+def test_bad_shape():
+    with pytest.raises(ValueError, match="2x2"):
+        dc.grid_divcurl_operators((1, 5))
+    with pytest.raises(TypeError, match="shape"):
+        dc.grid_divcurl_operators("ab")
+
+
+# --------------------------------------------------------------------------------------------
+# estimators
+# --------------------------------------------------------------------------------------------
+def _vortex_pair(shape, *, gamma=60.0, r0=5.0, sep=14.0):
+    """Two counter-rotating Lamb–Oseen-like vortices: divergence-free displacement (px)."""
+    H, W = shape
+    cy, cx = (H - 1) / 2, (W - 1) / 2
+
+    def disp(x, y):
+        u = np.zeros_like(x, dtype=float)
+        v = np.zeros_like(x, dtype=float)
+        for s, xc in ((1.0, cx - sep / 2), (-1.0, cx + sep / 2)):
+            dx, dy = x - xc, y - cy
+            r2 = dx**2 + dy**2 + 1e-12
+            ut = s * gamma / (2 * np.pi * r2) * (1 - np.exp(-r2 / r0**2))
+            u += -ut * dy
+            v += ut * dx
+        return u, v
+
+    return disp
+
+
+def _vort(u, v):
+    return np.gradient(v, axis=1) - np.gradient(u, axis=0)
+
+
+def test_div_curl_alpha_much_larger_than_beta_recovers_curl_better_than_hs():
+    shape = (64, 64)
+    disp = _vortex_pair(shape)
+    pair = make_pair(shape, disp, ppp=0.08, diameter=3.0, seed=4)
+    yy, xx = np.mgrid[0:64, 0:64].astype(float)
+    ut, vt = disp(xx, yy)
+    wt = _vort(ut, vt)
+    sel = (slice(6, -6), slice(6, -6))
+    kw = dict(levels=2, scale_space=2, max_displacement=4)
+    lam = 5e-3
+    hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=lam, **kw)
+    # same curl weight as H&S' λ, but a 100× stronger divergence penalty
+    dcf = ff.estimate(pair.im1, pair.im2, method="div-curl", alpha=100 * lam, beta=lam, **kw)
+    e_hs = np.sqrt(np.mean((_vort(hs.u, hs.v) - wt)[sel] ** 2))
+    e_dc = np.sqrt(np.mean((_vort(dcf.u, dcf.v) - wt)[sel] ** 2))
+    assert e_dc < 0.9 * e_hs, (e_dc, e_hs)
+    # and it is closer to divergence-free
+    assert np.abs(dcf.divergence()[sel]).mean() < 0.5 * np.abs(hs.divergence()[sel]).mean()
+    assert set(dcf.fields) == {"vorticity", "divergence"}
+    assert dcf.info["method"] == "div-curl" and dcf.info["converged"]
+
+
+def test_div_curl_with_equal_weights_is_close_to_horn_schunck():
+    shape = (48, 48)
+    disp = _vortex_pair(shape, gamma=30.0, sep=12.0)
+    pair = make_pair(shape, disp, ppp=0.08, diameter=3.0, seed=2)
+    kw = dict(levels=1, scale_space=0)
+    hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=5e-3, **kw)
+    dcf = ff.estimate(pair.im1, pair.im2, method="div-curl", alpha=5e-3, beta=5e-3, **kw)
+    d = np.hypot(hs.u - dcf.u, hs.v - dcf.v)[4:-4, 4:-4].mean()
+    assert d < 0.05 * np.hypot(hs.u, hs.v)[4:-4, 4:-4].mean(), d
+
+
+def test_second_order_energy_decreases_monotonically():
+    shape = (48, 48)
+    disp = _vortex_pair(shape, gamma=30.0, sep=12.0)
+    pair = make_pair(shape, disp, ppp=0.08, diameter=3.0, seed=3)
+    f = ff.estimate(pair.im1, pair.im2, method="second-order", levels=2, scale_space=1,
+                    alternations=4)
+    assert f.info["method"] == "second-order"
+    for step in f.info["steps"]:
+        e = np.array(step["energy"])
+        assert len(e) == 1 + 2 * 4
+        assert np.all(np.diff(e) <= 1e-10 * np.abs(e[:-1])), e
+    # the auxiliaries are returned on the frame-1 grid, ω tracks curl u
+    w = f.fields["vorticity"]
+    assert w.shape == shape
+    c = np.corrcoef(w[4:-4, 4:-4].ravel(), f.vorticity()[4:-4, 4:-4].ravel())[0, 1]
+    assert c > 0.8
+
+
+def test_second_order_vorticity_better_than_hs_on_small_turbulence_pair():
+    from femflow.flows.turbulence import turbulent_sequence
+    p = turbulent_sequence(2, n=64, seed=11, k0=3.0, spinup=0.3, max_displacement=3.0).pair(0)
+    sel = (slice(6, -6), slice(6, -6))
+    kw = dict(levels=2, scale_space=2, max_displacement=4)
+    hs = ff.estimate(p.im1, p.im2, method="horn-schunck", **kw)
+    so = ff.estimate(p.im1, p.im2, method="second-order", **kw)
+    e_hs = np.sqrt(np.mean((_vort(hs.u, hs.v) - p.vorticity)[sel] ** 2))
+    e_so = np.sqrt(np.mean((so.fields["vorticity"] - p.vorticity)[sel] ** 2))
+    assert e_so < e_hs, (e_so, e_hs)
+
+
+def test_bad_options():
+    im = np.random.default_rng(0).random((16, 16))
+    with pytest.raises(ValueError, match="alpha"):
+        ff.estimate(im, im, method="div-curl", alpha=-1.0)
+    with pytest.raises(ValueError, match="alternations"):
+        ff.estimate(im, im, method="second-order", alternations=0)
+    with pytest.raises(ValueError, match="coupling"):
+        ff.estimate(im, im, method="second-order", coupling=0.0)
+
+
+def test_interleave_roundtrip():
+    import scipy.sparse as sp
+    n = 5
+    A = sp.random(2 * n, 2 * n, density=0.3, random_state=0, format="csr")
+    Ai = dcest.interleave(A, n).toarray()
+    Ab = A.toarray()
+    for k in range(n):
+        for c in range(2):
+            assert np.allclose(Ai[2 * k + c, 1::2][:n], Ab[c * n + k, n:])
