@@ -23,7 +23,7 @@ methods of the thesis avoid (their displacement is a continuous unknown).
    3.0–4.0 px in 1/32-px steps in both x and y): mean error per shift and
    bias/RMS over the series for the three fits (single pass, 32-px
    windows), and femflow's Horn–Schunck (``method="horn-schunck"``,
-   default options) as the variational reference.
+   default options, every 4th shift) as the variational reference.
 """
 
 from __future__ import annotations
@@ -107,8 +107,11 @@ def synthetic(*, size: int = 512, diameters=(2.0, 3.0), seed: int = 0,
 
 
 def uniform_series(*, shifts=range(96, 129), window: int = 32, horn_schunck: bool = True,
-                   hs_options: dict | None = None) -> dict:
+                   hs_shifts=range(96, 129, 4), hs_options: dict | None = None) -> dict:
     """Part 2: the real uniform-shift series.
+
+    H&S (about a minute per 256² pair) runs on ``hs_shifts`` only (every
+    4th shift, 1/8 px apart, by default); its summary is over those.
 
     Returns
     -------
@@ -131,7 +134,7 @@ def uniform_series(*, shifts=range(96, 129), window: int = 32, horn_schunck: boo
             e = np.concatenate([(vec["u"] - s).ravel(), (vec["v"] - s).ravel()])
             row[f"CC {fit}"] = float(e.mean())
             errors.setdefault(f"CC {fit}", []).append(e)
-        if horn_schunck and hs_note is None:
+        if horn_schunck and hs_note is None and n in hs_shifts:
             try:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")
@@ -151,7 +154,7 @@ def uniform_series(*, shifts=range(96, 129), window: int = 32, horn_schunck: boo
     summary = {}
     for col, es in errors.items():
         e = np.concatenate(es)
-        per = np.array([per_shift[n][col] for n in per_shift])
+        per = np.array([per_shift[n][col] for n in per_shift if col in per_shift[n]])
         summary[col] = dict(bias=float(e.mean()), rms=float(np.sqrt(np.mean(e**2))),
                             max_abs_shift_bias=float(np.abs(per).max()))
     return dict(per_shift=per_shift, summary=summary, columns=columns, hs_note=hs_note)
@@ -191,8 +194,8 @@ def to_markdown(res: dict) -> str:
                   "Mean error (measured − true, u and v together) per shift, px:", "",
                   "| shift px | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
         for n, row in rr["per_shift"].items():
-            lines.append(f"| {n / 32:.4f} | " + " | ".join(f"{row[c]:+.4f}" for c in cols)
-                         + " |")
+            lines.append(f"| {n / 32:.4f} | " + " | ".join(
+                f"{row[c]:+.4f}" if c in row else "—" for c in cols) + " |")
         lines += ["", "| over the series | " + " | ".join(cols) + " |",
                   "|---" * (len(cols) + 1) + "|"]
         for key, label in (("bias", "bias px"), ("rms", "RMS px"),
