@@ -244,9 +244,9 @@ def test_empty_and_constant_images_are_refused():
 def test_agreement_with_openpiv_on_bundled_pair():
     """OpenPIV windef with identical settings on its test1 pair: within the docs' figures.
 
-    docs/correlation.md reports median 0.006 px and 95th percentile
-    0.08 px endpoint difference on this pair (64→32→16, 50 %); the bounds
-    here are about 2x those figures.
+    docs/correlation.md reports a median of 0.011 px and a 95th percentile
+    of 0.040 px endpoint difference on this pair (64→32→16, 50 %); the
+    bounds here are 2x those figures.
     """
     pytest.importorskip("openpiv", reason="OpenPIV is the peer tool of this test")
     from openpiv import windef
@@ -268,5 +268,5 @@ def test_agreement_with_openpiv_on_bundled_pair():
     vec = flow.info["vectors"]
     assert vec["u"].shape == uo.shape
     d = np.hypot(vec["u"] - uo, vec["v"] - vo)  # same windows, index by index
-    assert np.median(d) < 0.015 and np.percentile(d, 95) < 0.2, (np.median(d),
-                                                                 np.percentile(d, 95))
+    assert np.median(d) < 0.022 and np.percentile(d, 95) < 0.08, (np.median(d),
+                                                                  np.percentile(d, 95))

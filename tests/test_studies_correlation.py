@@ -27,8 +27,8 @@ needs_data = pytest.mark.skipif(not os.environ.get("FEMFLOW_DATA"),
 def test_openpiv_study_small(tmp_path):
     res = correlation_openpiv.run(size=192, real=("test1",), quenot=(), vsj=("03",))
     agree = res["agreement"]["test1"]
-    # docs/correlation.md: median ≈ 0.01 px, 95th percentile ≈ 0.06 px on test1
-    assert agree["median"] < 0.03 and agree["p95"] < 0.15, agree
+    # docs/correlation.md: median 0.011 px, 95th percentile 0.040 px on test1
+    assert agree["median"] < 0.022 and agree["p95"] < 0.08, agree
     uni = res["truth"]["uniform (3.3, -1.6)"]
     assert uni["femflow"]["rms"] < 0.1 and uni["femflow"]["rms"] < 1.3 * uni["OpenPIV"]["rms"]
     cols = res["vsj"]["03"]
