@@ -144,12 +144,12 @@ def speed_figure(flow: Flow, path: str | Path, *, glyph_stride: int | None = Non
 
     import pyvista as pv
 
-    speed = flow.magnitude
+    speed = flow.magnitude.copy()
+    if flow.mask is not None:
+        speed[~np.asarray(flow.mask, dtype=bool)] = np.nan  # drawn gray, no arrows
+    smax = float(np.nanmax(speed)) if np.isfinite(speed).any() else 0.0
     grid = pv.ImageData(dimensions=(w, h, 1), spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0))
     grid.point_data["speed"] = speed.ravel()  # ImageData: x (columns) fastest = C order (H, W)
-    if flow.mask is not None:
-        grid.point_data["speed"][~np.asarray(flow.mask).ravel()] = np.nan
-    smax = float(speed.max()) if speed.size else 0.0
     lim = clim if clim is not None else (0.0, smax if smax > 0 else 1.0)
 
     p = pv.Plotter(off_screen=True, window_size=window_size)
@@ -157,7 +157,7 @@ def speed_figure(flow: Flow, path: str | Path, *, glyph_stride: int | None = Non
         p.set_background("white")
         p.add_mesh(grid, scalars="speed", cmap=cmap, clim=lim, nan_color="lightgray",
                    show_scalar_bar=True, lighting=False,
-                   scalar_bar_args={"title": "speed [px/frame]", "color": "black",
+                   scalar_bar_args={"title": "px/frame", "color": "black",
                                     "vertical": True, "position_x": 0.86, "position_y": 0.1,
                                     "height": 0.8, "width": 0.08, "n_labels": 5,
                                     "fmt": "%.3g"})
@@ -184,10 +184,12 @@ def speed_figure(flow: Flow, path: str | Path, *, glyph_stride: int | None = Non
         cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
         aspect = window_size[0] / window_size[1]
         frac = 0.84  # share of the width left for the image (the colour bar sits right)
-        half_h = max(h / 2.0, (w / 2.0) / (aspect * frac)) * 1.06
+        top = 0.9 if title else 1.0  # share of the height left below the title
+        half_h = max(h / 2.0 / top, (w / 2.0) / (aspect * frac)) * 1.06
         shift = (1 - frac) / 2 * 2 * half_h * aspect  # move the image left of the bar
-        p.camera.position = (cx + shift, cy, -10.0 * max(h, w))
-        p.camera.focal_point = (cx + shift, cy, 0.0)
+        lift = (1 - top) / 2 * 2 * half_h  # move the image down, below the title
+        p.camera.position = (cx + shift, cy - lift, -10.0 * max(h, w))
+        p.camera.focal_point = (cx + shift, cy - lift, 0.0)
         p.camera.up = (0.0, -1.0, 0.0)
         p.enable_parallel_projection()
         p.camera.parallel_scale = half_h

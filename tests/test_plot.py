@@ -132,8 +132,11 @@ def test_speed_figure_png_size_content_and_orientation(tmp_path):
     # viridis: fast = yellow (R + G high), zero = dark purple (R + G low)
     rg = img[..., 0] + img[..., 1]
     non_white = img.min(axis=-1) < 240
-    rows, cols = np.nonzero(non_white[:, : int(0.8 * size[0])])  # the image, not the bar
+    region = non_white[:, : int(0.8 * size[0])]  # the image and title, not the colour bar
+    rows = np.nonzero(region.mean(axis=1) > 0.5)[0]  # mostly coloured rows: not the title
+    cols = np.nonzero(region[rows].mean(axis=0) > 0.5)[0]
     top, bottom, left, right = rows.min(), rows.max(), cols.min(), cols.max()
+    assert (bottom - top) / (right - left) == pytest.approx(h / w, abs=0.03)  # aspect kept
 
     def block(fr, fc):  # mean R+G at fractional image position (row, col)
         r = int(top + fr * (bottom - top))
@@ -152,10 +155,20 @@ def test_speed_figure_glyphs_and_bad_input(tmp_path):
     f.mask = np.ones((30, 40), dtype=bool)
     f.mask[:5] = False
     p = plot.speed_figure(f, tmp_path / "g.png", glyph_stride=5)
-    img = _read_png(p)
+    img = _read_png(p)[..., :3].astype(int)
     assert img.shape[1] == 900 and p.stat().st_size > 2000
-    # uniform speed: the only dark pixels are the black arrows
-    assert (img[..., :3].max(axis=-1) < 40).sum() > 100
+    left = img[:, : int(0.8 * img.shape[1])]  # the image; the colour bar sits to the right
+    non_white = left.min(axis=-1) < 240
+    rows = np.nonzero(non_white.mean(axis=1) > 0.5)[0]
+    top, bottom = rows.min(), rows.max()
+    # uniform speed: the only dark pixels over the image are the black arrows ...
+    dark = left.max(axis=-1) < 40
+    assert dark.sum() > 100
+    # ... and none in the masked top rows (0-4 of 30), which are light gray
+    band = slice(top + 2, top + int(4 / 30 * (bottom - top)))
+    assert not dark[band].any()
+    gray = np.all(np.abs(left[band][non_white[band]] - 211) <= 3, axis=-1)
+    assert gray.mean() > 0.95
     with pytest.raises(ValueError, match=".png"):
         plot.speed_figure(f, tmp_path / "g.jpg")
     with pytest.raises(TypeError, match="femflow.Flow"):
