@@ -189,6 +189,9 @@ def _info_from_meta(meta: dict) -> dict:
 def _grid_mesh(flow: Flow) -> tuple[meshio.Mesh, list[str], list[str]]:
     """Image-grid quad mesh with one point per pixel and all point data."""
     h, w = flow.shape
+    if min(h, w) < 2:
+        raise ValueError(f"a {h} x {w} flow has no quad cells; .vtu/.xdmf need at least 2 x 2 "
+                         "pixels (use .npz or .nc)")
     rows, cols = np.mgrid[0:h, 0:w]
     points = np.column_stack([cols.ravel(), rows.ravel(), np.zeros(h * w)]).astype(np.float64)
     idx = np.arange(h * w).reshape(h, w)
@@ -210,8 +213,7 @@ def _grid_mesh(flow: Flow) -> tuple[meshio.Mesh, list[str], list[str]]:
         pd[name] = a.ravel()
     if flow.mask is not None:
         pd["mask"] = np.asarray(flow.mask, dtype=np.uint8).ravel()
-    cells = [("quad", quads)] if h > 1 and w > 1 else []
-    return meshio.Mesh(points, cells, point_data=pd), list(fields), derived
+    return meshio.Mesh(points, [("quad", quads)], point_data=pd), list(fields), derived
 
 
 def _save_vtu(flow: Flow, path: Path, compress: bool) -> None:

@@ -197,6 +197,8 @@ def test_unknown_suffix_and_bad_input(tmp_path):
         f.save(tmp_path / "nodir" / "x.npz")
     with pytest.raises(FileNotFoundError):
         io.load_flow(tmp_path / "missing.vtu")
+    with pytest.raises(ValueError, match="2 x 2"):
+        ff.Flow(np.zeros((1, 5)), np.zeros((1, 5))).save(tmp_path / "line.vtu")
     bad = ff.Flow(f.u, f.v, fields={"chc": f.u})
     with pytest.raises(ValueError, match="reserved"):
         bad.save(tmp_path / "b.nc")
