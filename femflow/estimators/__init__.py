@@ -1,0 +1,80 @@
+"""Dense estimators: one module per method, all dispatched by :func:`estimate`.
+
+Each method module exposes ``estimate(im1, im2, *, mask=None, **options) -> Flow``
+taking frames already checked and jointly scaled to [0, 1].  Register a new
+method in :data:`METHODS` (name -> "module:function").
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+
+from .._validate import as_image_pair, as_mask
+
+__all__ = ["METHODS", "estimate", "estimate_sequence"]
+
+#: method name -> "module:function" inside femflow.estimators
+METHODS: dict[str, str] = {
+    "horn-schunck": "horn_schunck:estimate",
+    "cross-correlation": "correlation:estimate",
+    "div-curl": "div_curl:estimate_div_curl",
+    "second-order": "div_curl:estimate_second_order",
+}
+
+_SEQUENCE_METHODS: dict[str, str] = {}
+
+
+def _resolve(table: dict[str, str], method: str):
+    if not isinstance(method, str) or method.lower() not in table:
+        raise ValueError(f"unknown method {method!r}; choose one of {sorted(table)}")
+    mod, fn = table[method.lower()].split(":")
+    try:
+        module = importlib.import_module(f".{mod}", __name__)
+    except ModuleNotFoundError as exc:
+        if exc.name != f"{__name__}.{mod}":
+            raise  # a dependency is missing: show the real error
+        raise ValueError(f"method {method!r} is not available in this build") from exc
+    return getattr(module, fn)
+
+
+def estimate(im1, im2, method: str = "horn-schunck", *, mask=None, **options):
+    """Estimate the displacement from frame ``im1`` to frame ``im2``.
+
+    Parameters
+    ----------
+    im1, im2 : (H, W) array_like, real or integer
+        The two frames; scaled jointly to [0, 1] here, so parameters mean
+        the same for 8-bit, 16-bit and float images.
+    method : str
+        One of :data:`METHODS`.
+    mask : (H, W) bool, optional
+        True = fluid.  Pixels outside carry no data term.
+    **options
+        Keyword-only tuning parameters of the method (see its module).
+
+    Returns
+    -------
+    femflow.Flow
+        ``u, v`` in px/frame on the frame-1 pixel grid.
+    """
+    fn = _resolve(METHODS, method)
+    a, b = as_image_pair(im1, im2)
+    m = as_mask(mask, a.shape)
+    t0 = time.perf_counter()
+    flow = fn(a, b, mask=m, **options)
+    flow.info.setdefault("method", method.lower())
+    flow.info.setdefault("timings", {})["total"] = time.perf_counter() - t0
+    return flow
+
+
+def estimate_sequence(frames, method: str = "vorticity-transport", **options):
+    """Yield one :class:`~femflow.Flow` per consecutive frame pair of ``frames``."""
+    if method.lower() in _SEQUENCE_METHODS:
+        yield from _resolve(_SEQUENCE_METHODS, method)(frames, **options)
+        return
+    frames = list(frames)
+    if len(frames) < 2:
+        raise ValueError(f"a sequence needs at least 2 frames, got {len(frames)}")
+    for f1, f2 in zip(frames[:-1], frames[1:], strict=True):
+        yield estimate(f1, f2, method=method, **options)

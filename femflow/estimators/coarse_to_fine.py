@@ -1,0 +1,369 @@
+"""The one coarse-to-fine driver every dense estimator plugs into (thesis §4.1.3).
+
+Pyramid × scale space × symmetric warping:
+
+1. Both frames are reduced to a dyadic pyramid (mask ``[1/8 3/8 3/8 1/8]``).
+2. From the coarsest level on, the current total field (u, v), located at
+   the *midpoints* of the symmetric data term (§4.1.2), is prolongated to the
+   next level (doubled).
+3. At each level the frames pass through the scale-space pre-filters
+   (cut-offs π/2 … π); for each cut-off and each warp both frames are warped
+   symmetrically, ``I₁(x − u/2)`` and ``I₂(x + u/2)``, and linearised at the
+   current field: the data residual for a new *total* field is
+   ``Ix (u − u0) + Iy (v − v0) + It`` with ``Ix, Iy`` the average of both
+   warped frames' derivatives and ``It = I₂(x + u0/2) − I₁(x − u0/2)``.
+   The method's ``solve_level`` returns the new total field, so the
+   regulariser acts on the total field, never on the increment.
+4. Pixels whose warped samples leave the image (Ω₀) carry no data term.
+5. Finally the midpoint field is moved to the frame-1 grid (back-warp):
+   each vector is placed at ``x − u/2`` and interpolated back to the pixel
+   centres through a Delaunay triangulation of the moved positions (§4.1.2).
+
+A method supplies ``solve_level(lin, state, cache) -> (state, info)``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from ..imaging import filters, pyramid
+from ..imaging.warp import warp
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Linearisation", "CoarseToFineResult", "coarse_to_fine", "backwarp_midpoint"]
+
+#: default upper bound on the displacement (px) used for the automatic pyramid depth
+DEFAULT_MAX_DISPLACEMENT = 16.0
+
+
+@dataclass(frozen=True)
+class Linearisation:
+    """The data term of one warp, linearised at the current field.
+
+    Attributes
+    ----------
+    Ix, Iy : (h, w) float
+        Averaged spatial derivatives of both symmetrically warped frames.
+    It : (h, w) float
+        ``I₂(x + u0/2) − I₁(x − u0/2)``.
+    valid : (h, w) bool
+        Data-term support: user mask ∩ (Ω ∖ Ω₀).
+    u0, v0 : (h, w) float
+        Total field the data term is linearised at (midpoint grid, px of this level).
+    level : int
+        Pyramid level, 0 = finest.
+    cutoff : float
+        Scale-space cut-off frequency of the pre-filter (π = none).
+    """
+
+    Ix: np.ndarray
+    Iy: np.ndarray
+    It: np.ndarray
+    valid: np.ndarray
+    u0: np.ndarray
+    v0: np.ndarray
+    level: int
+    cutoff: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.It.shape
+
+    def residual(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Linearised data residual ``Ix (u − u0) + Iy (v − v0) + It``."""
+        return self.Ix * (u - self.u0) + self.Iy * (v - self.v0) + self.It
+
+
+@dataclass
+class CoarseToFineResult:
+    """Output of :func:`coarse_to_fine`.
+
+    ``u, v`` are on the frame-1 pixel grid (back-warped unless disabled);
+    ``state`` holds the finest-level midpoint fields (``"u"``, ``"v"`` and the
+    method's own, e.g. ``"b"``); ``info`` the per-step solver records.
+    """
+
+    u: np.ndarray
+    v: np.ndarray
+    state: dict
+    info: dict = field(default_factory=dict)
+
+
+SolveLevel = Callable[[Linearisation, dict, dict], tuple[dict, dict]]
+
+
+def _reduce_mask(mask: np.ndarray, levels: int) -> list[np.ndarray]:
+    out = [mask]
+    m = mask.astype(np.float64)
+    for _ in range(levels - 1):
+        m = pyramid.reduce(m)
+        out.append(m > 0.5)
+    return out
+
+
+def coarse_to_fine(
+    im1: np.ndarray,
+    im2: np.ndarray,
+    solve_level: SolveLevel,
+    *,
+    levels: int | None = None,
+    max_displacement: float | None = None,
+    scale_space: int = 5,
+    warps: int = 1,
+    mask: np.ndarray | None = None,
+    backwarp: bool = True,
+    order: int = 2,
+    initial: dict | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> CoarseToFineResult:
+    """Run ``solve_level`` over pyramid levels, scale-space steps and warps.
+
+    Parameters
+    ----------
+    im1, im2 : (H, W) float
+        Frames scaled jointly to [0, 1].
+    solve_level : callable
+        ``solve_level(lin, state, cache) -> (state, info)``; ``state`` is a dict
+        of (h, w) arrays at the current level with at least ``"u"``, ``"v"``
+        (total midpoint field); ``cache`` persists over one level.
+    levels : int, optional
+        Pyramid levels; ``None`` chooses from the image size and
+        ``max_displacement`` (:func:`femflow.imaging.pyramid.levels_for`).
+    max_displacement : float, optional
+        Upper bound of the displacement in px (default 16 px).
+    scale_space : int
+        Scale-space steps per level (cut-offs π/2 … π); 0 disables (R only).
+    warps : int
+        Warps (re-linearisations) per scale-space step.
+    mask : (H, W) bool, optional
+        True = fluid.
+    backwarp : bool
+        Move the midpoint field to the frame-1 grid (§4.1.2).  ``False``
+        returns the midpoint field (the thesis' "without back-warp" column).
+    order : int
+        Spline order of the warping interpolation (thesis: 2).
+    initial : dict, optional
+        Initial finest-level state (e.g. ``{"u": u, "v": v}``), reduced to the
+        coarsest level.
+    progress : callable, optional
+        ``progress(done, total)`` after every step (for the CLI's bar).
+    """
+    shape = im1.shape
+    if max_displacement is None:
+        max_displacement = DEFAULT_MAX_DISPLACEMENT
+    if levels is None:
+        levels = pyramid.levels_for(shape, max_displacement)
+    if not isinstance(levels, (int, np.integer)) or levels < 1:
+        raise ValueError(f"levels must be a positive integer or None, got {levels!r}")
+    if min(shape) / 2 ** (levels - 1) < 4:
+        raise ValueError(f"levels={levels} is too deep for a {shape} image "
+                         "(the coarsest level would be smaller than 4 px); use fewer levels")
+    if isinstance(scale_space, bool):
+        scale_space = 5 if scale_space else 0
+    if not isinstance(scale_space, (int, np.integer)) or scale_space < 0:
+        raise ValueError(f"scale_space must be a non-negative integer, got {scale_space!r}")
+    if not isinstance(warps, (int, np.integer)) or warps < 1:
+        raise ValueError(f"warps must be a positive integer, got {warps!r}")
+    cutoffs = filters.scale_space_cutoffs(scale_space) if scale_space else np.array([math.pi])
+
+    t0 = time.perf_counter()
+    pyr1 = pyramid.build_pyramid(im1, levels)
+    pyr2 = pyramid.build_pyramid(im2, levels)
+    mpyr = _reduce_mask(np.ones(shape, bool) if mask is None else mask, levels)
+
+    state = _initial_state(initial, pyr1[-1].shape, levels)
+    steps = []
+    total = levels * len(cutoffs) * warps
+    done = 0
+    for level in range(levels - 1, -1, -1):
+        f1, f2 = pyr1[level], pyr2[level]
+        if state["u"].shape != f1.shape:
+            state = _prolong_state(state, f1.shape)
+        cache: dict = {}
+        for cutoff in cutoffs:
+            g1 = filters.prefilter(f1, cutoff)
+            g2 = filters.prefilter(f2, cutoff)
+            d1 = (_match_smoothing(g1), *filters.gradient(g1))
+            d2 = (_match_smoothing(g2), *filters.gradient(g2))
+            for _ in range(warps):
+                lin = _linearise(d1, d2, state["u"], state["v"], mpyr[level], level, cutoff, order)
+                ts = time.perf_counter()
+                state, sinfo = solve_level(lin, state, cache)
+                sinfo = dict(sinfo, level=level, cutoff=float(cutoff),
+                             seconds=time.perf_counter() - ts,
+                             omega0_fraction=float(1 - lin.valid.mean()))
+                steps.append(sinfo)
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+    t_est = time.perf_counter() - t0
+
+    u_mid, v_mid = state["u"], state["v"]
+    if backwarp:
+        u, v = backwarp_midpoint(u_mid, v_mid)
+    else:
+        u, v = u_mid.copy(), v_mid.copy()
+    warnings_ = [s["warning"] for s in steps if s.get("warning")]
+    info = {
+        "levels": int(levels),
+        "scale_space": int(scale_space),
+        "cutoffs": [float(c) for c in cutoffs],
+        "warps": int(warps),
+        "steps": steps,
+        "iterations": int(sum(s.get("iterations", 0) for s in steps)),
+        "converged": all(s.get("converged", True) for s in steps),
+        "warnings": warnings_,
+        "timings": {"estimate": t_est, "backwarp": time.perf_counter() - t0 - t_est},
+    }
+    return CoarseToFineResult(u=u, v=v, state=state, info=info)
+
+
+def _initial_state(initial: dict | None, coarse_shape, levels: int) -> dict:
+    if initial is None:
+        return {"u": np.zeros(coarse_shape), "v": np.zeros(coarse_shape)}
+    out = {}
+    for k, a in initial.items():
+        a = np.asarray(a, dtype=np.float64)
+        for _ in range(levels - 1):
+            a = pyramid.reduce(a)
+        if k in ("u", "v"):
+            a = a / 2 ** (levels - 1)
+        out[k] = a
+    if "u" not in out or "v" not in out:
+        raise ValueError("initial must contain 'u' and 'v'")
+    return out
+
+
+def _prolong_state(state: dict, shape) -> dict:
+    u, v = pyramid.prolong_flow(state["u"], state["v"], shape)
+    out = {"u": u, "v": v}
+    for k, a in state.items():
+        if k not in ("u", "v"):
+            out[k] = pyramid.prolong(a, shape)
+    return out
+
+
+def _match_smoothing(image: np.ndarray) -> np.ndarray:
+    """Smooth with the Gaussian taps of the derivative filters in both axes.
+
+    The derivative-of-Gaussian filters measure the gradient of a smoothed
+    image; the temporal difference ``It`` must see the same smoothing or the
+    linearised constraint is inconsistent (displacements biased ≈ 2× on
+    particle images, whose energy sits at high frequencies).
+    """
+    g = filters.smoothing_taps()
+    out = ndimage.correlate1d(image, g, axis=0, mode="mirror")
+    return ndimage.correlate1d(out, g, axis=1, mode="mirror")
+
+
+def _linearise(d1, d2, u0, v0, mask, level, cutoff, order) -> Linearisation:
+    """Warp frames and their derivatives symmetrically and form Ix, Iy, It."""
+    hu, hv = 0.5 * u0, 0.5 * v0
+    w1 = [warp(a, -hu, -hv, order=order) for a in d1]  # I1(x − u/2)
+    w2 = [warp(a, hu, hv, order=order) for a in d2]    # I2(x + u/2)
+    valid = w1[0][1] & w2[0][1] & mask
+    Ix = 0.5 * (w1[1][0] + w2[1][0])
+    Iy = 0.5 * (w1[2][0] + w2[2][0])
+    It = w2[0][0] - w1[0][0]
+    return Linearisation(Ix=Ix, Iy=Iy, It=It, valid=valid, u0=u0, v0=v0, level=level,
+                         cutoff=float(cutoff))
+
+
+def backwarp_midpoint(u_mid: np.ndarray, v_mid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Move a midpoint field to the frame-1 grid (thesis §4.1.2, Fig. 4.1).
+
+    The symmetric data term places the vector ``u(x)`` at the midpoint ``x``
+    of a trajectory that starts at ``x − u/2`` in frame 1.  Each vector is
+    moved there; the moved positions are triangulated and the field is
+    interpolated linearly back to the pixel centres.
+
+    The triangulation is the deformed pixel grid's own (two triangles per
+    pixel cell): for a fold-free motion it is a valid triangulation of the
+    moved points, equal in accuracy to the thesis' Delaunay triangulation,
+    and it makes the back-warp O(N) instead of a 2-D Delaunay of every pixel.
+    Pixel centres no moved triangle covers (the image border, folds) take the
+    fixed point of ``u₁(x) = u_mid(x + u₁(x)/2)`` instead.
+
+    Parameters
+    ----------
+    u_mid, v_mid : (H, W) float
+        Midpoint field.
+
+    Returns
+    -------
+    u, v : (H, W) float
+        Field at the frame-1 pixel centres.
+    """
+    h, w = u_mid.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    px = xx - 0.5 * u_mid
+    py = yy - 0.5 * v_mid
+    out_u = np.full((h, w), np.nan)
+    out_v = np.full((h, w), np.nan)
+    # corners of each cell: a=(r,c) b=(r,c+1) c=(r+1,c) d=(r+1,c+1); triangles abd, adc
+    sl = {"a": (slice(0, -1), slice(0, -1)), "b": (slice(0, -1), slice(1, None)),
+          "c": (slice(1, None), slice(0, -1)), "d": (slice(1, None), slice(1, None))}
+    for tri in (("a", "b", "d"), ("a", "d", "c")):
+        X = [px[sl[k]].ravel() for k in tri]
+        Y = [py[sl[k]].ravel() for k in tri]
+        U = [u_mid[sl[k]].ravel() for k in tri]
+        V = [v_mid[sl[k]].ravel() for k in tri]
+        x0 = np.ceil(np.minimum(np.minimum(X[0], X[1]), X[2]))
+        y0 = np.ceil(np.minimum(np.minimum(Y[0], Y[1]), Y[2]))
+        x1 = np.floor(np.maximum(np.maximum(X[0], X[1]), X[2]))
+        y1 = np.floor(np.maximum(np.maximum(Y[0], Y[1]), Y[2]))
+        det = (Y[1] - Y[2]) * (X[0] - X[2]) + (X[2] - X[1]) * (Y[0] - Y[2])
+        ok = np.abs(det) > 1e-12
+        span = int(max(np.max(x1 - x0, initial=0), np.max(y1 - y0, initial=0))) + 1
+        for oy in range(span):
+            for ox in range(span):
+                gx, gy = x0 + ox, y0 + oy
+                cand = ok & (gx <= x1) & (gy <= y1) & (gx >= 0) & (gx <= w - 1) & (gy >= 0) \
+                    & (gy <= h - 1)
+                if not cand.any():
+                    continue
+                idx = np.flatnonzero(cand)
+                qx, qy = gx[idx], gy[idx]
+                x_0, x_1, x_2 = X[0][idx], X[1][idx], X[2][idx]
+                y_0, y_1, y_2 = Y[0][idx], Y[1][idx], Y[2][idx]
+                l0 = ((y_1 - y_2) * (qx - x_2) + (x_2 - x_1) * (qy - y_2)) / det[idx]
+                l1 = ((y_2 - y_0) * (qx - x_2) + (x_0 - x_2) * (qy - y_2)) / det[idx]
+                l2 = 1.0 - l0 - l1
+                tol = -1e-10
+                inside = (l0 >= tol) & (l1 >= tol) & (l2 >= tol)
+                if not inside.any():
+                    continue
+                idx, l0, l1, l2 = idx[inside], l0[inside], l1[inside], l2[inside]
+                r, c = qy[inside].astype(int), qx[inside].astype(int)
+                out_u[r, c] = l0 * U[0][idx] + l1 * U[1][idx] + l2 * U[2][idx]
+                out_v[r, c] = l0 * V[0][idx] + l1 * V[1][idx] + l2 * V[2][idx]
+    missing = ~np.isfinite(out_u)
+    if missing.any():
+        fu, fv = _fixed_point_backwarp(u_mid, v_mid)
+        out_u[missing] = fu[missing]
+        out_v[missing] = fv[missing]
+    return out_u, out_v
+
+
+def _fixed_point_backwarp(u_mid, v_mid, iterations: int = 30):
+    """Solve ``u₁(x) = u_mid(x + u₁(x)/2)`` by fixed-point iteration (bilinear)."""
+    h, w = u_mid.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    u, v = u_mid.copy(), v_mid.copy()
+    for _ in range(iterations):
+        coords = np.array([yy + 0.5 * v, xx + 0.5 * u])
+        u_new = ndimage.map_coordinates(u_mid, coords, order=1, mode="nearest")
+        v_new = ndimage.map_coordinates(v_mid, coords, order=1, mode="nearest")
+        change = max(np.abs(u_new - u).max(), np.abs(v_new - v).max())
+        u, v = u_new, v_new
+        if change < 1e-10:
+            break
+    return u, v

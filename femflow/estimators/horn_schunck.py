@@ -1,0 +1,222 @@
+"""Horn–Schunck with the symmetric data term and a brightness field (thesis §3.4, §4.1).
+
+Energy at one linearisation (eq. 3.4 with the brightness term of §4.1.1 and
+the symmetric constraint of §4.1.2), for the *total* field (u, v, b)::
+
+    J = ∫_{Ω∖Ω₀} (Ix (u − u0) + Iy (v − v0) + It − b)² dx
+        + λ ∫ |∇u|² + |∇v|² dx + μ ∫ |∇b|² dx
+
+Discretisation: one Q1 basis function per pixel (the image grid), the
+regulariser with the exact Q1 stiffness matrix K, the data term with nodal
+(lumped) quadrature, which makes it a pointwise 2×2 (3×3 with b) block.
+The unknowns are interleaved per node (u_i, v_i[, b_i]) so that the AMG
+preconditioner aggregates node-wise and smooths with the pointwise blocks.
+The resulting SPD system is solved by AMG-preconditioned CG; the AMG
+hierarchy is built once per pyramid level and reused for the scale-space
+steps and warps of that level while it keeps preconditioning well.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .._validate import check_positive
+from ..fem import grid as fgrid
+from ..fem import solvers
+from ..flow import Flow
+from .coarse_to_fine import Linearisation, coarse_to_fine
+
+log = logging.getLogger(__name__)
+
+__all__ = ["estimate", "HornSchunckSolver", "DEFAULT_SMOOTHNESS", "DEFAULT_BRIGHTNESS"]
+
+#: thesis §4.1.4: λ = 5·10⁻³ (gray values in [0, 1])
+DEFAULT_SMOOTHNESS = 5e-3
+#: thesis §4.1.4: μ = 10
+DEFAULT_BRIGHTNESS = 10.0
+
+
+def _pointwise_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool):
+    """Data-term blocks and right-hand side per node (lumped quadrature).
+
+    Returns ``(blocks (N, c, c), rhs (N, c))`` with ``c = 2`` or ``3``; the
+    residual is ``Ix u + Iy v − b − r0`` with ``r0 = Ix u0 + Iy v0 − It``.
+    """
+    ix = lin.Ix.ravel()
+    iy = lin.Iy.ravel()
+    r0 = (lin.Ix * lin.u0 + lin.Iy * lin.v0 - lin.It).ravel()
+    g = np.stack([ix, iy, -np.ones_like(ix)] if with_b else [ix, iy], axis=1)  # ∂ρ/∂(u, v, b)
+    gw = g * weight[:, None]
+    blocks = gw[:, :, None] * g[:, None, :]
+    rhs = gw * r0[:, None]
+    return blocks, rhs
+
+
+@dataclass
+class HornSchunckSolver:
+    """The per-level solve of H&S (+B) plugged into :func:`coarse_to_fine`.
+
+    Parameters
+    ----------
+    smoothness : float
+        λ of (3.4).
+    brightness : float or None
+        μ of the brightness field b (§4.1.1); ``None`` disables b.
+    rtol : float
+        Relative residual tolerance of CG at each linearisation.
+    maxiter : int
+        CG iteration cap per linearisation.
+    rebuild_ratio : float
+        Rebuild the level's AMG hierarchy when a solve needs more than this
+        times the iterations of the solve it was built for.
+    """
+
+    smoothness: float = DEFAULT_SMOOTHNESS
+    brightness: float | None = DEFAULT_BRIGHTNESS
+    rtol: float = 1e-3
+    maxiter: int = 400
+    rebuild_ratio: float = 4.0
+
+    @property
+    def components(self) -> int:
+        return 2 if self.brightness is None else 3
+
+    def regulariser(self, shape) -> sp.csr_matrix:
+        """Interleaved block regulariser ``K ⊗ diag(λ, λ[, μ])``."""
+        K = fgrid.grid_operators(shape).K
+        w = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
+        return sp.kron(K, sp.diags(w), format="csr")
+
+    def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
+        shape = lin.shape
+        n = shape[0] * shape[1]
+        c = self.components
+        ops = fgrid.grid_operators(shape)
+        if "R" not in cache:
+            cache["R"] = self.regulariser(shape)
+        weight = ops.m_lumped * lin.valid.ravel()
+        blocks, rhs = _pointwise_blocks(lin, weight, c == 3)
+        D = sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(c * n, c * n))
+        A = (cache["R"] + D).tocsr()
+        x0 = [state["u"].ravel(), state["v"].ravel()]
+        if c == 3:
+            x0.append(state.get("b", np.zeros(shape)).ravel())
+        x0 = np.stack(x0, axis=1).ravel()
+        rebuilt = False
+        if "M" not in cache:
+            cache["M"] = solvers.amg(A, block_size=c)
+            rebuilt = True
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            x, info = solvers.solve_spd(A, rhs.ravel(), x0=x0, M=cache["M"], rtol=self.rtol,
+                                        maxiter=self.maxiter)
+        ref = cache.setdefault("ref_iterations", max(info.iterations, 5))
+        if not rebuilt and (info.iterations > self.rebuild_ratio * ref or not info.converged):
+            cache["M"] = solvers.amg(A, block_size=c)
+            cache["ref_iterations"] = None
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                x, info2 = solvers.solve_spd(A, rhs.ravel(), x0=x, M=cache["M"], rtol=self.rtol,
+                                             maxiter=self.maxiter)
+            info = solvers.SolveInfo(info.iterations + info2.iterations, info2.residual,
+                                     info2.converged, info2.method, info.time + info2.time)
+            cache["ref_iterations"] = max(info2.iterations, 5)
+            rebuilt = True
+        x = x.reshape(n, c)
+        out = dict(state)
+        out["u"] = x[:, 0].reshape(shape)
+        out["v"] = x[:, 1].reshape(shape)
+        if c == 3:
+            out["b"] = x[:, 2].reshape(shape)
+        rec = {"iterations": info.iterations, "residual": info.residual,
+               "converged": info.converged, "amg_rebuilt": rebuilt}
+        if not info.converged:
+            rec["warning"] = (f"CG did not converge at level {lin.level} (cut-off "
+                              f"{lin.cutoff:.3f}): relative residual {info.residual:.2e} after "
+                              f"{info.iterations} iterations")
+        return out, rec
+
+
+def estimate(
+    im1: np.ndarray,
+    im2: np.ndarray,
+    *,
+    mask: np.ndarray | None = None,
+    smoothness: float = DEFAULT_SMOOTHNESS,
+    brightness: float | None = None,
+    levels: int | None = None,
+    scale_space: int = 5,
+    max_displacement: float | None = None,
+    warps: int = 1,
+    backwarp: bool = True,
+    rtol: float = 1e-3,
+    maxiter: int = 400,
+    initial: dict | None = None,
+    progress=None,
+) -> Flow:
+    """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
+
+    Parameters
+    ----------
+    im1, im2 : (H, W) float
+        Frames jointly scaled to [0, 1] (done by :func:`femflow.estimate`).
+    mask : (H, W) bool, optional
+        True = fluid; no data term elsewhere (the regulariser fills in).
+    smoothness : float
+        λ (thesis 5·10⁻³).
+    brightness : float or None
+        μ of the additive illumination field b (thesis 10); ``None``
+        (default) disables b.  With b the result has ``fields["brightness"]``.
+    levels : int or None
+        Pyramid levels (R); ``None`` = automatic from the image size and
+        ``max_displacement``.
+    scale_space : int
+        Scale-space pre-filter steps per level (S); 0 = off (variant R).
+    max_displacement : float or None
+        Hint for the automatic depth (px, default 16).
+    warps : int
+        Re-linearisations per scale-space step.
+    backwarp : bool
+        Move the midpoint field to the frame-1 grid (§4.1.2).
+    rtol, maxiter : float, int
+        CG tolerance and iteration cap per linearisation.  Each solve is only
+        one linearisation of a warping fixed-point iteration, so 10⁻³ is as
+        accurate as 10⁻⁶ on the rotation benchmark (mean endpoint error
+        0.0391 vs 0.0395 px) at a third of the cost.
+    initial : dict, optional
+        ``{"u": (H, W), "v": (H, W)}`` initial field.
+    progress : callable, optional
+        ``progress(done, total)`` (used by the CLI).
+
+    Returns
+    -------
+    Flow
+        ``u, v`` (px/frame, frame-1 grid); ``fields["brightness"]`` with b;
+        ``info`` with the per-step CG records.
+    """
+    check_positive(smoothness, "smoothness")
+    check_positive(brightness, "brightness", allow_none=True)
+    check_positive(rtol, "rtol")
+    if max_displacement is not None:
+        check_positive(max_displacement, "max_displacement")
+    solver = HornSchunckSolver(smoothness=float(smoothness),
+                               brightness=None if brightness is None else float(brightness),
+                               rtol=float(rtol), maxiter=int(maxiter))
+    res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
+                         scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
+                         initial=initial, progress=progress)
+    fields = {}
+    if brightness is not None:
+        fields["brightness"] = res.state["b"]
+    options = dict(smoothness=smoothness, brightness=brightness, levels=res.info["levels"],
+                   scale_space=scale_space, max_displacement=max_displacement, warps=warps,
+                   backwarp=backwarp, rtol=rtol, maxiter=maxiter)
+    info = dict(res.info, method="horn-schunck", options=options)
+    for w in info["warnings"]:
+        warnings.warn(w, RuntimeWarning, stacklevel=3)
+    return Flow(u=res.u, v=res.v, fields=fields, info=info, mask=mask)
