@@ -14,7 +14,9 @@ Pyramid × scale space × symmetric warping:
    warped frames' derivatives and ``It = I₂(x + u0/2) − I₁(x − u0/2)``.
    The method's ``solve_level`` returns the new total field, so the
    regulariser acts on the total field, never on the increment.
-4. Pixels whose warped samples leave the image (Ω₀) carry no data term.
+4. Pixels whose warped samples leave the image (Ω₀) carry no data term;
+   nor do pixels whose samples fall in (or within the derivative filters'
+   reach of) a masked solid body — the regulariser fills in there.
 5. Finally the midpoint field is moved to the frame-1 grid (back-warp):
    each vector is placed at ``x − u/2`` and interpolated back to the pixel
    centres through a Delaunay triangulation of the moved positions (§4.1.2).
@@ -100,12 +102,21 @@ class CoarseToFineResult:
 SolveLevel = Callable[[Linearisation, dict, dict], tuple[dict, dict]]
 
 
-def _reduce_mask(mask: np.ndarray, levels: int) -> list[np.ndarray]:
-    out = [mask]
+#: pixels this close to a masked body lose their data term (derivative filter radius)
+MASK_MARGIN = 2
+
+
+def _reduce_mask(mask: np.ndarray | None, levels: int) -> list[np.ndarray | None]:
+    """Data support per level: the mask reduced, minus the filters' reach into the body."""
+    if mask is None:
+        return [None] * levels
+    out = []
     m = mask.astype(np.float64)
-    for _ in range(levels - 1):
-        m = pyramid.reduce(m)
-        out.append(m > 0.5)
+    for lev in range(levels):
+        if lev:
+            m = pyramid.reduce(m)
+        support = m > 0.5
+        out.append(ndimage.binary_erosion(support, iterations=MASK_MARGIN, border_value=1))
     return out
 
 
@@ -120,7 +131,7 @@ def coarse_to_fine(
     warps: int = 1,
     mask: np.ndarray | None = None,
     backwarp: bool = True,
-    order: int = 2,
+    order: int = 3,
     initial: dict | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> CoarseToFineResult:
@@ -149,7 +160,9 @@ def coarse_to_fine(
         Move the midpoint field to the frame-1 grid (§4.1.2).  ``False``
         returns the midpoint field (the thesis' "without back-warp" column).
     order : int
-        Spline order of the warping interpolation (thesis: 2).
+        Spline order of the warping interpolation.  The thesis used 2; cubic
+        (default) cuts the sub-pixel bias on particle images ≈ 5× (0.014 →
+        0.0025 px on a 0.3 px shift) and quintic another 8×.
     initial : dict, optional
         Initial finest-level state (e.g. ``{"u": u, "v": v}``), reduced to the
         coarsest level.
@@ -170,6 +183,8 @@ def coarse_to_fine(
         scale_space = 5 if scale_space else 0
     if not isinstance(scale_space, (int, np.integer)) or scale_space < 0:
         raise ValueError(f"scale_space must be a non-negative integer, got {scale_space!r}")
+    if order not in (1, 2, 3, 4, 5):
+        raise ValueError(f"order (warp interpolation) must be 1…5, got {order!r}")
     if not isinstance(warps, (int, np.integer)) or warps < 1:
         raise ValueError(f"warps must be a positive integer, got {warps!r}")
     cutoffs = filters.scale_space_cutoffs(scale_space) if scale_space else np.array([math.pi])
@@ -177,7 +192,7 @@ def coarse_to_fine(
     t0 = time.perf_counter()
     pyr1 = pyramid.build_pyramid(im1, levels)
     pyr2 = pyramid.build_pyramid(im2, levels)
-    mpyr = _reduce_mask(np.ones(shape, bool) if mask is None else mask, levels)
+    mpyr = _reduce_mask(mask, levels)
 
     state = _initial_state(initial, pyr1[-1].shape, levels)
     steps = []
@@ -265,11 +280,19 @@ def _match_smoothing(image: np.ndarray) -> np.ndarray:
 
 
 def _linearise(d1, d2, u0, v0, mask, level, cutoff, order) -> Linearisation:
-    """Warp frames and their derivatives symmetrically and form Ix, Iy, It."""
+    """Warp frames and their derivatives symmetrically and form Ix, Iy, It.
+
+    ``mask`` is the level's data support (None = everywhere): it is warped
+    with the frames, so a pixel keeps its data term only if both of its
+    samples, ``x − u/2`` in frame 1 and ``x + u/2`` in frame 2, fall in it.
+    """
     hu, hv = 0.5 * u0, 0.5 * v0
     w1 = [warp(a, -hu, -hv, order=order) for a in d1]  # I1(x − u/2)
     w2 = [warp(a, hu, hv, order=order) for a in d2]    # I2(x + u/2)
-    valid = w1[0][1] & w2[0][1] & mask
+    valid = w1[0][1] & w2[0][1]
+    if mask is not None:
+        mf = mask.astype(np.float64)
+        valid &= (warp(mf, -hu, -hv, order=1)[0] > 0.999) & (warp(mf, hu, hv, order=1)[0] > 0.999)
     Ix = 0.5 * (w1[1][0] + w2[1][0])
     Iy = 0.5 * (w1[2][0] + w2[2][0])
     It = w2[0][0] - w1[0][0]

@@ -154,6 +154,7 @@ def estimate(
     max_displacement: float | None = None,
     warps: int = 1,
     backwarp: bool = True,
+    interpolation_order: int = 3,
     rtol: float = 1e-3,
     maxiter: int = 400,
     initial: dict | None = None,
@@ -183,6 +184,9 @@ def estimate(
         Re-linearisations per scale-space step.
     backwarp : bool
         Move the midpoint field to the frame-1 grid (§4.1.2).
+    interpolation_order : int
+        Spline order of the warps (thesis 2; default 3, see
+        :func:`~femflow.estimators.coarse_to_fine.coarse_to_fine`).
     rtol, maxiter : float, int
         CG tolerance and iteration cap per linearisation.  Each solve is only
         one linearisation of a warping fixed-point iteration, so 10⁻³ is as
@@ -209,13 +213,14 @@ def estimate(
                                rtol=float(rtol), maxiter=int(maxiter))
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
-                         initial=initial, progress=progress)
+                         order=interpolation_order, initial=initial, progress=progress)
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
     options = dict(smoothness=smoothness, brightness=brightness, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
-                   backwarp=backwarp, rtol=rtol, maxiter=maxiter)
+                   backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
+                   maxiter=maxiter)
     info = dict(res.info, method="horn-schunck", options=options)
     for w in info["warnings"]:
         warnings.warn(w, RuntimeWarning, stacklevel=3)

@@ -1,0 +1,295 @@
+"""The ``femflow`` command: estimate, track, synth, demo.
+
+Examples::
+
+    femflow demo                                   # built-in pair -> result.vtu, result.png
+    femflow estimate A.tif B.tif -o out.vtu --plot out.png
+    femflow estimate A.tif B.tif --method cross-correlation --window 64,32,16 --overlap 32,16,8
+    femflow synth --flow rotation --size 257 --out pair/
+    femflow track p1.csv p2.csv -o tracks.vtu
+
+Axes: x = column, y = row pointing down; u along x, v along y, px/frame at
+the frame-1 pixel centres (stated in every file written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+log = logging.getLogger("femflow")
+
+_FLOWS = ("rotation", "uniform", "lamb-oseen", "sinusoidal", "poiseuille")
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    try:
+        return tuple(int(t) for t in text.split(",") if t.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
+
+
+def _progress_bar(quiet: bool):
+    """A tqdm bar as ``progress(done, total)`` callback (None when quiet)."""
+    if quiet:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    state: dict = {}
+
+    def progress(done: int, total: int) -> None:
+        if "bar" not in state:
+            state["bar"] = tqdm(total=total, desc="estimating", unit="step", file=sys.stderr,
+                                leave=False)
+        state["bar"].update(done - state["bar"].n)
+
+    def close() -> None:
+        if "bar" in state:
+            state["bar"].close()
+
+    return progress, close
+
+
+def _method_options(args) -> dict:
+    opts: dict = {}
+    if args.method == "cross-correlation":
+        if args.window:
+            opts["window_sizes"] = args.window
+        if args.overlap:
+            opts["overlaps"] = args.overlap
+        return opts
+    for name in ("smoothness", "levels", "scale_space", "max_displacement", "warps"):
+        val = getattr(args, name)
+        if val is not None:
+            opts[name] = val
+    if args.brightness is not None:
+        opts["brightness"] = None if args.brightness <= 0 else args.brightness
+    if args.window or args.overlap:
+        raise SystemExit("--window/--overlap apply only to --method cross-correlation")
+    return opts
+
+
+def _run_estimate(im1, im2, method: str, opts: dict, *, mask=None, quiet=False):
+    import femflow as ff
+    from femflow.estimators import METHODS, _resolve
+
+    if method not in METHODS:
+        raise SystemExit(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
+    fn = _resolve(METHODS, method)
+    progress, close = _progress_bar(quiet)
+    if "progress" in inspect.signature(fn).parameters and progress is not None:
+        opts = dict(opts, progress=progress)
+    try:
+        return ff.estimate(im1, im2, method=method, mask=mask, **opts)
+    finally:
+        close()
+
+
+def _write_outputs(flow, out: Path | None, plot: Path | None) -> list[Path]:
+    written = []
+    if out is not None:
+        written.append(flow.save(out))
+    if plot is not None:
+        from femflow import plot as fplot
+
+        if fplot.offscreen_rendering_available():
+            written.append(fplot.speed_figure(flow, plot))
+        else:  # no OpenGL: fall back to matplotlib rather than fail
+            log.warning("off-screen VTK rendering unavailable; writing a matplotlib quiver plot")
+            fplot.quiver_plot(flow, plot)
+            written.append(Path(plot))
+    return written
+
+
+def cmd_estimate(args) -> int:
+    from femflow.imaging import read_image
+
+    im1 = read_image(args.frame1, as_gray=args.gray)
+    im2 = read_image(args.frame2, as_gray=args.gray)
+    mask = None
+    if args.mask:
+        mask = read_image(args.mask, as_gray=True) > 0.5
+    t0 = time.perf_counter()
+    flow = _run_estimate(im1, im2, args.method, _method_options(args), mask=mask,
+                         quiet=args.quiet)
+    dt = time.perf_counter() - t0
+    written = _write_outputs(flow, args.output, args.plot)
+    print(f"{args.method}: {flow.shape[1]}x{flow.shape[0]} px in {dt:.2f} s, "
+          f"mean |u| = {flow.magnitude.mean():.4f} px/frame, "
+          f"converged = {flow.info.get('converged', True)}")
+    for p in written:
+        print(f"wrote {p}")
+    return 0
+
+
+def _synthetic_flow(name: str, size: int):
+    from femflow import flows
+
+    c = (size - 1) / 2.0
+    if name == "rotation":
+        # thesis case A scaled to this size: 14.14 px at the corners of 257²
+        return flows.Rotation(center=(c, c), rate=10.0 / c, linear=True)
+    if name == "uniform":
+        return flows.Uniform(2.3, -1.4)
+    if name == "lamb-oseen":
+        return flows.LambOseen(center=(c, c), circulation=400.0, core_radius=size / 8.0)
+    if name == "sinusoidal":
+        return flows.Sinusoidal(amplitude=2.0, wavelength=size / 4.0)
+    if name == "poiseuille":
+        return flows.Poiseuille(height=size, dpdx=-1e-3 * (257.0 / size) ** 2, mu=1.0)
+    raise SystemExit(f"unknown flow {name!r}; choose one of {_FLOWS}")
+
+
+def cmd_synth(args) -> int:
+    from femflow.imaging import synthetic, write_image
+
+    field = _synthetic_flow(args.flow, args.size)
+    pair = synthetic.make_pair((args.size, args.size), field, ppp=args.ppp,
+                               diameter=args.diameter, noise=args.noise, seed=args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_image(out / "frame1.tif", pair.im1, bits=args.bits)
+    write_image(out / "frame2.tif", pair.im2, bits=args.bits)
+    from femflow.flow import CONVENTIONS
+
+    np.savez(out / "truth.npz", u=pair.u, v=pair.v, conventions=CONVENTIONS, flow=repr(field))
+    print(f"wrote {out / 'frame1.tif'}, {out / 'frame2.tif'}, {out / 'truth.npz'} "
+          f"(max |u| = {np.hypot(pair.u, pair.v).max():.3f} px)")
+    return 0
+
+
+def demo_pair(size: int = 257, seed: int = 2006):
+    """The built-in demo pair: thesis rotation case A (257², 14.14 px at the corners)."""
+    from femflow import flows
+    from femflow.imaging import synthetic
+
+    field = flows.Rotation.thesis_case_a() if size == 257 else _synthetic_flow("rotation", size)
+    return synthetic.make_pair((size, size), field, ppp=0.05, diameter=3.0, seed=seed)
+
+
+def cmd_demo(args) -> int:
+    from femflow import metrics
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    pair = demo_pair(args.size)
+    print(f"demo: synthetic particle pair {args.size}x{args.size}, rotation "
+          f"(max {np.hypot(pair.u, pair.v).max():.2f} px), method {args.method}")
+    t0 = time.perf_counter()
+    flow = _run_estimate(pair.im1, pair.im2, args.method, {}, quiet=args.quiet)
+    dt = time.perf_counter() - t0
+    written = _write_outputs(flow, out / "result.vtu", out / "result.png")
+    b = 8  # a border strip where particles leave the image is reported separately
+    inner = np.zeros(flow.shape, bool)
+    inner[b:-b, b:-b] = True
+    s_all = metrics.summary(flow.u, flow.v, pair.u, pair.v)
+    s_in = metrics.summary(flow.u, flow.v, pair.u, pair.v, mask=inner)
+    print(f"estimated in {dt:.2f} s; error against the known truth:")
+    print(f"  mean endpoint error {s_all['endpoint_mean']:.4f} px (interior {s_in['endpoint_mean']:.4f} px), "
+          f"RMS {s_all['rms']:.4f} px, angular {s_all['angular_mean']:.3f} deg")
+    for p in written:
+        print(f"wrote {p}")
+    (out / "demo_error.json").write_text(json.dumps({"all": s_all, "interior": s_in,
+                                                     "seconds": dt}, indent=2))
+    return 0
+
+
+def cmd_track(args) -> int:
+    from femflow import ptv
+
+    opts = {}
+    if args.smoothness is not None:
+        opts["smoothness"] = args.smoothness
+    if args.alpha is not None:
+        opts["alpha"] = args.alpha
+    res = ptv.track_files(args.points1, args.points2, **opts)
+    p1 = res.info["points1"]
+    n = len(p1)
+    matched = int(np.count_nonzero(res.target >= 0))
+    print(f"tracked {n} particles: {matched} matched ({100.0 * matched / max(n, 1):.1f} %), "
+          f"{int(res.inlier.sum())} inliers, {res.info.get('iterations', '?')} iterations")
+    if args.output:
+        path = ptv.save_tracks(args.output, p1, res, points2=res.info["points2"])
+        print(f"wrote {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from femflow.flow import CONVENTIONS
+
+    p = argparse.ArgumentParser(prog="femflow", description=__doc__.split("\n")[0],
+                                epilog="Conventions: " + CONVENTIONS)
+    p.add_argument("-v", "--verbose", action="store_true", help="log solver progress")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    e = sub.add_parser("estimate", help="dense displacement field of an image pair")
+    e.add_argument("frame1", type=Path)
+    e.add_argument("frame2", type=Path)
+    e.add_argument("--method", default="horn-schunck")
+    e.add_argument("-o", "--output", type=Path, help="result file (.vtu .xdmf .nc .npz)")
+    e.add_argument("--plot", type=Path, help="PNG figure (speed + glyphs)")
+    e.add_argument("--mask", help="mask image (white = fluid)")
+    e.add_argument("--gray", action="store_true", help="convert RGB files to gray values")
+    e.add_argument("--smoothness", type=float, help="λ (default 5e-3)")
+    e.add_argument("--brightness", type=float, help="μ of the brightness field b (0 = off)")
+    e.add_argument("--levels", type=int, help="pyramid levels (default automatic)")
+    e.add_argument("--scale-space", type=int, dest="scale_space", help="scale-space steps")
+    e.add_argument("--max-displacement", type=float, dest="max_displacement",
+                   help="upper bound of the displacement in px (sets the pyramid depth)")
+    e.add_argument("--warps", type=int, help="warps per scale-space step")
+    e.add_argument("--window", type=_ints, help="cross-correlation windows, e.g. 64,32,16")
+    e.add_argument("--overlap", type=_ints, help="cross-correlation overlaps, e.g. 32,16,8")
+    e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    e.set_defaults(func=cmd_estimate)
+
+    d = sub.add_parser("demo", help="estimate a built-in synthetic pair and write results")
+    d.add_argument("--out", default=".", help="output folder (default: current)")
+    d.add_argument("--size", type=int, default=257)
+    d.add_argument("--method", default="horn-schunck")
+    d.add_argument("-q", "--quiet", action="store_true")
+    d.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("synth", help="write a synthetic particle image pair and its truth")
+    s.add_argument("--flow", choices=_FLOWS, default="rotation")
+    s.add_argument("--size", type=int, default=257)
+    s.add_argument("--ppp", type=float, default=0.05, help="particles per pixel")
+    s.add_argument("--diameter", type=float, default=3.0, help="particle diameter (px)")
+    s.add_argument("--noise", type=float, default=0.0, help="noise std in %% of the peak")
+    s.add_argument("--bits", type=int, choices=(8, 16), default=8)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", default="synthetic-pair")
+    s.set_defaults(func=cmd_synth)
+
+    t = sub.add_parser("track", help="particle tracking between two point files or images")
+    t.add_argument("points1")
+    t.add_argument("points2")
+    t.add_argument("-o", "--output", type=Path, help="VTK file of vectors (.vtu/.vtp)")
+    t.add_argument("--smoothness", type=float, help="λ of the P1 smoothness prior")
+    t.add_argument("--alpha", type=float, help="α of the local deformation step")
+    t.set_defaults(func=cmd_track)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except (ValueError, TypeError, FileNotFoundError) as exc:
+        print(f"femflow: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,171 @@
+"""Ground-truth tests of the Horn–Schunck estimator (thesis §3.4, §4.1), fixed seeds."""
+
+import numpy as np
+import pytest
+
+import femflow as ff
+from femflow import flows, metrics
+from femflow.imaging import synthetic
+
+
+def _interior(shape, b):
+    m = np.zeros(shape, bool)
+    m[b:-b, b:-b] = True
+    return m
+
+
+@pytest.mark.parametrize("shift", [0.1, 0.45, 1.3, 3.0])
+def test_uniform_subpixel_shift_recovered(shift):
+    d = flows.Uniform(shift, -0.6 * shift)
+    # clip=False: a saturated camera breaks brightness constancy (≈ 0.012 px then)
+    p = synthetic.make_pair((96, 96), d, ppp=0.06, diameter=3.0, seed=3, clip=False)
+    f = ff.estimate(p.im1, p.im2, method="horn-schunck", max_displacement=4)
+    m = _interior(f.shape, 8)
+    err = np.hypot(f.u - shift, f.v + 0.6 * shift)[m].mean()
+    assert err < 0.01, err
+
+
+def test_plus_x_shift_gives_positive_u_and_down_shift_positive_v():
+    p = synthetic.make_pair((64, 64), flows.Uniform(1.0, 0.0), ppp=0.06, seed=1)
+    f = ff.estimate(p.im1, p.im2)
+    assert f.u[8:-8, 8:-8].mean() > 0.9 and abs(f.v[8:-8, 8:-8].mean()) < 0.05
+    p = synthetic.make_pair((64, 64), flows.Uniform(0.0, 1.0), ppp=0.06, seed=1)
+    f = ff.estimate(p.im1, p.im2)
+    assert f.v[8:-8, 8:-8].mean() > 0.9 and abs(f.u[8:-8, 8:-8].mean()) < 0.05
+
+
+@pytest.fixture(scope="module")
+def rotation_pair():
+    return synthetic.make_pair((257, 257), flows.Rotation.thesis_case_a(), ppp=0.05,
+                               diameter=3.0, seed=1)
+
+
+def test_rotation_case_a_backwarped(rotation_pair):
+    """Thesis case A: 0.2795 px without back-warp, 0.0146 px with (Fig. 4.9)."""
+    p = rotation_pair
+    f = ff.estimate(p.im1, p.im2)
+    m = _interior(f.shape, 8)  # particles leave the image in the border strip
+    err = metrics.summary(f.u, f.v, p.u, p.v, mask=m)["endpoint_mean"]
+    assert err <= 0.03, err
+    assert f.info["converged"]
+
+
+def test_backwarp_matters_on_rotation(rotation_pair):
+    p = rotation_pair
+    kw = dict(scale_space=2)
+    f_mid = ff.estimate(p.im1, p.im2, backwarp=False, **kw)
+    f_bw = ff.estimate(p.im1, p.im2, backwarp=True, **kw)
+    m = _interior(p.u.shape, 8)
+    e_mid = np.hypot(f_mid.u - p.u, f_mid.v - p.v)[m].mean()
+    e_bw = np.hypot(f_bw.u - p.u, f_bw.v - p.v)[m].mean()
+    assert e_mid > 5 * e_bw, (e_mid, e_bw)
+
+
+def test_large_displacement_through_pyramid():
+    """14 px displacements are resolved only because of the pyramid."""
+    p = synthetic.make_pair((128, 128), flows.Uniform(14.0, -5.0), ppp=0.05, seed=4)
+    f = ff.estimate(p.im1, p.im2, max_displacement=16)
+    m = _interior(f.shape, 20)
+    assert np.hypot(f.u - 14.0, f.v + 5.0)[m].mean() < 0.02
+    f1 = ff.estimate(p.im1, p.im2, levels=1, scale_space=0)
+    assert np.hypot(f1.u - 14.0, f1.v + 5.0)[m].mean() > 5.0
+
+
+def test_swapping_frames_negates_the_field():
+    lo = flows.LambOseen(center=(47.5, 47.5), circulation=150.0, core_radius=12.0)
+    p = synthetic.make_pair((96, 96), lo, ppp=0.06, seed=5)
+    f12 = ff.estimate(p.im1, p.im2, backwarp=False)
+    f21 = ff.estimate(p.im2, p.im1, backwarp=False)
+    # the symmetric data term: the midpoint fields are exact negatives
+    assert np.abs(f12.u + f21.u).max() < 1e-6 * max(1.0, np.abs(f12.u).max()) + 1e-6
+    assert np.abs(f12.v + f21.v).max() < 1e-6 * max(1.0, np.abs(f12.v).max()) + 1e-6
+
+
+def test_brightness_term_cuts_illumination_error():
+    """Case B: a Gaussian illumination patch in frame 2 (thesis 0.254 → 0.017 px RMS)."""
+    rot = flows.Rotation(center=(63.5, 63.5), rate=3.0 / 63.5, linear=True)
+    patch = dict(amplitude=0.35, center=(70.0, 55.0), sigma=14.0)
+    p = synthetic.make_pair((128, 128), rot, ppp=0.06, seed=6, illumination=patch)
+    m = _interior(p.u.shape, 8)
+    f0 = ff.estimate(p.im1, p.im2)
+    fb = ff.estimate(p.im1, p.im2, brightness=10.0)
+    r0 = metrics.summary(f0.u, f0.v, p.u, p.v, mask=m)["rms"]
+    rb = metrics.summary(fb.u, fb.v, p.u, p.v, mask=m)["rms"]
+    assert rb * 5 <= r0, (r0, rb)
+    b = fb.fields["brightness"]
+    true_b = synthetic.gaussian_patch(p.u.shape, **patch)
+    assert np.corrcoef(b[m], true_b[m])[0, 1] > 0.8
+
+
+def test_mask_excludes_data_and_flow_keeps_it():
+    p = synthetic.make_pair((64, 64), flows.Uniform(1.0, 0.5), ppp=0.06, seed=7, clip=False)
+    mask = np.ones((64, 64), bool)
+    mask[20:40, 20:40] = False
+    im2 = p.im2.copy()
+    im2[20:40, 20:40] = np.random.default_rng(0).random((20, 20))  # garbage inside the body
+    f = ff.estimate(p.im1, im2, mask=mask)
+    assert f.mask is not None and not f.mask[30, 30]
+    away = np.ones((64, 64), bool)
+    away[16:44, 16:44] = False  # 4 px off the body
+    assert np.hypot(f.u - 1.0, f.v - 0.5)[away & _interior(mask.shape, 6)].mean() < 0.02
+    # inside the body the regulariser fills in: no garbage from the random pixels
+    assert np.hypot(f.u - 1.0, f.v - 0.5)[~mask].mean() < 0.2
+
+
+def test_info_records_solver_and_options():
+    p = synthetic.make_pair((48, 48), flows.Uniform(0.5, 0.0), ppp=0.06, seed=8)
+    f = ff.estimate(p.im1, p.im2, scale_space=3)
+    assert f.info["method"] == "horn-schunck"
+    assert f.info["options"]["scale_space"] == 3
+    assert len(f.info["steps"]) == f.info["levels"] * 3
+    assert all(s["iterations"] >= 0 and "residual" in s for s in f.info["steps"])
+    assert f.info["timings"]["total"] > 0
+
+
+def test_nonconvergence_is_reported():
+    p = synthetic.make_pair((48, 48), flows.Uniform(0.5, 0.0), ppp=0.06, seed=8)
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        f = ff.estimate(p.im1, p.im2, maxiter=1, rtol=1e-12)
+    assert f.info["converged"] is False and f.info["warnings"]
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(smoothness=-1.0), "smoothness"),
+    (dict(smoothness=float("nan")), "smoothness"),
+    (dict(brightness=0.0), "brightness"),
+    (dict(levels=0), "levels"),
+    (dict(levels=12), "too deep"),
+    (dict(scale_space=-2), "scale_space"),
+    (dict(warps=0), "warps"),
+    (dict(max_displacement=-3), "max_displacement"),
+])
+def test_absurd_parameters_rejected(bad, match):
+    p = synthetic.make_pair((48, 48), flows.Uniform(0.5, 0.0), ppp=0.06, seed=8)
+    with pytest.raises(ValueError, match=match):
+        ff.estimate(p.im1, p.im2, **bad)
+
+
+def test_bad_images_rejected():
+    a = np.random.default_rng(0).random((32, 32))
+    with pytest.raises(ValueError, match="shape"):
+        ff.estimate(a, a[:30])
+    b = a.copy()
+    b[3, 4] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        ff.estimate(a, b)
+    with pytest.raises(ValueError, match="constant"):
+        ff.estimate(np.ones((32, 32)), a)
+    with pytest.raises(ValueError, match="RGB"):
+        ff.estimate(np.stack([a] * 3, -1), np.stack([a] * 3, -1))
+    with pytest.raises(ValueError, match="unknown method"):
+        ff.estimate(a, a, method="magic")
+    with pytest.raises(TypeError):
+        ff.estimate("a.tif", a)
+
+
+def test_integer_and_16_bit_frames_equal_float():
+    p = synthetic.make_pair((48, 48), flows.Uniform(0.7, 0.2), ppp=0.06, seed=9, clip=True)
+    f = ff.estimate(p.im1, p.im2, scale_space=2)
+    g = ff.estimate((p.im1 * 65535).round().astype(np.uint16),
+                    (p.im2 * 65535).round().astype(np.uint16), scale_space=2)
+    assert np.abs(f.u - g.u).max() < 1e-3
