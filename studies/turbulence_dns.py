@@ -43,17 +43,22 @@ THESIS = {"cross-correlation": 0.1420, "horn-schunck": 0.0821, "div-curl": None,
           "second-order": 0.0525}
 
 LABELS = {"cross-correlation": "multi-pass CC 32→8", "horn-schunck": "H&S R+S",
-          "div-curl": "div-curl (1st order)", "second-order": "2nd-order div-curl"}
+          "div-curl": "div-curl (1st order)", "second-order": "2nd-order div-curl",
+          "second-order:coupled": "2nd-order, coupled CG"}
 
 
 def default_methods(scale_space: int = 5) -> dict:
-    """Method name -> options (thesis settings where the thesis gives them)."""
+    """Method name -> options (thesis settings where the thesis gives them).
+
+    A key ``"method:variant"`` runs ``method`` (the variant only labels the column).
+    """
     dense = dict(scale_space=scale_space, max_displacement=4.0)
     return {
         "cross-correlation": dict(window_sizes=(32, 16, 8)),
         "horn-schunck": dict(smoothness=5e-3, **dense),
         "div-curl": dict(**dense),
         "second-order": dict(**dense),
+        "second-order:coupled": dict(scheme="coupled", **dense),
     }
 
 
@@ -136,7 +141,7 @@ def run_case(im1, im2, ut, vt, *, methods: dict, border: int = 0) -> dict:
                                                                ut.shape[0] / 6)
     for name, opts in methods.items():
         t0 = time.perf_counter()
-        flow = ff.estimate(im1, im2, method=name, **opts)
+        flow = ff.estimate(im1, im2, method=name.split(":")[0], **opts)
         rec = _evaluate(flow, ut, vt, wt, border)
         rec["time"] = time.perf_counter() - t0
         rec["options"] = opts

@@ -150,6 +150,24 @@ def test_second_order_energy_decreases_monotonically():
     assert c > 0.8
 
 
+def test_coupled_scheme_is_the_limit_of_the_alternations():
+    # one linearisation (1 level, no scale space, 1 warp): the coupled CG gives the joint
+    # minimiser of E, the alternating energies decrease towards it
+    shape = (40, 40)
+    pair = make_pair(shape, _vortex_pair(shape, gamma=25.0, sep=10.0), ppp=0.08, seed=5)
+    kw = dict(levels=1, scale_space=0, rtol=1e-9, maxiter=2000)
+    ec = ff.estimate(pair.im1, pair.im2, method="second-order", scheme="coupled",
+                     **kw).info["steps"][0]["energy"]
+    assert ec[-1] < ec[0]
+    finals = []
+    for alt in (1, 4, 40):
+        e = ff.estimate(pair.im1, pair.im2, method="second-order", alternations=alt,
+                        **kw).info["steps"][0]["energy"]
+        finals.append(e[-1])
+    assert finals[0] > finals[1] > finals[2] >= ec[-1] * (1 - 1e-9)
+    assert finals[2] - ec[-1] < 0.02 * (ec[0] - ec[-1])
+
+
 def test_second_order_vorticity_better_than_hs_on_small_turbulence_pair():
     from femflow.flows.turbulence import turbulent_sequence
     p = turbulent_sequence(2, n=64, seed=11, k0=3.0, spinup=0.3, max_displacement=3.0).pair(0)
@@ -168,6 +186,8 @@ def test_bad_options():
         ff.estimate(im, im, method="div-curl", alpha=-1.0)
     with pytest.raises(ValueError, match="alternations"):
         ff.estimate(im, im, method="second-order", alternations=0)
+    with pytest.raises(ValueError, match="scheme"):
+        ff.estimate(im, im, method="second-order", scheme="joint")
     with pytest.raises(ValueError, match="coupling"):
         ff.estimate(im, im, method="second-order", coupling=0.0)
 

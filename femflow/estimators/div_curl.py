@@ -60,11 +60,11 @@ __all__ = ["estimate_div_curl", "estimate_second_order", "DivCurlSolver", "Secon
            "interleave", "nodal_div_curl"]
 
 #: first-order defaults: α ≫ β (2-D projections of incompressible flows have small div)
-DEFAULT_ALPHA = 5e-2
+DEFAULT_ALPHA = 0.5
 DEFAULT_BETA = 2e-3
 #: second-order defaults (λ, μ of eq. 5.6), ratio λ/μ = 10 as the thesis' λ₁/λ₂
-DEFAULT_COUPLING = 2e-2
-DEFAULT_SMOOTHNESS_2ND = 2e-3
+DEFAULT_COUPLING = 0.1
+DEFAULT_SMOOTHNESS_2ND = 1e-2
 
 
 def interleave(A: sp.spmatrix, n: int) -> sp.csr_matrix:
@@ -200,6 +200,12 @@ class SecondOrderSolver:
         ε of an optional ``ε ∫|∇u|²`` term (0 = pure eq. 5.6).
     rtol, maxiter : float, int
         CG tolerance and iteration cap of each sub-solve.
+    scheme : {"alternating", "coupled"}
+        ``"alternating"``: the thesis' block minimisation (ξ, ω)-step / u-step.
+        ``"coupled"``: CG on the joint SPD system in (u, ξ, ω) (E is jointly
+        quadratic at a linearisation), preconditioned by the block-diagonal AMG
+        cycles of the alternating scheme's blocks; same minimiser, and CG also
+        decreases E monotonically.
     """
 
     coupling: float = DEFAULT_COUPLING
@@ -208,6 +214,7 @@ class SecondOrderSolver:
     stabilisation: float = 0.0
     rtol: float = 1e-6
     maxiter: int = 500
+    scheme: str = "alternating"
 
     def energy_parts(self, x, xi, om, ops, data_energy) -> dict:
         """Terms of E (5.6) at interleaved ``x`` and nodal ``ξ``, ``ω``."""
@@ -242,20 +249,13 @@ class SecondOrderSolver:
         om = state.get("vorticity", np.zeros(shape)).ravel().copy()
         energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
         iters, converged, resid = 0, True, 0.0
-        for _ in range(int(self.alternations)):
-            # (b) ξ- and ω-steps: (λM + μK) ξ = λ Bd u, (λM + μK) ω = λ Bc u
-            xi, i1 = _solve(S, lam * (ops["Bd"] @ x), xi, cache, "amg_s", self.rtol,
-                            self.maxiter, None)
-            om, i2 = _solve(S, lam * (ops["Bc"] @ x), om, cache, "amg_s", self.rtol,
-                            self.maxiter, None)
+        if self.scheme == "coupled":
+            x, xi, om, info = self._coupled(A, S, rhs_data, x, xi, om, ops, cache)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
-            # (a) u-step: (data + λ(D + C)) u = data rhs + λ(Bdᵀ ξ + Bcᵀ ω)
-            b = rhs_data + lam * (ops["Bd"].T @ xi + ops["Bc"].T @ om)
-            x, i3 = _solve(A, b, x, cache, "amg_u", self.rtol, self.maxiter, 2)
-            energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
-            iters += i1.iterations + i2.iterations + i3.iterations
-            converged &= i1.converged and i2.converged and i3.converged
-            resid = max(resid, i1.residual, i2.residual, i3.residual)
+            iters, converged, resid = info.iterations, info.converged, info.residual
+        else:
+            x, xi, om, iters, converged, resid = self._alternate(A, S, rhs_data, x, xi, om, ops,
+                                                                 cache, data_energy, energies)
         x = x.reshape(-1, 2)
         out = dict(state)
         out["u"], out["v"] = x[:, 0].reshape(shape), x[:, 1].reshape(shape)
@@ -274,6 +274,52 @@ class SecondOrderSolver:
         if msgs:
             rec["warning"] = "; ".join(msgs)
         return out, rec
+
+    def _alternate(self, A, S, rhs_data, x, xi, om, ops, cache, data_energy, energies):
+        lam = self.coupling
+        iters, converged, resid = 0, True, 0.0
+        for _ in range(int(self.alternations)):
+            # (b) ξ- and ω-steps: (λM + μK) ξ = λ Bd u, (λM + μK) ω = λ Bc u
+            xi, i1 = _solve(S, lam * (ops["Bd"] @ x), xi, cache, "amg_s", self.rtol,
+                            self.maxiter, None)
+            om, i2 = _solve(S, lam * (ops["Bc"] @ x), om, cache, "amg_s", self.rtol,
+                            self.maxiter, None)
+            energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
+            # (a) u-step: (data + λ(D + C)) u = data rhs + λ(Bdᵀ ξ + Bcᵀ ω)
+            b = rhs_data + lam * (ops["Bd"].T @ xi + ops["Bc"].T @ om)
+            x, i3 = _solve(A, b, x, cache, "amg_u", self.rtol, self.maxiter, 2)
+            energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
+            iters += i1.iterations + i2.iterations + i3.iterations
+            converged &= i1.converged and i2.converged and i3.converged
+            resid = max(resid, i1.residual, i2.residual, i3.residual)
+        return x, xi, om, iters, converged, resid
+
+    def _coupled(self, A, S, rhs_data, x, xi, om, ops, cache):
+        import scipy.sparse.linalg as spla
+
+        lam = self.coupling
+        n = ops["n"]
+        full = sp.bmat([[A, -lam * ops["Bd"].T, -lam * ops["Bc"].T],
+                        [-lam * ops["Bd"], S, None], [-lam * ops["Bc"], None, S]],
+                       format="csr")
+        if "amg_u" not in cache:
+            cache["amg_u"] = solvers.amg(A, block_size=2)
+        if "amg_s" not in cache:
+            cache["amg_s"] = solvers.amg(S)
+        Mu, Ms = cache["amg_u"], cache["amg_s"]
+
+        def prec(r):
+            r = np.asarray(r).ravel()
+            return np.concatenate([Mu @ r[:2 * n], Ms @ r[2 * n:3 * n], Ms @ r[3 * n:]])
+
+        M = spla.LinearOperator(full.shape, matvec=prec, dtype=np.float64)
+        b = np.concatenate([rhs_data, np.zeros(2 * n)])
+        z0 = np.concatenate([x, xi, om])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            z, info = solvers.solve_spd(full, b, x0=z0, M=M, rtol=self.rtol,
+                                        maxiter=self.maxiter)
+        return z[:2 * n], z[2 * n:3 * n], z[3 * n:], info
 
 
 def _to_frame1(field: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -365,6 +411,7 @@ def estimate_second_order(
     coupling: float = DEFAULT_COUPLING,
     smoothness: float = DEFAULT_SMOOTHNESS_2ND,
     alternations: int = 3,
+    scheme: str = "alternating",
     stabilisation: float = 0.0,
     levels: int | None = None,
     scale_space: int = 5,
@@ -390,6 +437,9 @@ def estimate_second_order(
         μ of (5.6) (``smoothness`` is the common option name of dense methods).
     alternations : int
         (ξ, ω)/u alternation cycles per linearisation (≥ 1).
+    scheme : {"alternating", "coupled"}
+        Thesis' alternating minimisation, or CG on the joint (u, ξ, ω) system
+        (same minimiser per linearisation; see :class:`SecondOrderSolver`).
     stabilisation : float
         ε of an optional ``ε ∫|∇u|²`` term.
     levels, scale_space, max_displacement, warps, backwarp, initial, progress
@@ -410,9 +460,11 @@ def estimate_second_order(
     if isinstance(alternations, bool) or not isinstance(alternations, (int, np.integer)) \
             or alternations < 1:
         raise ValueError(f"alternations must be a positive integer, got {alternations!r}")
+    if scheme not in ("alternating", "coupled"):
+        raise ValueError(f"scheme must be 'alternating' or 'coupled', got {scheme!r}")
     _common_checks(levels, max_displacement, rtol)
     solver = SecondOrderSolver(coupling=float(coupling), smoothness=float(smoothness),
-                               alternations=int(alternations),
+                               alternations=int(alternations), scheme=scheme,
                                stabilisation=float(stabilisation), rtol=float(rtol),
                                maxiter=int(maxiter))
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
@@ -424,6 +476,7 @@ def estimate_second_order(
     else:
         om, xi = res.state["vorticity"].copy(), res.state["divergence"].copy()
     options = dict(coupling=coupling, smoothness=smoothness, alternations=alternations,
+                   scheme=scheme,
                    stabilisation=stabilisation, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, rtol=rtol, maxiter=maxiter)
