@@ -36,7 +36,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..imaging import filters, pyramid
-from ..imaging.warp import warp
+from ..imaging.warp import SplineWarper, warp
 
 log = logging.getLogger(__name__)
 
@@ -206,8 +206,8 @@ def coarse_to_fine(
         for cutoff in cutoffs:
             g1 = filters.prefilter(f1, cutoff)
             g2 = filters.prefilter(f2, cutoff)
-            d1 = (_match_smoothing(g1), *filters.gradient(g1))
-            d2 = (_match_smoothing(g2), *filters.gradient(g2))
+            d1 = SplineWarper([_match_smoothing(g1), *filters.gradient(g1)], order=order)
+            d2 = SplineWarper([_match_smoothing(g2), *filters.gradient(g2)], order=order)
             for _ in range(warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr[level], level, cutoff, order)
                 ts = time.perf_counter()
@@ -287,15 +287,15 @@ def _linearise(d1, d2, u0, v0, mask, level, cutoff, order) -> Linearisation:
     samples, ``x − u/2`` in frame 1 and ``x + u/2`` in frame 2, fall in it.
     """
     hu, hv = 0.5 * u0, 0.5 * v0
-    w1 = [warp(a, -hu, -hv, order=order) for a in d1]  # I1(x − u/2)
-    w2 = [warp(a, hu, hv, order=order) for a in d2]    # I2(x + u/2)
-    valid = w1[0][1] & w2[0][1]
+    (s1, x1, y1), ok1 = d1.warp(-hu, -hv)  # I1(x − u/2) and its derivatives
+    (s2, x2, y2), ok2 = d2.warp(hu, hv)    # I2(x + u/2)
+    valid = ok1 & ok2
     if mask is not None:
         mf = mask.astype(np.float64)
         valid &= (warp(mf, -hu, -hv, order=1)[0] > 0.999) & (warp(mf, hu, hv, order=1)[0] > 0.999)
-    Ix = 0.5 * (w1[1][0] + w2[1][0])
-    Iy = 0.5 * (w1[2][0] + w2[2][0])
-    It = w2[0][0] - w1[0][0]
+    Ix = 0.5 * (x1 + x2)
+    Iy = 0.5 * (y1 + y2)
+    It = s2 - s1
     return Linearisation(Ix=Ix, Iy=Iy, It=It, valid=valid, u0=u0, v0=v0, level=level,
                          cutoff=float(cutoff))
 

@@ -86,11 +86,31 @@ class HornSchunckSolver:
     def components(self) -> int:
         return 2 if self.brightness is None else 3
 
-    def regulariser(self, shape) -> sp.csr_matrix:
-        """Interleaved block regulariser ``K ⊗ diag(λ, λ[, μ])``."""
-        K = fgrid.grid_operators(shape).K
+    def regulariser(self, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Interleaved block regulariser ``K ⊗ diag(λ, λ[, μ])`` in BSR form.
+
+        Returns ``(blocks (nnz, c, c), indices, indptr, diag_pos)`` where
+        ``diag_pos[i]`` is the block of node i's diagonal entry: the data
+        term's pointwise blocks are added there without any sparse sum.
+        """
+        K = fgrid.grid_operators(shape).K.tocsr()
+        K.sort_indices()
         w = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
-        return sp.kron(K, sp.diags(w), format="csr")
+        blocks = K.data[:, None, None] * np.diag(w)[None]
+        rows = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
+        diag_pos = np.flatnonzero(rows == K.indices)
+        if diag_pos.size != K.shape[0]:
+            raise RuntimeError("stiffness matrix without a full diagonal")
+        return blocks, K.indices.copy(), K.indptr.copy(), diag_pos
+
+    def _amg(self, A, shape):
+        """Node-wise smoothed-aggregation AMG on geometric 3×3 pixel aggregates."""
+        aggs = fgrid.grid_aggregates(shape)
+        if not aggs:
+            return solvers.amg(A, block_size=self.components)
+        return solvers.amg(A, block_size=self.components, strength=None,
+                           aggregate=[("predefined", {"AggOp": a}) for a in aggs],
+                           max_levels=len(aggs) + 1, improve_candidates=None)
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
@@ -101,15 +121,17 @@ class HornSchunckSolver:
             cache["R"] = self.regulariser(shape)
         weight = ops.m_lumped * lin.valid.ravel()
         blocks, rhs = _pointwise_blocks(lin, weight, c == 3)
-        D = sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(c * n, c * n))
-        A = (cache["R"] + D).tocsr()
+        rblocks, indices, indptr, diag_pos = cache["R"]
+        data = rblocks.copy()
+        data[diag_pos] += blocks
+        A = sp.bsr_matrix((data, indices, indptr), shape=(c * n, c * n))
         x0 = [state["u"].ravel(), state["v"].ravel()]
         if c == 3:
             x0.append(state.get("b", np.zeros(shape)).ravel())
         x0 = np.stack(x0, axis=1).ravel()
         rebuilt = False
         if "M" not in cache:
-            cache["M"] = solvers.amg(A, block_size=c)
+            cache["M"] = self._amg(A, shape)
             rebuilt = True
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -117,7 +139,7 @@ class HornSchunckSolver:
                                         maxiter=self.maxiter)
         ref = cache.setdefault("ref_iterations", max(info.iterations, 5))
         if not rebuilt and (info.iterations > self.rebuild_ratio * ref or not info.converged):
-            cache["M"] = solvers.amg(A, block_size=c)
+            cache["M"] = self._amg(A, shape)
             cache["ref_iterations"] = None
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)

@@ -19,7 +19,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["to_nodes", "to_grid", "GridOperators", "grid_operators", "line_operators"]
+__all__ = ["to_nodes", "to_grid", "GridOperators", "grid_operators", "line_operators",
+           "grid_aggregates"]
 
 
 def to_nodes(field: np.ndarray) -> np.ndarray:
@@ -152,3 +153,30 @@ def grid_operators(shape: tuple[int, int], *, spacing: float = 1.0) -> GridOpera
     if not np.isfinite(spacing) or spacing <= 0:
         raise ValueError(f"spacing must be a positive finite number, got {spacing}")
     return _grid_operators((H, W), spacing)
+
+
+def grid_aggregates(shape: tuple[int, int], *, size: int = 3,
+                    max_coarse: int = 50) -> list[sp.csr_matrix]:
+    """Geometric aggregation of a pixel grid for smoothed-aggregation AMG.
+
+    Pixels are grouped into ``size × size`` blocks, level after level, until
+    at most ``max_coarse`` aggregates remain.  On the structured image grid
+    this replaces pyamg's strength-of-connection and aggregation passes (the
+    costliest part of its setup) with the obvious answer; pass the result as
+    ``aggregate=[("predefined", {"AggOp": a}) for a in aggs]``.
+
+    Returns
+    -------
+    list of (n_l, n_{l+1}) CSR matrices
+        Node-to-aggregate maps, finest first (node ``row*W + col``).
+    """
+    h, w = (int(s) for s in shape)
+    out = []
+    while h * w > max_coarse and min(h, w) > 1:
+        r = np.arange(h) // size
+        c = np.arange(w) // size
+        hc, wc = (h + size - 1) // size, (w + size - 1) // size
+        ids = (r[:, None] * wc + c[None, :]).ravel()
+        out.append(sp.csr_matrix((np.ones(h * w), (np.arange(h * w), ids)), shape=(h * w, hc * wc)))
+        h, w = hc, wc
+    return out

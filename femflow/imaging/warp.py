@@ -19,7 +19,7 @@ from scipy import ndimage
 
 from .._validate import as_image
 
-__all__ = ["warp", "symmetric_warp"]
+__all__ = ["warp", "symmetric_warp", "SplineWarper"]
 
 _EPS = 1e-9
 
@@ -102,3 +102,49 @@ def symmetric_warp(im1, im2, u, v, *, order: int = 2
     w1, ok1 = warp(a, -0.5 * u, -0.5 * v, order=order)
     w2, ok2 = warp(b, 0.5 * u, 0.5 * v, order=order)
     return w1, w2, ok1 & ok2
+
+
+class SplineWarper:
+    """Warp several same-shape images repeatedly by one displacement per call.
+
+    The spline coefficients of every image are computed once (the spline
+    prefilter is the costly half of :func:`warp`), so a coarse-to-fine loop
+    that re-warps a frame and its derivatives many times pays for it once.
+    ``SplineWarper([I]).warp(dx, dy)`` equals ``warp(I, dx, dy)``.
+
+    Parameters
+    ----------
+    images : sequence of (H, W) arrays
+        E.g. a frame and its two derivatives.
+    order : int
+        Spline order 0–5.
+    """
+
+    def __init__(self, images, *, order: int = 3) -> None:
+        if isinstance(order, bool) or not isinstance(order, (int, np.integer)) \
+                or not 0 <= order <= 5:
+            raise ValueError(f"order must be an integer spline order 0..5, got {order!r}")
+        arrays = [as_image(a, allow_constant=True) for a in images]
+        if not arrays or any(a.shape != arrays[0].shape for a in arrays):
+            raise ValueError("SplineWarper needs one or more images of equal shape")
+        self.order = int(order)
+        self.shape = arrays[0].shape
+        self._coeffs = [ndimage.spline_filter(a, order=self.order, mode="nearest")
+                        if self.order > 1 else a for a in arrays]
+        H, W = self.shape
+        self._rows, self._cols = np.mgrid[0:H, 0:W].astype(np.float64)
+
+    def warp(self, dx, dy) -> tuple[list[np.ndarray], np.ndarray]:
+        """Return ``([I_k(x + dx, y + dy) for each image], valid)``."""
+        H, W = self.shape
+        dx = _as_field(dx, self.shape, "dx")
+        dy = _as_field(dy, self.shape, "dy")
+        y = self._rows + dy
+        x = self._cols + dx
+        coords = np.array([np.broadcast_to(y, self.shape).ravel(),
+                           np.broadcast_to(x, self.shape).ravel()])
+        out = [ndimage.map_coordinates(c, coords, order=self.order, mode="nearest",
+                                       prefilter=False).reshape(self.shape)
+               for c in self._coeffs]
+        valid = (x >= -_EPS) & (x <= W - 1 + _EPS) & (y >= -_EPS) & (y <= H - 1 + _EPS)
+        return out, np.broadcast_to(valid, self.shape).copy()
