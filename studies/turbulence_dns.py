@@ -106,8 +106,8 @@ def verification(*, n_tg: int = 32, n_spec: int = 256) -> dict:
     u, v = s.velocity()
     out["divergence_max_over_speed"] = float(np.max(np.abs(s.divergence()))
                                              / np.max(np.hypot(u, v)))
-    kk, ee = T.energy_spectrum(u, v)
-    out["spectrum_slope_solver"] = T.spectrum_slope(kk, ee, n_spec / 16, n_spec / 6)
+    kk, ee = T.velocity_spectrum(u, v)
+    out["spectrum_slope_solver"] = T.power_law_slope(kk, ee, n_spec / 16, n_spec / 6)
     out["spectrum_range"] = (n_spec / 16, n_spec / 6)
     return out
 
@@ -136,8 +136,8 @@ def run_case(im1, im2, ut, vt, *, methods: dict, border: int = 0) -> dict:
     res = {"truth": dict(spectrum=metrics.energy_spectrum(wt),
                          vorticity_rms=float(np.sqrt(np.mean(wt**2))),
                          max_displacement=float(np.max(np.hypot(ut, vt))))}
-    kk, ee = T.energy_spectrum(ut, vt)
-    res["truth"]["velocity_spectrum_slope"] = T.spectrum_slope(kk, ee, ut.shape[0] / 16,
+    kk, ee = T.velocity_spectrum(ut, vt)
+    res["truth"]["velocity_spectrum_slope"] = T.power_law_slope(kk, ee, ut.shape[0] / 16,
                                                                ut.shape[0] / 6)
     for name, opts in methods.items():
         t0 = time.perf_counter()

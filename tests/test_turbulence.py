@@ -91,11 +91,11 @@ def test_spectrum_and_slope():
     w = np.real(np.fft.ifft2(amp * np.exp(2j * np.pi * rng.random((n, n)))))
     s = T.VorticitySolver(n, w, dealias=False)
     u, v = s.velocity()
-    ks, es = T.energy_spectrum(u, v)
+    ks, es = T.velocity_spectrum(u, v)
     assert abs(es.sum() - 0.5 * np.mean(u**2 + v**2)) < 0.05 * es.sum()
-    assert abs(T.spectrum_slope(ks, es, 4, 40) + 3.0) < 0.3
+    assert abs(T.power_law_slope(ks, es, 4, 40) + 3.0) < 0.3
     with pytest.raises(ValueError, match="shells"):
-        T.spectrum_slope(ks, es, 10, 10.5)
+        T.power_law_slope(ks, es, 10, 10.5)
 
 
 def test_bad_input():
@@ -110,17 +110,21 @@ def test_bad_input():
 
 
 def test_sequence_truth_warps_frames_and_is_deterministic():
-    pytest.importorskip("femflow.imaging.synthetic")
     kw = dict(n=64, k0=4.0, spinup=0.3, max_displacement=2.0, particle_density=0.06)
     seq = T.turbulent_sequence(3, seed=5, **kw)
     assert seq.frames.shape == (3, 64, 64) and seq.u.shape == (2, 64, 64)
     assert abs(seq.info["max_truth"] - 2.0) < 0.3  # Lagrangian max ≈ Eulerian target
-    # Lagrangian truth ≈ Eulerian mid-interval velocity (differ at second order)
-    d = np.hypot(seq.u[0] - seq.u_euler[0], seq.v[0] - seq.v_euler[0])
-    assert d.mean() < 0.05 * np.hypot(seq.u[0], seq.v[0]).mean()
-    # frame 2 sampled at the moved positions matches frame 1 (truth is consistent)
+    # Lagrangian displacement d(x) ≈ Eulerian mid-interval velocity at x + d/2
+    # (mid-point rule: differ at third order in the frame interval)
     from scipy import ndimage
     yy, xx = np.mgrid[0:64, 0:64].astype(float)
+    at = [yy + 0.5 * seq.v[0], xx + 0.5 * seq.u[0]]
+    ue = ndimage.map_coordinates(seq.u_euler[0], at, order=3, mode="grid-wrap")
+    ve = ndimage.map_coordinates(seq.v_euler[0], at, order=3, mode="grid-wrap")
+    d = np.hypot(seq.u[0] - ue, seq.v[0] - ve)
+    d0 = np.hypot(seq.u[0] - seq.u_euler[0], seq.v[0] - seq.v_euler[0])
+    assert d.mean() < 0.2 * d0.mean() and d.mean() < 0.02, (d.mean(), d0.mean())
+    # frame 2 sampled at the moved positions matches frame 1 (truth is consistent)
     for t in range(2):
         im1, im2 = seq.frames[t], seq.frames[t + 1]
         back = ndimage.map_coordinates(im2, [yy + seq.v[t], xx + seq.u[t]], order=3)

@@ -58,8 +58,8 @@ __all__ = [
     "taylor_green",
     "random_vorticity",
     "band_forcing",
-    "energy_spectrum",
-    "spectrum_slope",
+    "velocity_spectrum",
+    "power_law_slope",
     "turbulent_sequence",
     "cemagref_like_pair",
     "cemagref_like_sequence",
@@ -301,7 +301,7 @@ def band_forcing(n: int, *, kf: float = 4.0, width: float = 1.0, amplitude: floa
     return f * (amplitude / max(np.sqrt(np.mean(f**2)), 1e-300))
 
 
-def energy_spectrum(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def velocity_spectrum(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Shell-summed kinetic-energy spectrum of a periodic ``(n, n)`` velocity field.
 
     Returns ``k`` (integer shells 1 … n/2) and ``E(k)`` with ``Σ E(k) ≈ ½⟨|u|²⟩``.
@@ -316,7 +316,7 @@ def energy_spectrum(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return np.arange(1, kmax + 1), spec[1:]
 
 
-def spectrum_slope(k: np.ndarray, e: np.ndarray, kmin: float, kmax: float) -> float:
+def power_law_slope(k: np.ndarray, e: np.ndarray, kmin: float, kmax: float) -> float:
     """Least-squares slope of ``log E`` vs ``log k`` over ``kmin ≤ k ≤ kmax``."""
     sel = (k >= kmin) & (k <= kmax) & (e > 0)
     if sel.sum() < 3:
@@ -400,11 +400,11 @@ def _rk4_positions(x, y, s0, sh, s1, h):
 
 
 def turbulent_sequence(n_frames: int = 2, *, n: int = 256, seed: int = 0,
-                       max_displacement: float = 3.5, k0: float = 8.0, nu: float = 0.0,
+                       max_displacement: float = 3.5, k0: float = 6.0, nu: float = 0.0,
                        hyperviscosity: float | None = None, hyper_order: int = 4,
                        drag: float = 0.0, forcing: float = 0.0, kf: float = 4.0,
-                       spinup: float = 1.0, particle_density: float = 0.04,
-                       particle_diameter: float = 2.5, diameter_std: float = 0.5,
+                       spinup: float = 1.0, particle_density: float = 0.1,
+                       particle_diameter: float = 3.0, diameter_std: float = 0.6,
                        margin: int = 16, rk_steps_per_frame: int = 2, cfl: float = 0.5,
                        noise: float = 0.0) -> TurbulentSequence:
     """Particle images of decaying (or forced) 2-D turbulence, deterministic from ``seed``.
@@ -528,9 +528,9 @@ def turbulent_sequence(n_frames: int = 2, *, n: int = 256, seed: int = 0,
         energy.append(solver.energy())
         enstrophy.append(solver.enstrophy())
     uu, vv = solver.velocity()
-    ks, es = energy_spectrum(uu, vv)
+    ks, es = velocity_spectrum(uu, vv)
     try:
-        slope = spectrum_slope(ks, es, 2.0 * k0, n / 6.0)
+        slope = power_law_slope(ks, es, 2.0 * k0, n / 6.0)
     except ValueError:
         slope = float("nan")
     info = dict(seed=seed, n=n, n_frames=n_frames, dt_frame=dt_frame, k0=k0, nu=nu,
@@ -549,8 +549,9 @@ def turbulent_sequence(n_frames: int = 2, *, n: int = 256, seed: int = 0,
 def cemagref_like_pair(*, seed: int = 2006, n: int = 256, **options) -> TurbulentPair:
     """A "Cemagref-like" turbulent pair: 256², maximum displacement ≈ 3.5 px.
 
-    Decaying 2-D turbulence (spectral peak k₀ = 8, rms speed 1, spun up for
-    one time unit ≈ 8 eddy turnovers, hyperviscosity), particle images, truth
+    Decaying 2-D turbulence (initial spectral peak k₀ = 6, rms speed 1, spun
+    up for one time unit ≈ 6 eddy turnovers, hyperviscosity), dense particle
+    images (0.1 particles/px², diameter 3 ± 0.6 px, like the DNS pair), truth
     = Lagrangian displacement of the frame-1 pixel centres.  Deterministic
     from ``seed``; ``options`` are passed to :func:`turbulent_sequence`.
     """
