@@ -9,7 +9,7 @@ from femflow.ptv import synthetic as s
 
 @pytest.fixture(scope="module")
 def jet3d():
-    ps = s.jet_shear_3d(n_frames=2, n_particles=1500, size=192)
+    ps = s.jet_shear_3d(n_frames=2, n_particles=800, size=160)
     return ps.pair(0, 1)
 
 

@@ -31,6 +31,12 @@ def _sets(d: int, n: int, seed: int):
 
 def run(*, counts=(1250, 2500, 5000, 10000), dims=(2, 3), inlier_step: float = 0.0025,
         seed: int = 0) -> dict:
+    import trackpy  # noqa: F401 - import outside the timed region (it takes seconds)
+
+    # warm-up call so neither tool pays first-call costs inside the timings
+    (w1, w2, _), wsr = _sets(2, 300, seed)
+    ff.ptv.track(w1, w2, inlier_step=0.05)
+    ff.ptv.trackpy_link(w1, w2, search_range=wsr)
     rows = []
     for d in dims:
         for n in counts:
