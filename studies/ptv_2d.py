@@ -32,14 +32,14 @@ def _pct(sc):
 def run(*, n_particles: int = 4150, n_frames: int = 10, size: int = 768,
         inlier_step: float = 0.001, lambdas=(0.01, 0.03, 0.1, 0.3, 1.0, 3.0),
         sizes=(256, 512, 768), sequence: bool = True, baselines: bool = True,
-        seed: int = 0) -> dict:
+        n_pairs: int | None = None, curve: bool = True, seed: int = 0) -> dict:
     """Run the 2-D study; returns a dict of tables (percentages)."""
     ps = synthetic.impinging_jet_2d(n_particles=n_particles, n_frames=n_frames, size=size,
                                     seed=seed)
     out: dict = {"params": dict(n_particles=n_particles, n_frames=n_frames, size=size,
                                 inlier_step=inlier_step, seed=seed)}
     pairs = []
-    for k in range(n_frames - 1):
+    for k in range(n_frames - 1 if n_pairs is None else n_pairs):
         p1, p2, truth = ps.pair(k, k + 1)
         m = ff.ptv.track(p1, p2, inlier_step=inlier_step)
         row = {"pair": f"{k:02d}-{k + 1:02d}", "possible": int((truth >= 0).sum()),
@@ -56,9 +56,9 @@ def run(*, n_particles: int = 4150, n_frames: int = 10, size: int = 768,
                 row["nrx"] = str(exc)[:60]
         pairs.append(row)
     out["pairs"] = pairs
-    if sequence:
+    if sequence and pairs:
         seq = ff.ptv.track_sequence(ps.frames, temporal=10.0, inlier_step=inlier_step)
-        for k, r in enumerate(seq.pairs):
+        for k, r in enumerate(seq.pairs[:len(pairs)]):
             truth = synthetic.true_targets(ps.ids[k], ps.ids[k + 1])
             pairs[k]["sequence"] = _pct(ff.ptv.scores(r.target, truth))
         out["sequence_info"] = {"iterations": seq.info["iterations"],
@@ -66,17 +66,18 @@ def run(*, n_particles: int = 4150, n_frames: int = 10, size: int = 768,
                                 "n_tracks": seq.info["n_tracks"]}
     # Fig. 4.28: yield / reliability vs iteration, pair 0 -> 1
     p1, p2, truth = ps.pair(0, 1)
-    curve = []
+    curve_rows: list = []
 
     def cb(it, state):
         st = state[0]
         tgt = np.where(st["inlier"], st["nearest"], -1)
         sc = ff.ptv.scores(tgt, truth)
-        curve.append((it, round(100 * sc["yield"], 2), round(100 * sc["reliability"], 2),
+        curve_rows.append((it, round(100 * sc["yield"], 2), round(100 * sc["reliability"], 2),
                       round(100 * float(st["inlier"].mean()), 1)))
 
-    ff.ptv.track(p1, p2, inlier_step=inlier_step, callback=cb)
-    out["curve"] = curve
+    if curve:
+        ff.ptv.track(p1, p2, inlier_step=inlier_step, callback=cb)
+        out["curve"] = curve_rows
     # Fig. 4.29: λ sensitivity
     out["lambda"] = [(lam, *_pct(ff.ptv.scores(
         ff.ptv.track(p1, p2, smoothness=lam, inlier_step=inlier_step).target, truth)))
@@ -106,7 +107,7 @@ def to_markdown(res: dict) -> str:
              "## Table 4.4 analogue: pairs vs sequence (λ_t = 10)", "",
              "| frames | possible | VAR pair | VAR sequence | NN | trackpy | NRX | iters | s |",
              "|---|---|---|---|---|---|---|---|---|"]
-    for r in res["pairs"]:
+    for r in res.get("pairs", []):
         f = lambda v: v if isinstance(v, str) else f"{v[0]:.2f} / {v[1]:.2f}"  # noqa: E731
         lines.append(f"| {r['pair']} | {r['possible']} | {f(r['var'])} | "
                      f"{f(r.get('sequence', '–'))} | {f(r.get('nn', '–'))} | "
@@ -116,18 +117,19 @@ def to_markdown(res: dict) -> str:
         si = res["sequence_info"]
         lines += ["", f"Sequence: {si['iterations']} iterations, {si['time_s']} s, "
                   f"{si['n_tracks']} tracks."]
-    lines += ["", "Thesis (VSJ 301): pair 00–01 96.34 / 95.93, sequence 97.72 / 96.41.", "",
-              "## Fig. 4.28 analogue: yield / reliability vs iteration (pair 00–01)", "",
-              "| iteration | yield | reliability | inliers % |", "|---|---|---|---|"]
-    c = res["curve"]
-    for row in c[:: max(1, len(c) // 15)] + [c[-1]]:
-        lines.append("| " + " | ".join(str(v) for v in row) + " |")
+    lines += ["", "Thesis (VSJ 301): pair 00–01 96.34 / 95.93, sequence 97.72 / 96.41."]
+    c = res.get("curve", [])
+    if c:
+        lines += ["", "## Fig. 4.28 analogue: yield / reliability vs iteration (pair 00–01)",
+                  "", "| iteration | yield | reliability | inliers % |", "|---|---|---|---|"]
+        for row in c[:: max(1, len(c) // 15)] + [c[-1]]:
+            lines.append("| " + " | ".join(str(v) for v in row) + " |")
     lines += ["", "## Fig. 4.29 analogue: λ sensitivity (pair 00–01)", "",
               "| λ | yield | reliability |", "|---|---|---|"]
-    lines += [f"| {lam} | {y} | {r} |" for lam, y, r in res["lambda"]]
+    lines += [f"| {lam} | {y} | {r} |" for lam, y, r in res.get("lambda", [])]
     lines += ["", "## Particle spacing: same particles and speeds in smaller views", "",
               "| view px | median NN spacing px | VAR | NN |", "|---|---|---|---|"]
-    for r in res["spacing"]:
+    for r in res.get("spacing", []):
         lines.append(f"| {r['size']} | {r['spacing']} | {r['var'][0]} / {r['var'][1]} | "
                      f"{r['nn'][0]} / {r['nn'][1]} |")
     return "\n".join(lines) + "\n"

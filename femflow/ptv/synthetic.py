@@ -183,9 +183,11 @@ def impinging_jet_2d(*, n_particles: int = 4150, n_frames: int = 10, size: int =
         w = 4.0 * sheet_loss * np.sin(kx * p[:, 0] + 0.3) * np.cos(ky * p[:, 1] - 0.2)
         return np.concatenate([uv, w[:, None]], axis=1)
 
-    travel = max_displacement * (n_frames - 1) + 5.0
-    lo = np.array([-travel, -travel, -1.0 - 4 * sheet_loss * n_frames])
-    hi = np.array([W + travel, H, 1.0 + 4 * sheet_loss * n_frames])
+    # the seeding pool covers 10 frames of travel, so sets with n_frames <= 10 share frames
+    nt = max(n_frames, 10)
+    travel = max_displacement * (nt - 1) + 5.0
+    lo = np.array([-travel, -travel, -1.0 - 4 * sheet_loss * nt])
+    hi = np.array([W + travel, H, 1.0 + 4 * sheet_loss * nt])
     vol_view = W * H * 2.0
     n_pool = int(round(n_particles * np.prod(hi - lo) / vol_view))
     p = lo + (hi - lo) * rng.random((n_pool, 3))
@@ -239,7 +241,8 @@ def jet_shear_3d(*, n_particles: int = 3500, n_frames: int = 4, size: int = 256,
     def velocity(p: np.ndarray) -> np.ndarray:
         return scale * raw(p)
 
-    travel = max_displacement * (n_frames - 1) + 5.0
+    nt = max(n_frames, 4)       # pool covers 4 frames of travel: sets share frames
+    travel = max_displacement * (nt - 1) + 5.0
     lo = np.array([-travel, -travel, -travel])
     hi = np.array([L + travel, L + travel, L + travel])
     n_pool = int(round(n_particles * np.prod(hi - lo) / L**3))
