@@ -8,8 +8,9 @@ Both run in the same process one after the other; the best of ``repeat``
 runs is reported, with the ratio femflow/OpenPIV and the scaling exponent
 ``t ∝ N^p`` (N = pixels) fitted by ``np.polyfit(log N, log t, 1)``.  Peak
 memory is measured with :mod:`tracemalloc` in a separate run (numpy
-allocations are traced).  femflow uses ``scipy.fft`` with ``workers=-1``;
-OpenPIV 0.26 calls scipy.fft single-threaded.
+allocations are traced).  femflow uses ``scipy.fft`` with ``workers=-1``
+(and, in a second column, ``workers=1``); OpenPIV 0.26 calls scipy.fft
+single-threaded.
 """
 
 from __future__ import annotations
@@ -66,9 +67,12 @@ def run(*, sizes=(256, 512, 1024), repeat: int = 3, window_sizes=(64, 32, 16),
     for n in sizes:
         p = _pair(n)
 
-        def f_fn(a=p.im1, b=p.im2):
+        def f_fn(a=p.im1, b=p.im2, workers=-1):
             return ff.estimate(a, b, method="cross-correlation", window_sizes=window_sizes,
-                               center=False, median_epsilon=0.2)
+                               center=False, median_epsilon=0.2, workers=workers)
+
+        def f1_fn(a=p.im1, b=p.im2):
+            return f_fn(a, b, workers=1)
 
         def o_fn(a=p.im1, b=p.im2):
             return peer.openpiv_windef(a, b, window_sizes=window_sizes)
@@ -76,7 +80,9 @@ def run(*, sizes=(256, 512, 1024), repeat: int = 3, window_sizes=(64, 32, 16),
         f_fn()  # warm-up (imports, FFT plans)
         o_fn()
         tf, to = _best(f_fn, repeat), _best(o_fn, repeat)
-        row = dict(size=n, t_femflow=tf, t_openpiv=to, ratio=tf / to)
+        t1 = _best(f1_fn, repeat)
+        row = dict(size=n, t_femflow=tf, t_openpiv=to, ratio=tf / to, t_femflow_1=t1,
+                   ratio_1=t1 / to)
         if memory:
             row["mem_femflow"] = _peak_mib(f_fn)
             row["mem_openpiv"] = _peak_mib(o_fn)
@@ -92,8 +98,9 @@ def run(*, sizes=(256, 512, 1024), repeat: int = 3, window_sizes=(64, 32, 16),
 
 def to_markdown(res: dict) -> str:
     mem = "mem_femflow" in res["rows"][0]
-    head = "| size | femflow s | OpenPIV s | ratio femflow/OpenPIV |"
-    sep = "|---|---|---|---|"
+    head = ("| size | femflow s | OpenPIV s | ratio femflow/OpenPIV | femflow 1 FFT thread s | "
+            "ratio (1 thread) |")
+    sep = "|---|---|---|---|---|---|"
     if mem:
         head += " peak MiB femflow | peak MiB OpenPIV |"
         sep += "---|---|"
@@ -101,7 +108,7 @@ def to_markdown(res: dict) -> str:
              head, sep]
     for r in res["rows"]:
         line = (f"| {r['size']}² | {r['t_femflow']:.3f} | {r['t_openpiv']:.3f} | "
-                f"{r['ratio']:.2f} |")
+                f"{r['ratio']:.2f} | {r['t_femflow_1']:.3f} | {r['ratio_1']:.2f} |")
         if mem:
             line += f" {r['mem_femflow']:.0f} | {r['mem_openpiv']:.0f} |"
         lines.append(line)
