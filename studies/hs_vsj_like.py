@@ -144,8 +144,9 @@ def to_markdown(res: dict) -> str:
     out = [f"Planar-jet stand-in for the VSJ field ({s['size']}², Table 4.1 particle "
            f"parameters, scale_space = {s['scale_space']}, max_displacement = 1.1 × the case's "
            f"max), relative L1 error (mean |Δu| / mean |u|, {s['border']}-px border excluded). "
-           "Thesis (real VSJ images, Fig. 4.15): a few per cent, worst for the sparse case 05 "
-           "and the large-motion case 02.", "",
+           "Thesis (real VSJ images, Fig. 4.15): R+S+B between 0.40 % (04, densest) and a "
+           "larger value for 05 (sparsest) on pairs 01 and 04–07 (the upper figure is lost in "
+           "the OCR); R+S+B slightly better than R+S on every pair.", "",
            "| case | mean / max (px) | particles | d ± σ (px) | out-of-plane | "
            + " | ".join(f"{c} rel. L1 (%)" for c in cols) + " | R+S+B |Δu| (px) |",
            "|---|---|---|---|---|" + "---|" * len(cols) + "---|"]

@@ -97,8 +97,11 @@ def test_quenot_crop_rs_beats_r():
     import femflow as ff
 
     q = ff.datasets.quenot_cylinders("perfect", frames=(1, 2))
-    s = (slice(100, 300), slice(60, 300))  # around the left cylinder
-    pair = SimpleNamespace(im1=q.im1[s], im2=q.im2[s], u=q.u[s], v=q.v[s], mask=q.mask[s],
+    s = (slice(60, 188), slice(250, 442))  # between the cylinders, up to 10 px/frame
+    sel = q.mask[s].copy()
+    sel[:16] = sel[-16:] = False  # inflow strips of the crop have no data
+    sel[:, :16] = sel[:, -16:] = False
+    pair = SimpleNamespace(im1=q.im1[s], im2=q.im2[s], u=q.u[s], v=q.v[s], mask=sel,
                            name="quenot crop")
     hs = {k: v for k, v in hs_common.variants(3, max_displacement=14.0).items()
           if k in ("H&S R", "H&S R+S")}
