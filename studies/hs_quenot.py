@@ -12,12 +12,14 @@ DPIV 48 0.87, H&S R 0.58, H&S R+S 0.06, H&S R+S+B 0.06 px; noise 20 %:
 3.11 / 2.06 / 1.93 / 0.25 / 0.25 px (see :data:`THESIS`).
 
 Peers run in the same process on the same frames: scikit-image TV-L1
-(default parameters; its (row, col) output is mapped to (u, v), checked on a
-uniform shift) and OpenPIV windef (64→32→16 px windows, 50 % overlap,
-window deformation) with femflow's DPIV 32 / DPIV 48 columns, all through
-``correlation_openpiv.dpiv_columns``.  The same columns are computed for the
-Cai et al. (2019) pairs (backstep, SQG, cylinder, uniform; 256²) and the
-FLUID DNS turbulence pair (256²), which have no thesis figures.
+(default parameters, and attachment = 100 — the default data weight 15 is
+tuned for natural images and fails on particle images; its (row, col)
+output is mapped to (u, v), checked on a uniform shift) and OpenPIV windef
+(64→32→16 px windows, 50 % overlap, window deformation) with femflow's
+DPIV 32 / DPIV 48 columns, all through ``correlation_openpiv.dpiv_columns``.
+The same columns are computed for the Cai et al. (2019) pairs (backstep,
+SQG, cylinder, uniform; 256²) and the FLUID DNS turbulence pair (256²),
+which have no thesis figures.
 
 All data come from $FEMFLOW_DATA (quenot-cylinders, cai2019,
 fluid-dns-turbulence); without it :func:`run` raises DataUnavailable.
@@ -89,7 +91,11 @@ THESIS = {
 }
 
 HS_COLUMNS = ("H&S R", "H&S R+S", "H&S R+S+B", "H&S R+S+B frame-1")
-PEER_COLUMNS = ("TV-L1 (skimage)", "OpenPIV windef", "DPIV 32", "DPIV 48")
+PEER_COLUMNS = ("TV-L1 (skimage)", "TV-L1 attachment 100", "OpenPIV windef", "DPIV 32",
+                "DPIV 48")
+#: scikit-image TV-L1 runs: its defaults (tuned for natural images) and a data weight
+#: fitted to particle images (Quénot perfect |Δu|: 3.57 px with defaults, 0.24 px with 100)
+TVL1_RUNS = {"TV-L1 (skimage)": {}, "TV-L1 attachment 100": dict(attachment=100.0)}
 
 
 def evaluate_pair(pair, *, hs: dict, peers: bool = True) -> dict:
@@ -113,8 +119,9 @@ def evaluate_pair(pair, *, hs: dict, peers: bool = True) -> dict:
         log.info("%s %s: %.3f px midpoint, %.3f px frame-1 (%.1f s)", pair.name, name,
                  out[name]["endpoint_mean"], out[name + " frame-1"]["endpoint_mean"], sec)
     if peers:
-        u, v, sec = tvl1(pair.im1, pair.im2)
-        out["TV-L1 (skimage)"] = errors(u, v, pair.u, pair.v, mask) | {"time": sec}
+        for col, kw in TVL1_RUNS.items():
+            u, v, sec = tvl1(pair.im1, pair.im2, **kw)
+            out[col] = errors(u, v, pair.u, pair.v, mask) | {"time": sec}
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             cols = dpiv_columns(pair)
@@ -224,7 +231,8 @@ def to_markdown(res: dict) -> tuple[str, str]:
             f"step; Quénot frames {s['frames'][0]}→{s['frames'][1]}. H&S columns: the "
             "midpoint field of the symmetric data term (what the Eulerian truth describes, "
             "see notes); 'frame-1': the same field back-warped to the frame-1 grid. "
-            "TV-L1: scikit-image defaults; OpenPIV windef 64→32→16 px, 50 % overlap; "
+            "TV-L1: scikit-image defaults, and with attachment = 100; OpenPIV windef "
+            "64→32→16 px, 50 % overlap; "
             "DPIV 32/48: femflow single-pass correlation. Thesis figures in "
             "*italics* under each measured row (DPIV from Quénot et al. 1998).", ""]
     if "tvl1_convention" in res:
