@@ -3,7 +3,7 @@
 They assert the physics the full studies show (docs/horn_schunck.md), not
 their numbers: the back-warp and the brightness term each cut the error by
 a large factor, b reproduces the illumination patch, B helps on the texture
-pair, the estimator is insensitive to λ over decades, and the benchmark
+pair, the error is flat in λ around the thesis value, and the benchmark
 script runs and fits a positive scaling exponent.
 """
 
@@ -68,12 +68,14 @@ def test_vsj_like_jet_small():
     assert "| 03 |" in hs_vsj_like.to_markdown(res)
 
 
-def test_lambda_insensitive_over_decades_small():
-    res = hs_lambda.run(lambdas=(1e-3, 3e-2), size=97, quenot=False, scale_space=2, border=6)
+def test_lambda_flat_around_default_small():
+    # full study: rotation A 0.016 / 0.012 / 0.013 px at λ = 1e-3 / 5e-3 / 1e-2
+    res = hs_lambda.run(lambdas=(1e-3, 5e-3, 1e-2), size=129, quenot=False, scale_space=2,
+                        border=6)
     e = [r["endpoint_mean"] for r in res["rotation"]]
     speed = 10.0 * np.sqrt(2.0)
-    assert max(e) < 0.02 * speed and max(e) < 3 * min(e), e
-    assert "**" not in hs_lambda.to_markdown(res)  # 5e-3 not in this grid
+    assert max(e) < 0.01 * speed and max(e) < 1.5 * min(e), e
+    assert "**0.005**" in hs_lambda.to_markdown(res)
 
 
 def test_tvl1_convention():
