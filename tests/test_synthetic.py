@@ -134,7 +134,7 @@ def test_noise_level_in_percent_of_peak():
     kw = dict(ppp=0.03, clip=False, seed=9)
     clean = make_pair((128, 128), Uniform(0.3, 0.2), **kw)
     noisy = make_pair((128, 128), Uniform(0.3, 0.2), noise=5.0, **kw)
-    peak = max(clean.im1.max(), clean.im2.max())
+    peak = 1.0  # background 0 + particle intensity 1 (not the max of overlapping particles)
     assert np.std(noisy.im1 - clean.im1) == pytest.approx(0.05 * peak, rel=0.03)
 
 

@@ -233,8 +233,9 @@ def make_pair(shape, displacement, *, ppp: float = 0.05, n_particles: int | None
     out_of_plane : float, keyword-only
         z motion (px, same units as ``sheet_thickness``) between the frames.
     noise : float, keyword-only
-        Std of additive Gaussian noise in % of the maximum (noise-free)
-        intensity of the pair, independent per frame.
+        Std of additive Gaussian noise in % of the nominal peak gray value
+        ``background + intensity`` (an isolated particle at the sheet centre;
+        the image maximum would count particle overlaps), independent per frame.
     add_remove : float, keyword-only
         Percentage of particles removed from frame 2; as many new random
         particles appear in frame 2.
@@ -353,7 +354,9 @@ def make_pair(shape, displacement, *, ppp: float = 0.05, n_particles: int | None
     if patch is not None:
         im2 = im2 + patch
     if noise:
-        peak = max(float(im1.max()), float(im2.max()))
+        # relative to the gray value of an isolated particle at the sheet centre, not to the
+        # image maximum (overlapping particles sum to several times that at ppp ≈ 0.05)
+        peak = float(background) + float(intensity)
         s = noise / 100.0 * peak
         im1 = im1 + rng.normal(0.0, s, im1.shape)
         im2 = im2 + rng.normal(0.0, s, im2.shape)
