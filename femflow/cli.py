@@ -66,6 +66,16 @@ def _method_options(args) -> dict:
             opts["window_sizes"] = args.window
         if args.overlap:
             opts["overlaps"] = args.overlap
+        if args.peak_fit:
+            opts["peak_fit"] = args.peak_fit
+        if args.no_deformation:
+            opts["deformation"] = False
+        if args.no_validation:
+            opts["validation"] = False
+        if args.median_threshold is not None:
+            opts["median_threshold"] = args.median_threshold
+        if args.s2n_threshold is not None:
+            opts["s2n_threshold"] = args.s2n_threshold
         return opts
     for name in ("smoothness", "levels", "scale_space", "max_displacement", "warps"):
         val = getattr(args, name)
@@ -73,8 +83,12 @@ def _method_options(args) -> dict:
             opts[name] = val
     if args.brightness is not None:
         opts["brightness"] = None if args.brightness <= 0 else args.brightness
-    if args.window or args.overlap:
-        raise SystemExit("--window/--overlap apply only to --method cross-correlation")
+    cc_only = (args.window, args.overlap, args.peak_fit, args.no_deformation, args.no_validation,
+               args.median_threshold, args.s2n_threshold)
+    if any(a not in (None, False) for a in cc_only):
+        raise SystemExit("--window/--overlap/--peak-fit/--no-deformation/--no-validation/"
+                         "--median-threshold/--s2n-threshold apply only to "
+                         "--method cross-correlation")
     return opts
 
 
@@ -194,8 +208,8 @@ def cmd_demo(args) -> int:
     s_all = metrics.summary(flow.u, flow.v, pair.u, pair.v)
     s_in = metrics.summary(flow.u, flow.v, pair.u, pair.v, mask=inner)
     print(f"estimated in {dt:.2f} s; error against the known truth:")
-    print(f"  mean endpoint error {s_all['endpoint_mean']:.4f} px (interior {s_in['endpoint_mean']:.4f} px), "
-          f"RMS {s_all['rms']:.4f} px, angular {s_all['angular_mean']:.3f} deg")
+    print(f"  mean endpoint error {s_all['endpoint_mean']:.4f} px "
+          f"(interior {s_in['endpoint_mean']:.4f} px), RMS {s_all['rms']:.4f} px, angular {s_all['angular_mean']:.3f} deg")
     for p in written:
         print(f"wrote {p}")
     (out / "demo_error.json").write_text(json.dumps({"all": s_all, "interior": s_in,
@@ -248,6 +262,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--warps", type=int, help="warps per scale-space step")
     e.add_argument("--window", type=_ints, help="cross-correlation windows, e.g. 64,32,16")
     e.add_argument("--overlap", type=_ints, help="cross-correlation overlaps, e.g. 32,16,8")
+    e.add_argument("--peak-fit", dest="peak_fit", choices=("gaussian", "parabolic", "centroid"),
+                   help="cross-correlation sub-pixel peak fit (default gaussian)")
+    e.add_argument("--no-deformation", dest="no_deformation", action="store_true",
+                   help="cross-correlation: window offset only, no window deformation")
+    e.add_argument("--no-validation", dest="no_validation", action="store_true",
+                   help="cross-correlation: no normalised median test")
+    e.add_argument("--median-threshold", dest="median_threshold", type=float,
+                   help="cross-correlation: normalised median test threshold (default 2)")
+    e.add_argument("--s2n-threshold", dest="s2n_threshold", type=float,
+                   help="cross-correlation: reject vectors below this peak ratio")
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_estimate)
 

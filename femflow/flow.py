@@ -56,7 +56,8 @@ class Flow:
         self.u = np.asarray(self.u, dtype=np.float64)
         self.v = np.asarray(self.v, dtype=np.float64)
         if self.u.shape != self.v.shape or self.u.ndim != 2:
-            raise ValueError(f"u and v must be 2-D of equal shape, got {self.u.shape}, {self.v.shape}")
+            raise ValueError(f"u and v must be 2-D of equal shape, got {self.u.shape}, "
+                             f"{self.v.shape}")
         for k, f in self.fields.items():
             if np.shape(f) != self.u.shape:
                 raise ValueError(f"field {k!r} has shape {np.shape(f)}, expected {self.u.shape}")
