@@ -40,7 +40,8 @@ def as_image(image, *, name: str = "image", allow_constant: bool = False) -> np.
         raise ValueError(f"{name} must be 2-D (rows, cols), got shape {a.shape}; "
                          "pass one frame of a stack at a time")
     if a.size == 0 or min(a.shape) < 2:
-        raise ValueError(f"{name} is empty or degenerate (shape {a.shape}); need at least 2x2 pixels")
+        raise ValueError(f"{name} is empty or degenerate (shape {a.shape}); "
+                         "need at least 2x2 pixels")
     a = a.astype(np.float64, copy=False)
     if not np.all(np.isfinite(a)):
         n = int(np.count_nonzero(~np.isfinite(a)))

@@ -35,7 +35,8 @@ def _ints(text: str) -> tuple[int, ...]:
     try:
         return tuple(int(t) for t in text.split(",") if t.strip())
     except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from exc
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}") from exc
 
 
 def _progress_bar(quiet: bool):
@@ -209,7 +210,8 @@ def cmd_demo(args) -> int:
     s_in = metrics.summary(flow.u, flow.v, pair.u, pair.v, mask=inner)
     print(f"estimated in {dt:.2f} s; error against the known truth:")
     print(f"  mean endpoint error {s_all['endpoint_mean']:.4f} px "
-          f"(interior {s_in['endpoint_mean']:.4f} px), RMS {s_all['rms']:.4f} px, angular {s_all['angular_mean']:.3f} deg")
+          f"(interior {s_in['endpoint_mean']:.4f} px), RMS {s_all['rms']:.4f} px, "
+          f"angular {s_all['angular_mean']:.3f} deg")
     for p in written:
         print(f"wrote {p}")
     (out / "demo_error.json").write_text(json.dumps({"all": s_all, "interior": s_in,
