@@ -29,7 +29,7 @@ def _sets(d: int, n: int, seed: int):
     return ps.pair(0, 1), 7.0
 
 
-def run(*, counts=(1250, 2500, 5000, 10000), dims=(2, 3), inlier_step: float = 0.0025,
+def run(*, counts=(1250, 2500, 5000, 10000), dims=(2, 3), inlier_step: float = 0.01,
         seed: int = 0) -> dict:
     import trackpy  # noqa: F401 - import outside the timed region (it takes seconds)
 
@@ -67,14 +67,16 @@ def run(*, counts=(1250, 2500, 5000, 10000), dims=(2, 3), inlier_step: float = 0
 def to_markdown(res: dict) -> str:
     lines = ["# Benchmark: variational PTV vs trackpy", "",
              f"One frame pair per row, same process, VAR with {100 * res['inlier_step']:.2f} % "
-             "admitted per iteration (the thesis' 0.1 % costs 2.5× the iterations), trackpy "
+             "admitted per iteration (the thesis' 0.1 % needs ≈ 755 iterations: multiply "
+             "s/iter), trackpy "
              "`link_df` with adaptive search. Times in s (shared 2-core machine: absolute "
              "times pessimistic, ratios meaningful).", "",
-             "| d | N | VAR s | trackpy s | VAR/trackpy | VAR iters | VAR solve s | VAR E_Y / E_R "
-             "| trackpy E_Y / E_R |", "|---|---|---|---|---|---|---|---|---|"]
+             "| d | N | VAR s | trackpy s | VAR/trackpy | VAR iters | VAR s/iter | VAR solve s "
+             "| VAR E_Y / E_R | trackpy E_Y / E_R |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         lines.append(f"| {r['d']} | {r['n']} | {r['var_s']:.2f} | {r['trackpy_s']:.2f} | "
-                     f"{r['ratio']:.1f} | {r['iterations']} | {r['solve_s']:.2f} | "
+                     f"{r['ratio']:.1f} | {r['iterations']} | {r['var_s'] / r['iterations']:.4f} | "
+                     f"{r['solve_s']:.2f} | "
                      f"{r['var'][0]:.2f} / {r['var'][1]:.2f} | "
                      f"{r['trackpy'][0]:.2f} / {r['trackpy'][1]:.2f} |")
     lines += ["", "Fitted cost exponents p (t ∝ N^p):", ""]
