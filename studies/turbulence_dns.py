@@ -40,11 +40,12 @@ from femflow.flows import turbulence as T
 
 #: thesis §5.1.4 / §5.3.3 mean endpoint errors on the Cemagref pair (px)
 THESIS = {"cross-correlation": 0.1420, "horn-schunck": 0.0821, "div-curl": None,
-          "second-order": 0.0525}
+          "second-order": 0.0525, "second-order:alternating": 0.0525}
 
 LABELS = {"cross-correlation": "multi-pass CC 32→8", "horn-schunck": "H&S R+S",
-          "div-curl": "div-curl (1st order)", "second-order": "2nd-order div-curl",
-          "second-order:coupled": "2nd-order, coupled CG"}
+          "div-curl": "div-curl (1st order)",
+          "second-order:alternating": "2nd-order, alternating (3/linearisation)",
+          "second-order": "2nd-order, coupled CG (default)"}
 
 
 def default_methods(scale_space: int = 5) -> dict:
@@ -57,8 +58,8 @@ def default_methods(scale_space: int = 5) -> dict:
         "cross-correlation": dict(window_sizes=(32, 16, 8)),
         "horn-schunck": dict(smoothness=5e-3, **dense),
         "div-curl": dict(**dense),
+        "second-order:alternating": dict(scheme="alternating", **dense),
         "second-order": dict(**dense),
-        "second-order:coupled": dict(scheme="coupled", **dense),
     }
 
 

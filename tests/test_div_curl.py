@@ -137,7 +137,7 @@ def test_second_order_energy_decreases_monotonically():
     disp = _vortex_pair(shape, gamma=30.0, sep=12.0)
     pair = make_pair(shape, disp, ppp=0.08, diameter=3.0, seed=3)
     f = ff.estimate(pair.im1, pair.im2, method="second-order", levels=2, scale_space=1,
-                    alternations=4)
+                    scheme="alternating", alternations=4)
     assert f.info["method"] == "second-order"
     for step in f.info["steps"]:
         e = np.array(step["energy"])
@@ -161,8 +161,8 @@ def test_coupled_scheme_is_the_limit_of_the_alternations():
     assert ec[-1] < ec[0]
     finals = []
     for alt in (1, 4, 40):
-        e = ff.estimate(pair.im1, pair.im2, method="second-order", alternations=alt,
-                        **kw).info["steps"][0]["energy"]
+        e = ff.estimate(pair.im1, pair.im2, method="second-order", scheme="alternating",
+                        alternations=alt, **kw).info["steps"][0]["energy"]
         finals.append(e[-1])
     assert finals[0] > finals[1] > finals[2] >= ec[-1] * (1 - 1e-9)
     assert finals[2] - ec[-1] < 0.02 * (ec[0] - ec[-1])

@@ -46,7 +46,7 @@ def test_turbulence_study_small(tmp_path):
     # dense variational methods beat window correlation on non-rigid turbulence
     assert case["second-order"]["endpoint_mean"] < case["cross-correlation"]["endpoint_mean"]
     text = turbulence_dns.to_markdown(res)
-    assert "2nd-order div-curl" in text and "0.0525" in text
+    assert "coupled CG" in text and "0.0525" in text
     turbulence_dns.figures(res, tmp_path)
     assert (tmp_path / "turbulence_spectra.png").exists()
     doc = tmp_path / "t.md"

@@ -12,7 +12,8 @@ mollified form of ``∫ α|∇ div u|² + β|∇ curl u|²``, eq. 5.5)::
     E(u, ξ, ω) = ∫_{Ω∖Ω₀} (…)² dx + λ ∫ (div u − ξ)² + (curl u − ω)² dx
                  + μ ∫ |∇ξ|² + |∇ω|² dx [+ ε ∫ |∇u|² dx]
 
-minimised alternately (Corpetti, Mémin & Pérez 2002): the u-step is a
+minimised alternately (Corpetti, Mémin & Pérez 2002; ``scheme="alternating"``)
+or jointly (``scheme="coupled"``, default, see :class:`SecondOrderSolver`): the u-step is a
 first-order div-curl problem with right-hand side ``λ(Bdᵀξ + Bcᵀω)``, the
 ξ- and ω-steps are the SPD Helmholtz problems ``(λM + μK) ξ = λ Bd u``,
 ``(λM + μK) ω = λ Bc u``.  Each step minimises E exactly in its block, so E
@@ -411,7 +412,7 @@ def estimate_second_order(
     coupling: float = DEFAULT_COUPLING,
     smoothness: float = DEFAULT_SMOOTHNESS_2ND,
     alternations: int = 3,
-    scheme: str = "alternating",
+    scheme: str = "coupled",
     stabilisation: float = 0.0,
     levels: int | None = None,
     scale_space: int = 5,
@@ -437,9 +438,13 @@ def estimate_second_order(
         μ of (5.6) (``smoothness`` is the common option name of dense methods).
     alternations : int
         (ξ, ω)/u alternation cycles per linearisation (≥ 1).
-    scheme : {"alternating", "coupled"}
-        Thesis' alternating minimisation, or CG on the joint (u, ξ, ω) system
-        (same minimiser per linearisation; see :class:`SecondOrderSolver`).
+    scheme : {"coupled", "alternating"}
+        ``"coupled"`` (default): CG on the joint (u, ξ, ω) system, the exact
+        minimiser of (5.6) at every linearisation.  ``"alternating"``: the
+        thesis' alternating minimisation with ``alternations`` cycles per
+        linearisation; it converges slowly when λ is large and, with few
+        cycles, fails on large motions (VSJ-like case 02: 65–80 % relative
+        error vs 1.5 % coupled; docs/turbulence.md).
     stabilisation : float
         ε of an optional ``ε ∫|∇u|²`` term.
     levels, scale_space, max_displacement, warps, backwarp, initial, progress
