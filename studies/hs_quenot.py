@@ -214,7 +214,8 @@ def _table(rows: dict, key: str, title: str, *, thesis: bool) -> list[str]:
 
 
 def _times(rows: dict) -> list[str]:
-    cols = [c for c in HS_COLUMNS + PEER_COLUMNS if any(c in r for r in rows.values())]
+    cols = [c for c in HS_COLUMNS + PEER_COLUMNS
+            if any(c in r for r in rows.values()) and not c.endswith("frame-1")]
     out = ["Wall time (s, this run, loaded 2-core machine):", "",
            "| case | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
     for case, r in rows.items():
