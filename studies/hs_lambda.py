@@ -72,7 +72,7 @@ def run(*, lambdas: tuple = LAMBDAS, size: int = 257, quenot: bool = True,
 
 
 def to_markdown(res: dict) -> str:
-    cols = ["rotation A |Δu| (px)"] + (["Quénot perfect |Δu| (px)", "Quénot angle (°)"]
+    cols = ["rotation A endpoint (px)"] + (["Quénot perfect endpoint (px)", "Quénot angle (°)"]
                                       if res["quenot"] else [])
     out = [f"H&S R+S, scale_space = {res['settings']['scale_space']}; thesis default "
            "λ = 5·10⁻³ in bold.", "", "| λ | " + " | ".join(cols) + " |",

@@ -243,13 +243,13 @@ def to_markdown(res: dict) -> tuple[str, str]:
     q = head[:]
     if res["quenot"]:
         q += _table(res["quenot"], "angular", "Angular error (°, mean ± std):", thesis=True)
-        q += _table(res["quenot"], "endpoint", "|Δu| (px, mean ± std):", thesis=True)
+        q += _table(res["quenot"], "endpoint", "Endpoint error (px, mean ± std):", thesis=True)
         q += _times(res["quenot"])
     o = []
     if res["other"]:
         o += ["Same columns on the Cai et al. (2019) pairs and the FLUID DNS pair (256², "
               "whole image, no thesis figures; estimator's default pyramid depth):", ""]
-        o += _table(res["other"], "endpoint", "|Δu| (px, mean ± std):", thesis=False)
+        o += _table(res["other"], "endpoint", "Endpoint error (px, mean ± std):", thesis=False)
         o += _table(res["other"], "angular", "Angular error (°, mean ± std):", thesis=False)
         o += _times(res["other"])
     return "\n".join(q) + "\n", "\n".join(o) + "\n"

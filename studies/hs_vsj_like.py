@@ -148,7 +148,7 @@ def to_markdown(res: dict) -> str:
            "larger value for 05 (sparsest) on pairs 01 and 04–07 (the upper figure is lost in "
            "the OCR); R+S+B slightly better than R+S on every pair.", "",
            "| case | mean / max (px) | particles | d ± σ (px) | out-of-plane | "
-           + " | ".join(f"{c} rel. L1 (%)" for c in cols) + " | R+S+B |Δu| (px) |",
+           + " | ".join(f"{c} rel. L1 (%)" for c in cols) + " | R+S+B endpoint (px) |",
            "|---|---|---|---|---|" + "---|" * len(cols) + "---|"]
     for case, r in rows.items():
         p = r["params"]

@@ -130,7 +130,7 @@ def to_markdown(res: dict) -> str:
     tools = list(rows)
     out = ["One subprocess per run, OPENBLAS_NUM_THREADS = 1, shared 2-core machine under "
            "load (absolute times pessimistic; the ratios are the point).", "",
-           "| size | " + " | ".join(f"{LABELS[t]} time (s) / peak RSS (MiB) / |Δu| (px)"
+           "| size | " + " | ".join(f"{LABELS[t]} time (s) / peak RSS (MiB) / endpoint (px)"
                                      for t in tools)
            + "".join(f" | femflow / {t}" for t in tools if t != "femflow") + " |",
            "|---|" + "---|" * (len(tools) + sum(t != "femflow" for t in tools))]
