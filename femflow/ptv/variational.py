@@ -228,13 +228,16 @@ class _SPDSystem:
         for c in range(rhs.shape[1]):
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                x, info = solvers.solve_spd(A, rhs[:, c], x0=x0[:, c], M=M, rtol=self.rtol,
-                                            maxiter=20 * A.shape[0])
+                # contiguous copies: strided columns make every BLAS dot ~20x slower
+                x, info = solvers.solve_spd(A, np.ascontiguousarray(rhs[:, c]),
+                                            x0=np.ascontiguousarray(x0[:, c]), M=M,
+                                            rtol=self.rtol, maxiter=20 * A.shape[0])
             if not info.converged and self.kind == "amg":
                 M = self._precond(A, inlier, force=True)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", RuntimeWarning)
-                    x, info = solvers.solve_spd(A, rhs[:, c], x0=x, M=M, rtol=self.rtol)
+                    x, info = solvers.solve_spd(A, np.ascontiguousarray(rhs[:, c]), x0=x, M=M,
+                                                rtol=self.rtol)
             if not info.converged:
                 self.unconverged += 1
             self.cg_iterations += info.iterations

@@ -11,12 +11,18 @@ yield/reliability of both, and the exponent p of t ∝ N^p fitted by
 
 from __future__ import annotations
 
-import time
+import os
 
-import numpy as np
+# single-threaded BLAS for both tools: multi-threaded OpenBLAS makes the level-1 calls
+# inside CG (vectors > ~8k entries) 20-60x slower on a busy 2-core machine (measured)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-import femflow as ff
-from femflow.ptv import synthetic
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import femflow as ff  # noqa: E402
+from femflow.ptv import synthetic  # noqa: E402
 
 
 def _sets(d: int, n: int, seed: int):
@@ -69,8 +75,8 @@ def to_markdown(res: dict) -> str:
              f"One frame pair per row, same process, VAR with {100 * res['inlier_step']:.2f} % "
              "admitted per iteration (the thesis' 0.1 % needs ≈ 755 iterations: multiply "
              "s/iter), trackpy "
-             "`link_df` with adaptive search. Times in s (shared 2-core machine: absolute "
-             "times pessimistic, ratios meaningful).", "",
+             "`link_df` with adaptive search. Times in s, single-threaded BLAS "
+             "(shared 2-core machine: absolute times pessimistic, ratios meaningful).", "",
              "| d | N | VAR s | trackpy s | VAR/trackpy | VAR iters | VAR s/iter | VAR solve s "
              "| VAR E_Y / E_R | trackpy E_Y / E_R |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
