@@ -29,12 +29,14 @@ from __future__ import annotations
 import logging
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
 
+from ..flow import Flow
 from ..imaging import filters, pyramid
 from ..imaging.warp import SplineWarper, warp
 
@@ -97,6 +99,14 @@ class CoarseToFineResult:
     v: np.ndarray
     state: dict
     info: dict = field(default_factory=dict)
+
+    def to_flow(self, method: str, options: dict, *, mask=None, fields: dict | None = None,
+                stacklevel: int = 3) -> Flow:
+        """The :class:`~femflow.Flow` every dense method returns; solver warnings are raised."""
+        info = dict(self.info, method=method, options=options)
+        for w in info["warnings"]:
+            warnings.warn(w, RuntimeWarning, stacklevel=stacklevel)
+        return Flow(u=self.u, v=self.v, fields=dict(fields or {}), info=info, mask=mask)
 
 
 SolveLevel = Callable[[Linearisation, dict, dict], tuple[dict, dict]]

@@ -243,7 +243,4 @@ def estimate(
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
                    maxiter=maxiter)
-    info = dict(res.info, method="horn-schunck", options=options)
-    for w in info["warnings"]:
-        warnings.warn(w, RuntimeWarning, stacklevel=3)
-    return Flow(u=res.u, v=res.v, fields=fields, info=info, mask=mask)
+    return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
