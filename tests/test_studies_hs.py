@@ -64,7 +64,7 @@ def test_vsj_like_jet_small():
     assert np.abs(div[4:-4, 4:-4]).max() < 0.02 * np.abs(u).max()
     res = hs_vsj_like.run(cases=("03",), size=96, scale_space=2, with_rs=False, border=6)
     row = res["cases"]["03"]
-    assert row["H&S R+S+B"]["relative_l1"] < 0.05, row  # full study: 2.4 %
+    assert row["H&S R+S+B"]["relative_l1"] < 0.05, row  # full study (256²): 1.4 %
     assert "| 03 |" in hs_vsj_like.to_markdown(res)
 
 
