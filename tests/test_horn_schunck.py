@@ -169,3 +169,35 @@ def test_integer_and_16_bit_frames_equal_float():
     g = ff.estimate((p.im1 * 65535).round().astype(np.uint16),
                     (p.im2 * 65535).round().astype(np.uint16), scale_space=2)
     assert np.abs(f.u - g.u).max() < 1e-3
+
+
+def test_auto_warps_settle_the_linearisation():
+    """Without scale space one linearisation per level leaves the vortex core under-resolved."""
+    lo = flows.LambOseen(center=(63.5, 63.5), circulation=700.0, core_radius=10.0)
+    p = synthetic.make_pair((128, 128), lo, ppp=0.06, seed=2)
+    m = _interior(p.u.shape, 8)
+    f1 = ff.estimate(p.im1, p.im2, scale_space=0, max_displacement=14)
+    fa = ff.estimate(p.im1, p.im2, scale_space=0, max_displacement=14, warps="auto")
+    e1 = np.hypot(f1.u - p.u, f1.v - p.v)[m].mean()
+    ea = np.hypot(fa.u - p.u, fa.v - p.v)[m].mean()
+    assert ea < 0.9 * e1, (e1, ea)  # measured 0.101 -> 0.085 px
+    last = [s for s in fa.info["steps"] if s["level"] == 0][-1]
+    assert last["change"] < 0.01 and len(fa.info["steps"]) > fa.info["levels"]
+    with pytest.raises(ValueError, match="auto"):
+        ff.estimate(p.im1, p.im2, warps="many")
+
+
+def test_quenot_variant_r_needs_auto_warps():
+    """Quénot cylinders (thesis Table 4.2), H&S R: 2.1 px with one warp per level."""
+    from femflow import datasets
+
+    try:
+        pair = datasets.quenot_cylinders("perfect", frames=(1, 2))
+    except datasets.DataUnavailable as exc:
+        pytest.skip(str(exc))
+    kw = dict(scale_space=0, max_displacement=14, backwarp=False, mask=None)
+    f1 = ff.estimate(pair.im1, pair.im2, **kw)
+    fa = ff.estimate(pair.im1, pair.im2, warps="auto", **kw)
+    e1 = metrics.summary(f1.u, f1.v, pair.u, pair.v, mask=pair.mask)["endpoint_mean"]
+    ea = metrics.summary(fa.u, fa.v, pair.u, pair.v, mask=pair.mask)["endpoint_mean"]
+    assert e1 > 1.0 and ea < 0.15, (e1, ea)  # measured 2.11 -> 0.079 px (thesis R+S 0.06)

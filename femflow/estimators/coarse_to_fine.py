@@ -46,6 +46,8 @@ __all__ = ["Linearisation", "CoarseToFineResult", "coarse_to_fine", "backwarp_mi
 
 #: default upper bound on the displacement (px) used for the automatic pyramid depth
 DEFAULT_MAX_DISPLACEMENT = 16.0
+#: warp cap per scale-space step with ``warps="auto"``
+MAX_AUTO_WARPS = 5
 
 
 @dataclass(frozen=True)
@@ -138,7 +140,8 @@ def coarse_to_fine(
     levels: int | None = None,
     max_displacement: float | None = None,
     scale_space: int = 5,
-    warps: int = 1,
+    warps: int | str = 1,
+    warp_tol: float = 0.01,
     mask: np.ndarray | None = None,
     backwarp: bool = True,
     order: int = 3,
@@ -162,8 +165,14 @@ def coarse_to_fine(
         Upper bound of the displacement in px (default 16 px).
     scale_space : int
         Scale-space steps per level (cut-offs π/2 … π); 0 disables (R only).
-    warps : int
-        Warps (re-linearisations) per scale-space step.
+    warps : int or "auto"
+        Warps (re-linearisations) per scale-space step.  ``"auto"`` repeats
+        the warp (at most :data:`MAX_AUTO_WARPS` times) until the mean change
+        of the field over the data support falls below ``warp_tol``: needed
+        without scale space (variant R) and with strong regularisation, where
+        one linearisation per step leaves large motions under-estimated.
+    warp_tol : float
+        Stopping tolerance of ``warps="auto"`` in px of the current level.
     mask : (H, W) bool, optional
         True = fluid.
     backwarp : bool
@@ -195,8 +204,12 @@ def coarse_to_fine(
         raise ValueError(f"scale_space must be a non-negative integer, got {scale_space!r}")
     if order not in (1, 2, 3, 4, 5):
         raise ValueError(f"order (warp interpolation) must be 1…5, got {order!r}")
-    if not isinstance(warps, (int, np.integer)) or warps < 1:
-        raise ValueError(f"warps must be a positive integer, got {warps!r}")
+    adaptive = isinstance(warps, str)
+    if adaptive and warps != "auto":
+        raise ValueError(f"warps must be a positive integer or 'auto', got {warps!r}")
+    if not adaptive and (not isinstance(warps, (int, np.integer)) or warps < 1):
+        raise ValueError(f"warps must be a positive integer or 'auto', got {warps!r}")
+    max_warps = MAX_AUTO_WARPS if adaptive else int(warps)
     cutoffs = filters.scale_space_cutoffs(scale_space) if scale_space else np.array([math.pi])
 
     t0 = time.perf_counter()
@@ -206,7 +219,7 @@ def coarse_to_fine(
 
     state = _initial_state(initial, pyr1[-1].shape, levels)
     steps = []
-    total = levels * len(cutoffs) * warps
+    total = levels * len(cutoffs) * max_warps
     done = 0
     for level in range(levels - 1, -1, -1):
         f1, f2 = pyr1[level], pyr2[level]
@@ -218,17 +231,22 @@ def coarse_to_fine(
             g2 = filters.prefilter(f2, cutoff)
             d1 = SplineWarper([_match_smoothing(g1), *filters.gradient(g1)], order=order)
             d2 = SplineWarper([_match_smoothing(g2), *filters.gradient(g2)], order=order)
-            for _ in range(warps):
+            for k in range(max_warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr[level], level, cutoff, order)
                 ts = time.perf_counter()
                 state, sinfo = solve_level(lin, state, cache)
+                change = _mean_change(lin, state)
                 sinfo = dict(sinfo, level=level, cutoff=float(cutoff),
                              seconds=time.perf_counter() - ts,
-                             omega0_fraction=float(1 - lin.valid.mean()))
+                             omega0_fraction=float(1 - lin.valid.mean()), warp=k,
+                             change=change)
                 steps.append(sinfo)
                 done += 1
                 if progress is not None:
                     progress(done, total)
+                if adaptive and change < warp_tol:
+                    done += max_warps - 1 - k
+                    break
     t_est = time.perf_counter() - t0
 
     u_mid, v_mid = state["u"], state["v"]
@@ -241,7 +259,7 @@ def coarse_to_fine(
         "levels": int(levels),
         "scale_space": int(scale_space),
         "cutoffs": [float(c) for c in cutoffs],
-        "warps": int(warps),
+        "warps": warps if adaptive else int(warps),
         "steps": steps,
         "iterations": int(sum(s.get("iterations", 0) for s in steps)),
         "converged": all(s.get("converged", True) for s in steps),
@@ -249,6 +267,13 @@ def coarse_to_fine(
         "timings": {"estimate": t_est, "backwarp": time.perf_counter() - t0 - t_est},
     }
     return CoarseToFineResult(u=u, v=v, state=state, info=info)
+
+
+def _mean_change(lin: Linearisation, state: dict) -> float:
+    """Mean |Δu| of one warp over the data support (px of the level)."""
+    d = np.hypot(state["u"] - lin.u0, state["v"] - lin.v0)
+    sel = lin.valid if lin.valid.any() else slice(None)
+    return float(d[sel].mean())
 
 
 def _initial_state(initial: dict | None, coarse_shape, levels: int) -> dict:

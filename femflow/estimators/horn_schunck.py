@@ -174,7 +174,7 @@ def estimate(
     levels: int | None = None,
     scale_space: int = 5,
     max_displacement: float | None = None,
-    warps: int = 1,
+    warps: int | str = 1,
     backwarp: bool = True,
     interpolation_order: int = 3,
     rtol: float = 1e-3,
@@ -202,8 +202,9 @@ def estimate(
         Scale-space pre-filter steps per level (S); 0 = off (variant R).
     max_displacement : float or None
         Hint for the automatic depth (px, default 16).
-    warps : int
-        Re-linearisations per scale-space step.
+    warps : int or "auto"
+        Re-linearisations per scale-space step; ``"auto"`` repeats until the
+        field settles (recommended with ``scale_space=0`` or large λ).
     backwarp : bool
         Move the midpoint field to the frame-1 grid (§4.1.2).
     interpolation_order : int
