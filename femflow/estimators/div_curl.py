@@ -52,7 +52,7 @@ from ..fem.forms.divcurl import grid_divcurl_operators
 from ..flow import Flow
 from ..imaging.warp import warp
 from .coarse_to_fine import Linearisation, coarse_to_fine
-from .horn_schunck import _pointwise_blocks
+from .horn_schunck import pointwise_data_blocks
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +96,7 @@ def _data(lin: Linearisation, ops_m: np.ndarray):
     shape = lin.shape
     n = shape[0] * shape[1]
     weight = ops_m * lin.valid.ravel()
-    blocks, rhs = _pointwise_blocks(lin, weight, False)
+    blocks, rhs = pointwise_data_blocks(lin, weight, False)
     Dd = sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(2 * n, 2 * n)).tocsr()
     ix, iy = lin.Ix.ravel(), lin.Iy.ravel()
     r0 = (lin.Ix * lin.u0 + lin.Iy * lin.v0 - lin.It).ravel()
@@ -335,13 +335,6 @@ def _common_checks(levels, max_displacement, rtol):
         check_positive(max_displacement, "max_displacement")
 
 
-def _finish(res, method: str, options: dict, mask, fields: dict) -> Flow:
-    info = dict(res.info, method=method, options=options)
-    for w in info["warnings"]:
-        warnings.warn(w, RuntimeWarning, stacklevel=3)
-    return Flow(u=res.u, v=res.v, fields=fields, info=info, mask=mask)
-
-
 def estimate_div_curl(
     im1: np.ndarray,
     im2: np.ndarray,
@@ -401,7 +394,8 @@ def estimate_div_curl(
                    levels=res.info["levels"], scale_space=scale_space,
                    max_displacement=max_displacement, warps=warps, backwarp=backwarp,
                    rtol=rtol, maxiter=maxiter)
-    return _finish(res, "div-curl", options, mask, {"vorticity": curl, "divergence": div})
+    return res.to_flow("div-curl", options, mask=mask,
+                       fields={"vorticity": curl, "divergence": div})
 
 
 def estimate_second_order(
@@ -485,4 +479,5 @@ def estimate_second_order(
                    stabilisation=stabilisation, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, rtol=rtol, maxiter=maxiter)
-    return _finish(res, "second-order", options, mask, {"vorticity": om, "divergence": xi})
+    return res.to_flow("second-order", options, mask=mask,
+                       fields={"vorticity": om, "divergence": xi})

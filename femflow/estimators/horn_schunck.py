@@ -33,7 +33,8 @@ from .coarse_to_fine import Linearisation, coarse_to_fine
 
 log = logging.getLogger(__name__)
 
-__all__ = ["estimate", "HornSchunckSolver", "DEFAULT_SMOOTHNESS", "DEFAULT_BRIGHTNESS"]
+__all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "DEFAULT_SMOOTHNESS",
+           "DEFAULT_BRIGHTNESS"]
 
 #: thesis §4.1.4: λ = 5·10⁻³ (gray values in [0, 1])
 DEFAULT_SMOOTHNESS = 5e-3
@@ -41,7 +42,7 @@ DEFAULT_SMOOTHNESS = 5e-3
 DEFAULT_BRIGHTNESS = 10.0
 
 
-def _pointwise_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool):
+def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool):
     """Data-term blocks and right-hand side per node (lumped quadrature).
 
     Returns ``(blocks (N, c, c), rhs (N, c))`` with ``c = 2`` or ``3``; the
@@ -120,7 +121,7 @@ class HornSchunckSolver:
         if "R" not in cache:
             cache["R"] = self.regulariser(shape)
         weight = ops.m_lumped * lin.valid.ravel()
-        blocks, rhs = _pointwise_blocks(lin, weight, c == 3)
+        blocks, rhs = pointwise_data_blocks(lin, weight, c == 3)
         rblocks, indices, indptr, diag_pos = cache["R"]
         data = rblocks.copy()
         data[diag_pos] += blocks

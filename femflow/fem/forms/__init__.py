@@ -9,9 +9,12 @@ Scalar forms (:mod:`femflow.fem.forms.basic`): :func:`laplace`, :func:`mass`,
 Vector / Stokes forms (:mod:`femflow.fem.forms.stokes`): :func:`vector_laplace`,
 :func:`vector_mass`, :func:`divergence`, :func:`vector_source`, :func:`viscous`,
 :func:`convection`.
+Div-curl forms (:mod:`femflow.fem.forms.divcurl`): :func:`div_div`, :func:`curl_curl`,
+:func:`div_scalar`, :func:`curl_scalar`.
 """
 
 from .basic import advection, laplace, mass, source, weighted_laplace, weighted_mass
+from .divcurl import curl_curl, curl_scalar, div_div, div_scalar
 from .stokes import (
     convection,
     divergence,
@@ -34,4 +37,8 @@ __all__ = [
     "vector_source",
     "viscous",
     "convection",
+    "div_div",
+    "curl_curl",
+    "div_scalar",
+    "curl_scalar",
 ]
