@@ -326,7 +326,13 @@ def quenot_cylinders(variant: str = "perfect", frames: tuple[int, int] = (0, 1))
         Frame indices 0–3 of ``cylind0..3.pgm``.  The steady truth
         ``vitvue.uwo`` is the displacement over *one* frame interval, so
         ``u, v`` are given only for consecutive frames (``frames[1] =
-        frames[0] + 1``); otherwise they are None.
+        frames[0] + 1``); otherwise they are None.  Frame 0 matches the
+        truth less well than the later frames (warping residual ratio 0.32
+        for 0→1 against 0.15 for 1→2; H&S R+S 0.295 vs 0.077 px), so the
+        Table 4.2 study uses ``frames=(1, 2)``; the default stays (0, 1),
+        the first pair of the sequence.  The truth is an Eulerian velocity
+        field: compare it with the *midpoint* field of a symmetric estimate
+        (``backwarp=False``).
 
     Returns
     -------
