@@ -219,23 +219,48 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(t) for t in text.split(",") if t.strip())
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated numbers, got {text!r}") from exc
+
+
 def cmd_track(args) -> int:
     from femflow import ptv
 
-    opts = {}
-    if args.smoothness is not None:
-        opts["smoothness"] = args.smoothness
-    if args.alpha is not None:
-        opts["alpha"] = args.alpha
-    res = ptv.track_files(args.points1, args.points2, **opts)
-    p1 = res.info["points1"]
-    n = len(p1)
-    matched = int(np.count_nonzero(res.target >= 0))
-    print(f"tracked {n} particles: {matched} matched ({100.0 * matched / max(n, 1):.1f} %), "
-          f"{int(res.inlier.sum())} inliers, {res.info.get('iterations', '?')} iterations")
+    opts = {k: getattr(args, k) for k in ("smoothness", "alpha", "initial_outliers",
+                                          "inlier_step", "max_distance", "max_iter")
+            if getattr(args, k) is not None}
+    if args.initial_displacement is not None:
+        opts["initial_displacement"] = np.asarray(args.initial_displacement)
+    if args.no_unique:
+        opts["unique"] = False
+    detect = {k: v for k, v in (("method", args.detect), ("diameter", args.diameter),
+                                ("mask_size", args.mask_size), ("threshold", args.threshold))
+              if v is not None}
+    if len(args.points) < 2:
+        raise SystemExit("femflow track needs at least two point files or images")
+    if len(args.points) == 2:
+        res = ptv.track_files(args.points[0], args.points[1], **detect, **opts)
+        p1 = res.info["points1"]
+        n = len(p1)
+        matched = int(np.count_nonzero(res.target >= 0))
+        print(f"tracked {n} particles: {matched} matched ({100.0 * matched / max(n, 1):.1f} %), "
+              f"{res.info.get('iterations', '?')} iterations, "
+              f"converged = {res.info.get('converged', True)}")
+        if args.output:
+            print(f"wrote {ptv.save_tracks(args.output, p1, res, points2=res.info['points2'])}")
+        return 0
+    frames = [ptv.load_points_file(p, detect_options=detect) for p in args.points]
+    if args.temporal is not None:
+        opts["temporal"] = args.temporal
+    seq = ptv.track_sequence(frames, **opts)
+    full = int(np.count_nonzero((seq.tracks >= 0).all(axis=1)))
+    print(f"tracked {len(frames)} frames: {seq.tracks.shape[0]} tracks, {full} through every frame")
     if args.output:
-        path = ptv.save_tracks(args.output, p1, res, points2=res.info["points2"])
-        print(f"wrote {path}")
+        print(f"wrote {ptv.save_tracks(args.output, frames, seq)}")
     return 0
 
 
@@ -295,12 +320,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="synthetic-pair")
     s.set_defaults(func=cmd_synth)
 
-    t = sub.add_parser("track", help="particle tracking between two point files or images")
-    t.add_argument("points1")
-    t.add_argument("points2")
-    t.add_argument("-o", "--output", type=Path, help="VTK file of vectors (.vtu/.vtp)")
-    t.add_argument("--smoothness", type=float, help="λ of the P1 smoothness prior")
-    t.add_argument("--alpha", type=float, help="α of the local deformation step")
+    t = sub.add_parser("track", help="particle tracking over point files (csv/npz) or images")
+    t.add_argument("points", nargs="+", help="two files (a pair) or more (a sequence)")
+    t.add_argument("-o", "--output", type=Path, help="VTK file of vectors/tracks (.vtp/.vtu)")
+    t.add_argument("--smoothness", type=float, help="λ of the P1 smoothness prior (0.1)")
+    t.add_argument("--alpha", type=float, help="α of the local deformation step (0.8)")
+    t.add_argument("--initial-outliers", dest="initial_outliers", type=float,
+                   help="outlier fraction at the start of the schedule (0.75)")
+    t.add_argument("--inlier-step", dest="inlier_step", type=float,
+                   help="inlier fraction admitted per iteration (0.001)")
+    t.add_argument("--max-distance", dest="max_distance", type=float,
+                   help="cap of the matching cut-off (same units as the points)")
+    t.add_argument("--initial-displacement", dest="initial_displacement", type=_floats,
+                   help="initial guess DX,DY[,DZ] (needed when frames are far apart)")
+    t.add_argument("--max-iter", dest="max_iter", type=int)
+    t.add_argument("--no-unique", dest="no_unique", action="store_true",
+                   help="allow several particles to claim one frame-2 particle")
+    t.add_argument("--temporal", type=float, help="λ_t of a sequence (10)")
+    t.add_argument("--detect", choices=("mask-correlation", "region-growing"),
+                   help="detection method when the files are images")
+    t.add_argument("--diameter", type=float, help="particle diameter for detection (px)")
+    t.add_argument("--mask-size", dest="mask_size", type=int, choices=(3, 5, 7))
+    t.add_argument("--threshold", type=float, help="detection threshold")
     t.set_defaults(func=cmd_track)
     return p
 

@@ -47,3 +47,20 @@ def test_errors_are_reported_not_raised(tmp_path, capsys):
     assert "error" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["estimate", "a.tif", "b.tif", "--window", "x,y"])
+
+
+def test_track_pair_and_sequence_from_point_files(tmp_path, capsys):
+    rng = np.random.default_rng(3)
+    p0 = rng.uniform(0, 100, (400, 2))
+    frames = [p0 + k * np.array([1.5, -0.5]) for k in range(3)]
+    paths = []
+    for k, f in enumerate(frames):
+        path = tmp_path / f"p{k}.csv"
+        np.savetxt(path, f, delimiter=",", header="x,y", comments="")
+        paths.append(str(path))
+    out = tmp_path / "pair.vtp"
+    assert cli.main(["track", paths[0], paths[1], "-o", str(out), "--inlier-step", "0.01"]) == 0
+    assert "100.0 %" in capsys.readouterr().out and out.stat().st_size > 0
+    assert cli.main(["track", *paths, "-o", str(tmp_path / "seq.vtu"),
+                     "--inlier-step", "0.01"]) == 0
+    assert "400 through every frame" in capsys.readouterr().out
