@@ -148,6 +148,23 @@ class _MultigridCycle(spla.LinearOperator):
         return self._cycle(0, b)
 
 
+def _single_threaded_blas():
+    """Limit BLAS to one thread inside a Krylov loop (a no-op without threadpoolctl).
+
+    CG on sparse matrices does only level-1 BLAS on vectors of the system size;
+    multithreaded OpenBLAS made those 20–60× slower on a busy 2-core machine
+    (a 10k-particle PTV pair: 155 s → 5.7 s) and gains nothing on an idle one.
+    The limit is lifted again when the loop ends.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - optional
+        import contextlib
+
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def _as_operator(A):
     return A if isinstance(A, spla.LinearOperator) else spla.aslinearoperator(A)
 
@@ -209,7 +226,8 @@ def solve_spd(
         iters += 1
 
     t0 = time.perf_counter()
-    x, _ = spla.cg(A, b, x0=x0, rtol=rtol, atol=0.0, maxiter=maxiter, M=M, callback=_count)
+    with _single_threaded_blas():
+        x, _ = spla.cg(A, b, x0=x0, rtol=rtol, atol=0.0, maxiter=maxiter, M=M, callback=_count)
     elapsed = time.perf_counter() - t0
     res = float(np.linalg.norm(b - _as_operator(A).matvec(x)) / bnorm)
     converged = bool(res <= 10.0 * rtol)
