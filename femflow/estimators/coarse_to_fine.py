@@ -405,17 +405,23 @@ def backwarp_midpoint(u_mid: np.ndarray, v_mid: np.ndarray) -> tuple[np.ndarray,
                 out_v[r, c] = l0 * V[0][idx] + l1 * V[1][idx] + l2 * V[2][idx]
     missing = ~np.isfinite(out_u)
     if missing.any():
-        fu, fv = _fixed_point_backwarp(u_mid, v_mid)
-        out_u[missing] = fu[missing]
-        out_v[missing] = fv[missing]
+        fu, fv = _fixed_point_backwarp(u_mid, v_mid, where=missing)
+        out_u[missing] = fu
+        out_v[missing] = fv
     return out_u, out_v
 
 
-def _fixed_point_backwarp(u_mid, v_mid, iterations: int = 30):
-    """Solve ``u₁(x) = u_mid(x + u₁(x)/2)`` by fixed-point iteration (bilinear)."""
+def _fixed_point_backwarp(u_mid, v_mid, *, where=None, iterations: int = 30):
+    """Solve ``u₁(x) = u_mid(x + u₁(x)/2)`` by fixed-point iteration (bilinear).
+
+    Returns the values at the pixels selected by the boolean ``where``
+    (all pixels, flattened, when None).
+    """
     h, w = u_mid.shape
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    u, v = u_mid.copy(), v_mid.copy()
+    sel = np.ones((h, w), bool) if where is None else where
+    yy, xx = yy[sel], xx[sel]
+    u, v = u_mid[sel], v_mid[sel]
     for _ in range(iterations):
         coords = np.array([yy + 0.5 * v, xx + 0.5 * u])
         u_new = ndimage.map_coordinates(u_mid, coords, order=1, mode="nearest")

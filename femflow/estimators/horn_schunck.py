@@ -11,9 +11,10 @@ regulariser with the exact Q1 stiffness matrix K, the data term with nodal
 (lumped) quadrature, which makes it a pointwise 2×2 (3×3 with b) block.
 The unknowns are interleaved per node (u_i, v_i[, b_i]) so that the AMG
 preconditioner aggregates node-wise and smooths with the pointwise blocks.
-The resulting SPD system is solved by AMG-preconditioned CG; the AMG
-hierarchy is built once per pyramid level and reused for the scale-space
-steps and warps of that level while it keeps preconditioning well.
+The resulting SPD system is solved by AMG-preconditioned CG (aggregation
+AMG on 2×2 pixel aggregates); the hierarchy is built once per pyramid
+level and reused for the scale-space steps and warps of that level while
+it keeps preconditioning well.
 """
 
 from __future__ import annotations
@@ -105,13 +106,19 @@ class HornSchunckSolver:
         return blocks, K.indices.copy(), K.indptr.copy(), diag_pos
 
     def _amg(self, A, shape):
-        """Node-wise smoothed-aggregation AMG on geometric 3×3 pixel aggregates."""
-        aggs = fgrid.grid_aggregates(shape)
+        """Node-wise aggregation AMG on geometric 2×2 pixel aggregates.
+
+        The image grid makes the aggregates obvious (no strength-of-connection
+        pass), and plain (unsmoothed) aggregation keeps the setup cheap: at
+        1024² the estimate took 22 s CPU against 29 s with smoothed 3×3
+        aggregates, at the same error and 67 vs 51 CG iterations in all.
+        """
+        aggs = fgrid.grid_aggregates(shape, size=2)
         if not aggs:
             return solvers.amg(A, block_size=self.components)
         return solvers.amg(A, block_size=self.components, strength=None,
                            aggregate=[("predefined", {"AggOp": a}) for a in aggs],
-                           max_levels=len(aggs) + 1, improve_candidates=None)
+                           max_levels=len(aggs) + 1, improve_candidates=None, smooth=None)
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
@@ -119,13 +126,15 @@ class HornSchunckSolver:
         c = self.components
         ops = fgrid.grid_operators(shape)
         if "R" not in cache:
-            cache["R"] = self.regulariser(shape)
+            cache["R"] = self.regulariser(shape)  # its blocks become the system's data array
         weight = ops.m_lumped * lin.valid.ravel()
         blocks, rhs = pointwise_data_blocks(lin, weight, c == 3)
         rblocks, indices, indptr, diag_pos = cache["R"]
-        data = rblocks.copy()
-        data[diag_pos] += blocks
-        A = sp.bsr_matrix((data, indices, indptr), shape=(c * n, c * n))
+        # only the diagonal blocks change between linearisations: update them in place
+        # (the level's AMG hierarchy may share the array: it then smooths with the
+        # current operator, which stays SPD)
+        rblocks[diag_pos] = cache.setdefault("R_diag", rblocks[diag_pos].copy()) + blocks
+        A = sp.bsr_matrix((rblocks, indices, indptr), shape=(c * n, c * n), copy=False)
         x0 = [state["u"].ravel(), state["v"].ravel()]
         if c == 3:
             x0.append(state.get("b", np.zeros(shape)).ravel())
