@@ -201,3 +201,14 @@ def test_quenot_variant_r_needs_auto_warps():
     e1 = metrics.summary(f1.u, f1.v, pair.u, pair.v, mask=pair.mask)["endpoint_mean"]
     ea = metrics.summary(fa.u, fa.v, pair.u, pair.v, mask=pair.mask)["endpoint_mean"]
     assert e1 > 1.0 and ea < 0.15, (e1, ea)  # measured 2.11 -> 0.079 px (thesis R+S 0.06)
+
+
+def test_estimate_sequence_pairs():
+    frames = [synthetic.make_pair((48, 48), flows.Uniform(0.8 * k, 0.0), ppp=0.06, seed=11,
+                                  clip=False).im2 for k in range(3)]
+    flows_ = list(ff.estimate_sequence(frames, scale_space=2))
+    assert len(flows_) == 2
+    for f in flows_:  # the same particles move 0.8 px to the right per frame
+        assert abs(f.u[8:-8, 8:-8].mean() - 0.8) < 0.02 and abs(f.v[8:-8, 8:-8].mean()) < 0.02
+    with pytest.raises(ValueError, match="at least 2"):
+        list(ff.estimate_sequence(frames[:1]))

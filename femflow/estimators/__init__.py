@@ -68,8 +68,13 @@ def estimate(im1, im2, method: str = "horn-schunck", *, mask=None, **options):
     return flow
 
 
-def estimate_sequence(frames, method: str = "vorticity-transport", **options):
-    """Yield one :class:`~femflow.Flow` per consecutive frame pair of ``frames``."""
+def estimate_sequence(frames, method: str = "horn-schunck", **options):
+    """Yield one :class:`~femflow.Flow` per consecutive frame pair of ``frames``.
+
+    Every pair method of :data:`METHODS` works pair by pair; spatio-temporal
+    methods (the vorticity-transport estimator of METHODS.md §6, not built
+    yet) register in ``_SEQUENCE_METHODS`` and receive the whole sequence.
+    """
     if method.lower() in _SEQUENCE_METHODS:
         yield from _resolve(_SEQUENCE_METHODS, method)(frames, **options)
         return
