@@ -204,8 +204,9 @@ def test_quenot_variant_r_needs_auto_warps():
 
 
 def test_estimate_sequence_pairs():
-    frames = [synthetic.make_pair((48, 48), flows.Uniform(0.8 * k, 0.0), ppp=0.06, seed=11,
-                                  clip=False).im2 for k in range(3)]
+    rng = np.random.default_rng(11)
+    x, y = rng.uniform(-6, 54, 200), rng.uniform(-6, 54, 200)
+    frames = [synthetic.render_particles((48, 48), x + 0.8 * k, y) for k in range(3)]
     flows_ = list(ff.estimate_sequence(frames, scale_space=2))
     assert len(flows_) == 2
     for f in flows_:  # the same particles move 0.8 px to the right per frame
