@@ -10,7 +10,8 @@ import numbers
 
 import numpy as np
 
-__all__ = ["as_image", "as_image_pair", "as_mask", "check_positive", "check_range"]
+__all__ = ["as_image", "as_image_pair", "as_mask", "as_points", "check_positive",
+           "check_range"]
 
 
 def as_image(image, *, name: str = "image", allow_constant: bool = False) -> np.ndarray:
@@ -108,3 +109,30 @@ def check_range(value, name: str, lo: float, hi: float):
     if not lo <= value <= hi:
         raise ValueError(f"{name} must lie in [{lo}, {hi}], got {value!r}")
     return value
+
+
+def as_points(points, *, name: str, dim: int | None = None, min_points: int = 1) -> np.ndarray:
+    """Check a particle array: finite real (N, d) with d ∈ {2, 3}."""
+    if isinstance(points, (str, bytes)) or points is None:
+        raise TypeError(f"{name} must be an (N, d) array of particle positions, got "
+                        f"{type(points).__name__}; read files with femflow.ptv.load_points_file")
+    a = np.asarray(points)
+    if a.dtype == object or not (np.issubdtype(a.dtype, np.integer)
+                                 or np.issubdtype(a.dtype, np.floating)):
+        raise TypeError(f"{name} must be a real numeric array, got dtype {a.dtype}")
+    if a.ndim != 2 or a.shape[1] not in (2, 3):
+        raise ValueError(f"{name} must have shape (N, 2) or (N, 3) in (x, y[, z]) order, "
+                         f"got {a.shape}")
+    a = a.astype(np.float64)
+    bad = ~np.isfinite(a).all(axis=1)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        raise ValueError(f"{name} has NaN/inf coordinates at rows {idx[:10].tolist()}"
+                         f"{' ...' if idx.size > 10 else ''}; drop those particles first")
+    if dim is not None and a.shape[1] != dim:
+        raise ValueError(f"{name} is {a.shape[1]}-D but the other frame is {dim}-D; "
+                         "all frames must have the same dimension")
+    if a.shape[0] < min_points:
+        raise ValueError(f"{name} has {a.shape[0]} particles; need at least {min_points} "
+                         f"(a {a.shape[1]}-D Delaunay simplex needs {a.shape[1] + 1})")
+    return a

@@ -45,6 +45,7 @@ import meshio
 import numpy as np
 import xarray as xr
 
+from ._validate import as_points
 from .flow import CONVENTIONS, Flow
 
 __all__ = ["save_flow", "load_flow", "save_points", "load_points", "PointData",
@@ -501,20 +502,6 @@ class PointData:
     info: dict = field(default_factory=dict)
 
 
-def _as_points(points, name="points") -> np.ndarray:
-    p = np.asarray(points)
-    if p.dtype == bool or not (np.issubdtype(p.dtype, np.floating)
-                               or np.issubdtype(p.dtype, np.integer)):
-        raise TypeError(f"{name} must be a real array, got dtype {p.dtype}")
-    if p.ndim != 2 or p.shape[1] not in (2, 3):
-        raise ValueError(f"{name} must have shape (N, 2) or (N, 3) in (x, y[, z]) order, got "
-                         f"{p.shape}")
-    p = p.astype(np.float64)
-    if not np.all(np.isfinite(p)):
-        raise ValueError(f"{name} contains NaN/inf; drop those particles first")
-    return p
-
-
 def _as_segments(lines, n: int) -> np.ndarray:
     """(M, 2) int64 segments from an (M, 2) array or a list of polylines."""
     if isinstance(lines, np.ndarray) and lines.ndim == 2:
@@ -564,13 +551,13 @@ def save_points(path: str | Path, points, vectors=None, *, point_data: dict | No
     """
     path = Path(path)
     suf = _suffix(path, POINT_SUFFIXES, "save points as")
-    p = _as_points(points)
+    p = as_points(points, name="points")
     n, d = p.shape
     pts3 = np.zeros((n, 3))
     pts3[:, :d] = p
     pd: dict[str, np.ndarray] = {}
     if vectors is not None:
-        vec = _as_points(vectors, "vectors")
+        vec = as_points(vectors, name="vectors")
         if vec.shape != p.shape:
             raise ValueError(f"vectors have shape {vec.shape}, points {p.shape}; need one "
                              "vector per point with the same dimension")

@@ -19,8 +19,22 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["to_nodes", "to_grid", "GridOperators", "grid_operators", "line_operators",
+__all__ = ["check_grid", "to_nodes", "to_grid", "GridOperators", "grid_operators", "line_operators",
            "grid_aggregates"]
+
+
+def check_grid(shape, spacing: float = 1.0) -> tuple[tuple[int, int], float]:
+    """Validate an image-grid ``shape`` (≥ 2×2) and ``spacing`` (> 0); return them normalised."""
+    try:
+        H, W = (int(s) for s in shape)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"shape must be a pair of ints (H, W), got {shape!r}") from exc
+    if H < 2 or W < 2:
+        raise ValueError(f"image grid needs at least 2x2 pixels, got shape {(H, W)}")
+    spacing = float(spacing)
+    if not np.isfinite(spacing) or spacing <= 0:
+        raise ValueError(f"spacing must be a positive finite number, got {spacing}")
+    return (H, W), spacing
 
 
 def to_nodes(field: np.ndarray) -> np.ndarray:
@@ -143,15 +157,7 @@ def grid_operators(shape: tuple[int, int], *, spacing: float = 1.0) -> GridOpera
         Read-only matrices shared between callers (copy before modifying in place;
         ``A = lam * ops.K + D`` creates new matrices and is fine).
     """
-    try:
-        H, W = (int(s) for s in shape)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"shape must be a pair of ints (H, W), got {shape!r}") from exc
-    if H < 2 or W < 2:
-        raise ValueError(f"grid needs at least 2x2 pixels, got shape {(H, W)}")
-    spacing = float(spacing)
-    if not np.isfinite(spacing) or spacing <= 0:
-        raise ValueError(f"spacing must be a positive finite number, got {spacing}")
+    (H, W), spacing = check_grid(shape, spacing)
     return _grid_operators((H, W), spacing)
 
 

@@ -28,6 +28,8 @@ from typing import Literal
 import numpy as np
 from skfem import MeshQuad, MeshTet, MeshTri
 
+from .grid import check_grid
+
 __all__ = ["image_grid", "delaunay", "load_mesh", "available_meshes", "MESH_DIR"]
 
 logger = logging.getLogger(__name__)
@@ -62,15 +64,7 @@ def image_grid(
     """
     if kind not in ("quad", "tri"):
         raise ValueError(f"kind must be 'quad' or 'tri', got {kind!r}")
-    try:
-        H, W = (int(s) for s in shape)
-    except (TypeError, ValueError) as exc:
-        raise TypeError(f"shape must be a pair of ints (H, W), got {shape!r}") from exc
-    if H < 2 or W < 2:
-        raise ValueError(f"image grid needs at least 2x2 pixels, got shape {(H, W)}")
-    spacing = float(spacing)
-    if not np.isfinite(spacing) or spacing <= 0:
-        raise ValueError(f"spacing must be a positive finite number, got {spacing}")
+    (H, W), spacing = check_grid(shape, spacing)
     if H * W >= 2**31:
         raise ValueError(f"grid {(H, W)} has too many nodes for int32 connectivity")
 

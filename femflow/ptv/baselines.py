@@ -21,8 +21,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from .._validate import check_positive
-from .variational import TrackResult, _resolve_conflicts, as_points
+from .._validate import as_points, check_positive
+from .variational import TrackResult, _resolve_conflicts
 
 __all__ = ["nearest_neighbour", "relaxation", "trackpy_link"]
 

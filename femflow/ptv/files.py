@@ -12,8 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .._validate import as_points
 from .detection import detect
-from .variational import TrackResult, as_points, track
+from .variational import TrackResult, track
 
 __all__ = ["load_points_file", "track_files", "save_tracks", "POINT_SUFFIXES"]
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .._validate import check_positive
+from .._validate import as_points, check_positive
 from .variational import (
     TrackResult,
     _check_params,
@@ -33,7 +33,6 @@ from .variational import (
     _result,
     _run,
     _Schedule,
-    as_points,
 )
 
 __all__ = ["SequenceResult", "track_sequence", "link_tracks"]
