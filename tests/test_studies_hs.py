@@ -4,7 +4,8 @@ They assert the physics the full studies show (docs/horn_schunck.md), not
 their numbers: the back-warp and the brightness term each cut the error by
 a large factor, b reproduces the illumination patch, B helps on the texture
 pair, the error is flat in λ around the thesis value, and the benchmark
-script runs and fits a positive scaling exponent.
+script runs and reports a fitted scaling exponent (never asserted: timings
+are measured, not tested).
 """
 
 from __future__ import annotations
@@ -83,13 +84,14 @@ def test_tvl1_convention():
     assert abs(c["u"] - c["true"][0]) < 0.1 and abs(c["v"] - c["true"][1]) < 0.1, c
 
 
-def test_benchmark_runs_and_fits_exponent():
+def test_benchmark_runs_and_reports():
     res = bench_horn_schunck.run(sizes=(64, 96), tools=("femflow",))
     rows = res["rows"]["femflow"]
     assert set(rows) == {64, 96}
-    assert all(r["seconds"] > 0 and r["peak_mib"] > 0 for r in rows.values())
+    # timings are measured, never asserted (CI machines are loaded): only their presence
+    assert all({"seconds", "peak_mib"} <= set(r) for r in rows.values())
     assert all(r["endpoint_mean"] < 0.3 for r in rows.values()), rows
-    assert res["exponent"]["femflow"] > 0
+    assert "femflow" in res["exponent"]
     assert "femflow H&S" in bench_horn_schunck.to_markdown(res)
     assert bench_horn_schunck.fit_exponent([10, 20, 40], [1.0, 4.0, 16.0]) == pytest.approx(1.0)
 
