@@ -86,7 +86,8 @@ def run(*, size: int = 257, seed: int = 0, scale_space: int = 5, border: int = 8
     """
     pair, _ = rotation_pair(size, seed=seed)
     sel = border_mask((size, size), border)
-    opts = dict(smoothness=LAMBDA, scale_space=scale_space)
+    # the thesis' raw gray values (femflow's default normalisation: docs/robustness.md)
+    opts = dict(smoothness=LAMBDA, scale_space=scale_space, normalise=None)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         mid = ff.estimate(pair.im1, pair.im2, method="horn-schunck", backwarp=False, **opts)

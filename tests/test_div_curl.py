@@ -117,7 +117,7 @@ def test_div_curl_alpha_much_larger_than_beta_recovers_curl_better_than_hs():
     assert e_dc < 0.9 * e_hs, (e_dc, e_hs)
     # and it is closer to divergence-free
     assert np.abs(dcf.divergence()[sel]).mean() < 0.5 * np.abs(hs.divergence()[sel]).mean()
-    assert set(dcf.fields) == {"vorticity", "divergence"}
+    assert set(dcf.fields) == {"vorticity", "divergence", "confidence"}
     assert dcf.info["method"] == "div-curl" and dcf.info["converged"]
 
 

@@ -87,11 +87,15 @@ def test_brightness_term_cuts_illumination_error():
     patch = dict(amplitude=0.35, center=(70.0, 55.0), sigma=14.0)
     p = synthetic.make_pair((128, 128), rot, ppp=0.06, seed=6, illumination=patch)
     m = _interior(p.u.shape, 8)
-    f0 = ff.estimate(p.im1, p.im2)
-    fb = ff.estimate(p.im1, p.im2, brightness=10.0)
+    # the thesis' setting: raw gray values (normalise=None)
+    f0 = ff.estimate(p.im1, p.im2, normalise=None)
+    fb = ff.estimate(p.im1, p.im2, brightness=10.0, normalise=None)
     r0 = metrics.summary(f0.u, f0.v, p.u, p.v, mask=m)["rms"]
     rb = metrics.summary(fb.u, fb.v, p.u, p.v, mask=m)["rms"]
     assert rb * 5 <= r0, (r0, rb)
+    # femflow's default (local contrast normalisation) needs no b for this patch
+    fd = ff.estimate(p.im1, p.im2)
+    assert metrics.summary(fd.u, fd.v, p.u, p.v, mask=m)["rms"] < 0.2 * r0
     b = fb.fields["brightness"]
     true_b = synthetic.gaussian_patch(p.u.shape, **patch)
     assert np.corrcoef(b[m], true_b[m])[0, 1] > 0.8

@@ -39,6 +39,7 @@ from scipy import ndimage
 from ..flow import Flow
 from ..imaging import filters, pyramid
 from ..imaging.warp import SplineWarper, warp
+from .quality import confidence_map, quality
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +47,10 @@ __all__ = ["Linearisation", "CoarseToFineResult", "coarse_to_fine", "backwarp_mi
 
 #: default upper bound on the displacement (px) used for the automatic pyramid depth
 DEFAULT_MAX_DISPLACEMENT = 16.0
+#: σ (px of each level) of the local contrast normalisation of both frames
+DEFAULT_NORMALISE = 4.0
+#: the automatic depth covers this multiple of the measured displacement
+DEPTH_MARGIN = 1.5
 #: warp cap per scale-space step with ``warps="auto"``
 MAX_AUTO_WARPS = 5
 
@@ -101,14 +106,27 @@ class CoarseToFineResult:
     v: np.ndarray
     state: dict
     info: dict = field(default_factory=dict)
+    confidence: np.ndarray | None = None
 
     def to_flow(self, method: str, options: dict, *, mask=None, fields: dict | None = None,
                 stacklevel: int = 3) -> Flow:
-        """The :class:`~femflow.Flow` every dense method returns; solver warnings are raised."""
+        """The :class:`~femflow.Flow` every dense method returns; solver warnings are raised.
+
+        ``fields["confidence"]`` and ``info["quality"]`` come from
+        :mod:`~femflow.estimators.quality`; an implausible estimate adds its
+        warnings to the solver's.
+        """
         info = dict(self.info, method=method, options=options)
+        fields = dict(fields or {})
+        if self.confidence is not None:
+            fields.setdefault("confidence", self.confidence)
+            q, qw = quality(self.u, self.v, self.confidence, mask=mask,
+                            reach=2.0 ** (info["levels"] + 1))
+            info["quality"] = q
+            info["warnings"] = list(info["warnings"]) + qw
         for w in info["warnings"]:
             warnings.warn(w, RuntimeWarning, stacklevel=stacklevel)
-        return Flow(u=self.u, v=self.v, fields=dict(fields or {}), info=info, mask=mask)
+        return Flow(u=self.u, v=self.v, fields=fields, info=info, mask=mask)
 
 
 SolveLevel = Callable[[Linearisation, dict, dict], tuple[dict, dict]]
@@ -116,6 +134,8 @@ SolveLevel = Callable[[Linearisation, dict, dict], tuple[dict, dict]]
 
 #: pixels this close to a masked body lose their data term (derivative filter radius)
 MASK_MARGIN = 2
+#: fewest pixels at the maximum gray value that count as saturation
+SATURATION_MIN_PIXELS = 8
 
 
 def _reduce_mask(mask: np.ndarray | None, levels: int) -> list[np.ndarray | None]:
@@ -146,6 +166,7 @@ def coarse_to_fine(
     backwarp: bool = True,
     order: int = 3,
     initial: dict | None = None,
+    normalise: float | None = DEFAULT_NORMALISE,
     progress: Callable[[int, int], None] | None = None,
 ) -> CoarseToFineResult:
     """Run ``solve_level`` over pyramid levels, scale-space steps and warps.
@@ -162,7 +183,9 @@ def coarse_to_fine(
         Pyramid levels; ``None`` chooses from the image size and
         ``max_displacement`` (:func:`femflow.imaging.pyramid.levels_for`).
     max_displacement : float, optional
-        Upper bound of the displacement in px (default 16 px).
+        Upper bound of the displacement in px.  Default (with ``levels`` None):
+        1.5 × the displacement a coarse correlation measures
+        (:func:`measure_displacement`), at least 16 px.
     scale_space : int
         Scale-space steps per level (cut-offs π/2 … π); 0 disables (R only).
     warps : int or "auto"
@@ -185,11 +208,23 @@ def coarse_to_fine(
     initial : dict, optional
         Initial finest-level state (e.g. ``{"u": u, "v": v}``), reduced to the
         coarsest level.
+    normalise : float or None
+        σ (px of each pyramid level) of the local contrast normalisation
+        applied to both frames at every level
+        (:func:`femflow.imaging.filters.local_contrast`): invariance to
+        smooth additive and multiplicative illumination changes (uneven light
+        sheets, a brighter second pulse, reflections).  ``None`` works on the
+        raw gray values (the thesis' setting).
     progress : callable, optional
         ``progress(done, total)`` after every step (for the CLI's bar).
     """
     shape = im1.shape
-    if max_displacement is None:
+    measured = None
+    if max_displacement is None and levels is None:
+        # cover the motion actually present: a coarse correlation measures it
+        measured = measure_displacement(im1, im2)
+        max_displacement = max(DEFAULT_MAX_DISPLACEMENT, DEPTH_MARGIN * measured)
+    elif max_displacement is None:
         max_displacement = DEFAULT_MAX_DISPLACEMENT
     if levels is None:
         levels = pyramid.levels_for(shape, max_displacement)
@@ -215,7 +250,10 @@ def coarse_to_fine(
     t0 = time.perf_counter()
     pyr1 = pyramid.build_pyramid(im1, levels)
     pyr2 = pyramid.build_pyramid(im2, levels)
+    # data support per frame: the fluid mask minus saturated pixels (and the filters' reach)
     mpyr = _reduce_mask(mask, levels)
+    mpyr1 = _with_saturation(mpyr, saturated(im1))
+    mpyr2 = _with_saturation(mpyr, saturated(im2))
 
     state = _initial_state(initial, pyr1[-1].shape, levels)
     steps = []
@@ -223,6 +261,10 @@ def coarse_to_fine(
     done = 0
     for level in range(levels - 1, -1, -1):
         f1, f2 = pyr1[level], pyr2[level]
+        if normalise:
+            sc = filters.contrast_scale(f1, f2, sigma=normalise)
+            f1 = filters.local_contrast(f1, normalise, scale=sc)
+            f2 = filters.local_contrast(f2, normalise, scale=sc)
         if state["u"].shape != f1.shape:
             state = _prolong_state(state, f1.shape)
         cache: dict = {}
@@ -232,7 +274,8 @@ def coarse_to_fine(
             d1 = SplineWarper([_match_smoothing(g1), *filters.gradient(g1)], order=order)
             d2 = SplineWarper([_match_smoothing(g2), *filters.gradient(g2)], order=order)
             for k in range(max_warps):
-                lin = _linearise(d1, d2, state["u"], state["v"], mpyr[level], level, cutoff, order)
+                lin = _linearise(d1, d2, state["u"], state["v"], mpyr1[level], mpyr2[level],
+                                 level, cutoff, order)
                 ts = time.perf_counter()
                 state, sinfo = solve_level(lin, state, cache)
                 change = _mean_change(lin, state)
@@ -254,9 +297,13 @@ def coarse_to_fine(
         u, v = backwarp_midpoint(u_mid, v_mid)
     else:
         u, v = u_mid.copy(), v_mid.copy()
+    tc = time.perf_counter()
+    conf = confidence_map(im1, im2, u, v, mask=mask, midpoint=not backwarp)
+    t_conf = time.perf_counter() - tc
     warnings_ = [s["warning"] for s in steps if s.get("warning")]
     info = {
         "levels": int(levels),
+        "measured_displacement": measured,
         "scale_space": int(scale_space),
         "cutoffs": [float(c) for c in cutoffs],
         "warps": warps if adaptive else int(warps),
@@ -264,9 +311,38 @@ def coarse_to_fine(
         "iterations": int(sum(s.get("iterations", 0) for s in steps)),
         "converged": all(s.get("converged", True) for s in steps),
         "warnings": warnings_,
-        "timings": {"estimate": t_est, "backwarp": time.perf_counter() - t0 - t_est},
+        "timings": {"estimate": t_est, "backwarp": time.perf_counter() - t0 - t_est - t_conf,
+                    "confidence": t_conf},
     }
-    return CoarseToFineResult(u=u, v=v, state=state, info=info)
+    return CoarseToFineResult(u=u, v=v, state=state, info=info, confidence=conf)
+
+
+def measure_displacement(im1: np.ndarray, im2: np.ndarray, *, size: int = 128) -> float:
+    """Robust largest displacement (px) by cross-correlation on a coarse pyramid level.
+
+    Both frames are reduced until the shorter side is at most ``size`` px;
+    single-pass FFT correlation with 32-px windows (50 % overlap, median
+    validation) on that level measures shifts up to ≈ 16 coarse px; the
+    98th percentile of the vector lengths, scaled back, is returned.  Used
+    for the automatic pyramid depth when ``max_displacement`` is not given.
+    """
+    from .correlation import estimate as correlate  # the one correlation implementation
+
+    a, b = np.asarray(im1, np.float64), np.asarray(im2, np.float64)
+    k = 0
+    while min(a.shape) > size and min(a.shape) // 2 >= 32:
+        a, b = pyramid.reduce(a), pyramid.reduce(b)
+        k += 1
+    if min(a.shape) < 32 or a.std() == 0 or b.std() == 0:
+        return 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        f = correlate(a, b, window_sizes=(32,), overlaps=(16,), deformation=False)
+    vec = f.info["vectors"]
+    mag = np.hypot(vec["u"], vec["v"])[vec["valid"]]
+    if not mag.size:
+        return 0.0
+    return float(np.percentile(mag, 98) * 2 ** k)
 
 
 def _mean_change(lin: Linearisation, state: dict) -> float:
@@ -314,20 +390,64 @@ def _match_smoothing(image: np.ndarray) -> np.ndarray:
     return ndimage.correlate1d(out, g, axis=1, mode="mirror")
 
 
-def _linearise(d1, d2, u0, v0, mask, level, cutoff, order) -> Linearisation:
+def saturated(image: np.ndarray) -> np.ndarray | None:
+    """Saturated pixels: a plateau at the frame's maximum gray value (None if there is none).
+
+    A camera clips at its full-scale value; particles (or reflections) there
+    have flat tops and their gray values no longer follow the motion.  A
+    maximum shared by at least :data:`SATURATION_MIN_PIXELS` pixels (and
+    1e-4 of the image) counts as saturation.
+    """
+    a = np.asarray(image)
+    top = a.max()
+    if not np.isfinite(top) or top <= a.min():
+        return None
+    sat = a >= top - 1e-9 * (top - a.min())
+    n = int(sat.sum())
+    if n < max(SATURATION_MIN_PIXELS, 1e-4 * a.size) or n > 0.5 * a.size:
+        return None
+    return sat
+
+
+def _with_saturation(mpyr: list, sat: np.ndarray | None) -> list:
+    """Remove saturated pixels from each level's data support.
+
+    Finest level: the saturated pixels and the derivative filters' reach
+    (:data:`MASK_MARGIN`); coarser levels: pixels whose footprint is mostly
+    saturated (reduction by the pyramid filter, > 0.5) — a clipped particle
+    top is a small distortion once blurred, not a reason to drop its
+    neighbourhood at every scale.
+    """
+    if sat is None:
+        return mpyr
+    out = []
+    s = sat.astype(np.float64)
+    for lev, m in enumerate(mpyr):
+        if lev:
+            s = pyramid.reduce(s)
+            ok = s <= 0.5
+        else:
+            ok = ~ndimage.binary_dilation(sat, iterations=MASK_MARGIN)
+        out.append(ok if m is None else m & ok)
+    return out
+
+
+def _linearise(d1, d2, u0, v0, mask1, mask2, level, cutoff, order) -> Linearisation:
     """Warp frames and their derivatives symmetrically and form Ix, Iy, It.
 
-    ``mask`` is the level's data support (None = everywhere): it is warped
-    with the frames, so a pixel keeps its data term only if both of its
-    samples, ``x − u/2`` in frame 1 and ``x + u/2`` in frame 2, fall in it.
+    ``mask1``, ``mask2`` are the level's data supports of frame 1 and frame 2
+    (None = everywhere): each is warped with its frame, so a pixel keeps its
+    data term only if its samples, ``x − u/2`` in frame 1 and ``x + u/2`` in
+    frame 2, fall in them.
     """
     hu, hv = 0.5 * u0, 0.5 * v0
     (s1, x1, y1), ok1 = d1.warp(-hu, -hv)  # I1(x − u/2) and its derivatives
     (s2, x2, y2), ok2 = d2.warp(hu, hv)    # I2(x + u/2)
     valid = ok1 & ok2
-    if mask is not None:
-        mf = mask.astype(np.float64)
-        valid &= (warp(mf, -hu, -hv, order=1)[0] > 0.999) & (warp(mf, hu, hv, order=1)[0] > 0.999)
+    if mask1 is not None:
+        valid &= warp(mask1.astype(np.float64), -hu, -hv, order=1)[0] > 0.999
+    if mask2 is not None:
+        valid &= warp(mask2.astype(np.float64), hu, hv, order=1)[0] > 0.999
     Ix = 0.5 * (x1 + x2)
     Iy = 0.5 * (y1 + y2)
     It = s2 - s1

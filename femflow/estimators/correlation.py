@@ -50,6 +50,7 @@ from scipy import ndimage
 from scipy.interpolate import RectBivariateSpline
 
 from ..flow import Flow
+from .quality import confidence_map, quality
 
 __all__ = [
     "estimate",
@@ -641,13 +642,18 @@ def estimate(im1: np.ndarray, im2: np.ndarray, *, mask: np.ndarray | None = None
     if frac > 0.2:
         warn.append(f"{100 * frac:.0f} % of the final vectors were replaced; the result is "
                     "mostly interpolated (larger windows or more passes may help)")
-    for msg in warn:
-        warnings.warn(msg, RuntimeWarning, stacklevel=3)
 
     ud = grid_to_pixels(xc, yc, u, cols_all, rows_all)
     vd = grid_to_pixels(xc, yc, v, cols_all, rows_all)
     if midpoint:
         ud, vd = midpoint_to_frame1(ud, vd)
+    # the same confidence map and plausibility figures as the variational methods; a
+    # window resolves shifts up to about half its size
+    conf = confidence_map(im1, im2, ud, vd, mask=mask)
+    qual, qwarn = quality(ud, vd, conf, mask=mask, reach=0.5 * max(ws_list))
+    warn.extend(qwarn)
+    for msg in warn:
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
     s2n_d = grid_to_pixels(xc, yc, s2n, cols_all, rows_all, order=1)
     X, Y = np.meshgrid(xc, yc)
     vectors = dict(x=X, y=Y, u=u, v=v, s2n=s2n, valid=~invalid, masked=masked,
@@ -660,6 +666,6 @@ def estimate(im1: np.ndarray, im2: np.ndarray, *, mask: np.ndarray | None = None
                    min_fluid_fraction=float(min_fluid_fraction), interpolation_order=order,
                    center=bool(center))
     info = dict(method="cross-correlation", options=options, vectors=vectors, passes=passes,
-                warnings=warn, converged=True,
+                warnings=warn, converged=True, quality=qual,
                 timings={"correlation": time.perf_counter() - t_start})
-    return Flow(u=ud, v=vd, fields={"s2n": s2n_d}, info=info, mask=mask)
+    return Flow(u=ud, v=vd, fields={"s2n": s2n_d, "confidence": conf}, info=info, mask=mask)

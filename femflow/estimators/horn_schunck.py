@@ -30,7 +30,7 @@ from .._validate import check_positive
 from ..fem import grid as fgrid
 from ..fem import solvers
 from ..flow import Flow
-from .coarse_to_fine import Linearisation, coarse_to_fine
+from .coarse_to_fine import DEFAULT_NORMALISE, Linearisation, coarse_to_fine
 
 log = logging.getLogger(__name__)
 
@@ -190,6 +190,7 @@ def estimate(
     rtol: float = 1e-3,
     maxiter: int = 400,
     initial: dict | None = None,
+    normalise: float | None = DEFAULT_NORMALISE,
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -227,6 +228,9 @@ def estimate(
         0.0391 vs 0.0395 px) at a third of the cost.
     initial : dict, optional
         ``{"u": (H, W), "v": (H, W)}`` initial field.
+    normalise : float or None
+        σ (px) of the local contrast normalisation of both frames at every
+        pyramid level (default 4); ``None`` = raw gray values (thesis).
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -246,12 +250,13 @@ def estimate(
                                rtol=float(rtol), maxiter=int(maxiter))
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
-                         order=interpolation_order, initial=initial, progress=progress)
+                         order=interpolation_order, initial=initial, normalise=normalise,
+                         progress=progress)
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
     options = dict(smoothness=smoothness, brightness=brightness, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
-                   maxiter=maxiter)
+                   maxiter=maxiter, normalise=normalise)
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)

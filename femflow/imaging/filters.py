@@ -29,7 +29,8 @@ from scipy import ndimage
 from .._validate import as_image, check_positive
 
 __all__ = ["smooth", "gradient", "scale_space_cutoffs", "prefilter", "derivative_taps",
-           "smoothing_taps", "sigma_for_cutoff", "prefilter_taps"]
+           "smoothing_taps", "sigma_for_cutoff", "prefilter_taps", "local_contrast",
+           "contrast_scale"]
 
 #: Half-width of the size-5 FIR filters of §4.1.4.
 _RADIUS = 2
@@ -222,3 +223,53 @@ def prefilter(image, cutoff: float) -> np.ndarray:
         return a.copy()
     out = ndimage.correlate1d(a, h, axis=0, mode="mirror")
     return ndimage.correlate1d(out, h, axis=1, mode="mirror")
+
+
+#: floor of the local standard deviation, as a fraction of the image's global one
+CONTRAST_FLOOR = 0.1
+
+
+def contrast_scale(*images: np.ndarray, sigma: float) -> float:
+    """RMS of the high-passed images ``I − G_σ * I`` (one common scale for a pair)."""
+    sigma = check_positive(sigma, "sigma")
+    ms = [np.mean((a - ndimage.gaussian_filter(a, sigma, mode="mirror")) ** 2) for a in images]
+    return float(np.sqrt(np.mean(ms)))
+
+
+def local_contrast(image, sigma: float = 8.0, *, scale: float | None = None,
+                   floor: float = CONTRAST_FLOOR) -> np.ndarray:
+    """Local contrast normalisation: ``(I − G_σ*I) / sqrt(G_σ*(I − G_σ*I)² + (floor·s)²) · s``.
+
+    Removes smooth additive illumination (the local mean) and smooth
+    multiplicative changes (the local standard deviation) — uneven light
+    sheets, a brighter second laser pulse, reflections fading over tens of
+    pixels — as correlation PIV's normalised correlation does implicitly.
+    The result is scaled back by ``s`` (by default the RMS of the
+    high-passed image, :func:`contrast_scale`; pass one common ``s`` for
+    both frames of a pair), so gray-value differences keep their size and a
+    regularisation weight means the same as on the raw image.  The floor
+    keeps featureless regions (seeding holes, bodies) at low contrast
+    instead of amplifying their noise.
+
+    Parameters
+    ----------
+    image : (H, W) float
+    sigma : float
+        Gaussian window σ (px) of the local mean and standard deviation.
+    scale : float, optional
+        Output scale ``s``; default: the image's own high-pass RMS.
+    floor : float
+        Floor of the local standard deviation as a fraction of ``s``.
+
+    Returns
+    -------
+    (H, W) float
+    """
+    a = as_image(image, allow_constant=True)
+    sigma = check_positive(sigma, "sigma")
+    high = a - ndimage.gaussian_filter(a, sigma, mode="mirror")
+    s = float(np.sqrt(np.mean(high ** 2))) if scale is None else float(scale)
+    if s <= 0:
+        return high
+    local = ndimage.gaussian_filter(high * high, sigma, mode="mirror")
+    return high * (s / np.sqrt(local + (floor * s) ** 2))

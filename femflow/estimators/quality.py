@@ -1,0 +1,172 @@
+"""Confidence map and plausibility figures of a dense estimate (thesis §6.2, open problem).
+
+A smooth variational field can hide a failed estimate: the regulariser fills
+in wherever the data term gives up, and the solver reports convergence.  The
+evidence of failure is in the images: after warping frame 2 back by the
+estimate, a right field makes both frames agree *locally*, a wrong one
+leaves them apart.  The confidence of pixel x is
+
+    c(x) = τ(x) / (1 + (e(x) / e₀)²),
+
+* e — the *displacement-equivalent residual* (px): the local RMS of
+  ``I₁(x) − I₂(x + u(x))`` divided by the local RMS gradient, both in a
+  Gaussian window (σ = :data:`CONFIDENCE_SIGMA` px) and on locally
+  contrast-normalised frames (uneven illumination is no mismatch).  It is
+  the misregistration the remaining gray-value difference amounts to:
+  ≈ 0.1–0.2 px on good particle pairs, ≈ 1–3 px on unrelated frames;
+  e₀ = :data:`RESIDUAL_SCALE` px halves the confidence;
+* τ — the local texture ``G/(G + κ² Ḡ)`` (G the local mean |∇I|², Ḡ its
+  image mean, κ = :data:`TEXTURE_FLOOR`): without texture (seeding holes,
+  bodies) the data say nothing, however small the residual.
+
+c is 0 where ``x + u`` leaves the image or the pixel is outside the fluid
+mask.  It lies in [0, 1]; high = trustworthy.  Measured (docs/robustness.md):
+mean 0.83 on a clean rotation pair, 0.11 for two unrelated particle frames;
+the 20 % least-confident pixels carry 26× the mean error of the 50 % most
+confident around a seeding hole, but only ≈ 2× on ordinary turbulence pairs,
+whose errors (smoothing of small eddies) leave almost no trace in the
+warped frames.  :func:`quality` condenses the map with the displacement
+range into ``flow.info["quality"]`` and the warnings an implausible estimate
+raises.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from ..imaging import filters
+from ..imaging.warp import warp
+
+__all__ = ["confidence_map", "quality", "CONFIDENCE_SIGMA", "RESIDUAL_SCALE", "TEXTURE_FLOOR",
+           "LOW_CONFIDENCE", "WARN_MEAN_CONFIDENCE"]
+
+#: Gaussian window σ (px) of the local residual and texture
+CONFIDENCE_SIGMA = 4.0
+#: px-equivalent residual at which the confidence is halved
+RESIDUAL_SCALE = 0.5
+#: local contrast normalisation σ (px) applied to both frames before correlating
+NORMALISE_SIGMA = 8.0
+#: κ of the texture factor, a fraction of the image's global contrast
+TEXTURE_FLOOR = 0.3
+#: pixels below this confidence count as low-confidence in ``info["quality"]``
+LOW_CONFIDENCE = 0.5
+#: a mean confidence below this raises a RuntimeWarning (good pairs: 0.7–0.95)
+WARN_MEAN_CONFIDENCE = 0.3
+
+
+def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarray, *,
+                   mask: np.ndarray | None = None, sigma: float = CONFIDENCE_SIGMA,
+                   midpoint: bool = False) -> np.ndarray:
+    """Confidence of a displacement field from the warped frames' local agreement.
+
+    Parameters
+    ----------
+    im1, im2 : (H, W) float
+        The frames the field was estimated from.
+    u, v : (H, W) float
+        Displacement (px/frame) on the frame-1 grid.
+    mask : (H, W) bool, optional
+        Fluid mask; confidence 0 outside.
+    sigma : float
+        Window σ (px) of the local correlation.
+    midpoint : bool
+        ``u, v`` is a midpoint field (symmetric data term without back-warp):
+        compare ``I₁(x − u/2)`` with ``I₂(x + u/2)`` instead.
+
+    Returns
+    -------
+    (H, W) float in [0, 1]
+    """
+    im1 = np.asarray(im1, dtype=np.float64)
+    im2 = np.asarray(im2, dtype=np.float64)
+    if im1.shape != im2.shape or np.shape(u) != im1.shape or np.shape(v) != im1.shape:
+        raise ValueError(f"frames and field must share one shape, got {im1.shape}, "
+                         f"{im2.shape}, {np.shape(u)}, {np.shape(v)}")
+    u = np.nan_to_num(np.asarray(u, dtype=np.float64))
+    v = np.nan_to_num(np.asarray(v, dtype=np.float64))
+    s = filters.contrast_scale(im1, im2, sigma=NORMALISE_SIGMA)
+    if not s > 0:
+        return np.zeros(im1.shape)
+    a = filters.local_contrast(im1, NORMALISE_SIGMA, scale=s)
+    b = filters.local_contrast(im2, NORMALISE_SIGMA, scale=s)
+    if midpoint:
+        a, ok1 = warp(a, -0.5 * u, -0.5 * v, order=3)
+        bw, ok = warp(b, 0.5 * u, 0.5 * v, order=3)
+        ok &= ok1
+    else:
+        bw, ok = warp(b, u, v, order=3)
+
+    def g(x):
+        return ndimage.gaussian_filter(x, sigma, mode="mirror")
+
+    ax, ay = filters.gradient(a)
+    bx, by = filters.gradient(bw)
+    grad2 = g(0.5 * (ax * ax + ay * ay + bx * bx + by * by))  # local |∇I|²
+    diff = a - bw
+    res2 = np.maximum(g(diff * diff) - g(diff) ** 2, 0.0)       # local residual variance
+    tex = grad2 / (grad2 + (TEXTURE_FLOOR ** 2) * grad2.mean())
+    err = np.sqrt(res2 / np.maximum(grad2, 1e-300))            # px-equivalent residual
+    conf = tex / (1.0 + (err / RESIDUAL_SCALE) ** 2)
+    conf[~ok] = 0.0
+    if mask is not None:
+        conf[~np.asarray(mask, bool)] = 0.0
+    return conf
+
+
+def quality(u: np.ndarray, v: np.ndarray, confidence: np.ndarray, *,
+            mask: np.ndarray | None = None, reach: float | None = None
+            ) -> tuple[dict, list[str]]:
+    """Plausibility figures of an estimate and the warnings they call for.
+
+    Parameters
+    ----------
+    u, v : (H, W) float
+        Displacement (px/frame).
+    confidence : (H, W) float
+        :func:`confidence_map`.
+    mask : (H, W) bool, optional
+        Fluid mask: figures are taken over it.
+    reach : float, optional
+        Largest displacement (px) the method's pyramid resolves, e.g.
+        ``2**levels``; larger estimates are reported as implausible.
+
+    Returns
+    -------
+    quality : dict
+        ``mean_confidence``, ``low_confidence_fraction`` (c < 0.5),
+        ``max_displacement`` (px), ``max_displacement_fraction`` (of the
+        shorter image side), ``reach`` (px or None), ``plausible`` (bool).
+    warnings : list of str
+        One sentence per failed check (empty when plausible).
+    """
+    sel = np.ones(np.shape(u), bool) if mask is None else np.asarray(mask, bool)
+    if not sel.any():
+        sel = np.ones(np.shape(u), bool)
+    c = np.asarray(confidence)[sel]
+    mag = np.hypot(u, v)[sel]
+    mag = mag[np.isfinite(mag)]
+    dmax = float(mag.max()) if mag.size else float("nan")
+    side = min(np.shape(u))
+    q = {
+        "mean_confidence": float(c.mean()),
+        "low_confidence_fraction": float(np.mean(c < LOW_CONFIDENCE)),
+        "max_displacement": dmax,
+        "max_displacement_fraction": dmax / side,
+        "reach": None if reach is None else float(reach),
+    }
+    warns = []
+    if q["mean_confidence"] < WARN_MEAN_CONFIDENCE:
+        warns.append(f"implausible estimate: mean confidence {q['mean_confidence']:.2f} "
+                     f"(good pairs give 0.6–0.9); the warped frames do not match — check "
+                     "that the frames belong together, the pyramid depth (levels, "
+                     "max_displacement) and the seeding")
+    if reach is not None and dmax > reach:
+        warns.append(f"implausible estimate: displacements up to {dmax:.1f} px exceed the "
+                     f"≈ {reach:.0f} px the pyramid resolves; pass max_displacement= or levels= "
+                     "if the motion really is that large")
+    elif dmax > 0.5 * side:
+        warns.append(f"implausible estimate: displacements up to {dmax:.1f} px on a {side} px "
+                     "image")
+    q["plausible"] = not warns
+    return q, warns
