@@ -1,0 +1,282 @@
+"""Robustness of the default dense estimate outside the comfortable cases (docs/robustness.md).
+
+Problem: a variational estimate is excellent on moderate motion and clean,
+evenly lit images, and can fail badly — and silently — outside them: large
+displacements, illumination changes (a brighter second laser pulse, uneven
+light sheets, reflections, saturated pixels), seeding holes, noise.  This
+study sweeps each factor on synthetic particle pairs with known truth
+(seeds never used to choose a default: 1000 + k), compares femflow's default
+(local contrast normalisation at every pyramid level, saturated pixels out
+of the data term, automatic depth) with the thesis' raw-gray-value H&S and
+with cross-correlation (OpenPIV windef 64/32/16 when installed, femflow's
+own multi-pass correlation), and checks that the confidence map ranks the
+errors.  Real recordings (``$FEMFLOW_DATA/real``) have no truth: the dense
+estimate is compared with femflow's cross-correlation (median and 90th
+percentile of the endpoint difference over the interior).
+
+Reference: the thesis reports H&S only on clean, evenly lit synthetic data
+(case B: a 35 % Gaussian patch, RMS 0.254 px without and 0.017 px with the
+brightness term).
+
+Run ``python studies/robustness.py`` for the full tables (written into
+docs/robustness.md); a small version runs in the test suite.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+import femflow as ff
+from femflow import flows
+from femflow.imaging import synthetic as syn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from correlation_openpiv import dense, openpiv_windef, write_section  # noqa: E402
+
+MARK = "robustness"
+METHODS = {
+    "femflow default": dict(),
+    "H&S raw (thesis)": dict(normalise=None),
+}
+
+
+def vortex_drift(size: int, max_displacement: float):
+    """Two counter-rotating Lamb–Oseen vortices plus a uniform drift along x.
+
+    The drift is 30 % of the vortices' peak speed; the whole field is scaled
+    so that its largest displacement on the ``size``² grid is ``max_displacement``.
+    Returns ``displacement(x, y) -> (u, v)`` (the field itself is the displacement).
+    """
+    c = size / 2
+    v1 = flows.LambOseen(center=(c - size / 5, c), circulation=1.0, core_radius=size / 12)
+    v2 = flows.LambOseen(center=(c + size / 5, c + size / 10), circulation=-0.7,
+                         core_radius=size / 10)
+    yy, xx = np.mgrid[0:size, 0:size].astype(float)
+    peak = np.hypot(*v1.velocity(xx, yy)).max()
+
+    def vel(x, y):
+        a, b = v1.velocity(x, y)
+        e, f = v2.velocity(x, y)
+        return a + e + 0.3 * peak, b + f
+
+    scale = max_displacement / np.hypot(*vel(xx, yy)).max()
+
+    def disp(x, y):
+        u, v = vel(np.asarray(x, float), np.asarray(y, float))
+        return scale * u, scale * v
+
+    return disp
+
+
+def interior(shape, border: int = 8) -> np.ndarray:
+    m = np.zeros(shape, bool)
+    m[border:-border, border:-border] = True
+    return m
+
+
+def _epe(u, v, ut, vt, sel) -> float:
+    return float(np.hypot(u - ut, v - vt)[sel].mean())
+
+
+def _estimate(im1, im2, **kw):
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        f = ff.estimate(im1, im2, **kw)
+    return f, time.perf_counter() - t0
+
+
+def _openpiv(im1, im2):
+    try:
+        res = openpiv_windef(im1, im2)
+    except ImportError:  # the peer is optional
+        return None
+    return dense(res, im1.shape)
+
+
+def evaluate(pair, sel, *, peers: bool = True, methods=None) -> dict:
+    """Endpoint error of every method on one synthetic pair (and the default's confidence)."""
+    methods = METHODS if methods is None else methods
+    out = {}
+    for name, kw in methods.items():
+        f, t = _estimate(pair.im1, pair.im2, **kw)
+        out[name] = dict(epe=_epe(f.u, f.v, pair.u, pair.v, sel), seconds=t,
+                         confidence=f.info.get("quality", {}).get("mean_confidence"))
+    if peers:
+        f, t = _estimate(pair.im1, pair.im2, method="cross-correlation")
+        out["femflow CC"] = dict(epe=_epe(f.u, f.v, pair.u, pair.v, sel), seconds=t)
+        o = _openpiv(pair.im1, pair.im2)
+        if o is not None:
+            out["OpenPIV windef"] = dict(epe=_epe(*o, pair.u, pair.v, sel))
+    return out
+
+
+def displacement_sweep(*, size=256, displacements=(1, 2, 4, 8, 16, 25), seed=1000, **kw):
+    rows = {}
+    for k, d in enumerate(displacements):
+        p = syn.make_pair((size, size), vortex_drift(size, d), ppp=0.05, diameter=3.0,
+                          diameter_std=0.5, noise=2.0, seed=seed + k)
+        rows[f"{d} px"] = evaluate(p, interior(p.u.shape, 8 + int(d)), **kw)
+    return rows
+
+
+def illumination_sweep(*, size=256, amplitudes=(0.0, 0.1, 0.2, 0.35, 0.5), seed=1100, **kw):
+    c = (size - 1) / 2
+    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
+    rows = {}
+    for a in amplitudes:
+        ill = None if not a else dict(amplitude=a, center=(0.6 * size, 0.4 * size), sigma=30.0)
+        p = syn.make_pair((size, size), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                          illumination=ill, seed=seed)
+        rows[f"{int(100 * a)} %"] = evaluate(p, interior(p.u.shape), **kw)
+    return rows
+
+
+def noise_sweep(*, size=256, noises=(0.0, 5.0, 10.0, 20.0), seed=1200, **kw):
+    rows = {}
+    for n in noises:
+        p = syn.make_pair((size, size), vortex_drift(size, 6.0), ppp=0.05, diameter=3.0,
+                          diameter_std=0.5, noise=n, seed=seed)
+        rows[f"{n:g} %"] = evaluate(p, interior(p.u.shape, 14), **kw)
+    return rows
+
+
+def seeding_sweep(*, size=256, densities=(0.01, 0.02, 0.05, 0.1), seed=1300, **kw):
+    rows = {}
+    for d in densities:
+        p = syn.make_pair((size, size), vortex_drift(size, 6.0), ppp=d, diameter=3.0,
+                          diameter_std=0.5, noise=2.0, seed=seed)
+        rows[f"{d:g} ppp"] = evaluate(p, interior(p.u.shape, 14), **kw)
+    return rows
+
+
+def _rank(conf, err, sel) -> float:
+    """Mean error of the 20 % least confident pixels over that of the 50 % most confident."""
+    c, e = conf[sel], err[sel]
+    return float(e[c <= np.quantile(c, 0.2)].mean() / max(e[c >= np.quantile(c, 0.5)].mean(),
+                                                            1e-12))
+
+
+def confidence_checks(*, size=256, seed=1400) -> dict:
+    """Does the confidence map rank the errors, and does it fall for unrelated frames?"""
+    out = {}
+    c = (size - 1) / 2
+    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
+    p = syn.make_pair((size, size), rot, ppp=0.05, diameter=3.0, seed=seed)
+    q = syn.make_pair((size, size), rot, ppp=0.05, diameter=3.0, seed=seed + 1)
+    sel = interior(p.u.shape)
+    good, _ = _estimate(p.im1, p.im2)
+    bad, _ = _estimate(p.im1, q.im2)
+    out["unrelated frames"] = dict(
+        good=good.info["quality"]["mean_confidence"], bad=bad.info["quality"]["mean_confidence"],
+        ratio=bad.info["quality"]["mean_confidence"] / good.info["quality"]["mean_confidence"],
+        warned=not bad.info["quality"]["plausible"])
+    yy, xx = np.mgrid[0:size, 0:size]
+    hole = np.hypot(xx - 0.35 * size, yy - 0.6 * size) < 0.12 * size
+    im1, im2 = p.im1.copy(), p.im2.copy()
+    im1[hole] = im2[hole] = 0.0
+    f, _ = _estimate(im1, im2)
+    err = np.hypot(f.u - p.u, f.v - p.v)
+    out["seeding hole"] = dict(rank=_rank(f.fields["confidence"], err, sel),
+                               epe=float(err[sel].mean()))
+    big = syn.make_pair((size, size), vortex_drift(size, 25.0), ppp=0.05, diameter=3.0,
+                        seed=seed + 2)
+    f, _ = _estimate(big.im1, big.im2, levels=3)  # too shallow a pyramid: a real failure
+    err = np.hypot(f.u - big.u, f.v - big.v)
+    out["large motion, 3 levels"] = dict(rank=_rank(f.fields["confidence"], err, sel),
+                                         epe=float(err[sel].mean()))
+    t = flows.turbulence.cemagref_like_pair(seed=seed + 3, n=size)
+    f, _ = _estimate(t.im1, t.im2)
+    err = np.hypot(f.u - t.u, f.v - t.v)
+    out["turbulence pair"] = dict(rank=_rank(f.fields["confidence"], err, sel),
+                                  epe=float(err[sel].mean()))
+    return out
+
+
+def real_recordings(names=None, *, crop: int = 512) -> dict:
+    """Default dense estimate vs femflow's cross-correlation on real pairs (no truth)."""
+    from femflow import datasets
+
+    names = tuple(datasets.REAL_DATASETS) if names is None else names
+    out = {}
+    for name in names:
+        p = datasets.real(name)
+        H, W = p.im1.shape
+        s = (slice(max(0, H // 2 - crop // 2), H // 2 + crop // 2),
+             slice(max(0, W // 2 - crop // 2), W // 2 + crop // 2))
+        a, b = p.im1[s], p.im2[s]
+        cc, _ = _estimate(a, b, method="cross-correlation")
+        sel = interior(a.shape, 32)
+        row = {}
+        for label, kw in METHODS.items():
+            f, t = _estimate(a, b, **kw)
+            d = np.hypot(f.u - cc.u, f.v - cc.v)[sel]
+            row[label] = dict(median=float(np.median(d)), p90=float(np.percentile(d, 90)),
+                              seconds=t,
+                              confidence=f.info.get("quality", {}).get("mean_confidence"))
+        out[f"{name} ({a.shape[0]}×{a.shape[1]})"] = row
+    return out
+
+
+def run(*, size: int = 256, real: bool = True, peers: bool = True, sweeps=None) -> dict:
+    sweeps = ("displacement", "illumination", "noise", "seeding") if sweeps is None else sweeps
+    fns = dict(displacement=displacement_sweep, illumination=illumination_sweep,
+               noise=noise_sweep, seeding=seeding_sweep)
+    res = {k: fns[k](size=size, peers=peers) for k in sweeps}
+    res["confidence"] = confidence_checks(size=size)
+    if real:
+        from femflow import datasets
+        if datasets.data_root(required=False) is not None:
+            res["real"] = real_recordings()
+    return res
+
+
+def _table(rows: dict, title: str) -> list[str]:
+    cols = list(next(iter(rows.values())))
+    out = [f"| {title} | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for k, r in rows.items():
+        out.append(f"| {k} | " + " | ".join(f"{r[c]['epe']:.4f}" if c in r else "—"
+                                            for c in cols) + " |")
+    return out
+
+
+def to_markdown(res: dict) -> str:
+    out = []
+    for key, title in (("displacement", "max displacement"), ("illumination", "patch amplitude"),
+                       ("noise", "noise"), ("seeding", "seeding")):
+        if key in res:
+            out += [f"**{key.capitalize()} sweep** — mean endpoint error (px) over the interior", ""]
+            out += _table(res[key], title) + [""]
+    c = res["confidence"]
+    u = c["unrelated frames"]
+    out += ["**Confidence map**", "",
+            "| check | figure |", "|---|---|",
+            f"| mean confidence, good pair / unrelated frames | {u['good']:.3f} / {u['bad']:.3f} "
+            f"(ratio {u['ratio']:.3f}; warning raised: {u['warned']}) |"]
+    for k in ("seeding hole", "large motion, 3 levels", "turbulence pair"):
+        out.append(f"| {k}: error of the 20 % least / 50 % most confident pixels | "
+                   f"{c[k]['rank']:.1f}× (mean error {c[k]['epe']:.3f} px) |")
+    out.append("")
+    if "real" in res:
+        labels = list(METHODS)
+        out += ["**Real recordings** — endpoint difference to femflow's cross-correlation "
+                "(median / 90th percentile, px, interior) and mean confidence", "",
+                "| recording | " + " | ".join(labels) + " |", "|---" * (len(labels) + 1) + "|"]
+        for k, r in res["real"].items():
+            out.append(f"| {k} | " + " | ".join(
+                f"{r[m]['median']:.3f} / {r[m]['p90']:.3f} (c {r[m]['confidence']:.2f})"
+                for m in labels) + " |")
+        out.append("")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    result = run()
+    doc = Path(__file__).resolve().parents[1] / "docs" / "robustness.md"
+    write_section(doc, MARK, to_markdown(result))
+    print(to_markdown(result))

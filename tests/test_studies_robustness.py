@@ -1,0 +1,39 @@
+"""Small version of the robustness study (docs/robustness.md).
+
+Asserts what the full study shows, not its numbers: the default estimate
+survives a strong illumination patch where the thesis' raw-gray-value H&S
+fails, it stays accurate across displacements, and the confidence map ranks
+errors and collapses for unrelated frames.
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
+
+import robustness  # noqa: E402
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_illumination_and_displacement_small():
+    ill = robustness.illumination_sweep(size=128, amplitudes=(0.0, 0.35), peers=False)
+    d, r = ill["35 %"]["femflow default"]["epe"], ill["35 %"]["H&S raw (thesis)"]["epe"]
+    # at 128² the σ = 30 px patch covers much of the image: 2.3x here, 1.4x at 256²
+    assert d < 0.2 * r and d < 3.0 * ill["0 %"]["femflow default"]["epe"] + 1e-3, ill
+    disp = robustness.displacement_sweep(size=128, displacements=(2, 10), peers=False)
+    for k, row in disp.items():
+        assert row["femflow default"]["epe"] < 0.05 * float(k.split()[0]) + 0.02, disp
+    text = robustness.to_markdown({"illumination": ill, "displacement": disp,
+                                   "confidence": robustness.confidence_checks(size=128)})
+    assert "Illumination sweep" in text and "least / 50 % most" in text
+
+
+def test_confidence_checks_small():
+    c = robustness.confidence_checks(size=128)
+    assert c["unrelated frames"]["ratio"] <= 0.25 and c["unrelated frames"]["warned"], c
+    assert c["seeding hole"]["rank"] >= 10, c
+    assert c["large motion, 3 levels"]["rank"] >= 3, c
+    assert np.isfinite(c["turbulence pair"]["rank"])
