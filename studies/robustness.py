@@ -250,7 +250,7 @@ def to_markdown(res: dict) -> str:
     for key, title in (("displacement", "max displacement"), ("illumination", "patch amplitude"),
                        ("noise", "noise"), ("seeding", "seeding")):
         if key in res:
-            out += [f"**{key.capitalize()} sweep** — mean endpoint error (px) over the interior", ""]
+            out += [f"**{key.capitalize()} sweep** — mean endpoint error (px), interior", ""]
             out += _table(res[key], title) + [""]
     c = res["confidence"]
     u = c["unrelated frames"]
