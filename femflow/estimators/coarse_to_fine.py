@@ -287,7 +287,8 @@ def coarse_to_fine(
                 done += 1
                 if progress is not None:
                     progress(done, total)
-                if adaptive and change < warp_tol:
+                import os
+                if adaptive and (change < warp_tol or level < int(os.environ.get("FF_FINE1", "0"))):
                     done += max_warps - 1 - k
                     break
     t_est = time.perf_counter() - t0

@@ -4,30 +4,35 @@ A smooth variational field can hide a failed estimate: the regulariser fills
 in wherever the data term gives up, and the solver reports convergence.  The
 evidence of failure is in the images: after warping frame 2 back by the
 estimate, a right field makes both frames agree *locally*, a wrong one
-leaves them apart.  The confidence of pixel x is
+leaves them apart — but a flexible field can also match two *unrelated*
+frames pixel by pixel, so agreement alone proves nothing.  The confidence
+of pixel x therefore asks whether the frames agree at the estimate *and
+better than at nearby wrong displacements*, like the peak ratio of
+correlation PIV:
 
-    c(x) = τ(x) / (1 + (e(x) / e₀)²),
+    c(x) = τ(x) · max(0, (ρ(x) − ρ_b(x)) / (1 − ρ_b(x))),
 
-* e — the *displacement-equivalent residual* (px): the local RMS of
-  ``I₁(x) − I₂(x + u(x))`` divided by the local RMS gradient, both in a
-  Gaussian window (σ = :data:`CONFIDENCE_SIGMA` px) and on locally
-  contrast-normalised frames (uneven illumination is no mismatch).  It is
-  the misregistration the remaining gray-value difference amounts to:
-  ≈ 0.1–0.2 px on good particle pairs, ≈ 1–3 px on unrelated frames;
-  e₀ = :data:`RESIDUAL_SCALE` px halves the confidence;
+* ρ — the normalised cross-correlation of ``I₁`` and ``I₂(x + ū(x))`` in a
+  Gaussian window (σ = :data:`CONFIDENCE_SIGMA` px), on locally
+  contrast-normalised frames (uneven illumination is no mismatch), with ū
+  the estimate smoothed over :data:`FIELD_SIGMA` px (what the frames can
+  confirm; a field fitted to noise loses its match);
+* ρ_b — the largest of the same correlations with the warped frame 2
+  shifted by ± 2 texture correlation lengths (8 directions, ≥ 1 px):
+  the background level a wrong displacement reaches (clipped at 0);
 * τ — the local texture ``G/(G + κ² Ḡ)`` (G the local mean |∇I|², Ḡ its
   image mean, κ = :data:`TEXTURE_FLOOR`): without texture (seeding holes,
-  bodies) the data say nothing, however small the residual.
+  bodies) the data say nothing, whatever the correlation.
 
 c is 0 where ``x + u`` leaves the image or the pixel is outside the fluid
 mask.  It lies in [0, 1]; high = trustworthy.  Measured (docs/robustness.md):
-mean 0.83 on a clean rotation pair, 0.11 for two unrelated particle frames;
-the 20 % least-confident pixels carry 26× the mean error of the 50 % most
-confident around a seeding hole, but only ≈ 2× on ordinary turbulence pairs,
-whose errors (smoothing of small eddies) leave almost no trace in the
-warped frames.  :func:`quality` condenses the map with the displacement
-range into ``flow.info["quality"]`` and the warnings an implausible estimate
-raises.
+mean 0.91 on a clean synthetic rotation pair, 0.04 for two unrelated particle
+frames, 0.2–0.9 on real recordings (noisy, out-of-plane losses); the 20 %
+least-confident pixels carry ≈ 27× the mean error of the 50 % most confident
+around a seeding hole, but only ≈ 2.4× on ordinary turbulence pairs, whose
+errors (smoothed small eddies) leave little trace in the warped frames.
+:func:`quality` condenses the map with the displacement range into
+``flow.info["quality"]`` and the warnings an implausible estimate raises.
 """
 
 from __future__ import annotations
@@ -38,13 +43,15 @@ from scipy import ndimage
 from ..imaging import filters
 from ..imaging.warp import warp
 
-__all__ = ["confidence_map", "quality", "CONFIDENCE_SIGMA", "RESIDUAL_SCALE", "TEXTURE_FLOOR",
+__all__ = ["confidence_map", "quality", "CONFIDENCE_SIGMA", "FIELD_SIGMA", "TEXTURE_FLOOR",
            "LOW_CONFIDENCE", "WARN_MEAN_CONFIDENCE"]
 
-#: Gaussian window σ (px) of the local residual and texture
+#: Gaussian window σ (px) of the local correlation and texture
 CONFIDENCE_SIGMA = 4.0
-#: px-equivalent residual at which the confidence is halved
-RESIDUAL_SCALE = 0.5
+#: σ (px) of the smoothing of the field before it is tested against the frames
+FIELD_SIGMA = 4.0
+#: the background shifts are this many texture correlation lengths
+SHIFT_FACTOR = 2.0
 #: local contrast normalisation σ (px) applied to both frames before correlating
 NORMALISE_SIGMA = 8.0
 #: κ of the texture factor, a fraction of the image's global contrast
@@ -52,7 +59,7 @@ TEXTURE_FLOOR = 0.3
 #: pixels below this confidence count as low-confidence in ``info["quality"]``
 LOW_CONFIDENCE = 0.5
 #: a mean confidence below this raises a RuntimeWarning (good pairs: 0.7–0.95)
-WARN_MEAN_CONFIDENCE = 0.3
+WARN_MEAN_CONFIDENCE = 0.15
 
 
 def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarray, *,
@@ -90,6 +97,10 @@ def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarra
         return np.zeros(im1.shape)
     a = filters.local_contrast(im1, NORMALISE_SIGMA, scale=s)
     b = filters.local_contrast(im2, NORMALISE_SIGMA, scale=s)
+    # the field as the frames can confirm it: smoothed over the correlation window, so
+    # that a field fitted to noise (which matches any two frames pixel by pixel) cannot
+    u = ndimage.gaussian_filter(u, FIELD_SIGMA, mode="nearest")
+    v = ndimage.gaussian_filter(v, FIELD_SIGMA, mode="nearest")
     if midpoint:
         a, ok1 = warp(a, -0.5 * u, -0.5 * v, order=3)
         bw, ok = warp(b, 0.5 * u, 0.5 * v, order=3)
@@ -101,13 +112,23 @@ def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarra
         return ndimage.gaussian_filter(x, sigma, mode="mirror")
 
     ax, ay = filters.gradient(a)
-    bx, by = filters.gradient(bw)
-    grad2 = g(0.5 * (ax * ax + ay * ay + bx * bx + by * by))  # local |∇I|²
-    diff = a - bw
-    res2 = np.maximum(g(diff * diff) - g(diff) ** 2, 0.0)       # local residual variance
-    tex = grad2 / (grad2 + (TEXTURE_FLOOR ** 2) * grad2.mean())
-    err = np.sqrt(res2 / np.maximum(grad2, 1e-300))            # px-equivalent residual
-    conf = tex / (1.0 + (err / RESIDUAL_SCALE) ** 2)
+    grad2 = g(ax * ax + ay * ay)
+    ell = float(np.sqrt(np.var(a) / max(np.mean(ax * ax + ay * ay), 1e-300)))
+    shift = max(1, int(round(SHIFT_FACTOR * ell)))  # beyond the width of a correlation peak
+    ma = g(a)
+    va = np.maximum(g(a * a) - ma * ma, 0.0)
+
+    def ncc(bb):
+        mb = g(bb)
+        vb = np.maximum(g(bb * bb) - mb * mb, 0.0)
+        return (g(a * bb) - ma * mb) / np.sqrt(np.maximum(va * vb, 1e-300))
+
+    rho = ncc(bw)
+    background = np.zeros(a.shape)
+    for dy, dx in ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (-1, -1), (1, -1), (-1, 1)):
+        background = np.maximum(background, ncc(np.roll(bw, (shift * dy, shift * dx), (0, 1))))
+    tex = grad2 / (grad2 + TEXTURE_FLOOR ** 2 * grad2.mean())
+    conf = np.clip((rho - background) / np.maximum(1.0 - background, 1e-12), 0.0, 1.0) * tex
     conf[~ok] = 0.0
     if mask is not None:
         conf[~np.asarray(mask, bool)] = 0.0
@@ -158,9 +179,9 @@ def quality(u: np.ndarray, v: np.ndarray, confidence: np.ndarray, *,
     warns = []
     if q["mean_confidence"] < WARN_MEAN_CONFIDENCE:
         warns.append(f"implausible estimate: mean confidence {q['mean_confidence']:.2f} "
-                     f"(good pairs give 0.6–0.9); the warped frames do not match — check "
-                     "that the frames belong together, the pyramid depth (levels, "
-                     "max_displacement) and the seeding")
+                     "(good pairs give 0.2–0.95, unrelated frames < 0.1): the warped frames "
+                     "do not match — check that the frames belong together, the pyramid depth "
+                     "(levels, max_displacement) and the seeding")
     if reach is not None and dmax > reach:
         warns.append(f"implausible estimate: displacements up to {dmax:.1f} px exceed the "
                      f"≈ {reach:.0f} px the pyramid resolves; pass max_displacement= or levels= "
