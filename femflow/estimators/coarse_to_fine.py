@@ -287,8 +287,7 @@ def coarse_to_fine(
                 done += 1
                 if progress is not None:
                     progress(done, total)
-                import os
-                if adaptive and (change < warp_tol or level < int(os.environ.get("FF_FINE1", "0"))):
+                if adaptive and change < warp_tol:
                     done += max_warps - 1 - k
                     break
     t_est = time.perf_counter() - t0
