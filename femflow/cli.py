@@ -122,6 +122,10 @@ def _write_outputs(flow, out: Path | None, plot: Path | None) -> list[Path]:
             log.warning("off-screen VTK rendering unavailable; writing a matplotlib quiver plot")
             fplot.quiver_plot(flow, plot)
             written.append(Path(plot))
+        if "confidence" in flow.fields:  # the panel that says where the field can be trusted
+            cpath = Path(plot).with_name(Path(plot).stem + "_confidence.png")
+            fplot.confidence_figure(flow, cpath)
+            written.append(cpath)
     return written
 
 

@@ -22,7 +22,8 @@ from matplotlib.figure import Figure
 
 from .flow import Flow
 
-__all__ = ["speed_figure", "quiver_plot", "error_map", "offscreen_rendering_available"]
+__all__ = ["speed_figure", "quiver_plot", "error_map", "confidence_figure",
+           "offscreen_rendering_available"]
 
 log = logging.getLogger(__name__)
 
@@ -347,3 +348,21 @@ def error_map(err, path: str | Path | None = None, *, ax=None, title: str | None
         ax.set_title(title)
     _save(fig, path, dpi)
     return fig
+
+
+def confidence_figure(flow: Flow, path: str | Path | None = None, *, ax=None,
+                      figsize: tuple[float, float] | None = None, dpi: int = 120) -> Figure:
+    """Draw ``flow.fields["confidence"]`` (0 = untrustworthy … 1) with its mean in the title.
+
+    See :mod:`femflow.estimators.quality` for what the map measures.
+    """
+    flow = _check_flow(flow)
+    if "confidence" not in flow.fields:
+        raise ValueError("this flow has no 'confidence' field (estimate it with ff.estimate)")
+    q = flow.info.get("quality", {})
+    title = "confidence"
+    if "mean_confidence" in q:
+        title += f" (mean {q['mean_confidence']:.2f}" + ("" if q.get("plausible", True)
+                                                         else ", implausible") + ")"
+    return error_map(flow.fields["confidence"], path, ax=ax, title=title, vmax=1.0,
+                     cmap="viridis", label="confidence", figsize=figsize, dpi=dpi)

@@ -37,6 +37,7 @@ def test_demo_writes_vtu_png_and_error(tmp_path, capsys):
     assert cli.main(["demo", "--out", str(tmp_path), "--size", "96", "-q"]) == 0
     assert (tmp_path / "result.vtu").stat().st_size > 0
     assert (tmp_path / "result.png").stat().st_size > 0
+    assert (tmp_path / "result_confidence.png").stat().st_size > 0  # the confidence panel
     err = json.loads((tmp_path / "demo_error.json").read_text())
     assert err["interior"]["endpoint_mean"] < 0.1
     assert "mean endpoint error" in capsys.readouterr().out

@@ -135,3 +135,11 @@ def test_measured_displacement_sets_the_depth():
     d = measure_displacement(p.im1, p.im2)
     assert d == pytest.approx(np.hypot(21.0, 9.0), rel=0.1)
     assert measure_displacement(p.im1, p.im1) < 0.5
+
+
+def test_confidence_figure(good, tmp_path):
+    _, f = good
+    fig = ff.plot.confidence_figure(f, tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 0 and "mean" in fig.axes[0].get_title()
+    with pytest.raises(ValueError, match="confidence"):
+        ff.plot.confidence_figure(ff.Flow(f.u, f.v))
