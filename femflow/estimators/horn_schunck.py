@@ -9,12 +9,12 @@ the symmetric constraint of §4.1.2), for the *total* field (u, v, b)::
 Discretisation: one Q1 basis function per pixel (the image grid), the
 regulariser with the exact Q1 stiffness matrix K, the data term with nodal
 (lumped) quadrature, which makes it a pointwise 2×2 (3×3 with b) block.
-The unknowns are interleaved per node (u_i, v_i[, b_i]) so that the AMG
-preconditioner aggregates node-wise and smooths with the pointwise blocks.
-The resulting SPD system is solved by AMG-preconditioned CG (aggregation
-AMG on 2×2 pixel aggregates); the hierarchy is built once per pyramid
-level and reused for the scale-space steps and warps of that level while
-it keeps preconditioning well.
+The unknowns are interleaved per node (u_i, v_i[, b_i]).  The resulting SPD
+system is solved by CG preconditioned with a geometric multigrid V-cycle
+built for the pixel grid (:mod:`femflow.fem.multigrid`: 2×2 aggregates,
+exact Galerkin coarse operators, Chebyshev block-Jacobi smoothing with the
+pointwise blocks); its grid part is built once per level shape, and a new
+linearisation only replaces the data blocks.
 """
 
 from __future__ import annotations
@@ -24,11 +24,10 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 from .._validate import check_positive
 from ..fem import grid as fgrid
-from ..fem import solvers
+from ..fem import multigrid
 from ..flow import Flow
 from .coarse_to_fine import Linearisation, coarse_to_fine
 
@@ -73,100 +72,48 @@ class HornSchunckSolver:
         Relative residual tolerance of CG at each linearisation.
     maxiter : int
         CG iteration cap per linearisation.
-    rebuild_ratio : float
-        Rebuild the level's AMG hierarchy when a solve needs more than this
-        times the iterations of the solve it was built for.
+
+    Notes
+    -----
+    The system ``K ⊗ diag(λ, λ[, μ]) + blockdiag(data blocks)`` is solved by
+    :class:`femflow.fem.multigrid.GridMultigrid` (CG with a geometric V-cycle
+    on the pixel grid); its grid hierarchy is built once per level shape and
+    only the pointwise data blocks change from one linearisation to the next.
     """
 
     smoothness: float = DEFAULT_SMOOTHNESS
     brightness: float | None = DEFAULT_BRIGHTNESS
     rtol: float = 1e-3
     maxiter: int = 400
-    rebuild_ratio: float = 4.0
 
     @property
     def components(self) -> int:
         return 2 if self.brightness is None else 3
 
-    def regulariser(self, shape) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Interleaved block regulariser ``K ⊗ diag(λ, λ[, μ])`` in BSR form.
-
-        Returns ``(blocks (nnz, c, c), indices, indptr, diag_pos)`` where
-        ``diag_pos[i]`` is the block of node i's diagonal entry: the data
-        term's pointwise blocks are added there without any sparse sum.
-        """
-        K = fgrid.grid_operators(shape).K.tocsr()
-        K.sort_indices()
-        w = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
-        blocks = K.data[:, None, None] * np.diag(w)[None]
-        rows = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
-        diag_pos = np.flatnonzero(rows == K.indices)
-        if diag_pos.size != K.shape[0]:
-            raise RuntimeError("stiffness matrix without a full diagonal")
-        return blocks, K.indices.copy(), K.indptr.copy(), diag_pos
-
-    def _amg(self, A, shape):
-        """Node-wise aggregation AMG on geometric 2×2 pixel aggregates.
-
-        The image grid makes the aggregates obvious (no strength-of-connection
-        pass), and plain (unsmoothed) aggregation keeps the setup cheap: at
-        1024² the estimate took 22 s CPU against 29 s with smoothed 3×3
-        aggregates, at the same error and 67 vs 51 CG iterations in all.
-        """
-        aggs = fgrid.grid_aggregates(shape, size=2)
-        if not aggs:
-            return solvers.amg(A, block_size=self.components)
-        return solvers.amg(A, block_size=self.components, strength=None,
-                           aggregate=[("predefined", {"AggOp": a}) for a in aggs],
-                           max_levels=len(aggs) + 1, improve_candidates=None, smooth=None)
-
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
-        n = shape[0] * shape[1]
         c = self.components
-        ops = fgrid.grid_operators(shape)
-        if "R" not in cache:
-            cache["R"] = self.regulariser(shape)  # its blocks become the system's data array
-        weight = ops.m_lumped * lin.valid.ravel()
+        weight = fgrid.lumped_mass(shape) * lin.valid.ravel()
         blocks, rhs = pointwise_data_blocks(lin, weight, c == 3)
-        rblocks, indices, indptr, diag_pos = cache["R"]
-        # only the diagonal blocks change between linearisations: update them in place
-        # (the level's AMG hierarchy may share the array: it then smooths with the
-        # current operator, which stays SPD)
-        rblocks[diag_pos] = cache.setdefault("R_diag", rblocks[diag_pos].copy()) + blocks
-        A = sp.bsr_matrix((rblocks, indices, indptr), shape=(c * n, c * n), copy=False)
-        x0 = [state["u"].ravel(), state["v"].ravel()]
+        if "mg" not in cache:
+            w = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
+            cache["mg"] = multigrid.GridMultigrid(shape, w)
+        mg = cache["mg"]
+        mg.update(blocks)  # only the pointwise blocks change between linearisations
+        x0 = [state["u"], state["v"]]
         if c == 3:
-            x0.append(state.get("b", np.zeros(shape)).ravel())
-        x0 = np.stack(x0, axis=1).ravel()
-        rebuilt = False
-        if "M" not in cache:
-            cache["M"] = self._amg(A, shape)
-            rebuilt = True
+            x0.append(state.get("b", np.zeros(shape)))
+        x0 = np.stack([a.ravel() for a in x0], axis=1)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
-            x, info = solvers.solve_spd(A, rhs.ravel(), x0=x0, M=cache["M"], rtol=self.rtol,
-                                        maxiter=self.maxiter)
-        ref = cache.setdefault("ref_iterations", max(info.iterations, 5))
-        if not rebuilt and (info.iterations > self.rebuild_ratio * ref or not info.converged):
-            cache["M"] = self._amg(A, shape)
-            cache["ref_iterations"] = None
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                x, info2 = solvers.solve_spd(A, rhs.ravel(), x0=x, M=cache["M"], rtol=self.rtol,
-                                             maxiter=self.maxiter)
-            info = solvers.SolveInfo(info.iterations + info2.iterations, info2.residual,
-                                     info2.converged, info2.method, info.time + info2.time)
-            cache["ref_iterations"] = max(info2.iterations, 5)
-            rebuilt = True
-        x = x.reshape(n, c)
+            x, info = mg.solve(rhs, x0=x0, rtol=self.rtol, maxiter=self.maxiter)
         out = dict(state)
         out["u"] = x[:, 0].reshape(shape)
         out["v"] = x[:, 1].reshape(shape)
         if c == 3:
             out["b"] = x[:, 2].reshape(shape)
         rec = {"iterations": info.iterations, "residual": info.residual,
-               "converged": info.converged, "amg_rebuilt": rebuilt}
+               "converged": info.converged}
         if not info.converged:
             rec["warning"] = (f"CG did not converge at level {lin.level} (cut-off "
                               f"{lin.cutoff:.3f}): relative residual {info.residual:.2e} after "

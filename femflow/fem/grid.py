@@ -20,7 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 
 __all__ = ["check_grid", "to_nodes", "to_grid", "GridOperators", "grid_operators", "line_operators",
-           "grid_aggregates"]
+           "grid_aggregates", "grid_stiffness", "lumped_mass"]
 
 
 def check_grid(shape, spacing: float = 1.0) -> tuple[tuple[int, int], float]:
@@ -103,42 +103,107 @@ def _freeze(A: sp.csr_matrix) -> sp.csr_matrix:
     return A
 
 
-def _tridiag(n: int, spacing: float):
-    """COO pattern ``(rows, cols)`` of an n x n tridiagonal matrix and the data of the
-    1-D P1 stiffness ``k`` and mass ``m`` in that order."""
-    i = np.arange(n)
-    rows = np.concatenate((i[1:], i, i[:-1]))
-    cols = np.concatenate((i[:-1], i, i[1:]))
+def _line_diagonals(n: int, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Diagonals of the 1-D P1 stiffness and mass matrices on ``n`` nodes.
+
+    Returns ``(k, m)``, each ``(3, n)``: row ``d + 1`` holds entry ``(i, i + d)``
+    of node i (zero where ``i + d`` is outside ``[0, n)``).
+    """
     K1, M1 = line_operators(n, spacing)
-    return rows, cols, np.asarray(K1[rows, cols]).ravel(), np.asarray(M1[rows, cols]).ravel()
+    out = []
+    for A in (K1, M1):
+        d = np.zeros((3, n))
+        d[0, 1:] = A.diagonal(-1)
+        d[1] = A.diagonal(0)
+        d[2, :-1] = A.diagonal(1)
+        out.append(d)
+    return out[0], out[1]
+
+
+def _kron_sum_csr(terms, H: int, W: int, chunk: int = 128) -> sp.csr_matrix:
+    """CSR of ``Σ A_y ⊗ B_x`` for tridiagonal 1-D factors given by their diagonals.
+
+    ``terms`` is a list of ``(ay (3, H), bx (3, W))``.  The 9-point pattern is
+    written directly in sorted CSR order, a block of rows at a time, so that
+    no COO triplets of the whole grid are ever held (at 2048² they took
+    more than a gigabyte).
+    """
+    n = H * W
+    vy = np.zeros((3, H), bool)
+    vy[1] = True
+    vy[0, 1:] = vy[2, :-1] = True
+    vx = np.zeros((3, W), bool)
+    vx[1] = True
+    vx[0, 1:] = vx[2, :-1] = True
+    per_row = vy.sum(0)[:, None] * vx.sum(0)[None, :]  # (H, W) entries per node
+    indptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(per_row.ravel(), out=indptr[1:])
+    nnz = int(indptr[-1])
+    idx_dtype = np.int32 if max(nnz, n) < 2**31 - 1 else np.int64
+    data = np.empty(nnz)
+    indices = np.empty(nnz, dtype=idx_dtype)
+    cols = np.arange(W)
+    for r0 in range(0, H, chunk):
+        r1 = min(H, r0 + chunk)
+        rows = np.arange(r0, r1)
+        vals = np.zeros((r1 - r0, W, 9))
+        cidx = np.zeros((r1 - r0, W, 9), dtype=np.int64)
+        ok = np.zeros((r1 - r0, W, 9), bool)
+        for a, dr in enumerate((-1, 0, 1)):
+            for b, dc in enumerate((-1, 0, 1)):
+                j = 3 * a + b
+                for ay, bx in terms:
+                    vals[:, :, j] += ay[a, r0:r1, None] * bx[b, None, :]
+                cidx[:, :, j] = (rows[:, None] + dr) * W + (cols[None, :] + dc)
+                ok[:, :, j] = vy[a, r0:r1, None] & vx[b, None, :]
+        lo, hi = indptr[r0 * W], indptr[r1 * W]
+        data[lo:hi] = vals[ok]
+        indices[lo:hi] = cidx[ok]
+    A = sp.csr_matrix((data, indices, indptr.astype(idx_dtype)), shape=(n, n))
+    A.has_sorted_indices = True
+    return A
+
+
+@functools.lru_cache(maxsize=16)
+def _stiffness(shape: tuple[int, int], spacing: float) -> sp.csr_matrix:
+    H, W = shape
+    ky, my = _line_diagonals(H, spacing)
+    kx, mx = _line_diagonals(W, spacing)
+    return _freeze(_kron_sum_csr([(my, kx), (ky, mx)], H, W))
+
+
+@functools.lru_cache(maxsize=16)
+def _lumped(shape: tuple[int, int], spacing: float) -> np.ndarray:
+    H, W = shape
+    my = _line_diagonals(H, spacing)[1].sum(0)
+    mx = _line_diagonals(W, spacing)[1].sum(0)
+    m = np.kron(my, mx)
+    m.flags.writeable = False
+    return m
 
 
 @functools.lru_cache(maxsize=16)
 def _grid_operators(shape: tuple[int, int], spacing: float) -> GridOperators:
     H, W = shape
-    ry, cy, ky, my = _tridiag(H, spacing)
-    rx, cx, kx, mx = _tridiag(W, spacing)
-    # Kronecker products A_y ⊗ A_x share one 9-point pattern: build it once (COO -> CSR
-    # with the entry numbers as data gives the permutation), then only multiply data.
-    nx = rx.size
-    rows = np.repeat(ry, nx) * W + np.tile(rx, ry.size)
-    cols = np.repeat(cy, nx) * W + np.tile(cx, cy.size)
-    n = H * W
-    order = sp.csr_matrix((np.arange(rows.size, dtype=np.float64), (rows, cols)), shape=(n, n))
-    order.sort_indices()
-    perm = order.data.astype(np.int64)
-    indices, indptr = order.indices, order.indptr
+    my = _line_diagonals(H, spacing)[1]
+    mx = _line_diagonals(W, spacing)[1]
+    M = _freeze(_kron_sum_csr([(my, mx)], H, W))
+    return GridOperators((H, W), spacing, _stiffness(shape, spacing), M, _lumped(shape, spacing))
 
-    def _csr(data):
-        A = sp.csr_matrix((data[perm], indices.copy(), indptr.copy()), shape=(n, n))
-        A.has_sorted_indices = True
-        return A
 
-    K = _csr(np.kron(my, kx) + np.kron(ky, mx))
-    M = _csr(np.kron(my, mx))
-    m = np.kron(np.bincount(ry, my, minlength=H), np.bincount(rx, mx, minlength=W))
-    m.flags.writeable = False
-    return GridOperators((H, W), spacing, _freeze(K), _freeze(M), m)
+def grid_stiffness(shape: tuple[int, int], *, spacing: float = 1.0) -> sp.csr_matrix:
+    """Cached Q1 stiffness matrix K of an image grid (the ``K`` of :func:`grid_operators`).
+
+    Builds only K (not the mass matrix): what the multigrid solver needs.
+    """
+    (H, W), spacing = check_grid(shape, spacing)
+    return _stiffness((H, W), spacing)
+
+
+def lumped_mass(shape: tuple[int, int], *, spacing: float = 1.0) -> np.ndarray:
+    """Cached lumped Q1 mass ``(H*W,)`` (row sums of M, = ``grid_operators(...).m_lumped``)."""
+    (H, W), spacing = check_grid(shape, spacing)
+    return _lumped((H, W), spacing)
 
 
 def grid_operators(shape: tuple[int, int], *, spacing: float = 1.0) -> GridOperators:

@@ -1,0 +1,346 @@
+"""Geometric multigrid for pointwise-coupled Q1 systems on the pixel grid.
+
+The systems of the dense estimators at one linearisation are, on an
+``(H, W)`` image grid with ``c`` unknowns per pixel (interleaved, node
+``k = row * W + col``, component fastest)::
+
+    A = K ⊗ diag(w) + blockdiag(D_k),        D_k ∈ R^{c×c} SPD(semi),
+
+with K the exact Q1 stiffness matrix of the grid
+(:func:`femflow.fem.grid.grid_operators`), ``w`` the regularisation weights
+(λ, λ[, μ] of Horn–Schunck, eq. 3.4 / §4.1.1) and ``D_k`` the lumped data
+term of pixel k (a rank-one 2×2 or 3×3 block).  :class:`GridMultigrid` keeps
+exactly this structure instead of a general sparse matrix:
+
+* ``A x`` is one scalar CSR product ``K @ X`` on the ``(N, c)`` array of
+  unknowns (all components at once) plus the pointwise blocks — about 4×
+  faster than the same operator stored as a 2×2 BSR matrix;
+* the hierarchy aggregates 2×2 pixels per level (piecewise-constant
+  prolongation P).  The Galerkin coarse operator ``Pᵀ A P`` is again of the
+  same form: ``(Pᵀ K P) ⊗ diag(w)`` plus the *sums* of the data blocks over
+  each aggregate.  ``Pᵀ K P`` depends only on the grid and is built once per
+  shape (cached); a new linearisation only sums its data blocks down the
+  levels (a few sparse sums) — there is no per-linearisation setup;
+* smoothing is Chebyshev-accelerated block Jacobi with the pointwise c×c
+  diagonal blocks.  Every level's K is an M-matrix with zero row sums (Q1
+  stiffness and its aggregates), so the block-Jacobi-scaled operator has its
+  spectrum in ``(0, 2]`` whatever the data blocks are (Gershgorin): the
+  Chebyshev interval needs no eigenvalue estimate;
+* the coarsest level (≤ ``max_coarse`` pixels) is solved densely.
+
+The V-cycle is symmetric (same polynomial smoother before and after, R = Pᵀ),
+hence a valid CG preconditioner; :meth:`GridMultigrid.solve` runs CG
+(:func:`femflow.fem.solvers.solve_spd`) with it on the exact fine operator.
+Scalar problems (``c = 1``) such as the two velocity Poisson problems of a
+Stokes velocity block (thesis App. B.3) or the Helmholtz steps of the
+second-order div-curl scheme use the same class with ``weights=(μ,)`` and a
+diagonal ``D`` (e.g. the lumped mass).
+
+For irregular meshes the general smoothed-aggregation AMG of
+:func:`femflow.fem.solvers.amg` remains the solver.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from . import grid as fgrid
+from . import solvers
+
+__all__ = ["GridMultigrid", "grid_hierarchy", "GridHierarchy", "DEFAULT_MAX_COARSE"]
+
+log = logging.getLogger(__name__)
+
+#: the coarsest level has at most this many pixels and is solved densely
+DEFAULT_MAX_COARSE = 64
+#: the block-Jacobi-scaled operator of every level has its spectrum in (0, 2] (see module doc)
+_LAMBDA_MAX = 2.0
+
+
+@dataclass(frozen=True)
+class GridHierarchy:
+    """Grid-only part of the multigrid hierarchy (shared by every linearisation).
+
+    Attributes
+    ----------
+    shapes : list of (h, w)
+        Level grids, finest first.
+    K : list of (n_l, n_l) CSR
+        Stiffness of each level: the exact Q1 K on level 0, ``Pᵀ K P`` below.
+    K_diag : list of (n_l,) arrays
+    P, R : list of CSR
+        Aggregation prolongation ``(n_l, n_{l+1})`` and restriction ``R = Pᵀ``.
+    """
+
+    shapes: list
+    K: list
+    K_diag: list
+    P: list
+    R: list
+
+
+@functools.lru_cache(maxsize=4)
+def _hierarchy(shape: tuple[int, int], spacing: float, max_coarse: int) -> GridHierarchy:
+    K0 = fgrid.grid_stiffness(shape, spacing=spacing)
+    aggs = fgrid.grid_aggregates(shape, size=2, max_coarse=max_coarse)
+    shapes, Ks, Ps, Rs = [tuple(shape)], [K0], [], []
+    h, w = shape
+    for P in aggs:
+        P = P.tocsr()
+        R = P.T.tocsr()
+        Kc = (R @ Ks[-1] @ P).tocsr()
+        Kc.sum_duplicates()
+        Kc.sort_indices()
+        h, w = (h + 1) // 2, (w + 1) // 2
+        shapes.append((h, w))
+        Ks.append(Kc)
+        Ps.append(P)
+        Rs.append(R)
+    return GridHierarchy(shapes, Ks, [K.diagonal() for K in Ks], Ps, Rs)
+
+
+def grid_hierarchy(shape, *, spacing: float = 1.0,
+                   max_coarse: int = DEFAULT_MAX_COARSE) -> GridHierarchy:
+    """Cached :class:`GridHierarchy` of an image grid (2×2 aggregates per level)."""
+    (H, W), spacing = fgrid.check_grid(shape, spacing)
+    if int(max_coarse) < 1:
+        raise ValueError(f"max_coarse must be a positive integer, got {max_coarse!r}")
+    return _hierarchy((H, W), spacing, int(max_coarse))
+
+
+def _block_diagonal(D: np.ndarray) -> sp.bsr_matrix:
+    """Block-diagonal BSR matrix of ``D (n, c, c)`` (shares D's memory).
+
+    Its product with the flattened ``(n, c)`` array is the fastest pointwise
+    ``D[k] @ X[k]`` available (compiled; 2.5× faster than ``np.einsum``).
+    """
+    n, c, _ = D.shape
+    return sp.bsr_matrix((D, np.arange(n), np.arange(n + 1)), shape=(c * n, c * n), copy=False)
+
+
+def _block_apply(Dm: sp.bsr_matrix, X: np.ndarray) -> np.ndarray:
+    """``out[k] = D[k] @ X[k]`` for the block diagonal ``Dm`` and ``X (n, c)``."""
+    return (Dm @ X.reshape(-1)).reshape(X.shape)
+
+
+def _block_inverse(B: np.ndarray) -> np.ndarray:
+    """Inverse of every SPD block of ``B (n, c, c)`` (closed form for c ≤ 2)."""
+    c = B.shape[1]
+    if c == 1:
+        return 1.0 / B
+    if c == 2:
+        a, b, d = B[:, 0, 0], B[:, 0, 1], B[:, 1, 1]
+        det = a * d - b * B[:, 1, 0]
+        out = np.empty_like(B)
+        out[:, 0, 0] = d / det
+        out[:, 1, 1] = a / det
+        out[:, 0, 1] = -b / det
+        out[:, 1, 0] = -B[:, 1, 0] / det
+        return out
+    return np.linalg.inv(B)
+
+
+class GridMultigrid:
+    """CG with a geometric multigrid V-cycle for ``K ⊗ diag(w) + blockdiag(D)``.
+
+    Parameters
+    ----------
+    shape : (H, W)
+        Pixel grid (node ``row * W + col``).
+    weights : sequence of float, length c
+        Regularisation weight of each component (e.g. ``(λ, λ)``; thesis eq. 3.4).
+    spacing : float, keyword-only
+        Pixel spacing of the Q1 grid.
+    degree : int, keyword-only
+        Degree of the Chebyshev block-Jacobi smoother (pre and post).
+    smoothing_range : float, keyword-only
+        The smoother damps the spectrum of the block-Jacobi-scaled operator
+        on ``[2 / smoothing_range, 2]``; the coarse levels handle the rest.
+    max_coarse : int, keyword-only
+        The coarsest level, at most this many pixels, is solved densely.
+
+    Notes
+    -----
+    Call :meth:`update` with the data blocks of the current linearisation,
+    then :meth:`solve` (or use :attr:`operator` / :attr:`preconditioner`).
+    The operator is *exactly* the assembled system: a test compares it with
+    the scikit-fem assembly of the Q1 stiffness plus the blocks.
+    """
+
+    def __init__(self, shape, weights, *, spacing: float = 1.0, degree: int = 2,
+                 smoothing_range: float = 4.0, max_coarse: int = DEFAULT_MAX_COARSE) -> None:
+        w = np.atleast_1d(np.asarray(weights, dtype=np.float64))
+        if w.ndim != 1 or w.size < 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(f"weights must be a 1-D sequence of non-negative numbers, got "
+                             f"{weights!r}")
+        if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or degree < 1:
+            raise ValueError(f"degree must be a positive integer, got {degree!r}")
+        if not np.isfinite(smoothing_range) or smoothing_range <= 1:
+            raise ValueError(f"smoothing_range must be > 1, got {smoothing_range!r}")
+        self.hierarchy = grid_hierarchy(shape, spacing=spacing, max_coarse=max_coarse)
+        self.shape = self.hierarchy.shapes[0]
+        self.weights = w
+        self.components = int(w.size)
+        self.n = self.shape[0] * self.shape[1]
+        self.degree = int(degree)
+        b = _LAMBDA_MAX
+        a = b / float(smoothing_range)
+        self._theta, self._delta = 0.5 * (a + b), 0.5 * (b - a)
+        self._D: list[np.ndarray] | None = None
+        self._Binv: list[np.ndarray] = []
+        self._coarse = None
+        size = self.components * self.n
+        self.operator = spla.LinearOperator((size, size), matvec=self._matvec_flat,
+                                            dtype=np.float64)
+        self.preconditioner = spla.LinearOperator((size, size), matvec=self._vcycle_flat,
+                                                  dtype=np.float64)
+
+    # ------------------------------------------------------------------ setup
+    def update(self, blocks: np.ndarray | None) -> None:
+        """Set the pointwise blocks ``D (N, c, c)`` (``None`` = no data term).
+
+        Sums them over the aggregates of every level and refreshes the
+        block-Jacobi inverses and the coarsest level's dense factor.
+        """
+        c, hier = self.components, self.hierarchy
+        if blocks is None:
+            blocks = np.zeros((self.n, c, c))
+        blocks = np.asarray(blocks, dtype=np.float64)
+        if blocks.shape != (self.n, c, c):
+            raise ValueError(f"blocks must have shape {(self.n, c, c)}, got {blocks.shape}")
+        if not np.all(np.isfinite(blocks)):
+            raise ValueError("blocks contain NaN/inf")
+        Ds = [blocks]
+        for R in hier.R:
+            Ds.append((R @ Ds[-1].reshape(-1, c * c)).reshape(-1, c, c))
+        self._D = Ds
+        self._Dm = [_block_diagonal(D) for D in Ds]
+        wdiag = np.diag(self.weights)
+        self._Binv = []
+        for lvl, D in enumerate(Ds[:-1]):
+            B = D + hier.K_diag[lvl][:, None, None] * wdiag[None]
+            self._Binv.append(_block_diagonal(_block_inverse(B)))
+        # coarsest level: dense matrix (interleaved), Cholesky or pseudo-inverse
+        Kc = hier.K[-1].toarray()
+        nc = Kc.shape[0]
+        A = np.kron(Kc, wdiag)
+        for k in range(nc):
+            A[k * c:(k + 1) * c, k * c:(k + 1) * c] += Ds[-1][k]
+        try:
+            self._coarse = ("chol", sla.cho_factor(A, lower=True))
+        except np.linalg.LinAlgError:
+            self._coarse = ("pinv", np.linalg.pinv(A, hermitian=True))
+
+    # ------------------------------------------------------------------ operators
+    def _apply(self, lvl: int, X: np.ndarray) -> np.ndarray:
+        out = self.hierarchy.K[lvl] @ X
+        out *= self.weights[None, :]
+        out += _block_apply(self._Dm[lvl], X)
+        return out
+
+    def apply(self, X: np.ndarray) -> np.ndarray:
+        """``A X`` on the fine grid for ``X (N, c)``."""
+        self._require()
+        return self._apply(0, X)
+
+    def _matvec_flat(self, x):
+        c = self.components
+        return self._apply(0, np.asarray(x, dtype=np.float64).reshape(-1, c)).ravel()
+
+    def _require(self):
+        if self._D is None:
+            raise RuntimeError("GridMultigrid.update(blocks) must be called before solving")
+
+    def _smooth(self, lvl: int, X: np.ndarray, Bx: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """Chebyshev block-Jacobi sweeps on level ``lvl``; R is the residual of X.
+
+        Updates X in place and returns the new residual.
+        """
+        Binv = self._Binv[lvl]
+        theta, delta = self._theta, self._delta
+        sigma = theta / delta
+        rho = 1.0 / sigma
+        d = _block_apply(Binv, R) / theta
+        for k in range(self.degree):
+            X += d
+            R = R - self._apply(lvl, d)
+            if k + 1 < self.degree:
+                rho_new = 1.0 / (2.0 * sigma - rho)
+                d = (rho_new * rho) * d + (2.0 * rho_new / delta) * _block_apply(Binv, R)
+                rho = rho_new
+        return R
+
+    def _cycle(self, lvl: int, Bx: np.ndarray) -> np.ndarray:
+        hier = self.hierarchy
+        if lvl == len(hier.K) - 1:
+            kind, f = self._coarse
+            b = Bx.ravel()
+            x = sla.cho_solve(f, b) if kind == "chol" else f @ b
+            return x.reshape(Bx.shape)
+        X = np.zeros_like(Bx)
+        R = self._smooth(lvl, X, Bx, Bx)
+        X += hier.P[lvl] @ self._cycle(lvl + 1, hier.R[lvl] @ R)
+        self._smooth(lvl, X, Bx, Bx - self._apply(lvl, X))
+        return X
+
+    def _vcycle_flat(self, r):
+        c = self.components
+        return self._cycle(0, np.asarray(r, dtype=np.float64).reshape(-1, c)).ravel()
+
+    def vcycle(self, R: np.ndarray) -> np.ndarray:
+        """One V-cycle from a zero guess: an approximation of ``A⁻¹ R`` for ``R (N, c)``."""
+        self._require()
+        return self._cycle(0, np.asarray(R, dtype=np.float64))
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, rhs: np.ndarray, *, x0: np.ndarray | None = None, rtol: float = 1e-3,
+              maxiter: int = 400) -> tuple[np.ndarray, solvers.SolveInfo]:
+        """CG on the exact operator, preconditioned by one V-cycle per iteration.
+
+        Parameters
+        ----------
+        rhs : (N, c) or (N·c,) array
+            Right-hand side (interleaved).
+        x0 : same shape, optional
+            Warm start (e.g. the previous linearisation's field).
+        rtol, maxiter : float, int
+            CG tolerance ``‖b − A x‖ ≤ rtol ‖b‖`` and iteration cap.
+
+        Returns
+        -------
+        x : (N, c) array
+        info : SolveInfo
+            Non-convergence is recorded there and raised as a RuntimeWarning
+            (by :func:`femflow.fem.solvers.solve_spd`).
+        """
+        self._require()
+        c = self.components
+        b = np.asarray(rhs, dtype=np.float64).reshape(-1)
+        if b.size != c * self.n:
+            raise ValueError(f"rhs must have {c * self.n} entries ((N, c) = ({self.n}, {c})), "
+                             f"got {b.size}")
+        if x0 is not None:
+            x0 = np.asarray(x0, dtype=np.float64).reshape(-1)
+            if x0.size != b.size:
+                raise ValueError(f"x0 must have {b.size} entries, got {x0.size}")
+        x, info = solvers.solve_spd(self.operator, b, x0=x0, M=self.preconditioner, rtol=rtol,
+                                    maxiter=maxiter)
+        info = solvers.SolveInfo(info.iterations, info.residual, info.converged, "cg+gmg",
+                                 info.time)
+        return x.reshape(-1, c), info
+
+    def to_sparse(self) -> sp.csr_matrix:
+        """The fine operator as an interleaved CSR matrix (for tests and small problems)."""
+        self._require()
+        c = self.components
+        A = sp.kron(self.hierarchy.K[0], sp.diags(self.weights), format="csr")
+        n = self.n
+        D = sp.bsr_matrix((self._D[0], np.arange(n), np.arange(n + 1)), shape=(c * n, c * n))
+        return (A + D.tocsr()).tocsr()
