@@ -174,7 +174,7 @@ class GridMultigrid:
     the scikit-fem assembly of the Q1 stiffness plus the blocks.
     """
 
-    def __init__(self, shape, weights, *, spacing: float = 1.0, degree: int = 2,
+    def __init__(self, shape, weights, *, spacing: float = 1.0, degree: int = 1,
                  smoothing_range: float = 4.0, max_coarse: int = DEFAULT_MAX_COARSE) -> None:
         w = np.atleast_1d(np.asarray(weights, dtype=np.float64))
         if w.ndim != 1 or w.size < 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
@@ -258,10 +258,10 @@ class GridMultigrid:
         if self._D is None:
             raise RuntimeError("GridMultigrid.update(blocks) must be called before solving")
 
-    def _smooth(self, lvl: int, X: np.ndarray, Bx: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """Chebyshev block-Jacobi sweeps on level ``lvl``; R is the residual of X.
+    def _smooth(self, lvl: int, X: np.ndarray, R: np.ndarray, residual: bool) -> np.ndarray | None:
+        """Chebyshev block-Jacobi sweeps on level ``lvl``; ``R`` is the residual of X.
 
-        Updates X in place and returns the new residual.
+        Updates X in place; returns the new residual if ``residual`` (else None).
         """
         Binv = self._Binv[lvl]
         theta, delta = self._theta, self._delta
@@ -270,8 +270,11 @@ class GridMultigrid:
         d = _block_apply(Binv, R) / theta
         for k in range(self.degree):
             X += d
+            last = k + 1 == self.degree
+            if last and not residual:
+                return None
             R = R - self._apply(lvl, d)
-            if k + 1 < self.degree:
+            if not last:
                 rho_new = 1.0 / (2.0 * sigma - rho)
                 d = (rho_new * rho) * d + (2.0 * rho_new / delta) * _block_apply(Binv, R)
                 rho = rho_new
@@ -285,9 +288,9 @@ class GridMultigrid:
             x = sla.cho_solve(f, b) if kind == "chol" else f @ b
             return x.reshape(Bx.shape)
         X = np.zeros_like(Bx)
-        R = self._smooth(lvl, X, Bx, Bx)
+        R = self._smooth(lvl, X, Bx, True)
         X += hier.P[lvl] @ self._cycle(lvl + 1, hier.R[lvl] @ R)
-        self._smooth(lvl, X, Bx, Bx - self._apply(lvl, X))
+        self._smooth(lvl, X, Bx - self._apply(lvl, X), False)
         return X
 
     def _vcycle_flat(self, r):
