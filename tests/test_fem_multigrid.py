@@ -42,8 +42,14 @@ def test_galerkin_coarse_operators_are_exact_triple_products():
     shape = (9, 6)  # odd sizes: aggregates of 1 or 2 pixels at the far border
     hier = multigrid.grid_hierarchy(shape, max_coarse=4)
     assert len(hier.K) >= 3
-    for lvl, P in enumerate(hier.P):
+    assert abs(hier.K[0] - grid.grid_stiffness(shape)).max() <= 1e-15
+    for lvl in range(len(hier.K) - 1):
+        P = hier.prolongation(lvl)
         ref = (P.T @ hier.K[lvl] @ P).toarray()
+        X = np.random.default_rng(lvl).normal(size=(P.shape[0], 3))
+        np.testing.assert_allclose(hier.restrict(lvl, X), P.T @ X, rtol=1e-14, atol=1e-14)
+        E = X[:P.shape[1]]
+        np.testing.assert_array_equal(hier.prolong(lvl, E), P @ E)
         assert np.abs(hier.K[lvl + 1].toarray() - ref).max() <= 1e-13
         # M-matrix with zero row sums at every level (the smoother's spectral bound rests on it)
         Kc = hier.K[lvl + 1].toarray()

@@ -64,46 +64,117 @@ DEFAULT_MAX_COARSE = 64
 _LAMBDA_MAX = 2.0
 
 
+def _aggregation_1d(n: int) -> sp.csr_matrix:
+    """``(n, ceil(n/2))`` piecewise-constant prolongation of a line (pairs of nodes)."""
+    nc = (n + 1) // 2
+    return sp.csr_matrix((np.ones(n), (np.arange(n), np.arange(n) // 2)), shape=(n, nc))
+
+
+def _diagonals(A: sp.spmatrix) -> np.ndarray:
+    """``(3, n)`` diagonals of a tridiagonal matrix (row ``d + 1``: entry ``(i, i + d)``)."""
+    n = A.shape[0]
+    d = np.zeros((3, n))
+    d[0, 1:] = A.diagonal(-1)
+    d[1] = A.diagonal(0)
+    d[2, :-1] = A.diagonal(1)
+    return d
+
+
+def _kron_sum_dia(terms, h: int, w: int) -> sp.dia_matrix:
+    """DIA matrix of ``Σ A_y ⊗ B_x`` (9 diagonals) from tridiagonal 1-D factors.
+
+    ``terms``: list of ``(ay (3, h), bx (3, w))`` diagonals.  DIA stores
+    9 values per node and no indices (72 bytes per pixel against 108 for
+    CSR) and its product is the faster one on the 9-point pattern.
+    """
+    n = h * w
+    diags: dict[int, np.ndarray] = {}
+    for a, dr in enumerate((-1, 0, 1)):
+        for b, dc in enumerate((-1, 0, 1)):
+            off = dr * w + dc
+            val = np.zeros((h, w))
+            for ay, bx in terms:
+                val += ay[a][:, None] * bx[b][None, :]
+            flat = val.ravel()
+            # DIA convention: data[k, i + off] = A[i, i + off]; on grids 1 or 2 wide two
+            # (dr, dc) share an offset on disjoint rows (the 1-D factors vanish elsewhere)
+            d = diags.setdefault(off, np.zeros(n))
+            if off >= 0:
+                d[off:] += flat[:n - off]
+            else:
+                d[:n + off] += flat[-off:]
+    offsets = sorted(diags)
+    data = np.stack([diags[o] for o in offsets])
+    return sp.dia_matrix((data, np.array(offsets)), shape=(n, n))
+
+
 @dataclass(frozen=True)
 class GridHierarchy:
     """Grid-only part of the multigrid hierarchy (shared by every linearisation).
+
+    The stiffness of every level is a Kronecker sum ``My ⊗ Kx + Ky ⊗ Mx`` of
+    tridiagonal 1-D factors: the Q1 K on level 0 and, because the 2×2
+    aggregation is itself a Kronecker product ``P = Py ⊗ Px``, the Galerkin
+    ``Pᵀ K P = (PyᵀMyPy) ⊗ (PxᵀKxPx) + (PyᵀKyPy) ⊗ (PxᵀMxPx)`` below.  Only the
+    1-D factors are computed; each level's K is stored in DIA form.
 
     Attributes
     ----------
     shapes : list of (h, w)
         Level grids, finest first.
-    K : list of (n_l, n_l) CSR
-        Stiffness of each level: the exact Q1 K on level 0, ``Pᵀ K P`` below.
+    K : list of (n_l, n_l) DIA matrices
+        Stiffness of each level.
     K_diag : list of (n_l,) arrays
-    P, R : list of CSR
-        Aggregation prolongation ``(n_l, n_{l+1})`` and restriction ``R = Pᵀ``.
     """
 
     shapes: list
     K: list
     K_diag: list
-    P: list
-    R: list
+
+    def restrict(self, lvl: int, X: np.ndarray) -> np.ndarray:
+        """``Pᵀ X``: sums over the 2×2 aggregates of level ``lvl`` (X ``(n_l, k)``)."""
+        h, w = self.shapes[lvl]
+        hc, wc = self.shapes[lvl + 1]
+        Y = X.reshape(h, w, -1)
+        Z = Y[0:h - 1:2] + Y[1:h:2]
+        if h % 2:
+            Z = np.concatenate([Z, Y[h - 1:]], axis=0)
+        out = Z[:, 0:w - 1:2] + Z[:, 1:w:2]
+        if w % 2:
+            out = np.concatenate([out, Z[:, w - 1:]], axis=1)
+        return out.reshape(hc * wc, -1)
+
+    def prolong(self, lvl: int, E: np.ndarray) -> np.ndarray:
+        """``P E``: piecewise-constant prolongation from level ``lvl + 1`` to ``lvl``."""
+        h, w = self.shapes[lvl]
+        hc, wc = self.shapes[lvl + 1]
+        Y = E.reshape(hc, wc, -1)
+        Y = np.repeat(np.repeat(Y, 2, axis=0)[:h], 2, axis=1)[:, :w]
+        return Y.reshape(h * w, -1)
+
+    def prolongation(self, lvl: int) -> sp.csr_matrix:
+        """``P`` of level ``lvl`` as a sparse matrix (for tests; the cycle uses :meth:`prolong`)."""
+        h, w = self.shapes[lvl]
+        return sp.kron(_aggregation_1d(h), _aggregation_1d(w), format="csr")
 
 
 @functools.lru_cache(maxsize=4)
 def _hierarchy(shape: tuple[int, int], spacing: float, max_coarse: int) -> GridHierarchy:
-    K0 = fgrid.grid_stiffness(shape, spacing=spacing)
-    aggs = fgrid.grid_aggregates(shape, size=2, max_coarse=max_coarse)
-    shapes, Ks, Ps, Rs = [tuple(shape)], [K0], [], []
     h, w = shape
-    for P in aggs:
-        P = P.tocsr()
-        R = P.T.tocsr()
-        Kc = (R @ Ks[-1] @ P).tocsr()
-        Kc.sum_duplicates()
-        Kc.sort_indices()
-        h, w = (h + 1) // 2, (w + 1) // 2
+    Ky, My = fgrid.line_operators(h, spacing)
+    Kx, Mx = fgrid.line_operators(w, spacing)
+    shapes, Ks = [], []
+    while True:
         shapes.append((h, w))
-        Ks.append(Kc)
-        Ps.append(P)
-        Rs.append(R)
-    return GridHierarchy(shapes, Ks, [K.diagonal() for K in Ks], Ps, Rs)
+        terms = [(_diagonals(My), _diagonals(Kx)), (_diagonals(Ky), _diagonals(Mx))]
+        Ks.append(_kron_sum_dia(terms, h, w))
+        if h * w <= max_coarse or min(h, w) < 2:
+            break
+        Py, Px = _aggregation_1d(h), _aggregation_1d(w)
+        Ky, My = Py.T @ Ky @ Py, Py.T @ My @ Py
+        Kx, Mx = Px.T @ Kx @ Px, Px.T @ Mx @ Px
+        h, w = Py.shape[1], Px.shape[1]
+    return GridHierarchy(shapes, Ks, [K.diagonal() for K in Ks])
 
 
 def grid_hierarchy(shape, *, spacing: float = 1.0,
@@ -122,7 +193,8 @@ def _block_diagonal(D: np.ndarray) -> sp.bsr_matrix:
     ``D[k] @ X[k]`` available (compiled; 2.5× faster than ``np.einsum``).
     """
     n, c, _ = D.shape
-    return sp.bsr_matrix((D, np.arange(n), np.arange(n + 1)), shape=(c * n, c * n), copy=False)
+    idx = np.arange(n + 1, dtype=np.int32)
+    return sp.bsr_matrix((D, idx[:-1], idx), shape=(c * n, c * n), copy=False)
 
 
 def _block_apply(Dm: sp.bsr_matrix, X: np.ndarray) -> np.ndarray:
@@ -165,6 +237,13 @@ class GridMultigrid:
         on ``[2 / smoothing_range, 2]``; the coarse levels handle the rest.
     max_coarse : int, keyword-only
         The coarsest level, at most this many pixels, is solved densely.
+    coarse_scale : float, keyword-only
+        Over-correction of the coarse-grid correction, in (0, 2).  Piecewise-
+        constant aggregates make the Galerkin regulariser about twice too
+        stiff on smooth modes; scaling the correction by 1.6 cut the CG
+        iterations on data-sparse grids from 20–35 to 15–16 (32²–256², rtol
+        10⁻⁸, tests/test_fem_multigrid.py's blocks on 5 % and 0.01 % of the
+        pixels) and changed nothing where data cover every pixel (10).
 
     Notes
     -----
@@ -175,7 +254,8 @@ class GridMultigrid:
     """
 
     def __init__(self, shape, weights, *, spacing: float = 1.0, degree: int = 1,
-                 smoothing_range: float = 4.0, max_coarse: int = DEFAULT_MAX_COARSE) -> None:
+                 smoothing_range: float = 4.0, max_coarse: int = DEFAULT_MAX_COARSE,
+                 coarse_scale: float = 1.6) -> None:
         w = np.atleast_1d(np.asarray(weights, dtype=np.float64))
         if w.ndim != 1 or w.size < 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"weights must be a 1-D sequence of non-negative numbers, got "
@@ -184,6 +264,9 @@ class GridMultigrid:
             raise ValueError(f"degree must be a positive integer, got {degree!r}")
         if not np.isfinite(smoothing_range) or smoothing_range <= 1:
             raise ValueError(f"smoothing_range must be > 1, got {smoothing_range!r}")
+        if not 0 < coarse_scale < 2:
+            raise ValueError(f"coarse_scale must lie in (0, 2), got {coarse_scale!r}")
+        self.coarse_scale = float(coarse_scale)
         self.hierarchy = grid_hierarchy(shape, spacing=spacing, max_coarse=max_coarse)
         self.shape = self.hierarchy.shapes[0]
         self.weights = w
@@ -218,8 +301,8 @@ class GridMultigrid:
         if not np.all(np.isfinite(blocks)):
             raise ValueError("blocks contain NaN/inf")
         Ds = [blocks]
-        for R in hier.R:
-            Ds.append((R @ Ds[-1].reshape(-1, c * c)).reshape(-1, c, c))
+        for lvl in range(len(hier.K) - 1):
+            Ds.append(hier.restrict(lvl, Ds[-1].reshape(-1, c * c)).reshape(-1, c, c))
         self._D = Ds
         self._Dm = [_block_diagonal(D) for D in Ds]
         wdiag = np.diag(self.weights)
@@ -289,7 +372,10 @@ class GridMultigrid:
             return x.reshape(Bx.shape)
         X = np.zeros_like(Bx)
         R = self._smooth(lvl, X, Bx, True)
-        X += hier.P[lvl] @ self._cycle(lvl + 1, hier.R[lvl] @ R)
+        E = hier.prolong(lvl, self._cycle(lvl + 1, hier.restrict(lvl, R)))
+        if self.coarse_scale != 1.0:
+            E *= self.coarse_scale
+        X += E
         self._smooth(lvl, X, Bx - self._apply(lvl, X), False)
         return X
 
