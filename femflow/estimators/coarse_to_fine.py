@@ -361,54 +361,69 @@ def backwarp_midpoint(u_mid: np.ndarray, v_mid: np.ndarray) -> tuple[np.ndarray,
         Field at the frame-1 pixel centres.
     """
     h, w = u_mid.shape
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    px = xx - 0.5 * u_mid
-    py = yy - 0.5 * v_mid
     out_u = np.full((h, w), np.nan)
     out_v = np.full((h, w), np.nan)
-    # corners of each cell: a=(r,c) b=(r,c+1) c=(r+1,c) d=(r+1,c+1); triangles abd, adc
-    sl = {"a": (slice(0, -1), slice(0, -1)), "b": (slice(0, -1), slice(1, None)),
-          "c": (slice(1, None), slice(0, -1)), "d": (slice(1, None), slice(1, None))}
+    # corners of each cell: a=(r,c) b=(r,c+1) c=(r+1,c) d=(r+1,c+1); triangles abd, adc;
+    # cells in blocks of rows so that the temporaries stay a fraction of the image (the
+    # write order, all abd before all adc, is the unblocked one)
+    rows_per_block = max(1, BACKWARP_BLOCK // w)
     for tri in (("a", "b", "d"), ("a", "d", "c")):
-        X = [px[sl[k]].ravel() for k in tri]
-        Y = [py[sl[k]].ravel() for k in tri]
-        U = [u_mid[sl[k]].ravel() for k in tri]
-        V = [v_mid[sl[k]].ravel() for k in tri]
-        x0 = np.ceil(np.minimum(np.minimum(X[0], X[1]), X[2]))
-        y0 = np.ceil(np.minimum(np.minimum(Y[0], Y[1]), Y[2]))
-        x1 = np.floor(np.maximum(np.maximum(X[0], X[1]), X[2]))
-        y1 = np.floor(np.maximum(np.maximum(Y[0], Y[1]), Y[2]))
-        det = (Y[1] - Y[2]) * (X[0] - X[2]) + (X[2] - X[1]) * (Y[0] - Y[2])
-        ok = np.abs(det) > 1e-12
-        span = int(max(np.max(x1 - x0, initial=0), np.max(y1 - y0, initial=0))) + 1
-        for oy in range(span):
-            for ox in range(span):
-                gx, gy = x0 + ox, y0 + oy
-                cand = ok & (gx <= x1) & (gy <= y1) & (gx >= 0) & (gx <= w - 1) & (gy >= 0) \
-                    & (gy <= h - 1)
-                if not cand.any():
-                    continue
-                idx = np.flatnonzero(cand)
-                qx, qy = gx[idx], gy[idx]
-                x_0, x_1, x_2 = X[0][idx], X[1][idx], X[2][idx]
-                y_0, y_1, y_2 = Y[0][idx], Y[1][idx], Y[2][idx]
-                l0 = ((y_1 - y_2) * (qx - x_2) + (x_2 - x_1) * (qy - y_2)) / det[idx]
-                l1 = ((y_2 - y_0) * (qx - x_2) + (x_0 - x_2) * (qy - y_2)) / det[idx]
-                l2 = 1.0 - l0 - l1
-                tol = -1e-10
-                inside = (l0 >= tol) & (l1 >= tol) & (l2 >= tol)
-                if not inside.any():
-                    continue
-                idx, l0, l1, l2 = idx[inside], l0[inside], l1[inside], l2[inside]
-                r, c = qy[inside].astype(int), qx[inside].astype(int)
-                out_u[r, c] = l0 * U[0][idx] + l1 * U[1][idx] + l2 * U[2][idx]
-                out_v[r, c] = l0 * V[0][idx] + l1 * V[1][idx] + l2 * V[2][idx]
+        for r0 in range(0, h - 1, rows_per_block):
+            _backwarp_triangles(u_mid, v_mid, tri, r0, min(h - 1, r0 + rows_per_block),
+                                out_u, out_v)
     missing = ~np.isfinite(out_u)
     if missing.any():
         fu, fv = _fixed_point_backwarp(u_mid, v_mid, where=missing)
         out_u[missing] = fu
         out_v[missing] = fv
     return out_u, out_v
+
+
+#: cells per block of the back-warp's triangle loop (bounds its temporaries)
+BACKWARP_BLOCK = 1 << 17
+
+
+def _backwarp_triangles(u_mid, v_mid, tri, r0: int, r1: int, out_u, out_v) -> None:
+    """Write the moved triangles ``tri`` of cell rows ``r0 … r1-1`` into ``out_u, out_v``."""
+    h, w = u_mid.shape
+    um, vm = u_mid[r0:r1 + 1], v_mid[r0:r1 + 1]
+    px = np.arange(w, dtype=np.float64)[None, :] - 0.5 * um
+    py = np.arange(r0, r1 + 1, dtype=np.float64)[:, None] - 0.5 * vm
+    sl = {"a": (slice(0, -1), slice(0, -1)), "b": (slice(0, -1), slice(1, None)),
+          "c": (slice(1, None), slice(0, -1)), "d": (slice(1, None), slice(1, None))}
+    X = [px[sl[k]].ravel() for k in tri]
+    Y = [py[sl[k]].ravel() for k in tri]
+    U = [um[sl[k]].ravel() for k in tri]
+    V = [vm[sl[k]].ravel() for k in tri]
+    x0 = np.ceil(np.minimum(np.minimum(X[0], X[1]), X[2]))
+    y0 = np.ceil(np.minimum(np.minimum(Y[0], Y[1]), Y[2]))
+    x1 = np.floor(np.maximum(np.maximum(X[0], X[1]), X[2]))
+    y1 = np.floor(np.maximum(np.maximum(Y[0], Y[1]), Y[2]))
+    det = (Y[1] - Y[2]) * (X[0] - X[2]) + (X[2] - X[1]) * (Y[0] - Y[2])
+    ok = np.abs(det) > 1e-12
+    span = int(max(np.max(x1 - x0, initial=0), np.max(y1 - y0, initial=0))) + 1
+    for oy in range(span):
+        for ox in range(span):
+            gx, gy = x0 + ox, y0 + oy
+            cand = ok & (gx <= x1) & (gy <= y1) & (gx >= 0) & (gx <= w - 1) & (gy >= 0) \
+                & (gy <= h - 1)
+            if not cand.any():
+                continue
+            idx = np.flatnonzero(cand)
+            qx, qy = gx[idx], gy[idx]
+            x_0, x_1, x_2 = X[0][idx], X[1][idx], X[2][idx]
+            y_0, y_1, y_2 = Y[0][idx], Y[1][idx], Y[2][idx]
+            l0 = ((y_1 - y_2) * (qx - x_2) + (x_2 - x_1) * (qy - y_2)) / det[idx]
+            l1 = ((y_2 - y_0) * (qx - x_2) + (x_0 - x_2) * (qy - y_2)) / det[idx]
+            l2 = 1.0 - l0 - l1
+            tol = -1e-10
+            inside = (l0 >= tol) & (l1 >= tol) & (l2 >= tol)
+            if not inside.any():
+                continue
+            idx, l0, l1, l2 = idx[inside], l0[inside], l1[inside], l2[inside]
+            r, c = qy[inside].astype(int), qx[inside].astype(int)
+            out_u[r, c] = l0 * U[0][idx] + l1 * U[1][idx] + l2 * U[2][idx]
+            out_v[r, c] = l0 * V[0][idx] + l1 * V[1][idx] + l2 * V[2][idx]
 
 
 def _fixed_point_backwarp(u_mid, v_mid, *, where=None, iterations: int = 30):
@@ -418,9 +433,8 @@ def _fixed_point_backwarp(u_mid, v_mid, *, where=None, iterations: int = 30):
     (all pixels, flattened, when None).
     """
     h, w = u_mid.shape
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     sel = np.ones((h, w), bool) if where is None else where
-    yy, xx = yy[sel], xx[sel]
+    yy, xx = (a.astype(np.float64) for a in np.nonzero(sel))
     u, v = u_mid[sel], v_mid[sel]
     for _ in range(iterations):
         coords = np.array([yy + 0.5 * v, xx + 0.5 * u])

@@ -132,7 +132,9 @@ class SplineWarper:
         self._coeffs = [ndimage.spline_filter(a, order=self.order, mode="nearest")
                         if self.order > 1 else a for a in arrays]
         H, W = self.shape
-        self._rows, self._cols = np.mgrid[0:H, 0:W].astype(np.float64)
+        # pixel coordinates as broadcast row / column vectors (no two full grids per warper)
+        self._rows = np.arange(H, dtype=np.float64)[:, None]
+        self._cols = np.arange(W, dtype=np.float64)[None, :]
 
     def warp(self, dx, dy) -> tuple[list[np.ndarray], np.ndarray]:
         """Return ``([I_k(x + dx, y + dy) for each image], valid)``."""
