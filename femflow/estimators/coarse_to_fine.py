@@ -223,6 +223,8 @@ def coarse_to_fine(
     done = 0
     for level in range(levels - 1, -1, -1):
         f1, f2 = pyr1[level], pyr2[level]
+        if level + 1 < levels:
+            pyr1[level + 1] = pyr2[level + 1] = None  # coarser level done (memory)
         if state["u"].shape != f1.shape:
             state = _prolong_state(state, f1.shape)
         cache: dict = {}
@@ -230,9 +232,13 @@ def coarse_to_fine(
             g1 = filters.prefilter(f1, cutoff)
             g2 = filters.prefilter(f2, cutoff)
             d1 = SplineWarper([_match_smoothing(g1), *filters.gradient(g1)], order=order)
+            del g1
             d2 = SplineWarper([_match_smoothing(g2), *filters.gradient(g2)], order=order)
+            del g2
             for k in range(max_warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr[level], level, cutoff, order)
+                if k == max_warps - 1:
+                    d1 = d2 = None  # last warp of the step: free the splines before the solve
                 ts = time.perf_counter()
                 state, sinfo = solve_level(lin, state, cache)
                 change = _mean_change(lin, state)
@@ -241,6 +247,7 @@ def coarse_to_fine(
                              omega0_fraction=float(1 - lin.valid.mean()), warp=k,
                              change=change)
                 steps.append(sinfo)
+                del lin  # not alive while the next step warps (memory)
                 done += 1
                 if progress is not None:
                     progress(done, total)

@@ -47,7 +47,7 @@ import scipy.sparse as sp
 
 from .._validate import check_positive
 from ..fem import grid as fgrid
-from ..fem import solvers
+from ..fem import multigrid, solvers
 from ..fem.forms.divcurl import grid_divcurl_operators
 from ..flow import Flow
 from ..imaging.warp import warp
@@ -137,7 +137,8 @@ def _level_ops(shape, cache):
         cache["ops"] = dict(
             n=n, D=interleave(dc.D, n), C=interleave(dc.C, n),
             Bd=_interleave_cols(dc.Bd, n), Bc=_interleave_cols(dc.Bc, n),
-            Kv=sp.kron(g.K, sp.eye(2), format="csr"), K=g.K, M=g.M, m=g.m_lumped)
+            Kv=sp.kron(g.K, sp.eye(2), format="csr"), K=g.K, M=g.M, m=g.m_lumped,
+            shape=tuple(shape))
     return cache["ops"]
 
 
@@ -303,15 +304,22 @@ class SecondOrderSolver:
         full = sp.bmat([[A, -lam * ops["Bd"].T, -lam * ops["Bc"].T],
                         [-lam * ops["Bd"], S, None], [-lam * ops["Bc"], None, S]],
                        format="csr")
+        # block-diagonal preconditioner: AMG on the u-block (the Q1 div² + curl² operator has
+        # no K ⊗ I structure: replacing it by λK ⊗ I in a grid multigrid cost 30× more CG
+        # iterations) and the pixel-grid multigrid (fem.multigrid) on the (ξ, ω) block
+        # λM + μK, with λM replaced by the spectrally equivalent lumped λM_L
         if "amg_u" not in cache:
             cache["amg_u"] = solvers.amg(A, block_size=2)
-        if "amg_s" not in cache:
-            cache["amg_s"] = solvers.amg(S)
-        Mu, Ms = cache["amg_u"], cache["amg_s"]
+        if "gmg_s" not in cache:
+            gs = multigrid.GridMultigrid(ops["shape"], [self.smoothness] * 2)
+            gs.update(lam * ops["m"][:, None, None] * np.eye(2)[None])
+            cache["gmg_s"] = gs
+        Mu, Ms = cache["amg_u"], cache["gmg_s"]
 
         def prec(r):
             r = np.asarray(r).ravel()
-            return np.concatenate([Mu @ r[:2 * n], Ms @ r[2 * n:3 * n], Ms @ r[3 * n:]])
+            zs = Ms.vcycle(r[2 * n:].reshape(2, n).T)
+            return np.concatenate([Mu @ r[:2 * n], zs.T.ravel()])
 
         M = spla.LinearOperator(full.shape, matvec=prec, dtype=np.float64)
         b = np.concatenate([rhs_data, np.zeros(2 * n)])

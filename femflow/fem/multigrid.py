@@ -42,7 +42,6 @@ For irregular meshes the general smoothed-aggregation AMG of
 
 from __future__ import annotations
 
-import functools
 import logging
 from dataclasses import dataclass
 
@@ -158,7 +157,6 @@ class GridHierarchy:
         return sp.kron(_aggregation_1d(h), _aggregation_1d(w), format="csr")
 
 
-@functools.lru_cache(maxsize=4)
 def _hierarchy(shape: tuple[int, int], spacing: float, max_coarse: int) -> GridHierarchy:
     h, w = shape
     Ky, My = fgrid.line_operators(h, spacing)
@@ -179,7 +177,12 @@ def _hierarchy(shape: tuple[int, int], spacing: float, max_coarse: int) -> GridH
 
 def grid_hierarchy(shape, *, spacing: float = 1.0,
                    max_coarse: int = DEFAULT_MAX_COARSE) -> GridHierarchy:
-    """Cached :class:`GridHierarchy` of an image grid (2×2 aggregates per level)."""
+    """:class:`GridHierarchy` of an image grid (2×2 aggregates per level).
+
+    Not cached: it costs a few passes over the grid, and a
+    :class:`GridMultigrid` keeps its own for as long as it lives (a cache would
+    hold every pyramid level's hierarchy at once: memory at 2048²).
+    """
     (H, W), spacing = fgrid.check_grid(shape, spacing)
     if int(max_coarse) < 1:
         raise ValueError(f"max_coarse must be a positive integer, got {max_coarse!r}")
@@ -341,27 +344,36 @@ class GridMultigrid:
         if self._D is None:
             raise RuntimeError("GridMultigrid.update(blocks) must be called before solving")
 
-    def _smooth(self, lvl: int, X: np.ndarray, R: np.ndarray, residual: bool) -> np.ndarray | None:
+    def _smooth(self, lvl: int, X: np.ndarray | None, R: np.ndarray,
+                residual: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """Chebyshev block-Jacobi sweeps on level ``lvl``; ``R`` is the residual of X.
 
-        Updates X in place; returns the new residual if ``residual`` (else None).
+        ``X = None`` stands for a zero guess.  Returns the new X (updated in place
+        when given) and, if ``residual``, its residual (else None).  ``R`` itself is
+        never modified; temporaries are reused (memory at the finest level).
         """
         Binv = self._Binv[lvl]
         theta, delta = self._theta, self._delta
         sigma = theta / delta
         rho = 1.0 / sigma
-        d = _block_apply(Binv, R) / theta
+        d = _block_apply(Binv, R)
+        d *= 1.0 / theta
         for k in range(self.degree):
-            X += d
+            if X is None:
+                X = d.copy() if self.degree > 1 else d
+            else:
+                X += d
             last = k + 1 == self.degree
             if last and not residual:
-                return None
-            R = R - self._apply(lvl, d)
+                return X, None
+            Ad = self._apply(lvl, d)
+            R = np.subtract(R, Ad, out=Ad)
             if not last:
                 rho_new = 1.0 / (2.0 * sigma - rho)
-                d = (rho_new * rho) * d + (2.0 * rho_new / delta) * _block_apply(Binv, R)
+                d *= rho_new * rho
+                d += (2.0 * rho_new / delta) * _block_apply(Binv, R)
                 rho = rho_new
-        return R
+        return X, R
 
     def _cycle(self, lvl: int, Bx: np.ndarray) -> np.ndarray:
         hier = self.hierarchy
@@ -370,13 +382,18 @@ class GridMultigrid:
             b = Bx.ravel()
             x = sla.cho_solve(f, b) if kind == "chol" else f @ b
             return x.reshape(Bx.shape)
-        X = np.zeros_like(Bx)
-        R = self._smooth(lvl, X, Bx, True)
-        E = hier.prolong(lvl, self._cycle(lvl + 1, hier.restrict(lvl, R)))
+        X, R = self._smooth(lvl, None, Bx, True)
+        Rc = hier.restrict(lvl, R)
+        del R
+        E = hier.prolong(lvl, self._cycle(lvl + 1, Rc))
+        del Rc
         if self.coarse_scale != 1.0:
             E *= self.coarse_scale
         X += E
-        self._smooth(lvl, X, Bx - self._apply(lvl, X), False)
+        del E
+        AX = self._apply(lvl, X)
+        R = np.subtract(Bx, AX, out=AX)
+        X, _ = self._smooth(lvl, X, R, False)
         return X
 
     def _vcycle_flat(self, r):
