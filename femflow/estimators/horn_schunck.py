@@ -93,17 +93,21 @@ class HornSchunckSolver:
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
         c = self.components
-        weight = fgrid.lumped_mass(shape) * lin.valid.ravel()
-        blocks, rhs = pointwise_data_blocks(lin, weight, c == 3)
         if "mg" not in cache:
             w = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
             cache["mg"] = multigrid.GridMultigrid(shape, w)
         mg = cache["mg"]
+        mg.release()  # the previous linearisation's blocks go before the new ones come
+        weight = fgrid.lumped_mass(shape) * lin.valid.ravel()
+        blocks, rhs = pointwise_data_blocks(lin, weight, c == 3)
+        del weight
         mg.update(blocks)  # only the pointwise blocks change between linearisations
-        x0 = [state["u"], state["v"]]
+        del blocks
+        x0 = np.empty((shape[0] * shape[1], c))
+        x0[:, 0] = state["u"].ravel()
+        x0[:, 1] = state["v"].ravel()
         if c == 3:
-            x0.append(state.get("b", np.zeros(shape)))
-        x0 = np.stack([a.ravel() for a in x0], axis=1)
+            x0[:, 2] = state["b"].ravel() if "b" in state else 0.0
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             x, info = mg.solve(rhs, x0=x0, rtol=self.rtol, maxiter=self.maxiter)

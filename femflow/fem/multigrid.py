@@ -296,6 +296,7 @@ class GridMultigrid:
         block-Jacobi inverses and the coarsest level's dense factor.
         """
         c, hier = self.components, self.hierarchy
+        self.release()
         if blocks is None:
             blocks = np.zeros((self.n, c, c))
         blocks = np.asarray(blocks, dtype=np.float64)
@@ -323,6 +324,17 @@ class GridMultigrid:
             self._coarse = ("chol", sla.cho_factor(A, lower=True))
         except np.linalg.LinAlgError:
             self._coarse = ("pinv", np.linalg.pinv(A, hermitian=True))
+
+    def release(self) -> None:
+        """Drop the data-dependent arrays (blocks, inverses) until the next :meth:`update`.
+
+        Call it before assembling the next linearisation's blocks so that the old and
+        new ones never coexist (memory at 2048²).
+        """
+        self._D = None
+        self._Dm = []
+        self._Binv = []
+        self._coarse = None
 
     # ------------------------------------------------------------------ operators
     def _apply(self, lvl: int, X: np.ndarray) -> np.ndarray:

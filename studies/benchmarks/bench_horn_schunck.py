@@ -20,9 +20,11 @@ Every (pair, tool, size) runs in its own subprocess with OPENBLAS_NUM_THREADS
 = OMP_NUM_THREADS = 1.  The subprocess imports its tool first, builds the
 pair, and then reports for the estimate alone the wall time, the CPU time
 (``time.process_time``: on a shared machine the fairer of the two), the peak
-resident set size (``resource.getrusage(...).ru_maxrss``) and its increase
-over the peak just before the estimate, and the mean endpoint error against
-the truth (4-px border excluded).  Scaling exponent p of ``t ∝ N^p``
+resident set size of the estimate (the kernel's peak counter is reset once the
+pair is built, ``/proc/self/clear_refs``, so the figure includes what is
+resident then — interpreter, libraries, frames and truth — but not the pair's
+generation) and its increase during the estimate, and the mean endpoint error
+against the truth (4-px border excluded).  Scaling exponent p of ``t ∝ N^p``
 (N = pixels, CPU time) by ``np.polyfit(log N, log t, 1)``.
 
 ``python studies/benchmarks/bench_horn_schunck.py [--large]`` writes its
@@ -86,9 +88,30 @@ def _pair(n: int, kind: str = "gentle", seed: int = 0):
     return make_pair((n, n), disp, ppp=0.04, diameter=3.0, noise=2.0, seed=seed)
 
 
+def _reset_peak_rss() -> bool:
+    """Reset the kernel's peak-RSS counter of this process (Linux ≥ 4.0); False if unavailable."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_kib(reset: bool) -> int:
+    """Peak resident set size (KiB): VmHWM since the reset, else ``ru_maxrss`` of the process."""
+    import resource
+
+    if reset:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 def _worker(tool: str, n: int, kind: str = "gentle") -> dict:
     """Run one estimate in this process; return time, memory and accuracy."""
-    import resource
     import time
 
     import femflow as ff
@@ -107,7 +130,8 @@ def _worker(tool: str, n: int, kind: str = "gentle") -> dict:
     pair = _pair(n, kind)
     im1, im2, tu, tv = pair.im1, pair.im2, pair.u, pair.v
     del pair
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    reset = _reset_peak_rss()  # the pair's generation must not count as the estimate's peak
+    before = _peak_rss_kib(reset)
     t0, c0 = time.perf_counter(), time.process_time()
     if tool == "femflow":
         f = ff.estimate(im1, im2, method="horn-schunck")
@@ -121,7 +145,7 @@ def _worker(tool: str, n: int, kind: str = "gentle") -> dict:
         res = peer.openpiv_windef(im1, im2, window_sizes=(64, 32, 16))
         u, v = peer.dense(res, im1.shape)
     seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    peak = _peak_rss_kib(reset)
     sel = np.zeros(im1.shape, bool)
     sel[4:-4, 4:-4] = True
     err = np.hypot(u - tu, v - tv)[sel]
