@@ -173,16 +173,20 @@ def run(*, sizes: tuple = (256, 512, 1024), tools: tuple = TOOLS, pairs: tuple =
         large: bool = False, timeout: float = 3600.0) -> dict:
     """Time and memory of every tool at every size on every pair (one subprocess each).
 
+    ``large`` adds 2048² on the first pair (not for TV-L1).
+
     Returns
     -------
     dict
         ``{"rows": {pair: {tool: {n: record}}}, "exponent": {pair: {tool: p}},
         "sizes": [...]}``; p is fitted to the CPU times.
     """
-    sizes = tuple(sizes) + ((2048,) if large and 2048 not in sizes else ())
     rows: dict = {k: {t: {} for t in tools} for k in pairs}
     for kind in pairs:
-        for n in sizes:
+        # 2048² (``large``) on the first pair only: minutes per run, the scaling is the point
+        kind_sizes = tuple(sizes) + ((2048,) if large and kind == pairs[0]
+                                     and 2048 not in sizes else ())
+        for n in kind_sizes:
             for tool in tools:
                 if tool == "openpiv" and n < OPENPIV_MIN:
                     continue  # windef's spline predictor needs > 3 first-pass windows per axis
@@ -191,7 +195,8 @@ def run(*, sizes: tuple = (256, 512, 1024), tools: tuple = TOOLS, pairs: tuple =
                 rows[kind][tool][n] = _spawn(tool, n, kind, timeout)
     exps = {k: {t: fit_exponent(list(r), [x["cpu"] for x in r.values()])
                 for t, r in rk.items() if len(r) >= 2} for k, rk in rows.items()}
-    return {"rows": rows, "exponent": exps, "sizes": list(sizes)}
+    all_sizes = sorted({n for rk in rows.values() for r in rk.values() for n in r})
+    return {"rows": rows, "exponent": exps, "sizes": all_sizes}
 
 
 def to_markdown(res: dict) -> str:
