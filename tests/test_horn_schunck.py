@@ -217,3 +217,16 @@ def test_estimate_sequence_pairs():
         assert abs(f.u[8:-8, 8:-8].mean() - 0.8) < 0.02 and abs(f.v[8:-8, 8:-8].mean()) < 0.02
     with pytest.raises(ValueError, match="at least 2"):
         list(ff.estimate_sequence(frames[:1]))
+
+
+def test_local_integration_helps_on_noisy_images():
+    """Combined local–global data term (integration=ρ): robust to strong image noise."""
+    lo = flows.LambOseen(center=(63.5, 63.5), circulation=300.0, core_radius=14.0)
+    p = synthetic.make_pair((128, 128), lo, ppp=0.05, noise=20.0, seed=21)
+    m = _interior(p.u.shape, 10)
+    f0 = ff.estimate(p.im1, p.im2)
+    e0 = np.hypot(f0.u - p.u, f0.v - p.v)[m].mean()
+    f = ff.estimate(p.im1, p.im2, integration=3.0)
+    e3 = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
+    assert e3 < e0, (e3, e0)
+    assert f.info["options"]["integration"] == 3.0

@@ -136,6 +136,11 @@ SolveLevel = Callable[[Linearisation, dict, dict], tuple[dict, dict]]
 MASK_MARGIN = 2
 #: fewest pixels at the maximum gray value that count as saturation
 SATURATION_MIN_PIXELS = 8
+#: saturated pixels also take this many neighbouring pixels out of the finest data term
+#: (measured: 0 px keeps dense, overlapping seeding usable — turbulence pair 0.124 px against
+#: 0.147 px with 1 px and 0.198 px with 2 px; a rotation pair 0.0077 against 0.0104 px without
+#: any exclusion)
+SATURATION_MARGIN = 0
 
 
 def _reduce_mask(mask: np.ndarray | None, levels: int) -> list[np.ndarray | None]:
@@ -419,8 +424,8 @@ def saturated(image: np.ndarray) -> np.ndarray | None:
 def _with_saturation(mpyr: list, sat: np.ndarray | None) -> list:
     """Remove saturated pixels from each level's data support.
 
-    Finest level: the saturated pixels and the derivative filters' reach
-    (:data:`MASK_MARGIN`); coarser levels: pixels whose footprint is mostly
+    Finest level: the saturated pixels (and :data:`SATURATION_MARGIN` px
+    around them); coarser levels: pixels whose footprint is mostly
     saturated (reduction by the pyramid filter, > 0.5) — a clipped particle
     top is a small distortion once blurred, not a reason to drop its
     neighbourhood at every scale.
@@ -434,7 +439,8 @@ def _with_saturation(mpyr: list, sat: np.ndarray | None) -> list:
             s = pyramid.reduce(s)
             ok = s <= 0.5
         else:
-            ok = ~ndimage.binary_dilation(sat, iterations=MASK_MARGIN)
+            ok = ~(ndimage.binary_dilation(sat, iterations=SATURATION_MARGIN)
+                   if SATURATION_MARGIN else sat)
         out.append(ok if m is None else m & ok)
     return out
 

@@ -24,6 +24,7 @@ import warnings
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from .._validate import check_positive
 from ..fem import grid as fgrid
@@ -42,11 +43,17 @@ DEFAULT_SMOOTHNESS = 5e-3
 DEFAULT_BRIGHTNESS = 10.0
 
 
-def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool):
+def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
+                          integration: float | None = None):
     """Data-term blocks and right-hand side per node (lumped quadrature).
 
     Returns ``(blocks (N, c, c), rhs (N, c))`` with ``c = 2`` or ``3``; the
     residual is ``Ix u + Iy v − b − r0`` with ``r0 = Ix u0 + Iy v0 − It``.
+    With ``integration = ρ`` every entry is averaged over a Gaussian window
+    of σ = ρ px (the combined local–global data term of Bruhn, Weickert &
+    Schnörr 2005: the motion tensor ``G_ρ * (∇I ∇Iᵀ)`` — least squares over a
+    neighbourhood, as correlation does, which makes the estimate robust to
+    image noise).
     """
     ix = lin.Ix.ravel()
     iy = lin.Iy.ravel()
@@ -55,6 +62,17 @@ def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool):
     gw = g * weight[:, None]
     blocks = gw[:, :, None] * g[:, None, :]
     rhs = gw * r0[:, None]
+    if integration:
+        h, w = lin.shape
+        c = g.shape[1]
+        for i in range(c):
+            rhs[:, i] = ndimage.gaussian_filter(rhs[:, i].reshape(h, w), integration,
+                                                mode="mirror").ravel()
+            for j in range(i, c):
+                e = ndimage.gaussian_filter(blocks[:, i, j].reshape(h, w), integration,
+                                            mode="mirror").ravel()
+                blocks[:, i, j] = e
+                blocks[:, j, i] = e
     return blocks, rhs
 
 
@@ -85,6 +103,7 @@ class HornSchunckSolver:
     brightness: float | None = DEFAULT_BRIGHTNESS
     rtol: float = 1e-3
     maxiter: int = 400
+    integration: float | None = None
 
     @property
     def components(self) -> int:
@@ -99,7 +118,7 @@ class HornSchunckSolver:
         mg = cache["mg"]
         mg.release()  # the previous linearisation's blocks go before the new ones come
         weight = fgrid.lumped_mass(shape) * lin.valid.ravel()
-        blocks, rhs = pointwise_data_blocks(lin, weight, c == 3)
+        blocks, rhs = pointwise_data_blocks(lin, weight, c == 3, self.integration)
         del weight
         mg.update(blocks)  # only the pointwise blocks change between linearisations
         del blocks
@@ -142,6 +161,7 @@ def estimate(
     maxiter: int = 400,
     initial: dict | None = None,
     normalise: float | None = DEFAULT_NORMALISE,
+    integration: float | None = None,
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -182,6 +202,10 @@ def estimate(
     normalise : float or None
         σ (px) of the local contrast normalisation of both frames at every
         pyramid level (default 4); ``None`` = raw gray values (thesis).
+    integration : float or None
+        σ_ρ (px) of the local integration of the data term (combined
+        local–global, :func:`pointwise_data_blocks`); ``None`` = pointwise
+        (thesis).
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -198,7 +222,8 @@ def estimate(
         check_positive(max_displacement, "max_displacement")
     solver = HornSchunckSolver(smoothness=float(smoothness),
                                brightness=None if brightness is None else float(brightness),
-                               rtol=float(rtol), maxiter=int(maxiter))
+                               rtol=float(rtol), maxiter=int(maxiter),
+                               integration=None if not integration else float(integration))
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
                          order=interpolation_order, initial=initial, normalise=normalise,
@@ -209,5 +234,5 @@ def estimate(
     options = dict(smoothness=smoothness, brightness=brightness, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
-                   maxiter=maxiter, normalise=normalise)
+                   maxiter=maxiter, normalise=normalise, integration=integration)
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
