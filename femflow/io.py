@@ -48,8 +48,8 @@ import xarray as xr
 from ._validate import as_points
 from .flow import CONVENTIONS, Flow
 
-__all__ = ["save_flow", "load_flow", "save_points", "load_points", "PointData",
-           "FLOW_SUFFIXES", "POINT_SUFFIXES"]
+__all__ = ["save_flow", "load_flow", "save_series", "save_points", "load_points", "PointData",
+           "Export", "FLOW_SUFFIXES", "POINT_SUFFIXES", "SERIES_SUFFIXES"]
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +59,125 @@ UNITS = "px/frame"
 FORMAT = "femflow-flow-1"
 _MESH_RESERVED = ("u", "v", "displacement", "magnitude", "mask")
 _NC_RESERVED = ("u", "v", "chc", "x", "y", "t")
+SERIES_SUFFIXES = (".nc", ".xdmf")
+
+
+@dataclass(frozen=True)
+class Export:
+    """Physical units and orientation of an exported flow.
+
+    Parameters
+    ----------
+    scale : float or None
+        Length of one pixel in metres (m/px).  ``None`` keeps pixels.
+    dt : float or None
+        Time between the two frames of a pair in seconds (s/frame).
+        ``None`` keeps frame intervals.
+    y_up : bool
+        Write physical axes with ``y`` pointing *up*: the point of pixel
+        (row, col) is ``(col, H - 1 - row) · scale`` and the y velocity is
+        ``−v``, so ParaView's default view (y up) shows the field as the
+        camera image; vorticity changes sign with the axes (positive =
+        counter-clockwise on screen).  ``False`` keeps the image axes
+        (y down, points at ``(col, row)``).
+
+    Notes
+    -----
+    Velocities are ``u · scale / dt``: m/s with both, m/frame with only
+    ``scale``, px/s with only ``dt``.  Vorticity and divergence are divided
+    by ``dt``.  Other fields (brightness, confidence, …) keep their own units.
+    A file written with an ``Export`` is read back by :func:`load_flow` as
+    a :class:`~femflow.Flow` in image axes and px/frame again.
+    """
+
+    scale: float | None = None
+    dt: float | None = None
+    y_up: bool = False
+
+    def __post_init__(self):
+        for name in ("scale", "dt"):
+            val = getattr(self, name)
+            if val is None:
+                continue
+            if isinstance(val, bool) or not isinstance(val, (int, float, np.integer,
+                                                              np.floating)):
+                raise TypeError(f"{name} must be a positive number or None, got "
+                                f"{type(val).__name__}")
+            if not (np.isfinite(val) and val > 0):
+                raise ValueError(f"{name} must be a positive finite number (scale in m/px, dt "
+                                 f"in s/frame), got {val!r}")
+            object.__setattr__(self, name, float(val))
+        if not isinstance(self.y_up, (bool, np.bool_)):
+            raise TypeError(f"y_up must be True or False, got {self.y_up!r}")
+        object.__setattr__(self, "y_up", bool(self.y_up))
+
+    @property
+    def identity(self) -> bool:
+        return self.scale is None and self.dt is None and not self.y_up
+
+    @property
+    def length_unit(self) -> str:
+        return "m" if self.scale is not None else "px"
+
+    @property
+    def time_unit(self) -> str:
+        return "s" if self.dt is not None else "frame"
+
+    @property
+    def velocity_unit(self) -> str:
+        if self.scale is None and self.dt is None:
+            return UNITS
+        return f"{self.length_unit}/{self.time_unit}"
+
+    @property
+    def velocity_factor(self) -> float:
+        return (self.scale or 1.0) / (self.dt or 1.0)
+
+    def coords(self, shape) -> tuple[np.ndarray, np.ndarray]:
+        """(W,), (H,) physical x of each column and y of each row."""
+        h, w = shape
+        s = self.scale or 1.0
+        ys = (h - 1 - np.arange(h, dtype=np.float64)) if self.y_up else np.arange(
+            h, dtype=np.float64)
+        return np.arange(w, dtype=np.float64) * s, ys * s
+
+    def velocity(self, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Image (u, v) in px/frame -> physical (U, V)."""
+        f = self.velocity_factor
+        return u * f, (-v if self.y_up else v) * f
+
+    def image_velocity(self, U: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Physical (U, V) -> image (u, v) in px/frame (inverse of :meth:`velocity`)."""
+        f = self.velocity_factor
+        return U / f, (-V if self.y_up else V) / f
+
+    def rate(self, a: np.ndarray, *, pseudo: bool) -> np.ndarray:
+        """A per-frame rate (divergence; vorticity if ``pseudo``) in the exported axes."""
+        out = a / (self.dt or 1.0)
+        return -out if (pseudo and self.y_up) else out
+
+    def to_json(self) -> str:
+        return json.dumps({"scale": self.scale, "dt": self.dt, "y_up": self.y_up,
+                           "velocity_units": self.velocity_unit,
+                           "length_units": self.length_unit, "time_units": self.time_unit})
+
+    @classmethod
+    def from_json(cls, text: str | None) -> Export:
+        if not text:
+            return cls()
+        d = json.loads(text)
+        return cls(scale=d.get("scale"), dt=d.get("dt"), y_up=bool(d.get("y_up", False)))
+
+
+def as_export(export=None, *, scale=None, dt=None, y_up=False) -> Export:
+    """An :class:`Export` from an instance or from the keywords (not both)."""
+    if export is not None:
+        if not isinstance(export, Export):
+            raise TypeError(f"export must be a femflow.io.Export, got {type(export).__name__}")
+        if scale is not None or dt is not None or y_up:
+            raise ValueError("give either export= or scale=/dt=/y_up=, not both")
+        return export
+    return Export(scale=scale, dt=dt, y_up=y_up)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -114,14 +233,23 @@ def _field_arrays(flow: Flow, reserved: tuple[str, ...]) -> dict[str, np.ndarray
     return out
 
 
-def _metadata(flow: Flow) -> dict[str, str]:
+def _metadata(flow: Flow, ex: Export) -> dict[str, str]:
+    conv = CONVENTIONS
+    if not ex.identity:
+        conv = (f"{CONVENTIONS}. EXPORTED IN PHYSICAL UNITS: x = column · scale, "
+                + ("y = (H - 1 - row) · scale (y UP), V = -v · scale/dt, vorticity sign "
+                   "flipped (positive = counter-clockwise on screen)" if ex.y_up else
+                   "y = row · scale (y down), V = v · scale/dt")
+                + f"; scale = {ex.scale} m/px, dt = {ex.dt} s/frame, velocity in "
+                f"{ex.velocity_unit}")
     return {
-        "conventions": CONVENTIONS,
+        "conventions": conv,
         "method": str(flow.info.get("method", "unknown")),
-        "units": UNITS,
+        "units": ex.velocity_unit,
         "femflow_info": _to_json(flow.info),
         "femflow_version": _version(),
         "femflow_format": FORMAT,
+        "femflow_export": ex.to_json(),
     }
 
 
@@ -187,39 +315,54 @@ def _info_from_meta(meta: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- mesh formats
-def _grid_mesh(flow: Flow) -> tuple[meshio.Mesh, list[str], list[str]]:
-    """Image-grid quad mesh with one point per pixel and all point data."""
-    h, w = flow.shape
+def _grid_geometry(shape, ex: Export) -> tuple[np.ndarray, np.ndarray]:
+    """Points (one per pixel, row-major) and quads of the image grid."""
+    h, w = shape
     if min(h, w) < 2:
         raise ValueError(f"a {h} x {w} flow has no quad cells; .vtu/.xdmf need at least 2 x 2 "
                          "pixels (use .npz or .nc)")
-    rows, cols = np.mgrid[0:h, 0:w]
-    points = np.column_stack([cols.ravel(), rows.ravel(), np.zeros(h * w)]).astype(np.float64)
+    xs, ys = ex.coords((h, w))
+    points = np.column_stack([np.tile(xs, h), np.repeat(ys, w), np.zeros(h * w)])
     idx = np.arange(h * w).reshape(h, w)
     quads = np.column_stack([idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(),
                              idx[1:, 1:].ravel(), idx[1:, :-1].ravel()])
+    if ex.y_up:  # keep the quads counter-clockwise in the (y-up) physical axes
+        quads = quads[:, ::-1]
+    return points, quads
+
+
+def _point_data(flow: Flow, ex: Export) -> tuple[dict, list[str], list[str]]:
+    h, w = flow.shape
     fields = _field_arrays(flow, _MESH_RESERVED)
+    U, V = ex.velocity(flow.u, flow.v)
     pd = {
-        "u": flow.u.ravel(),
-        "v": flow.v.ravel(),
-        "displacement": np.column_stack([flow.u.ravel(), flow.v.ravel(), np.zeros(h * w)]),
-        "magnitude": flow.magnitude.ravel(),
+        "u": U.ravel(),
+        "v": V.ravel(),
+        "displacement": np.column_stack([U.ravel(), V.ravel(), np.zeros(h * w)]),
+        "magnitude": np.hypot(U, V).ravel(),
     }
     derived = []
     for name, fn in (("vorticity", flow.vorticity), ("divergence", flow.divergence)):
         key = name if name not in fields else name + "_fd"
-        pd[key] = fn().ravel()
+        pd[key] = ex.rate(fn(), pseudo=name == "vorticity").ravel()
         derived.append(key)
     for name, a in fields.items():
         pd[name] = a.ravel()
     if flow.mask is not None:
         pd["mask"] = np.asarray(flow.mask, dtype=np.uint8).ravel()
-    return meshio.Mesh(points, [("quad", quads)], point_data=pd), list(fields), derived
+    return pd, list(fields), derived
 
 
-def _save_vtu(flow: Flow, path: Path, compress: bool) -> None:
-    mesh, field_names, derived = _grid_mesh(flow)
-    meta = _metadata(flow)
+def _grid_mesh(flow: Flow, ex: Export) -> tuple[meshio.Mesh, list[str], list[str]]:
+    """Image-grid quad mesh with one point per pixel and all point data."""
+    points, quads = _grid_geometry(flow.shape, ex)
+    pd, field_names, derived = _point_data(flow, ex)
+    return meshio.Mesh(points, [("quad", quads)], point_data=pd), field_names, derived
+
+
+def _save_vtu(flow: Flow, path: Path, compress: bool, ex: Export) -> None:
+    mesh, field_names, derived = _grid_mesh(flow, ex)
+    meta = _metadata(flow, ex)
     fd = {k: _str_to_bytes_array(v) for k, v in meta.items()}
     fd["femflow_fields"] = _str_to_bytes_array(json.dumps(field_names))
     fd["femflow_derived"] = _str_to_bytes_array(json.dumps(derived))
@@ -229,11 +372,11 @@ def _save_vtu(flow: Flow, path: Path, compress: bool) -> None:
     _insert_vtu_field_data(path, fd, _xml_comment(meta))
 
 
-def _save_xdmf(flow: Flow, path: Path, compress: bool) -> None:
+def _save_xdmf(flow: Flow, path: Path, compress: bool, ex: Export) -> None:
     h5py = _h5py()
 
-    mesh, field_names, derived = _grid_mesh(flow)
-    meta = _metadata(flow)
+    mesh, field_names, derived = _grid_mesh(flow, ex)
+    meta = _metadata(flow, ex)
     meshio.write(path, mesh, file_format="xdmf", data_format="HDF",
                  compression="gzip" if compress else None)
     with h5py.File(path.with_suffix(".h5"), "a") as f:
@@ -246,7 +389,13 @@ def _save_xdmf(flow: Flow, path: Path, compress: bool) -> None:
 
 
 def _flow_from_mesh(mesh: meshio.Mesh, meta: dict, shape, path: Path) -> Flow:
-    pts = np.asarray(mesh.points, dtype=np.float64)
+    ex = Export.from_json(meta.get("femflow_export"))
+    pts = np.asarray(mesh.points, dtype=np.float64)[:, :2] / (ex.scale or 1.0)
+    if ex.y_up:
+        if shape is None:
+            raise ValueError(f"{path.name}: a y-up export without its femflow_shape metadata "
+                             "cannot be mapped back to pixels")
+        pts[:, 1] = (int(shape[0]) - 1) - pts[:, 1]
     cols = np.rint(pts[:, 0]).astype(np.int64)
     rows = np.rint(pts[:, 1]).astype(np.int64)
     if (np.abs(pts[:, 0] - cols).max(initial=0) > 1e-6
@@ -279,6 +428,7 @@ def _flow_from_mesh(mesh: meshio.Mesh, meta: dict, shape, path: Path) -> Flow:
         u, v = grid(d[:, 0]), grid(d[:, 1])
     else:
         raise ValueError(f"{path.name}: no 'u'/'v' or 'displacement' point data")
+    u, v = ex.image_velocity(np.asarray(u, np.float64), np.asarray(v, np.float64))
     if "femflow_fields" in meta:
         names = json.loads(meta["femflow_fields"])
     else:  # a foreign file: every scalar point array that is not ours
@@ -318,34 +468,56 @@ def _load_xdmf(path: Path) -> Flow:
 
 
 # --------------------------------------------------------------------------- netCDF
-def _save_nc(flow: Flow, path: Path, compress: bool) -> None:
+def _nc_velocity_unit(ex: Export) -> str:
+    return "pix/dt" if ex.scale is None and ex.dt is None else ex.velocity_unit
+
+
+def _nc_var_attrs(ex: Export, given_mask: bool) -> dict[str, dict]:
+    """Attributes of the pivpy variables u, v, chc (dims y, x, t)."""
+    vu = _nc_velocity_unit(ex)
+    ydir = "up" if ex.y_up else "rows, down"
+    return {
+        "u": {"units": vu, "standard_name": "u_velocity",
+              "long_name": "displacement along x (columns)" if ex.identity else
+              "velocity along x (columns)"},
+        "v": {"units": vu, "standard_name": "v_velocity",
+              "long_name": f"{'displacement' if ex.identity else 'velocity'} along y ({ydir})"},
+        "chc": {"standard_name": "validity_flag", "long_name": "1 = valid (fluid), 0 = masked",
+                "femflow_mask": int(given_mask)},
+    }
+
+
+def _nc_coords(shape, ex: Export, times, time_units: str) -> dict:
+    xs, ys = ex.coords(shape)
+    lu = "pix" if ex.scale is None else "m"
+    return {
+        "x": ("x", xs, {"units": lu, "long_name": "column (pixel centre)"}),
+        "y": ("y", ys, {"units": lu, "long_name": "row (pixel centre, up: (H-1-row)·scale)"
+                        if ex.y_up else "row (pixel centre, down)"}),
+        "t": ("t", np.asarray(times, dtype=np.float64), {"units": time_units}),
+    }
+
+
+def _save_nc(flow: Flow, path: Path, compress: bool, ex: Export) -> None:
     _h5py()  # the h5netcdf engine needs it; fail with the fix before any work
     h, w = flow.shape
     fields = _field_arrays(flow, _NC_RESERVED)
     dims = ("y", "x", "t")
     given = flow.mask is not None
     chc = np.ones((h, w)) if not given else np.asarray(flow.mask, dtype=np.float64)
-    meta = _metadata(flow)
+    meta = _metadata(flow, ex)
+    U, V = ex.velocity(flow.u, flow.v)
+    va = _nc_var_attrs(ex, given)
     data_vars = {
-        "u": (dims, flow.u[:, :, None], {"units": "pix/dt", "standard_name": "u_velocity",
-                                         "long_name": "displacement along x (columns)"}),
-        "v": (dims, flow.v[:, :, None], {"units": "pix/dt", "standard_name": "v_velocity",
-                                         "long_name": "displacement along y (rows, down)"}),
-        "chc": (dims, chc[:, :, None], {"standard_name": "validity_flag",
-                                        "long_name": "1 = valid (fluid), 0 = masked",
-                                        "femflow_mask": int(given)}),
+        "u": (dims, U[:, :, None], va["u"]),
+        "v": (dims, V[:, :, None], va["v"]),
+        "chc": (dims, chc[:, :, None], va["chc"]),
     }
     for name, a in fields.items():
         data_vars[name] = (dims, np.asarray(a, dtype=np.float64)[:, :, None])
-    coords = {
-        "x": ("x", np.arange(w, dtype=np.float64), {"units": "pix",
-                                                    "long_name": "column (pixel centre)"}),
-        "y": ("y", np.arange(h, dtype=np.float64), {"units": "pix",
-                                                    "long_name": "row (pixel centre, down)"}),
-        "t": ("t", np.array([0.0]), {"units": "frame"}),
-    }
+    coords = _nc_coords(flow.shape, ex, [0.0], ex.time_unit)
     attrs = dict(meta)
-    attrs.update({"delta_t": 0.0, "files": []})
+    attrs.update({"delta_t": ex.dt or 0.0, "files": []})
     ds = xr.Dataset(data_vars=data_vars, coords=coords, attrs=attrs)
     enc = {k: {"zlib": True, "complevel": 4} for k in data_vars} if compress else None
     ds.to_netcdf(path, engine="h5netcdf", encoding=enc)
@@ -370,8 +542,14 @@ def _load_nc(path: Path) -> Flow:
 
     meta = {k: str(v) for k, v in ds.attrs.items() if isinstance(v, str)}
     info = _info_from_meta(meta)
+    ex = Export.from_json(meta.get("femflow_export"))
     h, w = ds.sizes["y"], ds.sizes["x"]
-    xs, ys = ds["x"].values, ds["y"].values
+    xs, ys = ds["x"].values / (ex.scale or 1.0), ds["y"].values / (ex.scale or 1.0)
+    if ex.y_up:
+        ys = (h - 1) - ys
+    if ex.scale is not None:  # undo the rounding of the physical coordinates
+        xs = np.where(np.abs(xs - np.rint(xs)) < 1e-6, np.rint(xs), xs)
+        ys = np.where(np.abs(ys - np.rint(ys)) < 1e-6, np.rint(ys), ys)
     if not (np.array_equal(xs, np.arange(w)) and np.array_equal(ys, np.arange(h))):
         warnings.warn(f"{path.name}: coordinates are not the pixel grid 0..W-1, 0..H-1; the "
                       "Flow keeps array order, the coordinates go to info['grid_x'/'grid_y']",
@@ -387,20 +565,22 @@ def _load_nc(path: Path) -> Flow:
     skip = set(_NC_RESERVED) | {"mask"}
     fields = {k: grid(k) for k in ds.data_vars if k not in skip
               and set(ds[k].dims) == {"y", "x"}}
-    return Flow(grid("u"), grid("v"), fields=fields, info=info, mask=mask)
+    u, v = ex.image_velocity(grid("u"), grid("v"))
+    return Flow(u, v, fields=fields, info=info, mask=mask)
 
 
 # --------------------------------------------------------------------------- npz
-def _save_npz(flow: Flow, path: Path, compress: bool) -> None:
+def _save_npz(flow: Flow, path: Path, compress: bool, ex: Export) -> None:
     fields = _field_arrays(flow, ())
-    arrays = {"u": flow.u, "v": flow.v}
+    U, V = ex.velocity(flow.u, flow.v)
+    arrays = {"u": U, "v": V}
     if flow.mask is not None:
         arrays["mask"] = np.asarray(flow.mask, dtype=bool)
     for name, a in fields.items():
         if "/" in name:
             raise ValueError(f"field name {name!r} must not contain '/'")
         arrays["fields/" + name] = a
-    meta = _metadata(flow)
+    meta = _metadata(flow, ex)
     arrays["field_names"] = np.array(json.dumps(list(fields)))
     arrays["info"] = np.array(meta.pop("femflow_info"))
     for k, v in meta.items():
@@ -418,11 +598,14 @@ def _load_npz(path: Path) -> Flow:
         fields = {n: z["fields/" + n] for n in names}
         info = json.loads(str(z["info"])) if "info" in z.files else {}
         mask = z["mask"] if "mask" in z.files else None
-        return Flow(z["u"], z["v"], fields=fields, info=info, mask=mask)
+        ex = Export.from_json(str(z["femflow_export"]) if "femflow_export" in z.files else None)
+        u, v = ex.image_velocity(np.asarray(z["u"], np.float64), np.asarray(z["v"], np.float64))
+        return Flow(u, v, fields=fields, info=info, mask=mask)
 
 
 # --------------------------------------------------------------------------- public API
-def save_flow(flow: Flow, path: str | Path, *, compress: bool = True) -> Path:
+def save_flow(flow: Flow, path: str | Path, *, compress: bool = True, scale: float | None = None,
+              dt: float | None = None, y_up: bool = False, export: Export | None = None) -> Path:
     """Write a :class:`~femflow.Flow`; the format follows the suffix.
 
     Parameters
@@ -436,6 +619,16 @@ def save_flow(flow: Flow, path: str | Path, *, compress: bool = True) -> Path:
         the units ``px/frame`` in its metadata.
     compress : bool
         zlib/gzip-compress the arrays (all formats).
+    scale : float, optional
+        m per px: coordinates in m, velocities ``u · scale / dt``.
+    dt : float, optional
+        s per frame interval: velocities per second, vorticity and
+        divergence in 1/s.  With both: m/s; the units are in the metadata.
+    y_up : bool
+        Physical axes with y pointing up (see :class:`Export`), so that
+        ParaView's default view shows the field as the camera image.
+    export : Export, optional
+        The same three settings as one object (instead of the keywords).
 
     Returns
     -------
@@ -443,12 +636,13 @@ def save_flow(flow: Flow, path: str | Path, *, compress: bool = True) -> Path:
         The path written.
     """
     _check_flow(flow)
+    ex = as_export(export, scale=scale, dt=dt, y_up=y_up)
     path = Path(path)
     suf = _suffix(path, FLOW_SUFFIXES, "save a flow as")
     if not path.parent.exists():
         raise ValueError(f"directory {str(path.parent)!r} does not exist; create it first")
     writer = {".vtu": _save_vtu, ".xdmf": _save_xdmf, ".nc": _save_nc, ".npz": _save_npz}[suf]
-    writer(flow, path, bool(compress))
+    writer(flow, path, bool(compress), ex)
     log.info("wrote %s (%s, %d x %d)", path, suf, *flow.shape)
     return path
 
@@ -464,8 +658,10 @@ def load_flow(path: str | Path) -> Flow:
     Returns
     -------
     Flow
-        ``u``, ``v``, ``fields`` (derived vorticity/divergence are not
-        fields and are recomputed by the Flow), ``info`` (from the JSON
+        ``u``, ``v`` in px/frame and image axes (a file exported with
+        ``scale``/``dt``/``y_up`` is converted back), ``fields`` (derived
+        vorticity/divergence are not fields and are recomputed by the
+        Flow), ``info`` (from the JSON
         metadata; tuples come back as lists) and ``mask``.
     """
     path = Path(path)
@@ -474,6 +670,156 @@ def load_flow(path: str | Path) -> Flow:
         raise FileNotFoundError(f"no such file: {path}")
     reader = {".vtu": _load_vtu, ".xdmf": _load_xdmf, ".nc": _load_nc, ".npz": _load_npz}[suf]
     return reader(path)
+
+
+# --------------------------------------------------------------------------- time series
+class _TimeSeriesWriter(meshio.xdmf.TimeSeriesWriter):
+    """meshio's XDMF time-series writer with the ``.h5`` beside the ``.xdmf``.
+
+    meshio opens ``<stem>.h5`` in the *current directory* (its references in
+    the ``.xdmf`` are relative basenames); this opens it next to the file.
+    """
+
+    def __enter__(self):
+        h5py = _h5py()
+        self.h5_filename = str(self.filename.with_suffix(".h5"))
+        self.h5_file = h5py.File(self.h5_filename, "w")
+        return self
+
+
+def _series_flows(flows):
+    for k, flow in enumerate(flows):
+        _check_flow(flow)
+        yield k, flow
+
+
+def save_series(flows, path: str | Path, *, times, time_units: str | None = None,
+                names=None, compress: bool = True, scale: float | None = None,
+                dt: float | None = None, y_up: bool = False,
+                export: Export | None = None) -> Path:
+    """Write flows on one pixel grid as one time series (one flow in memory at a time).
+
+    Parameters
+    ----------
+    flows : iterable of Flow
+        T flows of equal shape (H, W), consumed once in order (a generator
+        that loads one result at a time keeps memory at one frame).
+    path : str or Path
+        ``.nc``: NetCDF-4 in the pivpy layout, dims ``(y, x, t)``, the same
+        variables and attributes as :func:`save_flow` writes for one flow,
+        chunked per time step.  ``.xdmf``: an XDMF temporal collection
+        (+ ``<name>.h5``) with one grid and one step per flow, which
+        ParaView opens as one animated dataset.
+    times : (T,) array_like of float
+        Time of each flow, e.g. the index of its first frame.
+    time_units : str, optional
+        Units of ``times`` (default ``"s"`` with ``dt``, else ``"frame"``).
+    names : sequence of str, optional
+        One label per flow (e.g. the result file), stored as ``files``.
+    compress, scale, dt, y_up, export
+        As in :func:`save_flow`.
+
+    Returns
+    -------
+    Path
+    """
+    ex = as_export(export, scale=scale, dt=dt, y_up=y_up)
+    path = Path(path)
+    suf = _suffix(path, SERIES_SUFFIXES, "save a time series as")
+    if not path.parent.exists():
+        raise ValueError(f"directory {str(path.parent)!r} does not exist; create it first")
+    times = np.asarray(times, dtype=np.float64).ravel()
+    if times.size == 0 or not np.all(np.isfinite(times)):
+        raise ValueError(f"times must be a non-empty array of finite numbers, got {times!r}")
+    if names is not None:
+        names = [str(n) for n in names]
+        if len(names) != times.size:
+            raise ValueError(f"{len(names)} names for {times.size} times; give one per flow")
+    tu = time_units or ex.time_unit
+    writer = _save_series_nc if suf == ".nc" else _save_series_xdmf
+    n = writer(_series_flows(flows), path, times, tu, names, bool(compress), ex)
+    if n != times.size:
+        raise ValueError(f"got {n} flows for {times.size} times; give one time per flow")
+    log.info("wrote %s (%d steps)", path, n)
+    return path
+
+
+def _save_series_nc(flows, path, times, tu, names, compress, ex) -> int:
+    import h5netcdf
+
+    _h5py()
+    n = 0
+    with h5netcdf.File(path, "w") as f:
+        for k, flow in flows:
+            if k >= times.size:
+                raise ValueError(f"more flows than the {times.size} times given")
+            h, w = flow.shape
+            given = flow.mask is not None
+            if k == 0:
+                shape0 = flow.shape
+                fields0 = list(_field_arrays(flow, _NC_RESERVED))
+                f.dimensions = {"y": h, "x": w, "t": times.size}
+                for name, (dim, data, attrs) in _nc_coords(flow.shape, ex, times, tu).items():
+                    var = f.create_variable(name, (dim,), data=data)
+                    var.attrs.update(attrs)
+                kw = {"chunks": (h, w, 1)}
+                if compress:
+                    kw.update(compression="gzip", compression_opts=4)
+                va = _nc_var_attrs(ex, True)
+                va["chc"]["femflow_mask"] = int(given)
+                for name in ["u", "v", "chc", *fields0]:
+                    var = f.create_variable(name, ("y", "x", "t"), np.float64, fillvalue=np.nan,
+                                            **kw)
+                    var.attrs.update(va.get(name, {}))
+                meta = _metadata(flow, ex)
+                meta["femflow_info"] = _to_json({"first": flow.info})
+                f.attrs.update(meta)
+                f.attrs["delta_t"] = ex.dt or 0.0
+                f.attrs["files"] = json.dumps(names or [])
+            elif flow.shape != shape0:
+                raise ValueError(f"flow {k} has shape {flow.shape}, the first {shape0}; a time "
+                                 "series needs one pixel grid")
+            U, V = ex.velocity(flow.u, flow.v)
+            f.variables["u"][:, :, k] = U
+            f.variables["v"][:, :, k] = V
+            f.variables["chc"][:, :, k] = (np.ones((h, w)) if not given
+                                           else np.asarray(flow.mask, np.float64))
+            for name in fields0:
+                if name in flow.fields:
+                    f.variables[name][:, :, k] = np.asarray(flow.fields[name], np.float64)
+            n = k + 1
+    return n
+
+
+def _save_series_xdmf(flows, path, times, tu, names, compress, ex) -> int:
+    h5py = _h5py()
+    n = 0
+    meta = None
+    with _TimeSeriesWriter(path) as writer:
+        for k, flow in flows:
+            if k >= times.size:
+                raise ValueError(f"more flows than the {times.size} times given")
+            if k == 0:
+                shape0 = flow.shape
+                points, quads = _grid_geometry(flow.shape, ex)
+                writer.write_points_cells(points, [("quad", quads)])
+                meta = _metadata(flow, ex)
+                meta["femflow_info"] = _to_json({"first": flow.info})
+            elif flow.shape != shape0:
+                raise ValueError(f"flow {k} has shape {flow.shape}, the first {shape0}; a time "
+                                 "series needs one pixel grid")
+            pd, _, _ = _point_data(flow, ex)
+            writer.write_data(float(times[k]), point_data=pd)
+            n = k + 1
+    if meta is not None:
+        with h5py.File(path.with_suffix(".h5"), "a") as f:
+            for key, val in meta.items():
+                f.attrs[key] = val
+            f.attrs["femflow_shape"] = np.asarray(shape0, dtype=np.int64)
+            f.attrs["time_units"] = tu
+            f.attrs["files"] = json.dumps(names or [])
+        _insert_comment(path, _xml_comment(meta), "Xdmf")
+    return n
 
 
 # --------------------------------------------------------------------------- particles
