@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import importlib
 
+from .batch import batch
 from .estimators import METHODS, estimate, estimate_sequence
 from .flow import CONVENTIONS, Flow
 
@@ -23,7 +24,7 @@ __version__ = "0.1.0"
 _SUBMODULES = ("imaging", "flows", "fem", "estimators", "ptv", "metrics", "io", "plot", "datasets",
                "cli")
 
-__all__ = ["estimate", "estimate_sequence", "Flow", "METHODS", "CONVENTIONS", *_SUBMODULES]
+__all__ = ["estimate", "estimate_sequence", "batch", "Flow", "METHODS", "CONVENTIONS", *_SUBMODULES]
 
 
 def __getattr__(name):  # lazy sub-packages: `import femflow` stays fast (no pyvista/meshio)

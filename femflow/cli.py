@@ -1,4 +1,4 @@
-"""The ``femflow`` command: estimate, track, synth, demo.
+"""The ``femflow`` command: estimate, batch, track, synth, demo.
 
 Examples::
 
@@ -7,6 +7,10 @@ Examples::
     femflow estimate A.tif B.tif --method cross-correlation --window 64,32,16 --overlap 32,16,8
     femflow synth --flow rotation --size 257 --out pair/
     femflow track p1.csv p2.csv -o tracks.vtu
+    femflow batch "rec/*.tif" -o out/ --format nc --scale 1e-5 --dt 1e-3 --workers 4
+
+Every bad input is answered with one line on stderr and exit status 2; the
+traceback is shown only with ``-v``.
 
 Axes: x = column, y = row pointing down; u along x, v along y, px/frame at
 the frame-1 pixel centres (stated in every file written).
@@ -109,10 +113,15 @@ def _run_estimate(im1, im2, method: str, opts: dict, *, mask=None, quiet=False):
         close()
 
 
-def _write_outputs(flow, out: Path | None, plot: Path | None) -> list[Path]:
+def _export(args) -> dict:
+    return {"scale": getattr(args, "scale", None), "dt": getattr(args, "dt", None),
+            "y_up": bool(getattr(args, "y_up", False))}
+
+
+def _write_outputs(flow, out: Path | None, plot: Path | None, export=None) -> list[Path]:
     written = []
     if out is not None:
-        written.append(flow.save(out))
+        written.append(flow.save(out, **(export or {})))
     if plot is not None:
         from femflow import plot as fplot
 
@@ -137,13 +146,50 @@ def cmd_estimate(args) -> int:
     flow = _run_estimate(im1, im2, args.method, _method_options(args), mask=mask,
                          quiet=args.quiet)
     dt = time.perf_counter() - t0
-    written = _write_outputs(flow, args.output, args.plot)
+    written = _write_outputs(flow, args.output, args.plot, _export(args))
     print(f"{args.method}: {flow.shape[1]}x{flow.shape[0]} px in {dt:.2f} s, "
           f"mean |u| = {flow.magnitude.mean():.4f} px/frame, "
           f"converged = {flow.info.get('converged', True)}")
     for p in written:
         print(f"wrote {p}")
     return 0
+
+
+def cmd_batch(args) -> int:
+    import femflow as ff
+
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        state = {"failed": 0}
+
+        def progress(done, total, name, record):
+            nonlocal bar
+            if bar is None:
+                bar = tqdm(total=total, desc="pairs", unit="pair", file=sys.stderr)
+            state["failed"] += record["status"] != "done"
+            bar.set_postfix(failed=state["failed"], last=name, refresh=False)
+            bar.update(done - bar.n)
+    else:
+        progress = None
+    try:
+        res = ff.batch(args.pattern, args.output, method=args.method, pairing=args.pairing,
+                       format=args.format, workers=args.workers, scheduler=args.scheduler,
+                       as_gray=args.gray, time_series=not args.no_series, progress=progress,
+                       **_export(args), **_method_options(args))
+    finally:
+        if bar is not None:
+            bar.close()
+    pairs = res.manifest["pairs"]
+    print(f"batch {args.method}: {len(pairs)} pairs: {len(res.done)} computed, "
+          f"{len(res.skipped)} finished earlier, {len(res.failed)} failed; "
+          f"manifest {res.outdir / 'manifest.json'}")
+    for name in res.failed:
+        print(f"  failed {name}: {pairs[name].get('error')}", file=sys.stderr)
+    for p in res.series:
+        print(f"wrote {p}")
+    return 0 if not res.failed else 1
 
 
 def _synthetic_flow(name: str, size: int):
@@ -264,22 +310,8 @@ def cmd_track(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from femflow.flow import CONVENTIONS
-
-    p = argparse.ArgumentParser(prog="femflow", description=__doc__.split("\n")[0],
-                                epilog="Conventions: " + CONVENTIONS)
-    p.add_argument("-v", "--verbose", action="store_true", help="log solver progress")
-    sub = p.add_subparsers(dest="command", required=True)
-
-    e = sub.add_parser("estimate", help="dense displacement field of an image pair")
-    e.add_argument("frame1", type=Path)
-    e.add_argument("frame2", type=Path)
-    e.add_argument("--method", default="horn-schunck")
-    e.add_argument("-o", "--output", type=Path, help="result file (.vtu .xdmf .nc .npz)")
-    e.add_argument("--plot", type=Path, help="PNG figure (speed + glyphs)")
-    e.add_argument("--mask", help="mask image (white = fluid)")
-    e.add_argument("--gray", action="store_true", help="convert RGB files to gray values")
+def _add_method_options(e) -> None:
+    """Tuning options shared by estimate and batch."""
     e.add_argument("--smoothness", type=float, help="λ (default 5e-3)")
     e.add_argument("--brightness", type=float, help="μ of the brightness field b (0 = off)")
     e.add_argument("--levels", type=int, help="pyramid levels (default automatic)")
@@ -299,17 +331,72 @@ def build_parser() -> argparse.ArgumentParser:
                    help="cross-correlation: normalised median test threshold (default 2)")
     e.add_argument("--s2n-threshold", dest="s2n_threshold", type=float,
                    help="cross-correlation: reject vectors below this peak ratio")
+
+
+def _add_export_options(e) -> None:
+    e.add_argument("--scale", type=float, help="m per px: coordinates in m, velocity in m/s "
+                   "with --dt")
+    e.add_argument("--dt", type=float, help="s per frame interval: velocities per second")
+    e.add_argument("--y-up", dest="y_up", action="store_true",
+                   help="physical axes with y up (ParaView's default view shows the image)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from femflow.flow import CONVENTIONS
+
+    p = argparse.ArgumentParser(prog="femflow", description=__doc__.split("\n")[0],
+                                epilog="Conventions: " + CONVENTIONS)
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="log solver progress; show the traceback of an error")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
+                        help="log solver progress; show the traceback of an error")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    e = sub.add_parser("estimate", help="dense displacement field of an image pair",
+                       parents=[common])
+    e.add_argument("frame1", type=Path)
+    e.add_argument("frame2", type=Path)
+    e.add_argument("--method", default="horn-schunck")
+    e.add_argument("-o", "--output", type=Path, help="result file (.vtu .xdmf .nc .npz)")
+    e.add_argument("--plot", type=Path, help="PNG figure (speed + glyphs)")
+    e.add_argument("--mask", help="mask image (white = fluid)")
+    e.add_argument("--gray", action="store_true", help="convert RGB files to gray values")
+    _add_method_options(e)
+    _add_export_options(e)
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_estimate)
 
-    d = sub.add_parser("demo", help="estimate a built-in synthetic pair and write results")
+    bt = sub.add_parser("batch", help="every frame pair of a recording (resumable, Dask)",
+                        parents=[common])
+    bt.add_argument("pattern", help='glob of the frames in quotes, e.g. "rec/*.tif" '
+                    "(natural sort)")
+    bt.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    bt.add_argument("--pairing", choices=("consecutive", "pairs"), default="consecutive",
+                    help="(k, k+1) or (0,1),(2,3)… for double-frame cameras")
+    bt.add_argument("--method", default="horn-schunck")
+    bt.add_argument("--format", choices=("nc", "vtu", "xdmf", "npz"), default="nc")
+    bt.add_argument("--workers", type=int, help="local Dask cluster with N worker processes")
+    bt.add_argument("--scheduler", help="address of a running Dask scheduler "
+                    "(tcp://host:8786)")
+    bt.add_argument("--gray", action="store_true", help="convert RGB files to gray values")
+    bt.add_argument("--no-series", dest="no_series", action="store_true",
+                    help="do not write timeseries.nc / timeseries.xdmf")
+    _add_method_options(bt)
+    _add_export_options(bt)
+    bt.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    bt.set_defaults(func=cmd_batch)
+
+    d = sub.add_parser("demo", help="estimate a built-in synthetic pair and write results",
+                       parents=[common])
     d.add_argument("--out", default=".", help="output folder (default: current)")
     d.add_argument("--size", type=int, default=257)
     d.add_argument("--method", default="horn-schunck")
     d.add_argument("-q", "--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)
 
-    s = sub.add_parser("synth", help="write a synthetic particle image pair and its truth")
+    s = sub.add_parser("synth", help="write a synthetic particle image pair and its truth",
+                       parents=[common])
     s.add_argument("--flow", choices=_FLOWS, default="rotation")
     s.add_argument("--size", type=int, default=257)
     s.add_argument("--ppp", type=float, default=0.05, help="particles per pixel")
@@ -320,7 +407,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="synthetic-pair")
     s.set_defaults(func=cmd_synth)
 
-    t = sub.add_parser("track", help="particle tracking over point files (csv/npz) or images")
+    t = sub.add_parser("track", help="particle tracking over point files (csv/npz) or images",
+                       parents=[common])
     t.add_argument("points", nargs="+", help="two files (a pair) or more (a sequence)")
     t.add_argument("-o", "--output", type=Path, help="VTK file of vectors/tracks (.vtp/.vtu)")
     t.add_argument("--smoothness", type=float, help="λ of the P1 smoothness prior (0.1)")
@@ -346,15 +434,34 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    if isinstance(exc, (ValueError, TypeError, OSError)):
+        return text
+    return f"{type(exc).__name__}: {text}"
+
+
 def main(argv=None) -> int:
+    """Run the command; every error is one line on stderr (exit 2), a traceback only with -v."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+    verbose = getattr(args, "verbose", False)
+    logging.basicConfig(level=logging.INFO if verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     try:
         return args.func(args)
-    except (ValueError, TypeError, FileNotFoundError) as exc:
-        print(f"femflow: error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("femflow: interrupted", file=sys.stderr)
+        return 130
+    except SystemExit:
+        raise
+    except Exception as exc:  # noqa: BLE001 - the CLI never shows a traceback without -v
+        if verbose:
+            import traceback
+
+            traceback.print_exc()
+        print(f"femflow: error: {_one_line(exc)}" + ("" if verbose else " (-v for details)"),
+              file=sys.stderr)
         return 2
 
 
