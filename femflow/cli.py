@@ -91,7 +91,7 @@ def _method_options(args) -> dict:
     cc_only = (args.window, args.overlap, args.peak_fit, args.no_deformation, args.no_validation,
                args.median_threshold, args.s2n_threshold)
     if any(a not in (None, False) for a in cc_only):
-        raise SystemExit("--window/--overlap/--peak-fit/--no-deformation/--no-validation/"
+        raise ValueError("--window/--overlap/--peak-fit/--no-deformation/--no-validation/"
                          "--median-threshold/--s2n-threshold apply only to "
                          "--method cross-correlation")
     return opts
@@ -102,7 +102,7 @@ def _run_estimate(im1, im2, method: str, opts: dict, *, mask=None, quiet=False):
     from femflow.estimators import METHODS, _resolve
 
     if method not in METHODS:
-        raise SystemExit(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
+        raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
     fn = _resolve(METHODS, method)
     progress, close = _progress_bar(quiet)
     if "progress" in inspect.signature(fn).parameters and progress is not None:
@@ -134,8 +134,25 @@ def _write_outputs(flow, out: Path | None, plot: Path | None, export=None) -> li
     return written
 
 
+def _check_outputs(args) -> None:
+    """Refuse a bad output path or unit before any work (not after a long estimate)."""
+    from femflow import io
+
+    io.Export(**{k: v for k, v in _export(args).items()})
+    for path, allowed in ((args.output, io.FLOW_SUFFIXES), (args.plot, (".png",))):
+        if path is None:
+            continue
+        if path.suffix.lower() not in allowed:
+            raise ValueError(f"cannot write {path.name!r}: unknown suffix {path.suffix!r}; "
+                             f"supported: {', '.join(allowed)}")
+        if not path.parent.exists():
+            raise ValueError(f"directory {str(path.parent)!r} does not exist; create it first")
+
+
 def cmd_estimate(args) -> int:
     from femflow.imaging import read_image
+
+    _check_outputs(args)
 
     im1 = read_image(args.frame1, as_gray=args.gray)
     im2 = read_image(args.frame2, as_gray=args.gray)
@@ -207,7 +224,7 @@ def _synthetic_flow(name: str, size: int):
         return flows.Sinusoidal(amplitude=2.0, wavelength=size / 4.0)
     if name == "poiseuille":
         return flows.Poiseuille(height=size, dpdx=-1e-3 * (257.0 / size) ** 2, mu=1.0)
-    raise SystemExit(f"unknown flow {name!r}; choose one of {_FLOWS}")
+    raise ValueError(f"unknown flow {name!r}; choose one of {_FLOWS}")
 
 
 def cmd_synth(args) -> int:
@@ -287,7 +304,7 @@ def cmd_track(args) -> int:
                                 ("mask_size", args.mask_size), ("threshold", args.threshold))
               if v is not None}
     if len(args.points) < 2:
-        raise SystemExit("femflow track needs at least two point files or images")
+        raise ValueError("femflow track needs at least two point files or images")
     if len(args.points) == 2:
         res = ptv.track_files(args.points[0], args.points[1], **detect, **opts)
         p1 = res.info["points1"]

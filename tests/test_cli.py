@@ -64,3 +64,66 @@ def test_track_pair_and_sequence_from_point_files(tmp_path, capsys):
     assert cli.main(["track", *paths, "-o", str(tmp_path / "seq.vtu"),
                      "--inlier-step", "0.01"]) == 0
     assert "400 through every frame" in capsys.readouterr().out
+
+
+def _pair(tmp_path):
+    pair = tmp_path / "pair"
+    assert cli.main(["synth", "--flow", "uniform", "--size", "48", "--out", str(pair)]) == 0
+    return pair / "frame1.tif", pair / "frame2.tif"
+
+
+def test_estimate_in_physical_units(tmp_path):
+    f1, f2 = _pair(tmp_path)
+    out = tmp_path / "phys.vtu"
+    assert cli.main(["estimate", str(f1), str(f2), "-o", str(out), "--max-displacement", "4",
+                     "--scale", "1e-4", "--dt", "2e-3", "--y-up", "-q"]) == 0
+    import meshio
+
+    mesh = meshio.read(out)
+    flow = io.load_flow(out)  # read back in px/frame, image axes
+    assert np.allclose(mesh.point_data["u"], flow.u.ravel() * 1e-4 / 2e-3)
+    assert np.allclose(mesh.point_data["v"], -flow.v.ravel() * 1e-4 / 2e-3)
+    assert "m/s" in out.read_text(errors="replace")[:2000]
+
+
+BAD_INPUTS = [
+    lambda t: ["estimate", str(t / "missing1.tif"), str(t / "m2.tif")],
+    lambda t: ["estimate", str(t / "junk.tif"), str(t / "junk.tif")],
+    lambda t: ["estimate", str(t / "pair/frame1.tif"), str(t / "pair/frame2.tif"),
+               "--method", "no-such-method"],
+    lambda t: ["estimate", str(t / "pair/frame1.tif"), str(t / "pair/frame2.tif"),
+               "-o", str(t / "out.csv")],
+    lambda t: ["estimate", str(t / "pair/frame1.tif"), str(t / "pair/frame2.tif"),
+               "--scale", "-1", "-o", str(t / "o.nc")],
+    lambda t: ["estimate", str(t / "pair/frame1.tif"), str(t / "pair/frame2.tif"),
+               "--smoothness", "-3"],
+    lambda t: ["track", str(t / "junk.tif"), str(t / "junk.tif")],
+    lambda t: ["track", str(t / "notes.csv"), str(t / "notes.csv")],
+    lambda t: ["batch", str(t / "none*.tif"), "-o", str(t / "b")],
+    lambda t: ["batch", str(t / "pair/frame*.tif"), "-o", str(t / "b"), "--pairing", "pairs",
+               "--workers", "0"],
+]
+
+
+@pytest.mark.parametrize("make", BAD_INPUTS)
+def test_bad_input_is_one_line_without_traceback(tmp_path, capsys, make):
+    _pair(tmp_path)
+    (tmp_path / "junk.tif").write_bytes(b"\x00garbage" * 10)
+    (tmp_path / "notes.csv").write_text("hello,world\nthis is not,a point set\n")
+    capsys.readouterr()
+    code = cli.main(make(tmp_path))
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("femflow: error: "), err
+    assert "Traceback" not in err
+
+
+def test_verbose_shows_the_traceback(tmp_path, capsys):
+    (tmp_path / "junk.tif").write_bytes(b"\x00garbage" * 10)
+    assert cli.main(["-v", "estimate", str(tmp_path / "junk.tif"),
+                     str(tmp_path / "junk.tif")]) == 2
+    assert "Traceback" in capsys.readouterr().err
+    assert cli.main(["estimate", str(tmp_path / "junk.tif"), str(tmp_path / "junk.tif"),
+                     "-v"]) == 2
+    assert "Traceback" in capsys.readouterr().err

@@ -264,3 +264,98 @@ def test_points_bad_input(tmp_path):
         io.save_points(tmp_path / "a.csv", np.zeros((4, 2)))
     with pytest.raises(ValueError, match=r"need \(4,\)"):
         io.save_points(tmp_path / "a.vtu", np.zeros((4, 2)), point_data={"q": np.zeros(3)})
+
+
+# --------------------------------------------------------------------------- units, series
+@pytest.mark.parametrize("suffix", SUFFIXES)
+@pytest.mark.parametrize("scale,dt,y_up", [(2e-5, 1e-3, True), (1e-4, None, False),
+                                           (None, 0.25, True)])
+def test_physical_units_round_trip(tmp_path, suffix, scale, dt, y_up):
+    f = _flow()
+    p = io.save_flow(f, tmp_path / f"p{suffix}", scale=scale, dt=dt, y_up=y_up)
+    g = io.load_flow(p)
+    assert np.allclose(g.u, f.u, rtol=1e-12, atol=0) and np.allclose(g.v, f.v, rtol=1e-12, atol=0)
+    for k in f.fields:  # other fields keep their own units
+        assert np.array_equal(g.fields[k], f.fields[k])
+    assert np.array_equal(g.mask, f.mask)
+    unit = {(True, True): "m/s", (True, False): "m/frame", (False, True): "px/s"}
+    expect = unit[(scale is not None, dt is not None)]
+    if suffix == ".nc":
+        xr = pytest.importorskip("xarray")
+        with xr.open_dataset(p, engine="h5netcdf") as ds:
+            assert ds["u"].attrs["units"] == expect and ds.attrs["units"] == expect
+            assert ds.attrs["delta_t"] == (dt or 0.0)
+
+
+def test_y_up_export_matches_the_camera_view(tmp_path):
+    """A downward image motion points down on a y-up screen; clockwise stays clockwise."""
+    h, w = 9, 11
+    r, c = np.mgrid[0:h, 0:w]
+    omega = 0.05  # clockwise on the image (y down): vorticity 2Ω > 0 in image axes
+    f = ff.Flow(u=-omega * (r - 4) + 0.0, v=omega * (c - 5) + 1.0)
+    scale, dt = 1e-3, 0.5
+    meshio = pytest.importorskip("meshio")
+    mesh = meshio.read(io.save_flow(f, tmp_path / "y.vtu", scale=scale, dt=dt, y_up=True))
+    pts = mesh.points.reshape(h, w, 3)
+    assert np.allclose(pts[0, :, 1], (h - 1) * scale) and np.allclose(pts[-1, :, 1], 0.0)
+    assert np.allclose(pts[:, 0, 0], 0.0) and np.allclose(pts[:, -1, 0], (w - 1) * scale)
+    disp = mesh.point_data["displacement"].reshape(h, w, 3)
+    assert np.allclose(disp[..., 1], -(f.v * scale / dt))  # v > 0 (down) -> negative y velocity
+    vort = mesh.point_data["vorticity"].reshape(h, w)
+    assert np.allclose(vort[4, 5], -2 * omega / dt)  # clockwise = negative with y up
+    # the quads stay counter-clockwise (positive area) in the y-up axes
+    q = mesh.cells_dict["quad"][0]
+    x, y = mesh.points[q, 0], mesh.points[q, 1]
+    assert 0.5 * np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y) > 0
+
+
+def test_export_bad_input(tmp_path):
+    f = _flow()
+    for bad in (0.0, -1.0, np.nan):
+        with pytest.raises(ValueError, match="positive finite"):
+            io.save_flow(f, tmp_path / "b.nc", scale=bad)
+    with pytest.raises(TypeError, match="positive number"):
+        io.save_flow(f, tmp_path / "b.nc", dt="1ms")
+    with pytest.raises(ValueError, match="not both"):
+        io.save_flow(f, tmp_path / "b.nc", export=io.Export(scale=1.0), dt=2.0)
+
+
+@pytest.mark.parametrize("suffix", [".nc", ".xdmf"])
+def test_series_read_back_by_xarray_meshio_and_vtk(tmp_path, suffix):
+    flows = [_flow(seed=s) for s in range(3)]
+    p = io.save_series(iter(flows), tmp_path / f"s{suffix}", times=[0, 1, 2], dt=0.1, scale=1e-3)
+    if suffix == ".nc":
+        xr = pytest.importorskip("xarray")
+        with xr.open_dataset(p, engine="h5netcdf") as ds:
+            assert ds["u"].dims == ("y", "x", "t") and ds.sizes["t"] == 3
+            for k, f in enumerate(flows):
+                assert np.allclose(ds["u"].isel(t=k).values, f.u * 1e-2)
+                assert np.allclose(ds["brightness"].isel(t=k).values, f.fields["brightness"])
+                assert np.array_equal(ds["chc"].isel(t=k).values == 1, f.mask)
+        return
+    import meshio
+    from vtkmodules.vtkCommonExecutionModel import vtkStreamingDemandDrivenPipeline
+    from vtkmodules.vtkIOXdmf2 import vtkXdmfReader
+
+    with meshio.xdmf.TimeSeriesReader(p) as r:
+        r.read_points_cells()
+        assert r.num_steps == 3
+        for k, f in enumerate(flows):
+            _, pd, _ = r.read_data(k)
+            assert np.allclose(pd["v"], f.v.ravel() * 1e-2)
+    vr = vtkXdmfReader()  # what ParaView uses: one dataset with 3 time steps
+    vr.SetFileName(str(p))
+    vr.UpdateInformation()
+    steps = vr.GetOutputInformation(0).Get(vtkStreamingDemandDrivenPipeline.TIME_STEPS())
+    assert list(steps) == [0.0, 1.0, 2.0]
+
+
+def test_series_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="one pixel grid"):
+        io.save_series([_flow(), _flow(shape=(5, 5))], tmp_path / "s.nc", times=[0, 1])
+    with pytest.raises(ValueError, match="one time per flow"):
+        io.save_series([_flow()], tmp_path / "s.nc", times=[0, 1])
+    with pytest.raises(ValueError, match="suffix"):
+        io.save_series([_flow()], tmp_path / "s.vtu", times=[0])
+    with pytest.raises(TypeError, match="femflow.Flow"):
+        io.save_series([np.zeros((3, 3))], tmp_path / "s.nc", times=[0])
