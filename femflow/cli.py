@@ -358,14 +358,21 @@ def _add_export_options(e) -> None:
                    help="physical axes with y up (ParaView's default view shows the image)")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (``femflow: error: …``) instead of usage + message."""
+
+    def error(self, message: str):
+        self.exit(2, f"femflow: error: {' '.join(message.split())} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from femflow.flow import CONVENTIONS
 
-    p = argparse.ArgumentParser(prog="femflow", description=__doc__.split("\n")[0],
+    p = _Parser(prog="femflow", description=__doc__.split("\n")[0],
                                 epilog="Conventions: " + CONVENTIONS)
     p.add_argument("-v", "--verbose", action="store_true",
                    help="log solver progress; show the traceback of an error")
-    common = argparse.ArgumentParser(add_help=False)
+    common = _Parser(add_help=False)
     common.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS,
                         help="log solver progress; show the traceback of an error")
     sub = p.add_subparsers(dest="command", required=True)

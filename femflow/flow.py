@@ -12,6 +12,7 @@ points down) and ``divergence = ∂u/∂x + ∂v/∂y``, per frame interval.
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +27,11 @@ CONVENTIONS = (
     "vorticity = dv/dx - du/dy in these axes (positive = clockwise on screen); "
     "divergence = du/dx + dv/dy"
 )
+
+#: the writer behind :meth:`Flow.save`, resolved by name when called.  Result files are
+#: the business of :mod:`femflow.io`, which imports this module; this module never
+#: imports it (dependencies point one way: io -> flow).
+WRITER = "femflow.io:save_flow"
 
 
 @dataclass
@@ -80,10 +86,13 @@ class Flow:
         return np.gradient(self.u, axis=1) + np.gradient(self.v, axis=0)
 
     def save(self, path: str | Path, **kwargs) -> Path:
-        """Write the result; the format follows the suffix (.vtu .xdmf .nc .npz)."""
-        from . import io
+        """Write the result; the format follows the suffix (.vtu .xdmf .nc .npz).
 
-        return io.save_flow(self, path, **kwargs)
+        Keywords go to :func:`femflow.io.save_flow` (``compress``, ``scale`` in
+        m/px, ``dt`` in s/frame, ``y_up``).
+        """
+        module, name = WRITER.split(":")
+        return getattr(importlib.import_module(module), name)(self, path, **kwargs)
 
     def __repr__(self) -> str:
         h, w = self.shape

@@ -45,10 +45,10 @@ print(type(p.ren_win).__name__ if hasattr(p, "ren_win") and p.ren_win is not Non
 """
 
 
-@functools.lru_cache(maxsize=1)
-def _probe_offscreen() -> tuple[bool, str]:
-    """Render a tiny scene in a child process (a missing GL library segfaults VTK)."""
-    env = dict(os.environ)
+_VTK_WINDOW = "VTK_DEFAULT_OPENGL_WINDOW"
+
+
+def _run_probe(env: dict) -> tuple[bool, str]:
     try:
         res = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, text=True,
                              timeout=180, env=env, check=False)
@@ -58,6 +58,27 @@ def _probe_offscreen() -> tuple[bool, str]:
         tail = "\n".join((res.stderr or "").strip().splitlines()[-5:])
         return False, f"probe exited with code {res.returncode}: {tail}"
     return True, res.stdout.strip()
+
+
+@functools.lru_cache(maxsize=1)
+def _probe_offscreen() -> tuple[bool, str]:
+    """Render a tiny scene in a child process (a missing GL library segfaults VTK).
+
+    Without a display VTK's default render window is the X one, which first
+    prints "bad X server connection" and then falls back to EGL.  So when no
+    display is set (and the user chose no backend), EGL is tried first and,
+    if it renders, selected for this process through VTK's
+    ``VTK_DEFAULT_OPENGL_WINDOW``; otherwise VTK's own fallback order is kept.
+    """
+    env = dict(os.environ)
+    headless = sys.platform.startswith("linux") and not (env.get("DISPLAY")
+                                                         or env.get("WAYLAND_DISPLAY"))
+    if headless and _VTK_WINDOW not in env:
+        ok, detail = _run_probe(dict(env, **{_VTK_WINDOW: "vtkEGLRenderWindow"}))
+        if ok:
+            os.environ[_VTK_WINDOW] = "vtkEGLRenderWindow"
+            return ok, detail
+    return _run_probe(env)
 
 
 def offscreen_rendering_available() -> bool:

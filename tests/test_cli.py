@@ -127,3 +127,13 @@ def test_verbose_shows_the_traceback(tmp_path, capsys):
     assert cli.main(["estimate", str(tmp_path / "junk.tif"), str(tmp_path / "junk.tif"),
                      "-v"]) == 2
     assert "Traceback" in capsys.readouterr().err
+
+
+def test_argument_errors_are_one_line(capsys):
+    for argv in (["estimate", "a.tif"], ["estimate", "a.tif", "b.tif", "--window", "x,y"],
+                 ["nonsense"], ["batch", "x*.tif"], ["synth", "--size", "big"]):
+        with pytest.raises(SystemExit) as exc:
+            cli.main(argv)
+        assert exc.value.code == 2
+        err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+        assert len(err) == 1 and err[0].startswith("femflow: error: "), err

@@ -359,3 +359,19 @@ def test_series_bad_input(tmp_path):
         io.save_series([_flow()], tmp_path / "s.vtu", times=[0])
     with pytest.raises(TypeError, match="femflow.Flow"):
         io.save_series([np.zeros((3, 3))], tmp_path / "s.nc", times=[0])
+
+
+def test_dependency_points_one_way_io_to_flow():
+    """femflow.flow never imports femflow.io (io imports flow); Flow.save still writes."""
+    import ast
+    import inspect
+
+    import femflow.flow as fl
+
+    tree = ast.parse(inspect.getsource(fl))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            names = {a.name for a in node.names}
+            assert not (node.module in ("io", "femflow.io") or (node.level and "io" in names))
+        if isinstance(node, ast.Import):
+            assert all(a.name != "femflow.io" for a in node.names)

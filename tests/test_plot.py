@@ -184,3 +184,24 @@ def test_missing_offscreen_support_raises_runtime_error_with_fix(tmp_path, monke
     with pytest.raises(RuntimeError, match="libegl") as exc:
         plot.speed_figure(_uniform((8, 8), 1, 0), tmp_path / "s.png")
     assert "libosmesa6" in str(exc.value) and "no EGL" in str(exc.value)
+
+
+def test_no_x_server_warning_without_a_display(tmp_path):
+    """Off-screen without DISPLAY: VTK must not try (and complain about) an X connection."""
+    import os
+    import subprocess
+    import sys
+
+    if not plot.offscreen_rendering_available():
+        pytest.skip("no off-screen rendering on this machine")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("DISPLAY", "WAYLAND_DISPLAY", "VTK_DEFAULT_OPENGL_WINDOW")}
+    code = ("import numpy as np, femflow as ff\n"
+            "from femflow import plot\n"
+            "f = ff.Flow(np.ones((24, 24)), np.zeros((24, 24)))\n"
+            f"plot.speed_figure(f, {str(tmp_path / 's.png')!r}, window_size=(64, 64))\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                         timeout=300, check=False)
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "s.png").stat().st_size > 0
+    assert "X server" not in res.stderr and "WARN" not in res.stderr, res.stderr
