@@ -11,7 +11,7 @@ import numbers
 import numpy as np
 
 __all__ = ["as_image", "as_image_pair", "as_mask", "as_points", "check_positive",
-           "check_range"]
+           "check_range", "available_memory", "check_memory"]
 
 
 def as_image(image, *, name: str = "image", allow_constant: bool = False) -> np.ndarray:
@@ -136,3 +136,54 @@ def as_points(points, *, name: str, dim: int | None = None, min_points: int = 1)
         raise ValueError(f"{name} has {a.shape[0]} particles; need at least {min_points} "
                          f"(a {a.shape[1]}-D Delaunay simplex needs {a.shape[1] + 1})")
     return a
+
+
+_UNITS = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+
+
+def available_memory() -> int | None:
+    """Bytes this process may still allocate: ``FEMFLOW_MEMORY_LIMIT`` if set, else the
+    kernel's MemAvailable (Linux) or the free physical pages; None if unknown."""
+    import os
+
+    limit = os.environ.get("FEMFLOW_MEMORY_LIMIT", "").strip().upper().rstrip("B")
+    if limit:
+        unit = limit[-1] if limit[-1] in _UNITS else ""
+        try:
+            return int(float(limit[:-1] if unit else limit) * _UNITS[unit])
+        except ValueError as exc:
+            raise ValueError(f"FEMFLOW_MEMORY_LIMIT={os.environ['FEMFLOW_MEMORY_LIMIT']!r} is "
+                             "not a size; use e.g. 8G, 500M or a number of bytes") from exc
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _gb(n: float) -> str:
+    return f"{n / 2**30:.3g} GiB" if n >= 2**30 else f"{n / 2**20:.3g} MiB"
+
+
+def check_memory(needed: float, what: str, fix: str) -> None:
+    """Raise ``MemoryError`` *before* a computation that would not fit in memory.
+
+    Parameters
+    ----------
+    needed : float
+        Estimated peak bytes of the computation.
+    what : str
+        What is being computed (named in the message).
+    fix : str
+        What the user can do instead.
+    """
+    avail = available_memory()
+    if avail is not None and needed > avail:
+        raise MemoryError(f"{what} needs about {_gb(needed)} of memory but only {_gb(avail)} "
+                          f"is available; {fix} (FEMFLOW_MEMORY_LIMIT overrides the limit)")

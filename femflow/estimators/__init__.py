@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 import time
 
-from .._validate import as_image_pair, as_mask
+from .._validate import as_image_pair, as_mask, check_memory
 
 __all__ = ["METHODS", "estimate", "estimate_sequence"]
 
@@ -23,6 +23,16 @@ METHODS: dict[str, str] = {
 }
 
 _SEQUENCE_METHODS: dict[str, str] = {}
+
+#: measured peak memory per pixel (bytes; growth of the peak RSS over the estimate at
+#: 256² and 512², uniform flow, default options); the estimate is refused beforehand if
+#: it would not fit.  A method without an entry gets the largest value.
+PEAK_BYTES_PER_PIXEL: dict[str, float] = {
+    "horn-schunck": 2300.0,
+    "cross-correlation": 450.0,
+    "div-curl": 5500.0,
+    "second-order": 8300.0,
+}
 
 
 def _resolve(table: dict[str, str], method: str):
@@ -57,10 +67,21 @@ def estimate(im1, im2, method: str = "horn-schunck", *, mask=None, **options):
     -------
     femflow.Flow
         ``u, v`` in px/frame on the frame-1 pixel grid.
+
+    Raises
+    ------
+    MemoryError
+        before any work, if the measured peak memory per pixel of the method
+        (:data:`PEAK_BYTES_PER_PIXEL`) times the pixel count exceeds the
+        available memory (or ``FEMFLOW_MEMORY_LIMIT``, e.g. ``8G``).
     """
     fn = _resolve(METHODS, method)
     a, b = as_image_pair(im1, im2)
     m = as_mask(mask, a.shape)
+    per_px = PEAK_BYTES_PER_PIXEL.get(method.lower(), max(PEAK_BYTES_PER_PIXEL.values()))
+    check_memory(per_px * a.size, f"{method!r} on a {a.shape[0]} x {a.shape[1]} image",
+                 "crop the region of interest, bin the frames (e.g. 2 x 2) or use "
+                 "method='cross-correlation'")
     t0 = time.perf_counter()
     flow = fn(a, b, mask=m, **options)
     flow.info.setdefault("method", method.lower())
