@@ -335,6 +335,9 @@ def _linearise(d1, d2, u0, v0, mask, level, cutoff, order) -> Linearisation:
                          cutoff=float(cutoff))
 
 
+_MAX_TRIANGLE_SPAN = 16
+
+
 def backwarp_midpoint(u_mid: np.ndarray, v_mid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Move a midpoint field to the frame-1 grid (thesis §4.1.2, Fig. 4.1).
 
@@ -379,8 +382,12 @@ def backwarp_midpoint(u_mid: np.ndarray, v_mid: np.ndarray) -> tuple[np.ndarray,
         x1 = np.floor(np.maximum(np.maximum(X[0], X[1]), X[2]))
         y1 = np.floor(np.maximum(np.maximum(Y[0], Y[1]), Y[2]))
         det = (Y[1] - Y[2]) * (X[0] - X[2]) + (X[2] - X[1]) * (Y[0] - Y[2])
-        ok = np.abs(det) > 1e-12
-        span = int(max(np.max(x1 - x0, initial=0), np.max(y1 - y0, initial=0))) + 1
+        # a moved pixel triangle spans ~1-2 px; one wider than _MAX_TRIANGLE_SPAN comes from
+        # a torn/diverged field and is left to the fixed point (else the raster loop below
+        # runs span² times: a field of 1e6 px hung it)
+        ok = (np.abs(det) > 1e-12) & (x1 - x0 < _MAX_TRIANGLE_SPAN) & (y1 - y0 < _MAX_TRIANGLE_SPAN)
+        span = int(max(np.max(np.where(ok, x1 - x0, 0), initial=0),
+                       np.max(np.where(ok, y1 - y0, 0), initial=0))) + 1
         for oy in range(span):
             for ox in range(span):
                 gx, gy = x0 + ox, y0 + oy
