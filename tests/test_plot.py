@@ -205,3 +205,28 @@ def test_no_x_server_warning_without_a_display(tmp_path):
     assert res.returncode == 0, res.stderr
     assert (tmp_path / "s.png").stat().st_size > 0
     assert "X server" not in res.stderr and "WARN" not in res.stderr, res.stderr
+
+
+def test_y_up_vtu_in_a_default_paraview_view_shows_the_camera_image(tmp_path):
+    """ParaView's default 2-D view (looking along -z, y up) = pyvista's view_xy."""
+    if not plot.offscreen_rendering_available():
+        pytest.skip("no off-screen rendering on this machine")
+    import pyvista as pv
+
+    h, w = 40, 60
+    u = np.zeros((h, w))
+    u[: h // 4, : w // 4] = 1.0  # a top-left block of the camera image
+    path = ff.Flow(u, np.zeros((h, w))).save(tmp_path / "up.vtu", scale=1e-3, y_up=True)
+    p = pv.Plotter(off_screen=True, window_size=(300, 200))
+    try:
+        p.add_mesh(pv.read(path), scalars="u", cmap="gray", clim=(0, 1e-3), lighting=False,
+                   show_scalar_bar=False)
+        p.view_xy()
+        p.enable_parallel_projection()
+        img = np.asarray(p.screenshot(return_img=True))[..., :3].mean(axis=-1)
+    finally:
+        p.close()
+    bright = img > 200
+    rows, cols = np.nonzero(bright)
+    assert rows.size > 0
+    assert rows.mean() < img.shape[0] / 2 and cols.mean() < img.shape[1] / 2  # top left

@@ -9,9 +9,8 @@ processed four ways in one run, one after the other:
    (cluster start-up included, since a user pays it);
 3. a rerun of (1) into the same folder, where every pair is finished (the
    cost of a resume that has nothing to do: globbing, the manifest, the
-   time series);
-4. the same recording with ``time_series=False``, which separates the
-   time-series writing from the per-pair work.
+   time series), once with and once without ``time_series`` — the
+   difference is the cost of writing the netCDF and XDMF time series.
 
 Reported: wall time of each, the serial/Dask ratio, whether the Dask
 fields are bitwise identical to the serial ones, and the median
@@ -67,8 +66,8 @@ def run(*, n_frames: int = 9, size: int = 128, workers: int = 2,
 
     t_serial, r_serial = timed(outdir=tmp / "serial")
     t_resume, r_resume = timed(outdir=tmp / "serial")
+    t_noseries, _ = timed(outdir=tmp / "serial", time_series=False)
     t_dask, r_dask = timed(outdir=tmp / "dask", workers=workers)
-    t_noseries, _ = timed(outdir=tmp / "noseries", time_series=False)
     identical = True
     errors = []
     inner = (slice(8, -8), slice(8, -8))
@@ -81,7 +80,7 @@ def run(*, n_frames: int = 9, size: int = 128, workers: int = 2,
     return {
         "n_pairs": n_pairs, "size": size, "workers": workers, "method": method,
         "serial_s": t_serial, "dask_s": t_dask, "resume_s": t_resume,
-        "no_series_s": t_noseries, "series_s": t_serial - t_noseries,
+        "resume_no_series_s": t_noseries, "series_s": t_resume - t_noseries,
         "speedup": t_serial / t_dask, "identical": identical,
         "resume_skipped": len(r_resume.skipped), "median_endpoint_px": float(np.median(errors)),
         "cpus": os.cpu_count(), "load": os.getloadavg()[0],
@@ -95,7 +94,7 @@ def to_markdown(r: dict) -> str:
         f"| serial, in process | {r['serial_s']:.1f} |\n"
         f"| Dask LocalCluster, {r['workers']} workers (start-up included) | {r['dask_s']:.1f} |\n"
         f"| rerun, everything finished ({r['resume_skipped']} skipped) | {r['resume_s']:.2f} |\n"
-        f"| serial without the time series | {r['no_series_s']:.1f} |\n\n"
+        f"| the same rerun without the time series | {r['resume_no_series_s']:.2f} |\n\n"
         f"Serial / Dask: **{r['speedup']:.2f}×**; Dask fields bitwise identical to serial: "
         f"**{r['identical']}**; time series (netCDF + XDMF) ≈ {r['series_s']:.2f} s; median "
         f"endpoint error {r['median_endpoint_px']:.3f} px.  Machine: {r['cpus']} cores, load "
