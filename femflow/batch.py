@@ -130,7 +130,8 @@ class BatchResult:
 
 
 # --------------------------------------------------------------------------- worker side
-def _estimate_pair(frame1: str, frame2: str, method: str, options: dict, as_gray: bool):
+def _estimate_pair(frame1: str, frame2: str, method: str, options: dict, as_gray: bool,
+                   mask=None):
     """Read two frames and estimate (runs in this process or on a Dask worker).
 
     Returns ``(flow or None, record)``; never raises for a bad pair.
@@ -147,7 +148,7 @@ def _estimate_pair(frame1: str, frame2: str, method: str, options: dict, as_gray
             warnings.simplefilter("always")
             im1 = read_image(frame1, as_gray=as_gray)
             im2 = read_image(frame2, as_gray=as_gray)
-            flow = estimate(im1, im2, method=method, **options)
+            flow = estimate(im1, im2, method=method, mask=mask, **options)
         if not (np.all(np.isfinite(flow.u)) and np.all(np.isfinite(flow.v))):
             raise FloatingPointError("the estimate contains NaN/inf values")
         record["warnings"] = sorted({f"{w.category.__name__}: {w.message}" for w in caught})
@@ -244,9 +245,33 @@ def _check_options(method: str, options: dict) -> None:
 
     if not isinstance(method, str) or method.lower() not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
-    for k in options:
-        if k in ("mask", "progress"):
-            raise ValueError(f"option {k!r} is not supported in a batch")
+    if "progress" in options:
+        raise ValueError("option 'progress' is not supported in a batch; pass "
+                         "progress=callable(done, total, name, record) to batch itself")
+
+
+def _mask_of(mask):
+    """(mask array or None, its identity for the manifest: None or a SHA-256)."""
+    import hashlib
+
+    import numpy as np
+
+    if mask is None:
+        return None, None
+    if isinstance(mask, (str, os.PathLike)):
+        from .imaging import read_image
+
+        mask = read_image(mask, as_gray=True) > 0.5
+    m = np.asarray(mask)
+    if m.ndim != 2 or m.dtype.kind not in "biuf":
+        raise ValueError(f"mask must be a 2-D boolean array or a mask image, got shape "
+                         f"{m.shape} dtype {m.dtype}")
+    if m.dtype != bool:
+        if not np.all(np.isin(m, (0, 1))):
+            raise ValueError("mask must be boolean (True = fluid) or 0/1")
+        m = m.astype(bool)
+    return m, "sha256:" + hashlib.sha256(np.packbits(m).tobytes()
+                                         + str(m.shape).encode()).hexdigest()
 
 
 def _frames_of(pattern) -> list[str]:
@@ -269,7 +294,7 @@ def _frames_of(pattern) -> list[str]:
 def batch(pattern, outdir, *, method: str = "horn-schunck", pairing: str = "consecutive",
           format: str = "nc", workers: int | None = None, scheduler: str | None = None,
           scale: float | None = None, dt: float | None = None, y_up: bool = False,
-          as_gray: bool = False, time_series: bool = True, progress=None,
+          as_gray: bool = False, mask=None, time_series: bool = True, progress=None,
           **options) -> BatchResult:
     """Estimate every frame pair of a recording into ``outdir`` (resumable).
 
@@ -298,6 +323,9 @@ def batch(pattern, outdir, *, method: str = "horn-schunck", pairing: str = "cons
         see :class:`femflow.io.Export`).
     as_gray : bool
         Convert colour frames to gray values.
+    mask : (H, W) bool array or path of a mask image, optional
+        One mask for every pair (True / white = fluid), as in
+        :func:`femflow.estimate`.
     time_series : bool
         Also write ``timeseries.nc`` and ``timeseries.xdmf`` of every
         finished pair.
@@ -328,6 +356,7 @@ def batch(pattern, outdir, *, method: str = "horn-schunck", pairing: str = "cons
     method = str(method).lower() if isinstance(method, str) else method
     _check_options(method, options)
     export = io.Export(scale=scale, dt=dt, y_up=y_up)
+    mask, mask_id = _mask_of(mask)
     frames = _frames_of(pattern)
     pairs = frame_pairs(frames, pairing)
     names = [Path(frames[i]).stem for i, _ in pairs]
@@ -343,7 +372,7 @@ def batch(pattern, outdir, *, method: str = "horn-schunck", pairing: str = "cons
     outdir = Path(outdir)
     outdir.mkdir(parents=True, exist_ok=True)
     config = _json_safe({"method": method, "options": options, "pairing": pairing,
-                         "format": format, "as_gray": bool(as_gray),
+                         "format": format, "as_gray": bool(as_gray), "mask": mask_id,
                          "export": json.loads(export.to_json())})
     mpath = outdir / MANIFEST
     old = {}
@@ -379,7 +408,8 @@ def batch(pattern, outdir, *, method: str = "horn-schunck", pairing: str = "cons
             result.skipped.append(name)
         else:
             entry["status"] = "pending"
-            tasks.append((name, (frames[i], frames[j], method, dict(options), bool(as_gray))))
+            tasks.append((name, (frames[i], frames[j], method, dict(options), bool(as_gray),
+                                 mask)))
         manifest["pairs"][name] = entry
     _write_json_atomic(mpath, manifest)
     log.info("batch: %d pairs, %d finished earlier, %d to do", len(pairs), len(result.skipped),

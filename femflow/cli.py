@@ -193,7 +193,8 @@ def cmd_batch(args) -> int:
     try:
         res = ff.batch(args.pattern, args.output, method=args.method, pairing=args.pairing,
                        format=args.format, workers=args.workers, scheduler=args.scheduler,
-                       as_gray=args.gray, time_series=not args.no_series, progress=progress,
+                       as_gray=args.gray, mask=args.mask, time_series=not args.no_series,
+                       progress=progress,
                        **_export(args), **_method_options(args))
     finally:
         if bar is not None:
@@ -404,6 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--scheduler", help="address of a running Dask scheduler "
                     "(tcp://host:8786)")
     bt.add_argument("--gray", action="store_true", help="convert RGB files to gray values")
+    bt.add_argument("--mask", help="one mask image for every pair (white = fluid)")
     bt.add_argument("--no-series", dest="no_series", action="store_true",
                     help="do not write timeseries.nc / timeseries.xdmf")
     _add_method_options(bt)

@@ -195,3 +195,19 @@ def test_time_series_in_physical_units_read_back(seven, reference, tmp_path):
         a, b = io.load_flow(tmp_path / f"f{k}.vtu"), io.load_flow(reference / f"f{k}.nc")
         assert np.allclose(a.u, b.u, rtol=1e-12, atol=1e-12)
         assert np.allclose(a.v, b.v, rtol=1e-12, atol=1e-12)
+
+
+def test_one_mask_for_every_pair(seven, tmp_path):
+    mask = np.ones(SHAPE, bool)
+    mask[:, :12] = False
+    write_image(tmp_path / "mask.png", mask.astype(float))
+    frames = [str(p) for p in seven[:3]]
+    res = ff.batch(frames, tmp_path / "out", mask=str(tmp_path / "mask.png"), **OPTS)
+    assert res.ok and len(res.done) == 2
+    for name in res.done:
+        flow = io.load_flow(tmp_path / "out" / f"{name}.nc")
+        assert flow.mask is not None and np.array_equal(flow.mask, mask)
+        inner = (slice(6, -6), slice(18, -6))
+        assert abs(np.median(flow.u[inner]) - STEP[0]) < 0.05
+    with pytest.raises(ValueError, match="other settings"):  # another mask: not mixed
+        ff.batch(frames, tmp_path / "out", mask=~mask, **OPTS)
