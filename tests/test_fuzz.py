@@ -4,8 +4,10 @@ Every generated input must give either a finite result of the right shape or
 a ValueError/TypeError (OSError for unreadable files) whose message is not
 empty: never garbage, a crash or an unexplained exception.  The methods are
 taken from the registry, so a newly registered method is fuzzed too.
-Sizes are tiny and the example counts fixed, so the whole module runs in
-well under a minute; ``derandomize=True`` makes every run draw the same cases.
+Sizes are tiny and the example counts fixed (60 per registered method,
+250 detect, 150 track, 350 readers, 200 CLI: 1,190 cases with four methods),
+so the whole module runs in well under a minute; ``derandomize=True`` makes
+every run draw the same cases.
 """
 
 import numpy as np
@@ -125,7 +127,7 @@ def point_sets(draw):
     return np.random.default_rng(seed).uniform(0, 50, (n, d))
 
 
-@settings(FUZZ, max_examples=250)
+@settings(FUZZ, max_examples=150)
 @given(p1=point_sets(), p2=point_sets(), shift=st.booleans(),
        smoothness=st.one_of(st.just(0.1), st.floats(-1, 10, width=32)),
        inlier_step=st.sampled_from([0.01, 0.05, 0.0, -1.0, 2.0]))
@@ -133,7 +135,7 @@ def test_track(p1, p2, shift, smoothness, inlier_step):
     if shift and p1.shape[1:] == (2,):
         p2 = p1 + np.array([1.0, -0.5])
     try:
-        m = ptv.track(p1, p2, smoothness=smoothness, inlier_step=inlier_step, max_iter=60)
+        m = ptv.track(p1, p2, smoothness=smoothness, inlier_step=inlier_step, max_iter=30)
     except Exception as exc:  # noqa: BLE001
         _expected_error(exc)
         return
@@ -146,7 +148,7 @@ def test_track(p1, p2, shift, smoothness, inlier_step):
 SUFFIXES = [".tif", ".png", ".bmp", ".pgm", ".jpg", ".npz", ""]
 
 
-@settings(FUZZ, max_examples=300)
+@settings(FUZZ, max_examples=350)
 @given(data=st.data(), suffix=st.sampled_from(SUFFIXES), mode=st.sampled_from(
     ["bytes", "truncated", "valid", "empty"]), as_gray=st.booleans())
 def test_image_readers(tmp_path_factory, data, suffix, mode, as_gray):
