@@ -219,8 +219,11 @@ def _dask(tasks, run, *, workers, scheduler):
     else:
         client = Client(scheduler)
     try:
-        futures = {}
+        futures, shared = {}, {}
         for name, args in tasks:
+            # an array shared by every pair (the mask) goes to the workers once, not per task
+            args = tuple(shared.setdefault(id(a), client.scatter(a, broadcast=True))
+                         if hasattr(a, "nbytes") else a for a in args)
             fut = client.submit(run, *args, pure=False, key=f"femflow-pair-{name}-"
                                 + uuid.uuid4().hex[:8])
             futures[fut] = name

@@ -129,9 +129,21 @@ def test_dask_scheduler_by_address_gives_identical_fields(seven, reference, tmp_
                                   dashboard_address=None) as cluster:
         res = ff.batch(str(seven[0].parent / "f*.tif"), tmp_path,
                        scheduler=cluster.scheduler_address, **OPTS)
+        mask = np.ones(SHAPE, bool)
+        mask[30:, :] = False  # a mask array, sent to the workers once
+        frames = [str(p) for p in seven[:3]]
+        masked = ff.batch(frames, tmp_path / "m", mask=mask,
+                          scheduler=cluster.scheduler_address, **OPTS)
     assert res.ok and sorted(res.done) == [f"f{k}" for k in range(6)]
     for k in range(6):
         _same_flow(io.load_flow(tmp_path / f"f{k}.nc"), io.load_flow(reference / f"f{k}.nc"))
+    serial = ff.batch(frames, tmp_path / "s", mask=mask, **OPTS)
+    assert masked.ok and serial.ok
+    for name in serial.done:
+        a = io.load_flow(tmp_path / "s" / f"{name}.nc")
+        b = io.load_flow(tmp_path / "m" / f"{name}.nc")
+        _same_flow(a, b)
+        assert np.array_equal(b.mask, mask)
 
 
 def test_local_workers_failing_pair_and_retry(tmp_path, capsys):
@@ -211,3 +223,4 @@ def test_one_mask_for_every_pair(seven, tmp_path):
         assert abs(np.median(flow.u[inner]) - STEP[0]) < 0.05
     with pytest.raises(ValueError, match="other settings"):  # another mask: not mixed
         ff.batch(frames, tmp_path / "out", mask=~mask, **OPTS)
+
