@@ -22,7 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["SolveInfo", "solve_spd", "amg", "StokesSolver"]
+__all__ = ["SolveInfo", "solve_spd", "amg", "StokesSolver", "InnerSolve", "solve_schur_cg"]
 
 logger = logging.getLogger(__name__)
 
@@ -500,3 +500,151 @@ class StokesSolver:
                 stacklevel=2,
             )
         return u, p, info
+
+
+class InnerSolve:
+    """``r ↦ A⁻¹ r`` for the primal block of a Schur complement.
+
+    The inner solves of a Schur-complement CG must act like a fixed linear
+    operator, so they start from zero and run to a tight ``rtol``.  Two
+    engines: AMG-preconditioned CG (``method="amg"``, :func:`amg` hierarchy
+    built once here, memory O(n)) or a sparse LU factorisation
+    (``method="direct"``, SuperLU with a symmetric ordering; exact, factorised
+    once, then two triangular solves per call — far fewer operations per call
+    on 2-D problems whose AMG convergence is poor, at the price of fill-in).
+    Iterations are counted in :attr:`iterations` and the worst residual in
+    :attr:`worst`.
+
+    Parameters
+    ----------
+    A : (n, n) sparse SPD matrix
+    method : {"amg", "direct"}, keyword-only
+    M : LinearOperator, optional, keyword-only
+        Preconditioner for ``method="amg"`` (default :func:`amg` of ``A``).
+    block_size : int, optional, keyword-only
+        Interleaved components of ``A`` for the default AMG.
+    rtol, maxiter : float, int
+        Tolerance and iteration cap of every AMG-CG solve.
+    """
+
+    def __init__(self, A, *, method: str = "amg", M=None, block_size: int | None = None,
+                 rtol: float = 1e-8, maxiter: int = 500) -> None:
+        if method not in ("amg", "direct"):
+            raise ValueError(f"method must be 'amg' or 'direct', got {method!r}")
+        self.A = sp.csr_matrix(A)
+        self.method = method
+        t0 = time.perf_counter()
+        if method == "direct":
+            # SPD: symmetric ordering, diagonal pivots (no partial pivoting needed)
+            self._lu = spla.splu(self.A.tocsc(), permc_spec="MMD_AT_PLUS_A",
+                                 diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            self.M = None
+        else:
+            self.M = amg(self.A, block_size=block_size) if M is None else M
+        self.setup_time = time.perf_counter() - t0
+        self.rtol, self.maxiter = float(rtol), int(maxiter)
+        self.iterations = 0
+        self.calls = 0
+        self.worst = 0.0
+        self.converged = True
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        if self.method == "direct":
+            return self._lu.solve(np.asarray(r, dtype=np.float64))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            x, info = solve_spd(self.A, r, M=self.M, rtol=self.rtol, maxiter=self.maxiter)
+        self.iterations += info.iterations
+        self.worst = max(self.worst, info.residual)
+        self.converged &= info.converged
+        return x
+
+
+def solve_schur_cg(
+    solve_a: Callable[[np.ndarray], np.ndarray],
+    B: sp.spmatrix,
+    f: np.ndarray,
+    g: np.ndarray | None = None,
+    *,
+    y0: np.ndarray | None = None,
+    M: spla.LinearOperator | None = None,
+    rtol: float = 1e-6,
+    maxiter: int = 500,
+) -> tuple[np.ndarray, np.ndarray, SolveInfo]:
+    """Solve ``A x + Bᵀ y = f, B x = g`` by CG on the Schur complement (eq. 5.40).
+
+    ``(B A⁻¹ Bᵀ) y = B A⁻¹ f − g`` is SPD when ``A`` is SPD and ``B`` has full
+    row rank; each CG iteration costs one application of ``solve_a``; then
+    ``x = A⁻¹ (f − Bᵀ y)``.
+
+    Parameters
+    ----------
+    solve_a : callable
+        ``r ↦ A⁻¹ r`` for the SPD primal block (e.g. :class:`InnerSolve`).
+    B : (m, n) sparse
+        Constraint matrix.
+    f : (n,) array
+        Primal right-hand side.
+    g : (m,) array, optional
+        Constraint right-hand side (default 0).
+    y0 : (m,) array, optional, keyword-only
+        Initial multipliers (warm start).
+    M : LinearOperator, optional
+        Preconditioner of the Schur complement (≈ (B A⁻¹ Bᵀ)⁻¹, e.g. scaled inverse
+        lumped masses).
+    rtol, maxiter : float, int
+        Relative residual tolerance of the Schur system and the CG iteration cap.
+
+    Returns
+    -------
+    x : (n,) array
+    y : (m,) array
+    info : SolveInfo
+        Outer CG iterations and the relative Schur residual; ``converged=False``
+        comes with a :class:`RuntimeWarning`.
+    """
+    B = sp.csr_matrix(B)
+    m, n = B.shape
+    f = np.asarray(f, dtype=np.float64)
+    if f.shape != (n,):
+        raise ValueError(f"f must have shape ({n},), got {f.shape}")
+    g = np.zeros(m) if g is None else np.asarray(g, dtype=np.float64)
+    if g.shape != (m,):
+        raise ValueError(f"g must have shape ({m},), got {g.shape}")
+    BT = B.T.tocsr()
+    S = spla.LinearOperator((m, m), matvec=lambda y: B @ solve_a(BT @ np.ravel(y)),
+                            dtype=np.float64)
+    t0 = time.perf_counter()
+    x_f = solve_a(f)
+    rhs = B @ x_f - g
+    bnorm = np.linalg.norm(rhs)
+    iters = 0
+
+    def _count(_yk):
+        nonlocal iters
+        iters += 1
+
+    if bnorm == 0.0:
+        y = np.zeros(m) if y0 is None else np.asarray(y0, dtype=np.float64).copy()
+        if y0 is None:
+            return x_f, y, SolveInfo(0, 0.0, True, "schur-cg", time.perf_counter() - t0)
+    with _single_threaded_blas():
+        y, _ = spla.cg(S, rhs, x0=y0, rtol=rtol, atol=0.0, maxiter=maxiter, M=M,
+                       callback=_count)
+    x = solve_a(f - BT @ y)
+    r = B @ x - g
+    scale = max(bnorm, np.linalg.norm(B @ x_f), 1e-300)
+    res = float(np.linalg.norm(r) / scale)
+    converged = bool(res <= 10.0 * rtol)
+    info = SolveInfo(iters, res, converged, "schur-cg", time.perf_counter() - t0)
+    logger.debug("solve_schur_cg: %s", info)
+    if not converged:
+        warnings.warn(
+            f"solve_schur_cg did not converge: relative constraint residual {res:.3e} > rtol "
+            f"{rtol:.1e} after {iters} iterations; raise maxiter or improve the Schur "
+            "preconditioner",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    return x, y, info

@@ -1,0 +1,422 @@
+"""Vorticity-transport spatio-temporal estimation (thesis §5.4, App. D; METHODS.md §6).
+
+Per frame pair, at one linearisation of the symmetric data term, minimise
+(eq. 5.35) for the *total* field u and the vorticity ω::
+
+    E = ½ ∫_{Ω∖Ω₀} (Ix (u − u0) + Iy (v − v0) + It)² dx
+        + ½ ∫ λ (ω − ω_T)² + κ |∇ω|² dx
+    s.t.  ∇·u = 0,  ∇×u = ω
+
+where ω_T is the vorticity of the previous pair transported over one frame
+interval by :func:`femflow.flows.transport.transport` (Fromm–van Leer +
+Crank–Nicolson, viscosity ν).  With multipliers p, q the optimality system
+is the saddle point (5.36)–(5.38); the augmented Lagrangian (5.39) adds
+``μ (∇·u)(∇·ũ)`` and splits ``λ ω ω̃`` into ``½λ (ω ω̃ + (∇×u)(∇×ũ))``, which
+leaves the minimiser unchanged and makes the primal block
+``A = diag(A_u, A_ω)`` SPD::
+
+    A_u = D_data + ½λ C + μ D          (C: ∫(∇×u)(∇×ũ), D: ∫(∇·u)(∇·ũ))
+    A_ω = ½λ M + κ K
+    B   = [[−Bd, 0], [−Bc, M]]         (rows p, q: ∫ p ∇·ũ, ∫ q (∇×ũ − ω̃))
+    f   = (data rhs, λ M ω_T)
+
+solved by CG on the Schur complement ``B A⁻¹ Bᵀ`` of (p, q) (eq. 5.40;
+:func:`femflow.fem.solvers.solve_schur_cg`) with AMG-preconditioned CG for
+the inner ``A_u⁻¹`` and a factorisation of the constant ``A_ω``.  The relaxed
+model (5.41), ``∇·u = d`` with ``+ μ|d|²``, drops the p constraint and keeps
+``μ ∫(∇·u)²`` as a real penalty (``divergence="relaxed"``; 2-D projections
+of 3-D flows).
+
+Discretisation (thesis Fig. 5.29): Taylor–Hood on a quadrilateral mesh of
+2 × 2-pixel cells, Q2 velocity with one node per pixel and Q1 for ω, p, q on
+every other pixel.  The mesh needs an odd number of pixels per axis: an
+even-sized level is padded by one row/column (replicated data, no data
+term there) and cropped after the solve.  The data term uses the pixel
+(trapezoidal) quadrature at the Q2 nodes, so it is the pointwise 2×2 block
+of Horn–Schunck per pixel.
+
+Coarse-to-fine: the levels coarser than ``vorticity_levels`` are solved by
+Horn–Schunck (their job is to bring the warp within the linear range); the
+vorticity prior acts on the finest level(s).
+
+The sequence driver :func:`estimate_sequence` runs on-line (receding
+horizon: one pair, one prediction, fixed memory per frame) or as a
+forward–backward smoother over a recorded sequence (``mode="smoothing"``).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .._validate import check_positive
+from ..fem import grid as fgrid
+from ..fem import solvers
+from ..flow import Flow
+from ..flows.transport import transport
+from .coarse_to_fine import Linearisation, coarse_to_fine
+from .horn_schunck import DEFAULT_SMOOTHNESS, HornSchunckSolver, pointwise_data_blocks
+
+log = logging.getLogger(__name__)
+
+__all__ = ["TaylorHoodGrid", "taylor_hood_grid", "VorticityTransportSolver", "estimate_pair",
+           "DEFAULT_LAMBDA", "DEFAULT_MU", "DEFAULT_NU", "DEFAULT_KAPPA"]
+
+#: thesis §5.4.3 parameters (gray values in [0, 1], px, frames)
+DEFAULT_LAMBDA = 5e-3
+DEFAULT_MU = 2.5e-3
+DEFAULT_NU = 1.0
+DEFAULT_KAPPA = 5e-4
+
+
+def _odd(n: int) -> int:
+    return n if n % 2 else n + 1
+
+
+@dataclass(frozen=True)
+class TaylorHoodGrid:
+    """Taylor–Hood (Q2–Q1) operators on a pixel grid with 2 × 2-pixel cells.
+
+    Attributes
+    ----------
+    shape : (int, int)
+        Padded (odd) pixel shape ``(Hp, Wp)``; Q2 nodes = pixels.
+    nu, n1 : int
+        Number of velocity dofs (``2 Hp Wp``) and of Q1 nodes
+        (``(Hp+1)/2 · (Wp+1)/2``).
+    iu, iv : (Hp*Wp,) int
+        Velocity dof of the u- and v-component at pixel ``row*Wp + col``.
+    q1_pixels : (n1,) int
+        Pixel of each Q1 node (even rows and columns).
+    C, D : (nu, nu) csr
+        ``∫ (∇×u)(∇×ũ)``, ``∫ (∇·u)(∇·ũ)`` (forms ``curl_curl``, ``div_div``).
+    Bd, Bc : (n1, nu) csr
+        ``∫ (∇·u) q̃``, ``∫ (∇×u) q̃`` (forms ``div_scalar``, ``curl_scalar``).
+    M, K : (n1, n1) csr
+        Q1 mass and stiffness.
+    P1 : (Hp*Wp, n1) csr
+        Bilinear interpolation of a Q1 field to the pixels.
+    """
+
+    shape: tuple[int, int]
+    nu: int
+    n1: int
+    iu: np.ndarray
+    iv: np.ndarray
+    q1_pixels: np.ndarray
+    C: sp.csr_matrix
+    D: sp.csr_matrix
+    Bd: sp.csr_matrix
+    Bc: sp.csr_matrix
+    M: sp.csr_matrix
+    K: sp.csr_matrix
+    P1: sp.csr_matrix
+
+    def velocity_dofs(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Pixel fields ``(Hp, Wp)`` → velocity dof vector ``(nu,)``."""
+        x = np.empty(self.nu)
+        x[self.iu] = u.ravel()
+        x[self.iv] = v.ravel()
+        return x
+
+    def velocity_fields(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Velocity dof vector → pixel fields ``u, v`` ``(Hp, Wp)``."""
+        return x[self.iu].reshape(self.shape), x[self.iv].reshape(self.shape)
+
+    def q1_from_pixels(self, f: np.ndarray) -> np.ndarray:
+        """Pixel field → Q1 nodal values (sampled at the even pixels)."""
+        return f.ravel()[self.q1_pixels]
+
+    def q1_to_pixels(self, w: np.ndarray) -> np.ndarray:
+        """Q1 nodal values → pixel field (bilinear interpolation)."""
+        return (self.P1 @ w).reshape(self.shape)
+
+
+def _line_interpolation(n: int) -> sp.csr_matrix:
+    """Linear interpolation from the ``(n+1)/2`` even nodes to all ``n`` pixels of a line."""
+    i = np.arange(n)
+    lo, hi = i // 2, (i + 1) // 2
+    w = np.where(lo == hi, 1.0, 0.5)
+    rows = np.concatenate([i, i])
+    cols = np.concatenate([lo, hi])
+    data = np.concatenate([np.where(lo == hi, 1.0, w), np.where(lo == hi, 0.0, w)])
+    return sp.csr_matrix((data, (rows, cols)), shape=(n, (n + 1) // 2))
+
+
+@functools.lru_cache(maxsize=4)
+def _th_grid(shape: tuple[int, int]) -> TaylorHoodGrid:
+    from skfem import asm
+
+    from ..fem import forms, meshes, spaces
+
+    Hp, Wp = shape
+    mesh = meshes.image_grid(((Hp + 1) // 2, (Wp + 1) // 2), spacing=2.0)
+    bu, bp = spaces.taylor_hood(mesh)
+    iu = np.empty(Hp * Wp, dtype=np.int64)
+    iv = np.empty(Hp * Wp, dtype=np.int64)
+    for comp, target in zip(bu.split_indices(), (iu, iv), strict=True):
+        xy = np.rint(bu.doflocs[:, comp]).astype(np.int64)
+        target[xy[1] * Wp + xy[0]] = comp
+    q1 = np.rint(bp.doflocs).astype(np.int64)
+    q1_pixels = q1[1] * Wp + q1[0]
+    if not np.array_equal(q1_pixels, (2 * np.arange((Hp + 1) // 2)[:, None] * Wp
+                                      + 2 * np.arange((Wp + 1) // 2)[None, :]).ravel()):
+        raise RuntimeError("unexpected Q1 dof order (expected node k = row*Wc + col)")
+    P1 = sp.kron(_line_interpolation(Hp), _line_interpolation(Wp), format="csr")
+    csr = functools.partial(sp.csr_matrix)
+    return TaylorHoodGrid(
+        shape=(Hp, Wp), nu=bu.N, n1=bp.N, iu=iu, iv=iv, q1_pixels=q1_pixels,
+        C=csr(asm(forms.curl_curl, bu)), D=csr(asm(forms.div_div, bu)),
+        Bd=csr(asm(forms.div_scalar, bu, bp)), Bc=csr(asm(forms.curl_scalar, bu, bp)),
+        M=csr(asm(forms.mass, bp)), K=csr(asm(forms.laplace, bp)), P1=P1)
+
+
+def taylor_hood_grid(shape: tuple[int, int]) -> TaylorHoodGrid:
+    """Cached :class:`TaylorHoodGrid` of an ``(H, W)`` level (padded to odd sizes)."""
+    (H, W), _ = fgrid.check_grid(shape)
+    if H < 3 or W < 3:
+        raise ValueError(f"the Taylor–Hood grid needs at least 3x3 pixels, got {(H, W)}")
+    return _th_grid((_odd(H), _odd(W)))
+
+
+def _pad(a: np.ndarray, shape) -> np.ndarray:
+    ph, pw = shape[0] - a.shape[0], shape[1] - a.shape[1]
+    if not (ph or pw):
+        return a
+    return np.pad(a, ((0, ph), (0, pw)), mode="edge")
+
+
+def _padded_lin(lin: Linearisation, shape) -> Linearisation:
+    if lin.shape == tuple(shape):
+        return lin
+    valid = np.zeros(shape, dtype=bool)
+    valid[: lin.shape[0], : lin.shape[1]] = lin.valid
+    return Linearisation(Ix=_pad(lin.Ix, shape), Iy=_pad(lin.Iy, shape), It=_pad(lin.It, shape),
+                         valid=valid, u0=_pad(lin.u0, shape), v0=_pad(lin.v0, shape),
+                         level=lin.level, cutoff=lin.cutoff)
+
+
+@dataclass
+class VorticityTransportSolver:
+    """Per-level solve of (5.36)/(5.39) plugged into :func:`coarse_to_fine`.
+
+    Parameters
+    ----------
+    omega_pred : (H, W) float or None
+        Predicted vorticity ω_T on the finest level (1/frame); ``None`` = 0.
+    smoothness : float
+        λ, weight of ``(ω − ω_T)²``.
+    augmentation : float
+        μ of the augmented Lagrangian (exact model) or of the divergence
+        penalty (relaxed model, eq. 5.41).
+    vorticity_smoothness : float
+        κ, weight of ``|∇ω|²``.
+    divergence : {"exact", "relaxed"}
+        ∇·u = 0 as a constraint (5.35) or penalised (5.41).
+    vorticity_levels : int
+        Number of finest pyramid levels that use the vorticity prior;
+        coarser levels run Horn–Schunck with ``hs_smoothness``.
+    hs_smoothness : float
+        λ of the coarse-level Horn–Schunck solves.
+    rtol, maxiter : float, int
+        Schur-complement CG tolerance and iteration cap per linearisation.
+    inner_rtol : float
+        Tolerance of the inner AMG-CG solves of ``A_u``.
+    """
+
+    omega_pred: np.ndarray | None = None
+    smoothness: float = DEFAULT_LAMBDA
+    augmentation: float = DEFAULT_MU
+    vorticity_smoothness: float = DEFAULT_KAPPA
+    divergence: str = "exact"
+    vorticity_levels: int = 1
+    hs_smoothness: float = DEFAULT_SMOOTHNESS
+    rtol: float = 1e-5
+    maxiter: int = 300
+    inner_rtol: float = 1e-8
+    schur_augmentation: float = 1.0
+    inner: str = "direct"
+
+    def __post_init__(self):
+        self._hs = HornSchunckSolver(smoothness=self.hs_smoothness, brightness=None)
+
+    def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
+        if lin.level >= self.vorticity_levels:
+            return self._hs(lin, state, cache)
+        return self._saddle(lin, state, cache)
+
+    def _level(self, shape, cache):
+        if "th" not in cache:
+            th = taylor_hood_grid(shape)
+            lam, mu, kap, gam = (self.smoothness, self.augmentation, self.vorticity_smoothness,
+                                 self.schur_augmentation)
+            n1 = th.n1
+            exact = self.divergence == "exact"
+            Bp, Bq = -th.Bd, sp.hstack([-th.Bc, th.M])
+            if exact:
+                B = sp.vstack([sp.hstack([Bp, sp.csr_matrix((n1, n1))]), Bq]).tocsr()
+            else:
+                B = Bq.tocsr()
+            # (5.39) plus γ ∫(∇×u − ω)(∇×ũ − ω̃) [+ γ ∫(∇·u)(∇·ũ)]: zero on the constraint
+            # set, so the minimiser is unchanged; γ ≫ λ, μ makes B A⁻¹ Bᵀ ≈ M/γ
+            Ruu = (0.5 * lam + gam) * th.C + (mu + (gam if exact else 0.0)) * th.D
+            Ruw = -gam * th.Bc.T
+            Rww = (0.5 * lam + gam) * th.M + kap * th.K
+            cache["R"] = sp.bmat([[Ruu, Ruw], [Ruw.T, Rww]], format="csr")
+            m = np.asarray(th.M.sum(axis=1)).ravel()
+            # Schur preconditioner: (B A⁻¹ Bᵀ)⁻¹ ≈ (S₀⁻¹ + γ) M_L⁻¹ with S₀ ≈ diag(M/μ, (4/λ)M),
+            # the data-free low-frequency limit
+            pre = [(mu + gam) / m] if exact else []
+            pre.append((0.25 * lam + gam) / m)
+            pdiag = np.concatenate(pre)
+            cache["th"], cache["B"] = th, B
+            cache["Mschur"] = spla.LinearOperator((B.shape[0],) * 2, matvec=lambda r: pdiag * r,
+                                                  dtype=np.float64)
+        return cache["th"]
+
+    def _saddle(self, lin0: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
+        H, W = lin0.shape
+        th = self._level(lin0.shape, cache)
+        lin = _padded_lin(lin0, th.shape)
+        nu, ntot = th.nu, th.nu + th.n1
+        weight = fgrid.grid_operators(th.shape).m_lumped * lin.valid.ravel()
+        blocks, rhs = pointwise_data_blocks(lin, weight, False)
+        rows = np.stack([th.iu, th.iv], axis=1)                   # (npix, 2) dofs per pixel
+        r = np.repeat(rows[:, :, None], 2, axis=2).ravel()
+        c = np.repeat(rows[:, None, :], 2, axis=1).ravel()
+        Dd = sp.csr_matrix((blocks.ravel(), (r, c)), shape=(ntot, ntot))
+        A = (cache["R"] + Dd).tocsr()
+        f = np.zeros(ntot)
+        f[th.iu] = rhs[:, 0]
+        f[th.iv] = rhs[:, 1]
+        if self.omega_pred is not None and self.omega_pred.shape == (H, W):
+            wT = th.q1_from_pixels(_pad(self.omega_pred, th.shape))
+            f[nu:] = self.smoothness * (th.M @ wT)
+        ts = time.perf_counter()
+        inner = solvers.InnerSolve(A, method=self.inner, rtol=self.inner_rtol)
+        y0 = cache.get("multipliers")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            x, y, info = solvers.solve_schur_cg(inner, cache["B"], f, y0=y0, M=cache["Mschur"],
+                                                rtol=self.rtol, maxiter=self.maxiter)
+        cache["multipliers"] = y
+        u, v = th.velocity_fields(x[:nu])
+        om = th.q1_to_pixels(x[nu:])
+        out = dict(state)
+        out["u"], out["v"] = u[:H, :W].copy(), v[:H, :W].copy()
+        out["vorticity"] = om[:H, :W].copy()
+        m = np.asarray(th.M.sum(axis=1)).ravel()
+        div = (th.Bd @ x[:nu]) / m
+        cres = (th.Bc @ x[:nu] - th.M @ x[nu:]) / m
+        rec = {"iterations": info.iterations, "residual": info.residual,
+               "converged": bool(info.converged and inner.converged),
+               "inner_iterations": inner.iterations, "inner_calls": inner.calls,
+               "inner_setup_seconds": inner.setup_time,
+               "divergence_rms": float(np.sqrt(np.mean(div**2))),
+               "curl_constraint_rms": float(np.sqrt(np.mean(cres**2))),
+               "schur_seconds": time.perf_counter() - ts, "padded": th.shape != (H, W)}
+        msgs = []
+        if not info.converged:
+            msgs.append(f"Schur-complement CG did not converge at level {lin.level} (cut-off "
+                        f"{lin.cutoff:.3f}): relative residual {info.residual:.2e} after "
+                        f"{info.iterations} iterations")
+        if not inner.converged:
+            msgs.append(f"inner AMG-CG solves reached only residual {inner.worst:.2e}")
+        if msgs:
+            rec["warning"] = "; ".join(msgs)
+        return out, rec
+
+
+def estimate_pair(
+    im1: np.ndarray,
+    im2: np.ndarray,
+    *,
+    omega_pred: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    smoothness: float = DEFAULT_LAMBDA,
+    augmentation: float = DEFAULT_MU,
+    vorticity_smoothness: float = DEFAULT_KAPPA,
+    divergence: str = "exact",
+    vorticity_levels: int = 1,
+    hs_smoothness: float = DEFAULT_SMOOTHNESS,
+    levels: int | None = None,
+    scale_space: int = 5,
+    max_displacement: float | None = None,
+    warps: int | str = 1,
+    rtol: float = 1e-5,
+    maxiter: int = 300,
+    initial: dict | None = None,
+) -> tuple[Flow, dict]:
+    """One frame pair of the vorticity-transport estimator, given the prediction ω_T.
+
+    Parameters
+    ----------
+    im1, im2 : (H, W) float
+        Frames jointly scaled to [0, 1].
+    omega_pred : (H, W) float, optional
+        Predicted vorticity ω_T at the *midpoint* grid (1/frame); ``None`` = 0.
+    smoothness, augmentation, vorticity_smoothness : float
+        λ, μ, κ of (5.35)/(5.39) (thesis 0.005, 0.0025, 0.0005).
+    divergence : {"exact", "relaxed"}
+        Constraint (5.35) or penalty (5.41) on ∇·u.
+    vorticity_levels, hs_smoothness
+        See :class:`VorticityTransportSolver`.
+    levels, scale_space, max_displacement, warps, mask, initial
+        As for :func:`femflow.estimators.horn_schunck.estimate`.
+    rtol, maxiter : float, int
+        Schur-complement CG tolerance and cap per linearisation.
+
+    Returns
+    -------
+    flow : Flow
+        ``u, v`` on the frame-1 grid; ``fields["vorticity"]`` (frame-1 grid) and
+        ``fields["vorticity_predicted"]`` (ω_T moved to the frame-1 grid).
+    midpoint : dict
+        ``"u", "v", "vorticity"``: the finest-level midpoint fields (the
+        input of the next prediction).
+    """
+    check_positive(smoothness, "smoothness")
+    check_positive(augmentation, "augmentation")
+    check_positive(vorticity_smoothness, "vorticity_smoothness")
+    check_positive(hs_smoothness, "hs_smoothness")
+    if divergence not in ("exact", "relaxed"):
+        raise ValueError(f"divergence must be 'exact' or 'relaxed', got {divergence!r}")
+    if isinstance(vorticity_levels, bool) or not isinstance(vorticity_levels, (int, np.integer)) \
+            or vorticity_levels < 1:
+        raise ValueError(f"vorticity_levels must be a positive integer, got {vorticity_levels!r}")
+    solver = VorticityTransportSolver(
+        omega_pred=None if omega_pred is None else np.asarray(omega_pred, dtype=np.float64),
+        smoothness=float(smoothness), augmentation=float(augmentation),
+        vorticity_smoothness=float(vorticity_smoothness), divergence=divergence,
+        vorticity_levels=int(vorticity_levels), hs_smoothness=float(hs_smoothness),
+        rtol=float(rtol), maxiter=int(maxiter))
+    res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
+                         scale_space=scale_space, warps=warps, mask=mask, initial=initial)
+    om_mid = res.state.get("vorticity")
+    if om_mid is None:  # pragma: no cover - the finest level always runs the saddle solve
+        raise RuntimeError("the vorticity prior did not run on the finest level")
+    from .div_curl import _to_frame1
+
+    pred = np.zeros_like(om_mid) if omega_pred is None else np.asarray(omega_pred)
+    fields = {"vorticity": _to_frame1(om_mid, res.u, res.v),
+              "vorticity_predicted": _to_frame1(pred, res.u, res.v)}
+    options = dict(smoothness=smoothness, augmentation=augmentation,
+                   vorticity_smoothness=vorticity_smoothness, divergence=divergence,
+                   vorticity_levels=vorticity_levels, hs_smoothness=hs_smoothness,
+                   levels=res.info["levels"], scale_space=scale_space,
+                   max_displacement=max_displacement, warps=warps, rtol=rtol, maxiter=maxiter)
+    flow = res.to_flow("vorticity-transport", options, mask=mask, fields=fields)
+    mid = {"u": res.state["u"], "v": res.state["v"], "vorticity": om_mid}
+    return flow, mid
+
+
+def predict(mid: dict, *, nu: float = DEFAULT_NU) -> np.ndarray:
+    """ω_T for the next pair: transport the midpoint vorticity by the midpoint velocity."""
+    return transport(mid["vorticity"], mid["u"], mid["v"], nu=nu, dt=1.0)
