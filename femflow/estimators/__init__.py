@@ -22,7 +22,9 @@ METHODS: dict[str, str] = {
     "second-order": "div_curl:estimate_second_order",
 }
 
-_SEQUENCE_METHODS: dict[str, str] = {}
+_SEQUENCE_METHODS: dict[str, str] = {
+    "vorticity-transport": "vorticity:estimate_sequence",
+}
 
 
 def _resolve(table: dict[str, str], method: str):
@@ -72,10 +74,13 @@ def estimate_sequence(frames, method: str = "horn-schunck", **options):
     """Yield one :class:`~femflow.Flow` per consecutive frame pair of ``frames``.
 
     Every pair method of :data:`METHODS` works pair by pair; spatio-temporal
-    methods (the vorticity-transport estimator of METHODS.md §6, not built
-    yet) register in ``_SEQUENCE_METHODS`` and receive the whole sequence.
+    methods register in ``_SEQUENCE_METHODS`` and receive the whole sequence:
+    ``method="vorticity-transport"`` (METHODS.md §6,
+    :func:`femflow.estimators.vorticity.estimate_sequence`) takes
+    ``mode="online"|"smoothing"``, ``initial="horn-schunck"|"zero"`` and
+    holds a fixed amount of memory per frame on-line.
     """
-    if method.lower() in _SEQUENCE_METHODS:
+    if isinstance(method, str) and method.lower() in _SEQUENCE_METHODS:
         yield from _resolve(_SEQUENCE_METHODS, method)(frames, **options)
         return
     frames = list(frames)

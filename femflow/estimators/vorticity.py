@@ -67,6 +67,7 @@ from .horn_schunck import DEFAULT_SMOOTHNESS, HornSchunckSolver, pointwise_data_
 log = logging.getLogger(__name__)
 
 __all__ = ["TaylorHoodGrid", "taylor_hood_grid", "VorticityTransportSolver", "estimate_pair",
+           "estimate_sequence", "predict",
            "DEFAULT_LAMBDA", "DEFAULT_MU", "DEFAULT_NU", "DEFAULT_KAPPA"]
 
 #: thesis §5.4.3 parameters (gray values in [0, 1], px, frames)
@@ -420,3 +421,195 @@ def estimate_pair(
 def predict(mid: dict, *, nu: float = DEFAULT_NU) -> np.ndarray:
     """ω_T for the next pair: transport the midpoint vorticity by the midpoint velocity."""
     return transport(mid["vorticity"], mid["u"], mid["v"], nu=nu, dt=1.0)
+
+
+# --------------------------------------------------------------------------- sequences
+def _load_frame(item, index: int, shape) -> np.ndarray:
+    """One frame of a sequence: an array or a file path, checked, naming the frame."""
+    import os
+
+    from .._validate import as_image
+
+    if isinstance(item, (str, os.PathLike)):
+        from ..imaging import read_image
+
+        try:
+            item = read_image(item)
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"frame {index} ({item}) could not be read: {exc}") from exc
+    a = as_image(item, name=f"frame {index}")
+    if shape is not None and a.shape != shape:
+        raise ValueError(f"frame {index} has shape {a.shape}, frame 0 has {shape}: every frame "
+                         "of a sequence must have the same size (crop or pad them)")
+    return a
+
+
+def _frame_pairs(frames):
+    """Yield ``(k, im1, im2)`` for consecutive pairs, holding only two frames at a time."""
+    from .._validate import as_image_pair
+
+    it = iter(frames)
+    shape = None
+    prev = None
+    k = -1
+    for k, item in enumerate(it):
+        cur = _load_frame(item, k, shape)
+        shape = cur.shape
+        if prev is not None:
+            yield (k - 1, *as_image_pair(prev, cur))
+        prev = cur
+    if k < 1:
+        raise ValueError(f"a sequence needs at least 2 frames, got {k + 1}")
+
+
+def _hs_vorticity(im1, im2, pair_options) -> np.ndarray:
+    """ω₀ from a Horn–Schunck estimate of the first pair (midpoint grid)."""
+    from .div_curl import nodal_div_curl
+
+    keys = ("levels", "scale_space", "max_displacement", "warps", "mask")
+    opts = {k: pair_options[k] for k in keys if k in pair_options}
+    res = coarse_to_fine(im1, im2, HornSchunckSolver(
+        smoothness=pair_options.get("hs_smoothness", DEFAULT_SMOOTHNESS), brightness=None),
+        **opts)
+    return nodal_div_curl(res.state["u"], res.state["v"])[1]
+
+
+def _reverse(mid: dict, nu: float) -> np.ndarray:
+    """Backward prediction: transport ``mid``'s vorticity by −u over one frame."""
+    return transport(mid["vorticity"], -mid["u"], -mid["v"], nu=nu, dt=1.0)
+
+
+def estimate_sequence(
+    frames,
+    *,
+    mode: str = "online",
+    initial: str = "horn-schunck",
+    viscosity: float = DEFAULT_NU,
+    smoothness: float = DEFAULT_LAMBDA,
+    augmentation: float = DEFAULT_MU,
+    vorticity_smoothness: float = DEFAULT_KAPPA,
+    **options,
+):
+    """Vorticity-transport estimation over a frame sequence (thesis §5.4; METHODS.md §6).
+
+    A generator yielding one :class:`~femflow.Flow` per consecutive frame pair.
+
+    ``mode="online"`` (the thesis' receding horizon): pair k is estimated
+    with the prior ω_T = transport of pair k−1's vorticity by its velocity
+    over one frame interval (Fromm–van Leer + Crank–Nicolson, viscosity ν);
+    only two frames and one set of fields are held, so memory per frame is
+    fixed and ``frames`` may be an iterator over file paths that never all
+    sit in memory.  Each flow is yielded as soon as its second frame is read.
+
+    ``mode="smoothing"`` (beyond the thesis, its §6.2 a-posteriori variant):
+    after the on-line forward pass, a backward pass from the last pair to the
+    first re-estimates every pair with the prior
+    ``½ (forward prediction + backward prediction)`` — the backward prediction
+    transports pair k+1's (backward-pass) vorticity by −u over one interval
+    (with the same diffusion, which keeps the backward problem well posed) —
+    and only the backward prediction for the first pair, which has no
+    forward one.  Early frames thus profit from later ones.  This mode holds
+    the forward pass's midpoint fields (u, v, ω: three (H, W) arrays per
+    pair) and the list of frames (file paths are re-read, arrays are kept),
+    and yields only after the whole sequence has been processed.
+
+    Parameters
+    ----------
+    frames : iterable of (H, W) arrays or file paths
+        At least two frames of equal shape; each pair is scaled jointly to [0, 1].
+    mode : {"online", "smoothing"}
+    initial : {"horn-schunck", "zero"}
+        ω₀, the prior of the first pair: the vorticity of a Horn–Schunck
+        estimate of that pair (default; lower error over the first frames on
+        the turbulence sequences of docs/vorticity.md) or 0 (the thesis).
+    viscosity : float
+        ν of the transport (px²/frame; thesis 1).
+    smoothness, augmentation, vorticity_smoothness : float
+        λ, μ, κ (thesis 0.005, 0.0025, 0.0005).
+    **options
+        Passed to :func:`estimate_pair` (``divergence="relaxed"``, ``levels``,
+        ``scale_space``, ``mask``, …).
+
+    Yields
+    ------
+    Flow
+        ``u, v`` (frame-1 grid of the pair), ``fields["vorticity"]`` (the
+        estimated ω) and ``fields["vorticity_predicted"]`` (the prior ω_T
+        it was estimated with), ``info["frame"]`` = index of the pair's
+        first frame, ``info["mode"]``.
+
+    Raises
+    ------
+    ValueError
+        Fewer than two frames, a frame of another shape, a non-finite or
+        unreadable frame (the message names the frame), unknown mode/initial.
+    """
+    if mode not in ("online", "smoothing"):
+        raise ValueError(f"mode must be 'online' or 'smoothing', got {mode!r}")
+    if initial not in ("zero", "horn-schunck"):
+        raise ValueError(f"initial must be 'zero' or 'horn-schunck', got {initial!r}")
+    check_positive(viscosity, "viscosity", allow_zero=True)
+    params = dict(smoothness=smoothness, augmentation=augmentation,
+                  vorticity_smoothness=vorticity_smoothness, **options)
+    nu = float(viscosity)
+
+    def _tag(flow, k, m, t0):
+        flow.info.update(frame=k, mode=m, initial=initial, viscosity=nu)
+        flow.info.setdefault("timings", {})["total"] = time.perf_counter() - t0
+        flow.info["options"] = dict(flow.info.get("options", {}), viscosity=nu, mode=m,
+                                    initial=initial)
+        return flow
+
+    if mode == "online":
+        mid = None
+        for k, im1, im2 in _frame_pairs(frames):
+            t0 = time.perf_counter()
+            if mid is not None:
+                pred = predict(mid, nu=nu)
+            elif initial == "horn-schunck":
+                pred = _hs_vorticity(im1, im2, params)
+            else:
+                pred = None
+            flow, mid = estimate_pair(im1, im2, omega_pred=pred, **params)
+            yield _tag(flow, k, "online", t0)
+        return
+
+    # smoothing: forward (on-line) pass keeping the midpoint fields, then backward
+    items = list(frames)
+    forward: list[dict] = []
+    mid = None
+    for _k, im1, im2 in _frame_pairs(items):
+        if mid is not None:
+            pred = predict(mid, nu=nu)
+        elif initial == "horn-schunck":
+            pred = _hs_vorticity(im1, im2, params)
+        else:
+            pred = None
+        _, mid = estimate_pair(im1, im2, omega_pred=pred, **params)
+        forward.append(mid)
+    npairs = len(forward)
+    out: list[Flow | None] = [None] * npairs
+    back = None
+    for k in range(npairs - 1, -1, -1):
+        t0 = time.perf_counter()
+        im1, im2 = _pair(items, k)
+        preds = []
+        if k > 0:
+            preds.append(predict(forward[k - 1], nu=nu))
+        if back is not None:
+            preds.append(_reverse(back, nu))
+        if not preds:  # a single pair: nothing to smooth with
+            preds.append(forward[k]["vorticity"])
+        pred = np.mean(preds, axis=0)
+        flow, back = estimate_pair(im1, im2, omega_pred=pred, **params)
+        out[k] = _tag(flow, k, "smoothing", t0)
+        forward[k] = None  # release the forward fields as the backward pass passes them
+    yield from out
+
+
+def _pair(items, k):
+    from .._validate import as_image_pair
+
+    a = _load_frame(items[k], k, None)
+    b = _load_frame(items[k + 1], k + 1, a.shape)
+    return as_image_pair(a, b)
