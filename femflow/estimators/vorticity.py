@@ -502,16 +502,16 @@ def estimate_sequence(
     sit in memory.  Each flow is yielded as soon as its second frame is read.
 
     ``mode="smoothing"`` (beyond the thesis, its §6.2 a-posteriori variant):
-    after the on-line forward pass, a backward pass from the last pair to the
-    first re-estimates every pair with the prior
-    ``½ (forward prediction + backward prediction)`` — the backward prediction
-    transports pair k+1's (backward-pass) vorticity by −u over one interval
-    (with the same diffusion, which keeps the backward problem well posed) —
-    and only the backward prediction for the first pair, which has no
-    forward one.  Early frames thus profit from later ones.  This mode holds
-    the forward pass's midpoint fields (u, v, ω: three (H, W) arrays per
-    pair) and the list of frames (file paths are re-read, arrays are kept),
-    and yields only after the whole sequence has been processed.
+    an on-line forward pass runs to the end of the sequence, where the
+    estimate has accumulated the whole history; a backward sweep then
+    re-estimates the pairs from the last to the first, each with the prior
+    transported *backwards* from the pair after it (its backward-sweep
+    vorticity carried by −u over one interval, with the same diffusion,
+    which keeps the backward problem well posed; the last pair keeps its
+    forward prior).  Early frames thus profit from the memory built up over
+    the later ones.  This mode holds the list of frames (file paths are
+    re-read, arrays are kept) and the yielded flows, and yields only after
+    both passes.
 
     Parameters
     ----------
@@ -574,10 +574,10 @@ def estimate_sequence(
             yield _tag(flow, k, "online", t0)
         return
 
-    # smoothing: forward (on-line) pass keeping the midpoint fields, then backward
+    # smoothing: an on-line forward pass, then a backward sweep started from its end
     items = list(frames)
-    forward: list[dict] = []
-    mid = None
+    mid = prev = None
+    npairs = 0
     for _k, im1, im2 in _frame_pairs(items):
         if mid is not None:
             pred = predict(mid, nu=nu)
@@ -585,25 +585,21 @@ def estimate_sequence(
             pred = _hs_vorticity(im1, im2, params)
         else:
             pred = None
-        _, mid = estimate_pair(im1, im2, omega_pred=pred, **params)
-        forward.append(mid)
-    npairs = len(forward)
+        prev, mid = mid, estimate_pair(im1, im2, omega_pred=pred, **params)[1]
+        npairs += 1
     out: list[Flow | None] = [None] * npairs
     back = None
     for k in range(npairs - 1, -1, -1):
         t0 = time.perf_counter()
         im1, im2 = _pair(items, k)
-        preds = []
-        if k > 0:
-            preds.append(predict(forward[k - 1], nu=nu))
         if back is not None:
-            preds.append(_reverse(back, nu))
-        if not preds:  # a single pair: nothing to smooth with
-            preds.append(forward[k]["vorticity"])
-        pred = np.mean(preds, axis=0)
+            pred = _reverse(back, nu)
+        elif prev is not None:   # the last pair: the forward prediction, as on-line
+            pred = predict(prev, nu=nu)
+        else:                    # a single pair: its own forward estimate
+            pred = mid["vorticity"]
         flow, back = estimate_pair(im1, im2, omega_pred=pred, **params)
         out[k] = _tag(flow, k, "smoothing", t0)
-        forward[k] = None  # release the forward fields as the backward pass passes them
     yield from out
 
 
