@@ -7,6 +7,7 @@ Examples::
     femflow estimate A.tif B.tif --method cross-correlation --window 64,32,16 --overlap 32,16,8
     femflow synth --flow rotation --size 257 --out pair/
     femflow track p1.csv p2.csv -o tracks.vtu
+    femflow estimate-sequence "frames/*.tif" --method vorticity-transport -o out/
 
 Axes: x = column, y = row pointing down; u along x, v along y, px/frame at
 the frame-1 pixel centres (stated in every file written).
@@ -264,6 +265,70 @@ def cmd_track(args) -> int:
     return 0
 
 
+def _sequence_files(patterns: list[str]) -> list[Path]:
+    """Frame files from shell-expanded names or quoted glob patterns, in sorted order."""
+    import glob
+
+    files: list[Path] = []
+    for pat in patterns:
+        if any(c in pat for c in "*?["):
+            hits = sorted(glob.glob(pat))
+            if not hits:
+                raise FileNotFoundError(f"no file matches {pat!r}")
+            files.extend(Path(h) for h in hits)
+        else:
+            files.append(Path(pat))
+    missing = [str(f) for f in files if not f.is_file()]
+    if missing:
+        raise FileNotFoundError(f"frame file(s) not found: {missing[:5]}")
+    return files
+
+
+def cmd_estimate_sequence(args) -> int:
+    import femflow as ff
+    from femflow.io import FlowSeriesWriter
+
+    files = _sequence_files(args.frames)
+    opts: dict = {}
+    if args.method == "vorticity-transport":
+        for name in ("mode", "initial", "viscosity", "divergence"):
+            val = getattr(args, name)
+            if val is not None:
+                opts[name] = val
+    elif any(getattr(args, n) is not None for n in ("mode", "initial", "viscosity",
+                                                      "divergence")):
+        raise SystemExit("--mode/--initial/--viscosity/--divergence apply only to "
+                         "--method vorticity-transport")
+    for name in ("smoothness", "levels", "scale_space", "max_displacement"):
+        val = getattr(args, name)
+        if val is not None:
+            opts[name] = val
+    out = args.output
+    out.mkdir(parents=True, exist_ok=True)
+    names = [str(f) for f in files]
+    flows = ff.estimate_sequence(names, method=args.method, **opts)
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max(len(files) - 1, 0), desc="pairs", unit="pair", file=sys.stderr,
+                   leave=False)
+    written = 0
+    t0 = time.perf_counter()
+    with FlowSeriesWriter(out / "sequence.xdmf") as series:
+        for k, flow in enumerate(flows):
+            flow.save(out / f"{files[k].stem}.{args.format}")
+            series.write(flow, time=k)
+            written += 1
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    print(f"{args.method}: {written} pairs in {time.perf_counter() - t0:.1f} s -> "
+          f"{out}/ (*.{args.format}, sequence.xdmf)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from femflow.flow import CONVENTIONS
 
@@ -343,6 +408,26 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--mask-size", dest="mask_size", type=int, choices=(3, 5, 7))
     t.add_argument("--threshold", type=float, help="detection threshold")
     t.set_defaults(func=cmd_track)
+
+    q = sub.add_parser("estimate-sequence",
+                       help="one result per consecutive frame pair + an XDMF time series")
+    q.add_argument("frames", nargs="+", help='frame files or a quoted pattern "frames/*.tif"')
+    q.add_argument("--method", default="vorticity-transport",
+                   help="vorticity-transport (default) or any pair method")
+    q.add_argument("-o", "--output", type=Path, default=Path("."), help="output folder")
+    q.add_argument("--format", choices=("npz", "vtu", "nc", "xdmf"), default="npz",
+                   help="format of the per-pair results (default npz)")
+    q.add_argument("--mode", choices=("online", "smoothing"),
+                   help="vorticity transport: on-line (default) or forward-backward")
+    q.add_argument("--initial", choices=("horn-schunck", "zero"), help="ω of the first pair")
+    q.add_argument("--viscosity", type=float, help="ν of the transport, px²/frame (1)")
+    q.add_argument("--divergence", choices=("exact", "relaxed"), help="∇·u = 0 or penalised")
+    q.add_argument("--smoothness", type=float, help="λ (5e-3)")
+    q.add_argument("--levels", type=int, help="pyramid levels (default automatic)")
+    q.add_argument("--scale-space", type=int, dest="scale_space", help="scale-space steps")
+    q.add_argument("--max-displacement", type=float, dest="max_displacement")
+    q.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    q.set_defaults(func=cmd_estimate_sequence)
     return p
 
 

@@ -49,7 +49,7 @@ from ._validate import as_points
 from .flow import CONVENTIONS, Flow
 
 __all__ = ["save_flow", "load_flow", "save_points", "load_points", "PointData",
-           "FLOW_SUFFIXES", "POINT_SUFFIXES"]
+           "FLOW_SUFFIXES", "POINT_SUFFIXES", "FlowSeriesWriter"]
 
 log = logging.getLogger(__name__)
 
@@ -713,3 +713,63 @@ def load_points(path: str | Path) -> PointData:
     return PointData(points=pts3[:, :d].copy(), vectors=vectors, point_data=pd,
                      lines=segs, info=info)
 
+
+
+# --------------------------------------------------------------------------- time series
+class FlowSeriesWriter:
+    """XDMF 3 time series of flows on one image grid (ParaView reads it as one dataset).
+
+    Written incrementally (the mesh once, then the point data of each step
+    appended to ``<name>.h5``), so a long sequence never sits in memory::
+
+        with FlowSeriesWriter("out/sequence.xdmf") as w:
+            for k, flow in enumerate(flows):
+                w.write(flow, time=k)
+
+    The point data are those of :func:`save_flow`'s ``.xdmf`` files (``u``,
+    ``v``, ``displacement``, ``magnitude``, finite-difference vorticity and
+    divergence, every ``flow.fields`` entry); the time is in frame intervals.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if self.path.suffix.lower() != ".xdmf":
+            raise ValueError(f"a flow time series is written as .xdmf, got {self.path.name!r}")
+        _h5py()
+        self._writer = None
+        self._shape = None
+        self._names = None
+        self.steps = 0
+
+    def __enter__(self) -> FlowSeriesWriter:
+        return self
+
+    def write(self, flow: Flow, time: float) -> None:
+        """Append one flow at ``time`` (all flows must share shape and fields)."""
+        _check_flow(flow)
+        mesh, _, _ = _grid_mesh(flow)
+        if self._writer is None:
+            import contextlib
+
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._writer = meshio.xdmf.TimeSeriesWriter(self.path.resolve())
+            # meshio opens "<stem>.h5" relative to the working directory: open it beside
+            # the .xdmf (the .xdmf references it by its bare name)
+            with contextlib.chdir(self.path.resolve().parent):
+                self._writer.__enter__()
+            self._writer.write_points_cells(mesh.points, mesh.cells)
+            self._shape, self._names = flow.shape, sorted(mesh.point_data)
+        elif flow.shape != self._shape or sorted(mesh.point_data) != self._names:
+            raise ValueError(f"step {self.steps} has shape {flow.shape} and fields "
+                             f"{sorted(mesh.point_data)}; the series has {self._shape} and "
+                             f"{self._names}")
+        self._writer.write_data(float(time), point_data=mesh.point_data)
+        self.steps += 1
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.__exit__(None, None, None)
+            self._writer = None
+
+    def __exit__(self, *exc) -> None:
+        self.close()

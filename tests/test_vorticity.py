@@ -155,3 +155,30 @@ def test_sequence_errors_name_the_frame():
         list(ff.estimate_sequence([a, a], method="vorticity-transport", initial="cc"))
     with pytest.raises(ValueError, match="divergence"):
         VT.estimate_pair(a, a, divergence="weak")
+
+
+def test_cli_estimate_sequence_writes_pairs_and_xdmf_series(tmp_path, capsys):
+    import meshio
+
+    from femflow.cli import main
+    from femflow.imaging import write_image
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    for k in range(3):
+        write_image(frames / f"img{k:02d}.tif",
+                    np.clip(_particles(150, 4, shift=(0.25 * k, -0.3 * k)), 0, 1), bits=16)
+    out = tmp_path / "out"
+    rc = main(["estimate-sequence", str(frames / "*.tif"), "-o", str(out), "-q"])
+    assert rc == 0, capsys.readouterr().err
+    assert sorted(p.name for p in out.glob("*.npz")) == ["img00.npz", "img01.npz"]
+    f = ff.io.load_flow(out / "img01.npz")
+    assert abs(np.median(f.u) - 0.25) < 0.05 and abs(np.median(f.v) + 0.3) < 0.05
+    assert "vorticity_predicted" in f.fields
+    with meshio.xdmf.TimeSeriesReader(out / "sequence.xdmf") as r:
+        r.read_points_cells()
+        assert r.num_steps == 2
+        t, pd, _ = r.read_data(1)
+        assert t == 1.0 and "vorticity" in pd and "u" in pd
+        np.testing.assert_allclose(pd["u"], f.u.ravel())
+    assert main(["estimate-sequence", str(frames / "nothing*.tif"), "-o", str(out)]) == 2
