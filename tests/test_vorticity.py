@@ -182,3 +182,13 @@ def test_cli_estimate_sequence_writes_pairs_and_xdmf_series(tmp_path, capsys):
         assert t == 1.0 and "vorticity" in pd and "u" in pd
         np.testing.assert_allclose(pd["u"], f.u.ravel())
     assert main(["estimate-sequence", str(frames / "nothing*.tif"), "-o", str(out)]) == 2
+
+
+def test_amg_inner_solves_match_the_factorisation():
+    a, b = _particles(120, 5), _particles(120, 5, shift=(0.5, -0.25))
+    kw = dict(levels=1, scale_space=2, rtol=1e-6)
+    fd, _ = VT.estimate_pair(a, b, inner="direct", **kw)
+    fa, _ = VT.estimate_pair(a, b, inner="amg", **kw)
+    scale = np.abs(fd.u).max()
+    assert np.abs(fa.u - fd.u).max() < 1e-4 * scale and np.abs(fa.v - fd.v).max() < 1e-4 * scale
+    assert fa.info["steps"][-1]["inner_iterations"] > 0

@@ -21,8 +21,14 @@ leaves the minimiser unchanged and makes the primal block
     f   = (data rhs, λ M ω_T)
 
 solved by CG on the Schur complement ``B A⁻¹ Bᵀ`` of (p, q) (eq. 5.40;
-:func:`femflow.fem.solvers.solve_schur_cg`) with AMG-preconditioned CG for
-the inner ``A_u⁻¹`` and a factorisation of the constant ``A_ω``.  The relaxed
+:func:`femflow.fem.solvers.solve_schur_cg`).  A further augmentation
+``γ ∫(∇×u − ω)(∇×ũ − ω̃) [+ γ ∫(∇·u)(∇·ũ)]`` (``schur_augmentation``, zero on
+the continuous constraint set) couples u and ω in ``A`` and makes the Schur
+complement ≈ M/γ, so CG converges in ≈ 15 iterations independent of the
+image size; the inner ``A⁻¹`` is a sparse LU factorisation per linearisation
+(``inner="direct"``, default) or AMG-preconditioned CG (``inner="amg"``,
+slower on this data-dominated block, see :class:`VorticityTransportSolver`).
+The relaxed
 model (5.41), ``∇·u = d`` with ``+ μ|d|²``, drops the p constraint and keeps
 ``μ ∫(∇·u)²`` as a real penalty (``divergence="relaxed"``; 2-D projections
 of 3-D flows).
@@ -229,7 +235,23 @@ class VorticityTransportSolver:
     rtol, maxiter : float, int
         Schur-complement CG tolerance and iteration cap per linearisation.
     inner_rtol : float
-        Tolerance of the inner AMG-CG solves of ``A_u``.
+        Tolerance of the inner AMG-CG solves (``inner="amg"``).
+    schur_augmentation : float
+        γ of ``γ ∫(∇×u − ω)(∇×ũ − ω̃) + γ ∫(∇·u)(∇·ũ)`` (the second only for the
+        exact model) added to the primal block.  On the continuous constraint
+        set both vanish, like the thesis' own split (5.39); in the Taylor–Hood
+        discretisation the weak constraints fix only the Q1 projections of
+        ∇×u and ∇·u, so γ also damps their parts outside Q1.  With γ ≫ λ, μ the
+        Schur complement is ≈ M/γ and CG needs ≈ 15 iterations at every size
+        (measured 16–18 from 65² to 257² px, against 51 at 65² and 94 at 129²
+        with γ = 0); γ = 1 is the default (endpoint errors on one 64² and one
+        128² turbulent pair: γ = 0 0.569/—, 0.1 0.510/—, 0.3 —/0.198,
+        1 0.500/0.197, 3 —/0.199, 10 0.535/—, 100 0.658/— px).
+    inner : {"direct", "amg"}
+        Inner solver of the primal block: sparse LU, factorised once per
+        linearisation (default), or AMG-preconditioned CG to ``inner_rtol``
+        (O(n) memory, but ≈ 75 CG iterations per inner solve on this
+        data-dominated block: 6× slower at 65²).
     """
 
     omega_pred: np.ndarray | None = None
@@ -353,6 +375,8 @@ def estimate_pair(
     warps: int | str = 1,
     rtol: float = 1e-5,
     maxiter: int = 300,
+    schur_augmentation: float = 1.0,
+    inner: str = "direct",
     initial: dict | None = None,
 ) -> tuple[Flow, dict]:
     """One frame pair of the vorticity-transport estimator, given the prediction ω_T.
@@ -373,6 +397,10 @@ def estimate_pair(
         As for :func:`femflow.estimators.horn_schunck.estimate`.
     rtol, maxiter : float, int
         Schur-complement CG tolerance and cap per linearisation.
+    schur_augmentation : float
+        γ, see :class:`VorticityTransportSolver`.
+    inner : {"direct", "amg"}
+        Inner solver of the primal block, see :class:`VorticityTransportSolver`.
 
     Returns
     -------
@@ -389,6 +417,9 @@ def estimate_pair(
     check_positive(hs_smoothness, "hs_smoothness")
     if divergence not in ("exact", "relaxed"):
         raise ValueError(f"divergence must be 'exact' or 'relaxed', got {divergence!r}")
+    if inner not in ("direct", "amg"):
+        raise ValueError(f"inner must be 'direct' or 'amg', got {inner!r}")
+    check_positive(schur_augmentation, "schur_augmentation", allow_zero=True)
     if isinstance(vorticity_levels, bool) or not isinstance(vorticity_levels, (int, np.integer)) \
             or vorticity_levels < 1:
         raise ValueError(f"vorticity_levels must be a positive integer, got {vorticity_levels!r}")
@@ -397,7 +428,8 @@ def estimate_pair(
         smoothness=float(smoothness), augmentation=float(augmentation),
         vorticity_smoothness=float(vorticity_smoothness), divergence=divergence,
         vorticity_levels=int(vorticity_levels), hs_smoothness=float(hs_smoothness),
-        rtol=float(rtol), maxiter=int(maxiter))
+        rtol=float(rtol), maxiter=int(maxiter), schur_augmentation=float(schur_augmentation),
+        inner=inner)
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, initial=initial)
     om_mid = res.state.get("vorticity")
@@ -412,7 +444,8 @@ def estimate_pair(
                    vorticity_smoothness=vorticity_smoothness, divergence=divergence,
                    vorticity_levels=vorticity_levels, hs_smoothness=hs_smoothness,
                    levels=res.info["levels"], scale_space=scale_space,
-                   max_displacement=max_displacement, warps=warps, rtol=rtol, maxiter=maxiter)
+                   max_displacement=max_displacement, warps=warps, rtol=rtol, maxiter=maxiter,
+                   schur_augmentation=schur_augmentation, inner=inner)
     flow = res.to_flow("vorticity-transport", options, mask=mask, fields=fields)
     mid = {"u": res.state["u"], "v": res.state["v"], "vorticity": om_mid}
     return flow, mid
