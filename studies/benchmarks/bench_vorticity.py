@@ -74,7 +74,7 @@ def run(*, n: int = 64, n_frames: int = 101, seed: int = 77, warmup: int = 5) ->
     sel = k >= warmup
     slope = float(np.polyfit(k[sel], rss[sel], 1)[0]) * 100 if sel.sum() > 2 else float("nan")
     hslope = float(np.polyfit(k[sel], heap[sel], 1)[0]) * 100 if sel.sum() > 2 else float("nan")
-    return dict(n=n, pairs=int(rss.size), rss=rss, heap=heap,
+    return dict(n=n, pairs=int(rss.size), rss=rss, heap=heap, warmup=int(warmup),
                 rss_slope_mb_per_100=slope, heap_slope_mb_per_100=hslope,
                 rss_spread_mb=float(rss[sel].max() - rss[sel].min()),
                 heap_max_mb=float(heap.max()),
@@ -85,9 +85,10 @@ def table(r: dict) -> str:
     return "\n".join([
         "| quantity | value |", "|---|---|",
         f"| image size, pairs | {r['n']}², {r['pairs']} |",
-        f"| RSS after warm-up: first / last / spread | {r['rss'][5]:.1f} / {r['rss'][-1]:.1f} / "
+        f"| RSS after warm-up: first / last / spread | {r['rss'][r['warmup']]:.1f} / "
+        f"{r['rss'][-1]:.1f} / "
         f"{r['rss_spread_mb']:.1f} MB |",
-        f"| RSS slope (fit over pairs ≥ 5) | {r['rss_slope_mb_per_100']:+.2f} MB per 100 frames |",
+        f"| RSS slope (fit over pairs ≥ {r['warmup']}) | {r['rss_slope_mb_per_100']:+.2f} MB per 100 frames |",
         f"| traced heap between pairs: max, slope | {r['heap_max_mb']:.2f} MB, "
         f"{r['heap_slope_mb_per_100']:+.3f} MB per 100 frames |",
         f"| median time per pair, vorticity transport / H&S | {r['seconds_per_pair']:.2f} s / "
