@@ -88,7 +88,8 @@ def table(r: dict) -> str:
         f"| RSS after warm-up: first / last / spread | {r['rss'][r['warmup']]:.1f} / "
         f"{r['rss'][-1]:.1f} / "
         f"{r['rss_spread_mb']:.1f} MB |",
-        f"| RSS slope (fit over pairs ≥ {r['warmup']}) | {r['rss_slope_mb_per_100']:+.2f} MB per 100 frames |",
+        f"| RSS slope (fit over pairs ≥ {r['warmup']}) | "
+        f"{r['rss_slope_mb_per_100']:+.2f} MB per 100 frames |",
         f"| traced heap between pairs: max, slope | {r['heap_max_mb']:.2f} MB, "
         f"{r['heap_slope_mb_per_100']:+.3f} MB per 100 frames |",
         f"| median time per pair, vorticity transport / H&S | {r['seconds_per_pair']:.2f} s / "
