@@ -507,9 +507,14 @@ def _hs_vorticity(im1, im2, pair_options) -> np.ndarray:
     return nodal_div_curl(res.state["u"], res.state["v"])[1]
 
 
-def _reverse(mid: dict, nu: float) -> np.ndarray:
-    """Backward prediction: transport ``mid``'s vorticity by −u over one frame."""
-    return transport(mid["vorticity"], -mid["u"], -mid["v"], nu=nu, dt=1.0)
+def _reverse(mid: dict) -> np.ndarray:
+    """Backward prediction: transport ``mid``'s vorticity by −u over one frame.
+
+    Pure advection: diffusion backwards in time would be anti-diffusion (ill
+    posed) and forward diffusion blurs twice; the limiter's numerical
+    dissipation keeps the step stable.
+    """
+    return transport(mid["vorticity"], -mid["u"], -mid["v"], nu=0.0, dt=1.0)
 
 
 def estimate_sequence(
@@ -539,9 +544,11 @@ def estimate_sequence(
     estimate has accumulated the whole history; a backward sweep then
     re-estimates the pairs from the last to the first, each with the prior
     transported *backwards* from the pair after it (its backward-sweep
-    vorticity carried by −u over one interval, with the same diffusion,
-    which keeps the backward problem well posed; the last pair keeps its
-    forward prior).  Early frames thus profit from the memory built up over
+    vorticity carried by −u over one interval without diffusion —
+    anti-diffusion would be ill posed, and forward diffusion blurred the
+    prior: mean endpoint error 0.569 on-line, 0.551 smoothing without and
+    no gain with diffusion, 48² turbulence, seed 3, 6 pairs; the last pair
+    keeps its forward prior).  Early frames thus profit from the memory built up over
     the later ones.  This mode holds the list of frames (file paths are
     re-read, arrays are kept) and the yielded flows, and yields only after
     both passes.
@@ -626,7 +633,7 @@ def estimate_sequence(
         t0 = time.perf_counter()
         im1, im2 = _pair(items, k)
         if back is not None:
-            pred = _reverse(back, nu)
+            pred = _reverse(back)
         elif prev is not None:   # the last pair: the forward prediction, as on-line
             pred = predict(prev, nu=nu)
         else:                    # a single pair: its own forward estimate
