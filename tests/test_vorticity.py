@@ -78,6 +78,16 @@ def test_relaxed_divergence_model(seq64):
     assert _epe(f, seq64.u[k], seq64.v[k]) < 0.85 * hs
 
 
+def test_prior_on_two_levels(seq64):
+    # the prior is reduced to the coarser level (vorticity is scale-free)
+    k = 1
+    f, _ = VT.estimate_pair(seq64.frames[k], seq64.frames[k + 1], vorticity_levels=2,
+                            omega_pred=seq64.vorticity[k])
+    assert {s["level"] for s in f.info["steps"] if "divergence_rms" in s} == {0, 1}
+    hs = _epe(ff.estimate(seq64.frames[k], seq64.frames[k + 1]), seq64.u[k], seq64.v[k])
+    assert _epe(f, seq64.u[k], seq64.v[k]) < 0.75 * hs
+
+
 def test_online_sequence_error_falls_below_horn_schunck(seq64):
     # the must-show in small: a sequence of 64² turbulence; means over pairs 3–5
     hs = [_epe(f, seq64.u[k], seq64.v[k])
@@ -155,6 +165,10 @@ def test_sequence_errors_name_the_frame():
         list(ff.estimate_sequence([a, a], method="vorticity-transport", initial="cc"))
     with pytest.raises(ValueError, match="divergence"):
         VT.estimate_pair(a, a, divergence="weak")
+    with pytest.raises(ValueError, match="omega_pred has shape"):
+        VT.estimate_pair(a, a, omega_pred=np.zeros((5, 5)))
+    with pytest.raises(ValueError, match="inner"):
+        VT.estimate_pair(a, a, inner="cholmod")
 
 
 def test_cli_estimate_sequence_writes_pairs_and_xdmf_series(tmp_path, capsys):

@@ -275,6 +275,20 @@ class VorticityTransportSolver:
             return self._hs(lin, state, cache)
         return self._saddle(lin, state, cache)
 
+    def _prior_at(self, level: int, shape, cache) -> np.ndarray:
+        """ω_T reduced to pyramid ``level`` (vorticity, 1/frame, is scale-free)."""
+        if "prior" not in cache:
+            from ..imaging import pyramid
+
+            w = self.omega_pred
+            for _ in range(level):
+                w = pyramid.reduce(w)
+            if w.shape != tuple(shape):
+                raise ValueError(f"omega_pred reduced to level {level} has shape {w.shape}, "
+                                 f"the level has {tuple(shape)}")
+            cache["prior"] = w
+        return cache["prior"]
+
     def _level(self, shape, cache):
         if "th" not in cache:
             th = taylor_hood_grid(shape)
@@ -319,8 +333,8 @@ class VorticityTransportSolver:
         f = np.zeros(ntot)
         f[th.iu] = rhs[:, 0]
         f[th.iv] = rhs[:, 1]
-        if self.omega_pred is not None and self.omega_pred.shape == (H, W):
-            wT = th.q1_from_pixels(_pad(self.omega_pred, th.shape))
+        if self.omega_pred is not None:
+            wT = th.q1_from_pixels(_pad(self._prior_at(lin0.level, (H, W), cache), th.shape))
             f[nu:] = self.smoothness * (th.M @ wT)
         ts = time.perf_counter()
         inner = solvers.InnerSolve(A, method=self.inner, rtol=self.inner_rtol)
@@ -423,8 +437,15 @@ def estimate_pair(
     if isinstance(vorticity_levels, bool) or not isinstance(vorticity_levels, (int, np.integer)) \
             or vorticity_levels < 1:
         raise ValueError(f"vorticity_levels must be a positive integer, got {vorticity_levels!r}")
+    if omega_pred is not None:
+        omega_pred = np.asarray(omega_pred, dtype=np.float64)
+        if omega_pred.shape != np.shape(im1):
+            raise ValueError(f"omega_pred has shape {omega_pred.shape}, the frames have "
+                             f"{np.shape(im1)}")
+        if not np.all(np.isfinite(omega_pred)):
+            raise ValueError("omega_pred contains NaN/inf")
     solver = VorticityTransportSolver(
-        omega_pred=None if omega_pred is None else np.asarray(omega_pred, dtype=np.float64),
+        omega_pred=omega_pred,
         smoothness=float(smoothness), augmentation=float(augmentation),
         vorticity_smoothness=float(vorticity_smoothness), divergence=divergence,
         vorticity_levels=int(vorticity_levels), hs_smoothness=float(hs_smoothness),
