@@ -23,8 +23,10 @@ same run, and the issue's check on a sequence nothing was chosen on (a new
 seed and a steady band forcing): mean endpoint error over pairs 10–15
 against default H&S, smoothing vs on-line over pairs 0–9.
 
-``python studies/vorticity_sequence.py`` writes docs/vorticity.md and
-docs/figures/vorticity_error_vs_frame.png, docs/figures/vorticity_maps.png.
+``python studies/vorticity_sequence.py [n] [frames]`` (default 64², 21 frames)
+writes docs/vorticity_results.md and docs/figures/vorticity_error_vs_frame.png,
+docs/figures/vorticity_maps.png; ``... 128 21 larger`` runs the main sequence
+at 128² with H&S and the two vorticity modes only (docs/vorticity_results_128.md).
 """
 
 from __future__ import annotations
@@ -181,8 +183,18 @@ if __name__ == "__main__":
     import sys
 
     docs = Path(__file__).resolve().parents[1] / "docs"
-    n = int(sys.argv[1]) if len(sys.argv) > 1 else 128
+    n = int(sys.argv[1]) if len(sys.argv) > 1 else 64
     nf = int(sys.argv[2]) if len(sys.argv) > 2 else 21
+    if len(sys.argv) > 3 and sys.argv[3] == "larger":
+        # the main sequence at a larger size, H&S and the two vorticity modes only
+        big = run(n=n, n_frames=nf, seed=2006, methods=("horn-schunck",),
+                  variants=("vorticity (on-line, ω₀ = H&S)", "vorticity (smoothing)"))
+        text = (f"# Vorticity-transport study at {n}²: generated table\n\n"
+                f"Written by `studies/vorticity_sequence.py {n} {nf} larger`.\n\n"
+                f"{big['sequence']}\n\n{_table(big)}\n")
+        print(text)
+        (docs / f"vorticity_results_{n}.md").write_text(text)
+        sys.exit(0)
     main = run(n=n, n_frames=nf, seed=2006, keep_maps=True)
     _figures(main, docs)
     check = run(n=n, n_frames=17, seed=4242, forcing=1.0, methods=("horn-schunck",))
