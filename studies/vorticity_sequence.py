@@ -131,9 +131,10 @@ def must_show(res: dict) -> dict:
     e = res["epe"]
     online = "vorticity (on-line, ω₀ = H&S)"
     out = {"ratio_10_15": float(e[online][10:16].mean() / e["horn-schunck"][10:16].mean())}
-    if "vorticity (smoothing)" in e:
-        out["smoothing_0_9"] = float(e["vorticity (smoothing)"][:10].mean())
-        out["online_0_9"] = float(e[online][:10].mean())
+    for name in ("horn-schunck", online, "vorticity (smoothing)"):
+        if name in e:
+            out[f"{name}: 10-15"] = float(e[name][10:16].mean())
+            out[f"{name}: 0-9"] = float(e[name][:10].mean())
     return out
 
 
