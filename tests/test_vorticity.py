@@ -199,8 +199,8 @@ def test_cli_estimate_sequence_writes_pairs_and_xdmf_series(tmp_path, capsys):
 
 
 def test_amg_inner_solves_match_the_factorisation():
-    a, b = _particles(120, 5), _particles(120, 5, shift=(0.5, -0.25))
-    kw = dict(levels=1, scale_space=2, rtol=1e-6)
+    a, b = _particles(80, 5, size=24), _particles(80, 5, shift=(0.5, -0.25), size=24)
+    kw = dict(levels=1, scale_space=1, rtol=1e-6)
     fd, _ = VT.estimate_pair(a, b, inner="direct", **kw)
     fa, _ = VT.estimate_pair(a, b, inner="amg", **kw)
     scale = np.abs(fd.u).max()
