@@ -754,7 +754,8 @@ class FlowSeriesWriter:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._writer = meshio.xdmf.TimeSeriesWriter(self.path.resolve())
             # meshio opens "<stem>.h5" relative to the working directory: open it beside
-            # the .xdmf (the .xdmf references it by its bare name)
+            # the .xdmf (the .xdmf references it by its bare name).  The chdir is
+            # process-wide for this instant: do not open series from several threads.
             with contextlib.chdir(self.path.resolve().parent):
                 self._writer.__enter__()
             self._writer.write_points_cells(mesh.points, mesh.cells)
