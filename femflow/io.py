@@ -1058,4 +1058,3 @@ def load_points(path: str | Path) -> PointData:
         info.setdefault("conventions", meta["conventions"])
     return PointData(points=pts3[:, :d].copy(), vectors=vectors, point_data=pd,
                      lines=segs, info=info)
-
