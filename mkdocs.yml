@@ -40,14 +40,20 @@ nav:
       - Conventions, units, files: conventions.md
       - Batch processing and clusters: batch.md
   - Methods:
+      - Robust estimates and the confidence map: robustness.md
       - Horn–Schunck: horn_schunck.md
       - Cross-correlation: correlation.md
       - Div-curl and second order: turbulence.md
+      - Vorticity transport (sequences): vorticity.md
       - Particle tracking: ptv.md
       - FEM core: fem.md
+      - Speed and memory: speed.md
   - Studies:
       - PTV 2-D: ptv_2d.md
       - PTV 3-D: ptv_3d.md
       - PTV on detected particles: ptv_detected.md
       - PTV benchmark: bench_ptv.md
+      - Vorticity transport, 64² sequence: vorticity_results.md
+      - Vorticity transport, 128² sequence: vorticity_results_128.md
+      - Vorticity transport benchmark: vorticity_benchmark.md
   - API reference: api.md
