@@ -40,6 +40,9 @@ __all__ = [
     "true_targets",
     "remove_random",
     "rigid_motion",
+    "advect",
+    "vortex_jet_2d",
+    "abc_flow_3d",
 ]
 
 
@@ -273,3 +276,123 @@ def rigid_motion(points: np.ndarray, *, shift=None, angle: float = 0.0,
     if shift is not None:
         out = out + np.asarray(shift, float)
     return out
+
+
+# --------------------------------------------------------------------------- generic advection
+
+def advect(velocity: Callable, *, shape: tuple, n_particles: int, n_frames: int = 2,
+           loss: float = 0.0, margin: float | None = None, substeps: int = 8,
+           seed: int = 0, info: dict | None = None) -> ParticleSet:
+    """Particles advected by a steady velocity field through a 2-D or 3-D view.
+
+    Particles are seeded uniformly in the view enlarged by ``margin`` on every
+    side (so particles stream in and out across the borders), integrated with
+    RK4 (``substeps`` per frame) and, in every frame independently, a random
+    fraction ``loss`` of the particles is invisible (dropped detections,
+    out-of-plane or out-of-volume loss; they reappear later, as unmatched
+    newcomers do).
+
+    Parameters
+    ----------
+    velocity : callable
+        ``velocity(p) -> (n, d)`` in view units per frame at positions (n, d).
+    shape : tuple of float
+        extent of the view along (x, y[, z]); the view is [0, shape_j − 1].
+    n_particles : int
+        mean number of visible particles per frame before losses.
+    n_frames : int
+        number of frames.
+    loss : float
+        fraction of particles invisible per frame, in [0, 1).
+    margin : float, optional
+        seeding margin (default: the largest speed on a coarse grid times
+        ``n_frames`` plus 2).
+    seed : int
+        random seed.
+    """
+    if not 0.0 <= loss < 1.0:
+        raise ValueError(f"loss must be in [0, 1), got {loss}")
+    ext = np.asarray(shape, float) - 1.0
+    d = ext.size
+    if d not in (2, 3):
+        raise ValueError(f"shape must have 2 or 3 entries, got {shape}")
+    rng = np.random.default_rng(seed)
+    if margin is None:
+        g = np.stack(np.meshgrid(*[np.linspace(0, e, 17) for e in ext], indexing="ij"),
+                     axis=-1).reshape(-1, d)
+        margin = float(np.max(np.linalg.norm(velocity(g), axis=1))) * max(n_frames, 2) + 2.0
+    lo, hi = -margin * np.ones(d), ext + margin
+    n_pool = int(round(n_particles * np.prod(hi - lo) / np.prod(ext)))
+    p = lo + (hi - lo) * rng.random((n_pool, d))
+    ids = np.arange(n_pool)
+    frames, idl = [], []
+    for k in range(n_frames):
+        if k:
+            p = _rk4(velocity, p, 1.0, substeps)
+        vis = np.all((p >= 0) & (p <= ext), axis=1) & (rng.random(n_pool) >= loss)
+        frames.append(np.ascontiguousarray(p[vis]))
+        idl.append(ids[vis].copy())
+    meta = dict(kind="advected", n_particles=n_particles, loss=loss, seed=seed)
+    meta.update(info or {})
+    return ParticleSet(frames=frames, ids=idl, velocity=velocity, shape=tuple(shape), info=meta)
+
+
+def vortex_jet_2d(*, size: int = 512, max_displacement: float = 8.0, n_particles: int = 4000,
+                  n_frames: int = 2, loss: float = 0.05, seed: int = 0) -> ParticleSet:
+    """A Lamb–Oseen vortex plus a sinusoidal jet in a ``size²`` px view.
+
+    ``u = U_j cos(2π y / L) + u_vortex``, ``v = u_vortex`` with the vortex
+    (core radius 0.12 L) at (0.4 L, 0.55 L); both parts are divergence-free.
+    The peak speed is scaled to ``max_displacement`` px/frame.  This flow is
+    not used to tune any default (a held-out flow for the large-displacement
+    criteria).
+    """
+    L = float(size)
+    xc, yc, rc = 0.4 * L, 0.55 * L, 0.12 * L
+
+    def raw(p):
+        x, y = p[:, 0] - xc, p[:, 1] - yc
+        r2 = x * x + y * y + 1e-12
+        ut = (1.0 - np.exp(-r2 / rc**2)) / r2       # Lamb–Oseen: u_θ / r
+        jet = 0.6 * np.cos(2 * np.pi * p[:, 1] / L)
+        return np.stack([jet - 2.5 * rc * ut * y, 2.5 * rc * ut * x], axis=1)
+
+    g = np.stack(np.meshgrid(np.linspace(0, L - 1, 65), np.linspace(0, L - 1, 65)),
+                 axis=-1).reshape(-1, 2)
+    scale = max_displacement / np.max(np.linalg.norm(raw(g), axis=1))
+
+    def velocity(p):
+        return scale * raw(p)
+
+    return advect(velocity, shape=(size, size), n_particles=n_particles, n_frames=n_frames,
+                  loss=loss, seed=seed,
+                  info=dict(kind="vortex-jet-2d", max_displacement=max_displacement))
+
+
+def abc_flow_3d(*, size: int = 256, max_displacement: float = 8.0, n_particles: int = 10000,
+                n_frames: int = 2, loss: float = 0.10, seed: int = 0) -> ParticleSet:
+    """Arnold–Beltrami–Childress flow (A, B, C) = (1, 0.8, 0.6), one period per view.
+
+    ``u = A sin kz + C cos ky, v = B sin kx + A cos kz, w = C sin ky + B cos kx``
+    (k = 2π / size): divergence-free, chaotic streamlines, a Beltrami field
+    (curl u = k u).  Peak speed scaled to ``max_displacement`` voxels/frame.
+    A held-out 3-D flow for the large-displacement criteria.
+    """
+    k = 2 * np.pi / float(size)
+    A, B, C = 1.0, 0.8, 0.6
+
+    def raw(p):
+        x, y, z = p[:, 0] * k, p[:, 1] * k, p[:, 2] * k
+        return np.stack([A * np.sin(z) + C * np.cos(y), B * np.sin(x) + A * np.cos(z),
+                         C * np.sin(y) + B * np.cos(x)], axis=1)
+
+    g = np.stack(np.meshgrid(*[np.linspace(0, size - 1, 25)] * 3, indexing="ij"),
+                 axis=-1).reshape(-1, 3)
+    scale = max_displacement / np.max(np.linalg.norm(raw(g), axis=1))
+
+    def velocity(p):
+        return scale * raw(p)
+
+    return advect(velocity, shape=(size,) * 3, n_particles=n_particles, n_frames=n_frames,
+                  loss=loss, seed=seed,
+                  info=dict(kind="abc-flow-3d", max_displacement=max_displacement))

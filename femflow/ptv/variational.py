@@ -242,7 +242,8 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
          temporal: float, alpha: float, schedule: _Schedule, max_distance_n: float,
          u0: list[np.ndarray], max_iter: int, min_iter: int, tol: float, patience: int,
          unique: bool, preconditioner: str, rebuild_fraction: float, rtol: float,
-         callback: Callable | None) -> dict:
+         callback: Callable | None, reference: list[np.ndarray] | None = None,
+         prior_weight: float = 0.1) -> dict:
     """Alternating minimisation for a stack of pairs (k1 → k2), optionally coupled in time."""
     t_start = time.perf_counter()
     timings = {"mesh_assembly": 0.0, "nn_query": 0.0, "solve": 0.0}
@@ -275,6 +276,13 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
 
     src = np.concatenate(srcs)
     u = np.concatenate(u0)
+    # regularise the correction u − u_ref of a predicted field (u_ref = 0: the thesis' (4.12))
+    # predicted field u_ref: outliers keep a weak pull ε |u − u_ref|² towards it instead of
+    # the pure harmonic extension of the inliers (which obeys a maximum principle and so
+    # cannot keep a predicted fast region); ε = prior_weight · median diag(2λK), the same
+    # fraction of the local smoothing strength in 2-D and 3-D
+    ref = None if reference is None else np.concatenate(reference)
+    eps = prior_weight * float(np.median(L.diagonal())) if ref is not None else 0.0
     system = _SPDSystem(L, preconditioner=preconditioner, rebuild_fraction=rebuild_fraction,
                         rtol=rtol)
     energy: list[float] = []
@@ -302,6 +310,8 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
         tau_node = np.repeat(tau, sizes)
         cut = 0.5 * np.minimum(dist, tau_node) ** 2
         e = float(cut.sum() + 0.5 * np.einsum("ic,ic->", u, L @ u))
+        if ref is not None:
+            e += 0.5 * eps * float(np.sum(((u - ref) ** 2)[~inlier]))
         energy.append(e)
         if callback is not None:
             callback(it, _state(u, nn, inlier, offs, pairs))
@@ -324,7 +334,11 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
         # global regularisation (4.12)
         t2 = time.perf_counter()
         rhs = u_aux * inlier[:, None]
-        u = system.solve(inlier, rhs, u)
+        if ref is not None:
+            rhs = rhs + (eps * ~inlier)[:, None] * ref
+            u = system.solve(np.where(inlier, 1.0, eps), rhs, u)
+        else:
+            u = system.solve(inlier, rhs, u)
         timings["solve"] += time.perf_counter() - t2
         fraction += schedule.inlier_step
 
@@ -409,12 +423,13 @@ def _initial(u0, n: int, d: int, scale: float, name: str) -> np.ndarray:
 
 
 def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
-          initial_outliers: float = 0.75, inlier_step: float = 0.001,
+          initial_outliers: float = 0.75, inlier_step: float | None = None,
           max_inlier_fraction: float = 1.0, max_distance: float | None = None,
           initial_displacement=None, max_iter: int = 2000, min_iter: int = 10,
           tol: float = 1e-7, patience: int = 5, unique: bool = True,
           preconditioner: str = "jacobi", rebuild_fraction: float = 0.02,
-          rtol: float = 1e-6,
+          rtol: float = 1e-6, predictor: str | None = "correlation",
+          predictor_options: dict | None = None, prior_weight: float = 0.1,
           callback: Callable | None = None) -> TrackResult:
     """Variational particle tracking between two frames (thesis §4.2).
 
@@ -433,8 +448,9 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     initial_outliers : float
         fraction of particles treated as outliers in the first iteration
         (thesis: 0.75).
-    inlier_step : float
-        fraction of particles admitted as inliers per iteration (thesis: 0.001).
+    inlier_step : float, optional
+        fraction of particles admitted as inliers per iteration.  Default:
+        0.01 with a predictor, the thesis' 0.001 without (``predictor=None``).
     max_inlier_fraction : float
         upper bound of the inlier fraction of the schedule.
     max_distance : float, optional
@@ -458,6 +474,20 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
         changed since it was built.
     rtol : float
         CG tolerance of the global step.
+    predictor : {"correlation", None}
+        large-displacement predictor run before the matching:
+        ``"correlation"`` (default) = multi-pass point-cloud correlation
+        (:func:`femflow.ptv.predictor.correlation_predictor`, 2-D and 3-D),
+        started from ``initial_displacement`` if given; ``None`` = the thesis
+        algorithm (start from ``initial_displacement`` or 0).
+    predictor_options : dict, optional
+        keyword options of the predictor (``windows``, ``cell``, ``overlap``,
+        ``min_particles``, ``threshold``, ``epsilon``).
+    prior_weight : float
+        with a predictor, outliers of the robust cut-off are pulled towards
+        the predicted field with weight ε = ``prior_weight`` · median of
+        diag(2λK) (instead of receiving only the harmonic extension of the
+        inliers, which cannot keep a fast region the inliers have not reached).
     callback : callable, optional
         ``callback(iteration, state)`` with ``state[0]`` a dict of the
         normalised ``field``, ``nearest`` index and ``inlier`` mask — for
@@ -466,6 +496,7 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     Returns
     -------
     TrackResult
+        ``info["predictor"]`` holds the predictor's diagnostics.
 
     Raises
     ------
@@ -480,11 +511,15 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     if len(p1) < d + 1:
         raise ValueError(f"points1 has {len(p1)} particles; a {d}-D Delaunay simplex needs at "
                          f"least {d + 1}")
+    if inlier_step is None:
+        inlier_step = 0.001 if predictor is None else 0.01
     _check_params(smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
                   max_iter)
+    check_positive(prior_weight, "prior_weight", allow_zero=True)
     lo, scale = _normaliser([p1, p2])
     s_n, t_n = (p1 - lo) / scale, (p2 - lo) / scale
     u0 = _initial(initial_displacement, len(p1), d, scale, "initial_displacement")
+    u0, ref, pinfo = _predict(predictor, predictor_options, s_n, t_n, u0)
     if max_distance is None:
         tau_max = _default_max_distance(t_n)
     else:
@@ -495,11 +530,34 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
                max_distance_n=tau_max, u0=[u0], max_iter=int(max_iter), min_iter=int(min_iter),
                tol=tol, patience=int(patience), unique=unique,
                preconditioner=preconditioner, rebuild_fraction=rebuild_fraction, rtol=rtol,
-               callback=callback)
-    return _result(out, 0, scale, dict(smoothness=smoothness, alpha=alpha,
-                                        initial_outliers=initial_outliers,
-                                        inlier_step=inlier_step, max_distance=tau_max * scale,
-                                        unique=unique))
+               callback=callback, reference=None if ref is None else [ref],
+               prior_weight=prior_weight)
+    res = _result(out, 0, scale, dict(smoothness=smoothness, alpha=alpha,
+                                       initial_outliers=initial_outliers,
+                                       inlier_step=inlier_step, max_distance=tau_max * scale,
+                                       unique=unique, predictor=predictor))
+    if pinfo is not None:
+        res.info["predictor"] = pinfo
+        res.info["timings"]["predictor"] = pinfo["time"]
+        res.info["timings"]["total"] += pinfo["time"]
+    return res
+
+
+def _predict(predictor, options, s_n, t_n, u0):
+    """Run the large-displacement predictor in normalised units; returns (u0, ref, info)."""
+    if predictor is None:
+        return u0, None, None
+    if predictor != "correlation":
+        raise ValueError(f"predictor must be 'correlation' or None, got {predictor!r}")
+    from .predictor import correlation_predictor
+
+    opts = dict(options or {})
+    bad = set(opts) - {"windows", "cell", "overlap", "min_particles", "threshold", "epsilon"}
+    if bad:
+        raise ValueError(f"unknown predictor_options {sorted(bad)}; see "
+                         "femflow.ptv.predictor.correlation_predictor")
+    u, info = correlation_predictor(s_n, t_n, initial_displacement=u0, **opts)
+    return u, u, info
 
 
 def _result(out: dict, k: int, scale: float, params: dict) -> TrackResult:

@@ -1,0 +1,279 @@
+"""Large-displacement predictor for PTV: multi-pass point-cloud correlation (2-D and 3-D).
+
+The variational matching (thesis §4.2) converges when the initial
+displacement error is below about half a particle spacing; beyond it the
+inlier front of the annealed cut-off cannot out-run the motion (docs/ptv.md,
+"Limits").  This module supplies the initial displacement the thesis asks
+for ("initialised with a good guess", VSJ 331 every third frame) without
+images and in any dimension:
+
+1. both point sets are binned on a coarse grid (cell ``cell`` mean
+   spacings; mean spacing ``s = (V / N)^(1/d)`` of the bounding box) and
+   blurred with a Gaussian of one cell — a particle *density image*;
+2. block-wise FFT cross-correlation: a frame-1 block of ``w`` spacings
+   against the frame-2 block of ``2w`` around it (zero-padded, so the
+   correlation is linear and unbiased for lags up to ``w/2``), correlation
+   peak with the three-point Gaussian sub-cell fit of the PIV code
+   (:mod:`femflow.estimators.correlation`);
+3. normalised median test on the block grid (Westerweel & Scarano 2005, in
+   d dimensions: the 3^d − 1 neighbours) and replacement of outliers and of
+   blocks with too few particles by the median of their valid neighbours;
+4. the block field is interpolated (multi-linear) to the frame-1 particles
+   and the particles are *moved* by it, so the next pass, with smaller
+   blocks, measures only the residual — the point-set analogue of window
+   deformation, exact because points move without resampling.
+
+Cost: O(N) binning plus FFTs of a grid with a few cells per particle;
+no loop over particles.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import time
+
+import numpy as np
+import scipy.fft as sfft
+from scipy import ndimage
+from scipy.interpolate import RegularGridInterpolator
+
+from .._validate import as_points, check_positive
+
+__all__ = ["correlation_predictor", "mean_spacing"]
+
+logger = logging.getLogger(__name__)
+
+
+def mean_spacing(points: np.ndarray) -> float:
+    """Mean particle spacing ``s = (V / N)^(1/d)``, V the volume of the bounding box.
+
+    This is the spacing the large-displacement criteria are stated in
+    (4,000 particles on 512² px: s ≈ 8 px).  Degenerate (flat) boxes use the
+    extent of the non-flat axes.
+    """
+    p = np.asarray(points, float)
+    ext = p.max(axis=0) - p.min(axis=0)
+    ext = ext[ext > 0]
+    if ext.size == 0 or len(p) < 2:
+        raise ValueError("mean_spacing needs at least two distinct points")
+    return float((np.prod(ext) / len(p)) ** (1.0 / ext.size))
+
+
+def _density(points: np.ndarray, origin: np.ndarray, h: float, shape: tuple) -> np.ndarray:
+    """Histogram of points on cells of side h from origin, blurred by one cell (float32)."""
+    idx = np.floor((points - origin) / h).astype(np.int64)
+    ok = np.all((idx >= 0) & (idx < np.array(shape)), axis=1)
+    flat = np.ravel_multi_index(tuple(idx[ok].T), shape)
+    g = np.bincount(flat, minlength=int(np.prod(shape))).reshape(shape).astype(np.float32)
+    return ndimage.gaussian_filter(g, 1.0, mode="constant", truncate=3.0)
+
+
+def _neighbour_stack(f: np.ndarray) -> np.ndarray:
+    """(..., 3^d − 1) stack of the grid neighbours of every block (NaN beyond the border)."""
+    d = f.ndim
+    p = np.pad(f, 1, constant_values=np.nan)
+    out = []
+    for off in itertools.product((-1, 0, 1), repeat=d):
+        if not any(off):
+            continue
+        sl = tuple(slice(1 + o, 1 + o + n) for o, n in zip(off, f.shape, strict=True))
+        out.append(p[sl])
+    return np.stack(out, axis=-1)
+
+
+def _median_validate(field: np.ndarray, valid: np.ndarray, *, threshold: float,
+                     epsilon: float) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised median test in d dimensions and neighbour-median replacement.
+
+    ``field`` (*grid, d); returns the filled field and the final validity mask.
+    """
+    d = field.shape[-1]
+    f = np.where(valid[..., None], field, np.nan)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbourhoods
+        r2 = np.zeros(valid.shape)
+        for c in range(d):
+            nb = _neighbour_stack(f[..., c])
+            med = np.nanmedian(nb, axis=-1)
+            rm = np.nanmedian(np.abs(nb - med[..., None]), axis=-1)
+            r2 += ((f[..., c] - med) / (rm + epsilon)) ** 2
+        ok = valid & ~(np.isfinite(r2) & (np.sqrt(r2) > threshold))
+        if not ok.any():
+            return np.zeros_like(field), ok
+        f = np.where(ok[..., None], field, np.nan)
+        todo = ~ok
+        for _ in range(max(field.shape[:-1]) + 1):
+            if not todo.any():
+                break
+            filled = np.empty_like(f)
+            for c in range(d):
+                filled[..., c] = np.nanmedian(_neighbour_stack(f[..., c]), axis=-1)
+            can = todo & np.isfinite(filled[..., 0])
+            f[can] = filled[can]
+            todo &= ~can
+    f[todo] = 0.0
+    return f, ok
+
+
+def _block_pass(s: np.ndarray, t: np.ndarray, *, h: float, w: int, step: int,
+                min_particles: float, threshold: float, epsilon: float, chunk: int
+                ) -> tuple[list, np.ndarray, dict]:
+    """One correlation pass: block centres (per axis) and block displacements (*grid, d)."""
+    d = s.shape[1]
+    lo = np.minimum(s.min(axis=0), t.min(axis=0))
+    hi = np.maximum(s.max(axis=0), t.max(axis=0))
+    ncell = np.maximum(np.ceil((hi - lo) / h).astype(int) + 1, 1)
+    # block centres (in cells) spaced by `step`, covering the box
+    centres = []
+    for n in ncell:
+        nb = max(1, int(np.ceil(n / step)))
+        first = 0.5 * (n - (nb - 1) * step)
+        centres.append(np.round(first + step * np.arange(nb)).astype(int))
+    pad = w
+    shape = tuple(int(n + 2 * pad) for n in ncell)
+    origin = lo - pad * h
+    g1 = _density(s, origin, h, shape)
+    g2 = _density(t, origin, h, shape)
+    cnt1 = np.zeros(shape, np.float32)
+    idx = np.floor((s - origin) / h).astype(np.int64)
+    np.add.at(cnt1, tuple(idx.T), 1.0)
+    grid = np.stack(np.meshgrid(*centres, indexing="ij"), axis=-1).reshape(-1, d) + pad
+    nblk = len(grid)
+    disp = np.zeros((nblk, d))
+    peak_ok = np.zeros(nblk, bool)
+    n_in = np.zeros(nblk)
+    big = 2 * w
+    half = w // 2
+    lag = np.indices((big,) * d).reshape(d, -1).T - w        # zero lag at index w
+    allowed = np.all(np.abs(lag) < half, axis=1).reshape((big,) * d)
+    axes = tuple(range(1, d + 1))
+    from ..estimators.correlation import _subpixel
+
+    win1 = np.lib.stride_tricks.sliding_window_view(g1, (w,) * d)
+    win2 = np.lib.stride_tricks.sliding_window_view(g2, (big,) * d)
+    wcnt = np.lib.stride_tricks.sliding_window_view(cnt1, (w,) * d)
+    for c0 in range(0, nblk, chunk):
+        cen = grid[c0:c0 + chunk]
+        k = len(cen)
+        blk_a = win1[tuple((cen - half).T)]
+        blk_b = win2[tuple((cen - w).T)]
+        n_in[c0:c0 + k] = wcnt[tuple((cen - half).T)].reshape(k, -1).sum(axis=1)
+        mean_axes = tuple(range(1, d + 1))
+        a = np.zeros((k,) + (big,) * d, np.float32)
+        a[(slice(None),) + (slice(half, half + w),) * d] = (
+            blk_a - blk_a.mean(axis=mean_axes, keepdims=True))
+        b = blk_b - blk_b.mean(axis=mean_axes, keepdims=True)
+        fa = sfft.rfftn(a, axes=axes)
+        fb = sfft.rfftn(b, axes=axes)
+        corr = sfft.irfftn(np.conj(fa) * fb, s=(big,) * d, axes=axes)
+        corr = sfft.fftshift(corr, axes=axes)
+        corr = np.where(allowed[None], corr, -np.inf)
+        flat = corr.reshape(k, -1).argmax(axis=1)
+        pk = np.stack(np.unravel_index(flat, (big,) * d), axis=1)
+        rows = np.arange(k)
+        c_0 = corr[(rows,) + tuple(pk.T)]
+        peak_ok[c0:c0 + k] = np.isfinite(c_0) & (c_0 > 0)
+        for ax in range(d):
+            pm, pp = pk.copy(), pk.copy()
+            pm[:, ax] -= 1
+            pp[:, ax] += 1
+            cm = corr[(rows,) + tuple(pm.T)]
+            cp = corr[(rows,) + tuple(pp.T)]
+            fin = np.isfinite(cm) & np.isfinite(cp)
+            off = _subpixel(np.where(fin, cm, 0.0), c_0, np.where(fin, cp, 0.0), "gaussian")
+            # cell indices are (x, y[, z]) axes of the points: lag along axis ax
+            disp[c0:c0 + k, ax] = (pk[:, ax] - w + np.where(fin, off, 0.0)) * h
+    gshape = tuple(len(c) for c in centres)
+    valid = (peak_ok & (n_in >= min_particles)).reshape(gshape)
+    field, ok = _median_validate(disp.reshape(gshape + (d,)), valid, threshold=threshold,
+                                 epsilon=epsilon * h)
+    coords = [origin[ax] + (np.asarray(centres[ax]) + pad) * h for ax in range(d)]
+    info = dict(blocks=int(nblk), valid=int(valid.sum()), passed=int(ok.sum()))
+    return coords, field, info
+
+
+def _interpolate(coords: list, field: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Multi-linear interpolation of a block field, clamped to the outermost centres."""
+    d = points.shape[1]
+    keep = [ax for ax in range(d) if len(coords[ax]) > 1]
+    if not keep:
+        return np.broadcast_to(field.reshape(-1, d)[0], points.shape).copy()
+    sub = field[tuple(slice(None) if ax in keep else 0 for ax in range(d))]
+    q = np.stack([np.clip(points[:, ax], coords[ax][0], coords[ax][-1]) for ax in keep], axis=1)
+    out = np.empty(points.shape)
+    for c in range(d):
+        f = RegularGridInterpolator([coords[ax] for ax in keep], sub[..., c], method="linear")
+        out[:, c] = f(q)
+    return out
+
+
+def correlation_predictor(points1, points2, *, windows=(8.0, 4.0), cell: float = 0.5,
+                          overlap: float = 0.5, min_particles: float = 4.0,
+                          threshold: float = 2.0, epsilon: float = 0.2,
+                          initial_displacement=None) -> tuple[np.ndarray, dict]:
+    """Predict per-particle displacements by multi-pass point-cloud correlation.
+
+    Parameters
+    ----------
+    points1 : (M, d) array
+        frame-1 particles S, (x, y[, z]), d = 2 or 3.
+    points2 : (N, d) array
+        frame-2 particles T.
+    windows : sequence of float
+        frame-1 block side per pass, in mean particle spacings s (see
+        :func:`mean_spacing`); the frame-2 block is twice as large, so a pass
+        measures residual displacements up to half its block side (the
+        default first pass: 4 s).  Decreasing sizes refine.
+    cell : float
+        grid cell side in spacings.
+    overlap : float
+        block overlap fraction in [0, 1).
+    min_particles : float
+        a block with fewer frame-1 particles is invalid (replaced).
+    threshold, epsilon : float
+        normalised median test threshold and noise level ε (in cells).
+    initial_displacement : (d,) or (M, d) array, optional
+        start from this guess (input units): only the residual is measured.
+
+    Returns
+    -------
+    displacement : (M, d) float array
+        predicted displacement of every frame-1 particle, input units.
+    info : dict
+        spacing, cell size, per-pass block counts and validity, time.
+    """
+    t0 = time.perf_counter()
+    p1 = as_points(points1, name="points1")
+    d = p1.shape[1]
+    p2 = as_points(points2, name="points2", dim=d)
+    windows = [float(check_positive(w, "windows")) for w in np.atleast_1d(windows)]
+    check_positive(cell, "cell")
+    if not 0.0 <= overlap < 1.0:
+        raise ValueError(f"overlap must be in [0, 1), got {overlap}")
+    s = mean_spacing(p1)
+    h = cell * s
+    if initial_displacement is None:
+        u = np.zeros_like(p1)
+    else:
+        u = np.array(np.broadcast_to(np.asarray(initial_displacement, float), p1.shape))
+        if not np.isfinite(u).all():
+            raise ValueError("initial_displacement contains NaN/inf")
+    passes = []
+    for wsp in windows:
+        w = max(4, 2 * int(round(0.5 * wsp / cell)))
+        step = max(1, int(round(w * (1.0 - overlap))))
+        chunk = max(1, int(4_000_000 // (2 * w) ** d))
+        coords, field, inf = _block_pass(p1 + u, p2, h=h, w=w, step=step,
+                                         min_particles=min_particles, threshold=threshold,
+                                         epsilon=epsilon, chunk=chunk)
+        # block displacement is measured at the moved frame-1 positions p1 + u
+        u = u + _interpolate(coords, field, p1 + u)
+        inf.update(window_cells=w, window_spacings=w * cell)
+        passes.append(inf)
+        logger.debug("correlation pass w=%d cells: %s", w, inf)
+    info = dict(method="point-correlation", spacing=s, cell=h, passes=passes,
+                time=time.perf_counter() - t0)
+    return u, info
