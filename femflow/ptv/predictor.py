@@ -7,13 +7,14 @@ inlier front of the annealed cut-off cannot out-run the motion (docs/ptv.md,
 for ("initialised with a good guess", VSJ 331 every third frame) without
 images and in any dimension:
 
-1. both point sets are binned on a coarse grid (cell ``cell`` mean
-   spacings; mean spacing ``s = (V / N)^(1/d)`` of the bounding box) and
-   blurred with a Gaussian of one cell — a particle *density image*;
+1. both point sets are deposited on a grid (cloud-in-cell weights, 16 cells
+   per block side; mean spacing ``s = (V / N)^(1/d)`` of the bounding box)
+   and blurred with a Gaussian of one cell — a particle *density image*;
 2. block-wise FFT cross-correlation: a frame-1 block of ``w`` spacings
-   against the frame-2 block of ``2w`` around it (zero-padded, so the
-   correlation is linear and unbiased for lags up to ``w/2``), correlation
-   peak with the three-point Gaussian sub-cell fit of the PIV code
+   against the frame-2 block enlarged by the search range r on every side
+   (zero-padded, so the correlation is linear and unbiased for lags up to
+   r = w/2 in the first pass, w/4 in later ones), correlation peak with the
+   three-point Gaussian sub-cell fit of the PIV code
    (:mod:`femflow.estimators.correlation`);
 3. normalised median test on the block grid (Westerweel & Scarano 2005, in
    d dimensions: the 3^d − 1 neighbours) and replacement of outliers and of
@@ -61,12 +62,26 @@ def mean_spacing(points: np.ndarray) -> float:
 
 
 def _density(points: np.ndarray, origin: np.ndarray, h: float, shape: tuple) -> np.ndarray:
-    """Histogram of points on cells of side h from origin, blurred by one cell (float32)."""
-    idx = np.floor((points - origin) / h).astype(np.int64)
-    ok = np.all((idx >= 0) & (idx < np.array(shape)), axis=1)
-    flat = np.ravel_multi_index(tuple(idx[ok].T), shape)
-    g = np.bincount(flat, minlength=int(np.prod(shape))).reshape(shape).astype(np.float32)
-    return ndimage.gaussian_filter(g, 1.0, mode="constant", truncate=3.0)
+    """Cloud-in-cell deposit of the points on cells of side h, blurred by one cell (float32).
+
+    The multi-linear (CIC) weights keep every particle's sub-cell position in
+    the grid's first moments, so the correlation peak is not locked to whole
+    cells (nearest-cell binning measured ≈ 0.2-cell errors on a uniform shift).
+    """
+    q = (points - origin) / h - 0.5            # cell centres at integer q
+    base = np.floor(q).astype(np.int64)
+    frac = q - base
+    dims = np.array(shape)
+    g = np.zeros(int(np.prod(shape)))
+    for corner in itertools.product((0, 1), repeat=points.shape[1]):
+        c = np.array(corner)
+        idx = base + c
+        w = np.prod(np.where(c == 1, frac, 1.0 - frac), axis=1)
+        ok = np.all((idx >= 0) & (idx < dims), axis=1)
+        g += np.bincount(np.ravel_multi_index(tuple(idx[ok].T), shape), weights=w[ok],
+                         minlength=g.size)
+    return ndimage.gaussian_filter(g.reshape(shape).astype(np.float32), 1.0, mode="constant",
+                                   truncate=3.0)
 
 
 def _neighbour_stack(f: np.ndarray) -> np.ndarray:
@@ -118,10 +133,14 @@ def _median_validate(field: np.ndarray, valid: np.ndarray, *, threshold: float,
     return f, ok
 
 
-def _block_pass(s: np.ndarray, t: np.ndarray, *, h: float, w: int, step: int,
+def _block_pass(s: np.ndarray, t: np.ndarray, *, h: float, w: int, r: int, step: int,
                 min_particles: float, threshold: float, epsilon: float, chunk: int
                 ) -> tuple[list, np.ndarray, dict]:
-    """One correlation pass: block centres (per axis) and block displacements (*grid, d)."""
+    """One correlation pass: block centres (per axis) and block displacements (*grid, d).
+
+    Frame-1 blocks of w cells, frame-2 blocks of w + 2r cells around them: the
+    zero-padded (linear) correlation is exact for lags |δ| ≤ r cells.
+    """
     d = s.shape[1]
     lo = np.minimum(s.min(axis=0), t.min(axis=0))
     hi = np.maximum(s.max(axis=0), t.max(axis=0))
@@ -132,7 +151,7 @@ def _block_pass(s: np.ndarray, t: np.ndarray, *, h: float, w: int, step: int,
         nb = max(1, int(np.ceil(n / step)))
         first = 0.5 * (n - (nb - 1) * step)
         centres.append(np.round(first + step * np.arange(nb)).astype(int))
-    pad = w
+    pad = w // 2 + r
     shape = tuple(int(n + 2 * pad) for n in ncell)
     origin = lo - pad * h
     g1 = _density(s, origin, h, shape)
@@ -145,10 +164,11 @@ def _block_pass(s: np.ndarray, t: np.ndarray, *, h: float, w: int, step: int,
     disp = np.zeros((nblk, d))
     peak_ok = np.zeros(nblk, bool)
     n_in = np.zeros(nblk)
-    big = 2 * w
+    big = w + 2 * r
     half = w // 2
-    lag = np.indices((big,) * d).reshape(d, -1).T - w        # zero lag at index w
-    allowed = np.all(np.abs(lag) < half, axis=1).reshape((big,) * d)
+    zero = big // 2                                          # zero lag after fftshift
+    lag = np.indices((big,) * d).reshape(d, -1).T - zero
+    allowed = np.all(np.abs(lag) < r, axis=1).reshape((big,) * d)
     axes = tuple(range(1, d + 1))
     from ..estimators.correlation import _subpixel
 
@@ -159,11 +179,11 @@ def _block_pass(s: np.ndarray, t: np.ndarray, *, h: float, w: int, step: int,
         cen = grid[c0:c0 + chunk]
         k = len(cen)
         blk_a = win1[tuple((cen - half).T)]
-        blk_b = win2[tuple((cen - w).T)]
+        blk_b = win2[tuple((cen - half - r).T)]
         n_in[c0:c0 + k] = wcnt[tuple((cen - half).T)].reshape(k, -1).sum(axis=1)
         mean_axes = tuple(range(1, d + 1))
         a = np.zeros((k,) + (big,) * d, np.float32)
-        a[(slice(None),) + (slice(half, half + w),) * d] = (
+        a[(slice(None),) + (slice(r, r + w),) * d] = (
             blk_a - blk_a.mean(axis=mean_axes, keepdims=True))
         b = blk_b - blk_b.mean(axis=mean_axes, keepdims=True)
         fa = sfft.rfftn(a, axes=axes)
@@ -185,7 +205,7 @@ def _block_pass(s: np.ndarray, t: np.ndarray, *, h: float, w: int, step: int,
             fin = np.isfinite(cm) & np.isfinite(cp)
             off = _subpixel(np.where(fin, cm, 0.0), c_0, np.where(fin, cp, 0.0), "gaussian")
             # cell indices are (x, y[, z]) axes of the points: lag along axis ax
-            disp[c0:c0 + k, ax] = (pk[:, ax] - w + np.where(fin, off, 0.0)) * h
+            disp[c0:c0 + k, ax] = (pk[:, ax] - zero + np.where(fin, off, 0.0)) * h
     gshape = tuple(len(c) for c in centres)
     valid = (peak_ok & (n_in >= min_particles)).reshape(gshape)
     field, ok = _median_validate(disp.reshape(gshape + (d,)), valid, threshold=threshold,
@@ -210,7 +230,7 @@ def _interpolate(coords: list, field: np.ndarray, points: np.ndarray) -> np.ndar
     return out
 
 
-def correlation_predictor(points1, points2, *, windows=(8.0, 4.0), cell: float = 0.5,
+def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
                           overlap: float = 0.5, min_particles: float = 4.0,
                           threshold: float = 2.0, epsilon: float = 0.2,
                           initial_displacement=None) -> tuple[np.ndarray, dict]:
@@ -222,13 +242,18 @@ def correlation_predictor(points1, points2, *, windows=(8.0, 4.0), cell: float =
         frame-1 particles S, (x, y[, z]), d = 2 or 3.
     points2 : (N, d) array
         frame-2 particles T.
-    windows : sequence of float
+    windows : sequence of float, optional
         frame-1 block side per pass, in mean particle spacings s (see
         :func:`mean_spacing`); the frame-2 block is twice as large, so a pass
-        measures residual displacements up to half its block side (the
-        default first pass: 4 s).  Decreasing sizes refine.
-    cell : float
-        grid cell side in spacings.
+        measures displacements up to half its block side (the default first
+        pass: 4 s); later passes measure residuals up to a quarter of theirs.
+        Decreasing sizes refine.  Default (8, 4) in 2-D (64 and 16 particles
+        per block) and (6, 3) in 3-D (216 and 27 particles); measured on the
+        tuning sets (impinging jet, jet shear, ABC seed 1): 3-D (8, 4)
+        left 2.5× larger errors (median 0.06 vs 0.035 s) in the ABC flow.
+    cells : int
+        cells per block side (even); the cell side of a pass is its block
+        side / ``cells``.
     overlap : float
         block overlap fraction in [0, 1).
     min_particles : float
@@ -249,12 +274,14 @@ def correlation_predictor(points1, points2, *, windows=(8.0, 4.0), cell: float =
     p1 = as_points(points1, name="points1")
     d = p1.shape[1]
     p2 = as_points(points2, name="points2", dim=d)
+    if windows is None:
+        windows = (8.0, 4.0) if d == 2 else (6.0, 3.0)
     windows = [float(check_positive(w, "windows")) for w in np.atleast_1d(windows)]
-    check_positive(cell, "cell")
+    if int(cells) != cells or cells < 4:
+        raise ValueError(f"cells must be an integer >= 4, got {cells!r}")
     if not 0.0 <= overlap < 1.0:
         raise ValueError(f"overlap must be in [0, 1), got {overlap}")
     s = mean_spacing(p1)
-    h = cell * s
     if initial_displacement is None:
         u = np.zeros_like(p1)
     else:
@@ -262,18 +289,21 @@ def correlation_predictor(points1, points2, *, windows=(8.0, 4.0), cell: float =
         if not np.isfinite(u).all():
             raise ValueError("initial_displacement contains NaN/inf")
     passes = []
-    for wsp in windows:
-        w = max(4, 2 * int(round(0.5 * wsp / cell)))
+    w = 2 * int(round(0.5 * cells))
+    for k, wsp in enumerate(windows):
+        h = wsp * s / w
+        # the first pass searches half a block, later passes (residuals) a quarter
+        r = w // 2 if k == 0 else max(2, w // 4)
         step = max(1, int(round(w * (1.0 - overlap))))
-        chunk = max(1, int(4_000_000 // (2 * w) ** d))
-        coords, field, inf = _block_pass(p1 + u, p2, h=h, w=w, step=step,
+        chunk = max(1, int(2_000_000 // (w + 2 * r) ** d))
+        coords, field, inf = _block_pass(p1 + u, p2, h=h, w=w, r=r, step=step,
                                          min_particles=min_particles, threshold=threshold,
                                          epsilon=epsilon, chunk=chunk)
         # block displacement is measured at the moved frame-1 positions p1 + u
         u = u + _interpolate(coords, field, p1 + u)
-        inf.update(window_cells=w, window_spacings=w * cell)
+        inf.update(window_spacings=wsp, cell=h, search=r * h)
         passes.append(inf)
-        logger.debug("correlation pass w=%d cells: %s", w, inf)
-    info = dict(method="point-correlation", spacing=s, cell=h, passes=passes,
+        logger.debug("correlation pass %d: %s", k, inf)
+    info = dict(method="point-correlation", spacing=s, passes=passes,
                 time=time.perf_counter() - t0)
     return u, info

@@ -43,6 +43,7 @@ __all__ = [
     "advect",
     "vortex_jet_2d",
     "abc_flow_3d",
+    "turbulence_2d",
 ]
 
 
@@ -396,3 +397,91 @@ def abc_flow_3d(*, size: int = 256, max_displacement: float = 8.0, n_particles: 
     return advect(velocity, shape=(size,) * 3, n_particles=n_particles, n_frames=n_frames,
                   loss=loss, seed=seed,
                   info=dict(kind="abc-flow-3d", max_displacement=max_displacement))
+
+
+# --------------------------------------------------------------------------- DNS turbulence
+
+def turbulence_2d(*, n_frames: int = 5, box: int = 512, view: int = 384,
+                  particle_density: float = 0.015, max_displacement: float = 8.0,
+                  loss: float = 0.03, k0: float = 6.0, spinup: float = 1.0,
+                  rk_steps_per_frame: int = 4, seed: int = 0) -> ParticleSet:
+    """Particles advected through femflow's 2-D turbulence DNS (time-resolved).
+
+    Decaying 2-D turbulence (:class:`femflow.flows.turbulence.VorticitySolver`,
+    pseudo-spectral, hyperviscosity, spectral peak ``k0``, spun up for
+    ``spinup`` time units) on a periodic ``box²`` px domain; the frame
+    interval makes the peak speed of the first frame ``max_displacement``
+    px/frame.  Particles are seeded uniformly over the whole box and advected
+    with RK4 through the *time-resolved* velocity (snapshots at the RK4 stage
+    times, periodic cubic-spline interpolation), so the flow evolves between
+    frames.  The camera sees the central ``view²`` px: particles stream in
+    and out across its borders, and in every frame a random fraction
+    ``loss`` is invisible (out-of-plane loss / missed detections).
+
+    Returns
+    -------
+    ParticleSet
+        frames (x, y) in view pixels, identities, ``velocity`` = the
+        Eulerian velocity of the last snapshot (px/frame), ``info`` with the
+        frame interval and the DNS parameters.
+    """
+    from ..flows import turbulence as tb
+
+    if not 0 < view <= box:
+        raise ValueError(f"view must be in (0, box], got view={view}, box={box}")
+    if not 0.0 <= loss < 1.0:
+        raise ValueError(f"loss must be in [0, 1), got {loss}")
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(0, 2**63 - 1, size=2)
+    omega0 = tb.random_vorticity(box, k0=k0, urms=1.0, seed=int(seeds[0]))
+    solver = tb.VorticitySolver(box, omega0, hyperviscosity=20.0 / (box / 3.0) ** 8,
+                                hyper_order=4)
+    solver.advance(spinup, cfl=0.5)
+    scale = box / (2.0 * np.pi)
+    dt_frame = max_displacement / (solver.max_speed() * scale)
+    h = dt_frame / int(rk_steps_per_frame)
+    sub = max(1, int(np.ceil(0.5 * h / solver.cfl_dt(0.5))))
+    k_solver = 0.5 * h / sub
+
+    def snapshot():
+        uu, vv = solver.velocity()
+        return tb._PeriodicSampler(uu * scale * dt_frame, vv * scale * dt_frame)
+
+    npart = int(round(particle_density * box * box))
+    px = rng.uniform(-0.5, box - 0.5, npart)
+    py = rng.uniform(-0.5, box - 0.5, npart)
+    off = 0.5 * (box - view)
+    ids = np.arange(npart)
+    frames, idl = [], []
+
+    def record():
+        x = np.mod(px + 0.5, box) - 0.5 - off
+        y = np.mod(py + 0.5, box) - 0.5 - off
+        vis = ((x >= 0) & (x <= view - 1) & (y >= 0) & (y <= view - 1)
+               & (rng.random(npart) >= loss))
+        frames.append(np.ascontiguousarray(np.stack([x[vis], y[vis]], axis=1)))
+        idl.append(ids[vis].copy())
+
+    record()
+    s0 = snapshot()
+    hstep = 1.0 / int(rk_steps_per_frame)
+    for _ in range(int(n_frames) - 1):
+        for _r in range(int(rk_steps_per_frame)):
+            solver.step(k_solver, sub)
+            sh = snapshot()
+            solver.step(k_solver, sub)
+            s1 = snapshot()
+            px, py = tb._rk4_positions(px, py, s0, sh, s1, hstep)
+            s0 = s1
+        record()
+    last = s0
+
+    def velocity(p: np.ndarray) -> np.ndarray:
+        u, v = last(p[:, 0] + off, p[:, 1] + off)
+        return np.stack([u, v], axis=1)
+
+    info = dict(kind="turbulence-2d", box=box, view=view, particle_density=particle_density,
+                max_displacement=max_displacement, loss=loss, k0=k0, spinup=spinup,
+                dt_frame=dt_frame, seed=seed)
+    return ParticleSet(frames=frames, ids=idl, velocity=velocity, shape=(view, view),
+                       info=info)

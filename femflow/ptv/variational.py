@@ -198,6 +198,12 @@ class _SPDSystem:
         from ..fem import solvers
 
         A = (sp.diags(inlier.astype(float)) + self.L).tocsr()
+        if self.kind == "jacobi":
+            x, its, ok = _pcg_columns(A, rhs, x0, 1.0 / (self.Ldiag + inlier), rtol=self.rtol,
+                                      maxiter=20 * A.shape[0])
+            self.cg_iterations += its
+            self.unconverged += int(np.count_nonzero(~ok))
+            return x
         M = self._precond(A, inlier)
         out = np.empty_like(rhs)
         for c in range(rhs.shape[1]):
@@ -207,7 +213,7 @@ class _SPDSystem:
                 x, info = solvers.solve_spd(A, np.ascontiguousarray(rhs[:, c]),
                                             x0=np.ascontiguousarray(x0[:, c]), M=M,
                                             rtol=self.rtol, maxiter=20 * A.shape[0])
-            if not info.converged and self.kind == "amg":
+            if not info.converged:
                 M = self._precond(A, inlier, force=True)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", RuntimeWarning)
@@ -218,6 +224,43 @@ class _SPDSystem:
             self.cg_iterations += info.iterations
             out[:, c] = x
         return out
+
+
+def _pcg_columns(A: sp.csr_matrix, B: np.ndarray, X0: np.ndarray, dinv: np.ndarray, *,
+                 rtol: float, maxiter: int) -> tuple[np.ndarray, int, np.ndarray]:
+    """Jacobi-preconditioned CG on all d displacement components at once.
+
+    The d systems share the matrix, so one sparse matrix × (n, d) block product
+    serves all columns per iteration (one pass over A instead of d); every column
+    keeps its own CG coefficients and stops at ``‖r‖ ≤ rtol ‖b‖``.
+
+    Returns
+    -------
+    X : (n, d) solution, iterations (max over columns), converged (d,) bool.
+    """
+    X = np.array(X0, dtype=float, order="C")
+    R = B - A @ X
+    bn = np.linalg.norm(B, axis=0)
+    bn[bn == 0] = 1.0
+    Z = dinv[:, None] * R
+    P = Z.copy()
+    rz = np.einsum("ij,ij->j", R, Z)
+    active = np.linalg.norm(R, axis=0) > rtol * bn
+    it = 0
+    while active.any() and it < maxiter:
+        Q = A @ P
+        pq = np.einsum("ij,ij->j", P, Q)
+        alpha = np.divide(rz, pq, out=np.zeros_like(rz), where=active & (pq > 0))
+        X += alpha * P
+        R -= alpha * Q
+        active &= np.linalg.norm(R, axis=0) > rtol * bn
+        Z = dinv[:, None] * R
+        rz_new = np.einsum("ij,ij->j", R, Z)
+        beta = np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0)
+        P = Z + beta * P
+        rz = rz_new
+        it += 1
+    return X, it, ~active
 
 
 # --------------------------------------------------------------------------- core loop
@@ -429,7 +472,7 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
           tol: float = 1e-7, patience: int = 5, unique: bool = True,
           preconditioner: str = "jacobi", rebuild_fraction: float = 0.02,
           rtol: float = 1e-6, predictor: str | None = "correlation",
-          predictor_options: dict | None = None, prior_weight: float = 0.1,
+          predictor_options: dict | None = None, prior_weight: float = 1.0,
           callback: Callable | None = None) -> TrackResult:
     """Variational particle tracking between two frames (thesis §4.2).
 
@@ -481,13 +524,15 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
         started from ``initial_displacement`` if given; ``None`` = the thesis
         algorithm (start from ``initial_displacement`` or 0).
     predictor_options : dict, optional
-        keyword options of the predictor (``windows``, ``cell``, ``overlap``,
+        keyword options of the predictor (``windows``, ``cells``, ``overlap``,
         ``min_particles``, ``threshold``, ``epsilon``).
     prior_weight : float
         with a predictor, outliers of the robust cut-off are pulled towards
         the predicted field with weight ε = ``prior_weight`` · median of
         diag(2λK) (instead of receiving only the harmonic extension of the
         inliers, which cannot keep a fast region the inliers have not reached).
+        Measured (tuning sets): 0.1 → 96.9 %, 1 → 98.9 %, 3 → 99.2 % yield on
+        the 3-D ABC flow at 1 spacing; 2-D sets within ±0.3 % over 0.3–3.
     callback : callable, optional
         ``callback(iteration, state)`` with ``state[0]`` a dict of the
         normalised ``field``, ``nearest`` index and ``inlier`` mask — for
@@ -552,7 +597,7 @@ def _predict(predictor, options, s_n, t_n, u0):
     from .predictor import correlation_predictor
 
     opts = dict(options or {})
-    bad = set(opts) - {"windows", "cell", "overlap", "min_particles", "threshold", "epsilon"}
+    bad = set(opts) - {"windows", "cells", "overlap", "min_particles", "threshold", "epsilon"}
     if bad:
         raise ValueError(f"unknown predictor_options {sorted(bad)}; see "
                          "femflow.ptv.predictor.correlation_predictor")
