@@ -37,7 +37,7 @@ def _pct(sc) -> tuple[float, float]:
     return round(100 * sc["yield"], 2), round(100 * sc["reliability"], 2)
 
 
-def _case(d: int, factor: float, seed: int, *, n2: int, n3: int):
+def _case(d: int, factor: float, seed: int, *, n2: int, n3: int, flow: str = "abc"):
     if d == 2:
         size, loss, n = 512, 0.05, n2
         s = size / np.sqrt(n * (1 - loss))
@@ -46,8 +46,8 @@ def _case(d: int, factor: float, seed: int, *, n2: int, n3: int):
     else:
         size, loss, n = 256, 0.10, n3
         s = size / (n * (1 - loss)) ** (1 / 3)
-        ps = synthetic.abc_flow_3d(size=size, max_displacement=factor * s, n_particles=n,
-                                   loss=loss, seed=seed)
+        make = synthetic.abc_flow_3d if flow == "abc" else synthetic.kinematic_turbulence_3d
+        ps = make(size=size, max_displacement=factor * s, n_particles=n, loss=loss, seed=seed)
     return ps.pair(0, 1), loss
 
 
@@ -56,39 +56,41 @@ def run(*, factors2=(0.5, 1.0, 1.25, 1.5), factors3=(0.5, 0.75, 1.0), seeds=(11,
         baselines: bool = True) -> dict:
     """Run the 2-D and 3-D sweeps; returns rows of percentages and timings."""
     rows = []
-    for d, factors in ((2, factors2), (3, factors3)):
-        for f in factors:
-            for seed in seeds:
-                (p1, p2, truth), loss = _case(d, f, seed, n2=n2, n3=n3)
-                ok = truth >= 0
-                s = mean_spacing(p1)
-                dmax = float(np.max(np.linalg.norm(p2[truth[ok]] - p1[ok], axis=1)))
-                row = {"d": d, "factor": f, "seed": seed, "n": len(p1), "loss": loss,
-                       "spacing": round(s, 2), "max_disp_spacings": round(dmax / s, 2)}
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    t0 = time.perf_counter()
-                    m = ff.ptv.track(p1, p2)
-                    row["var_s"] = round(time.perf_counter() - t0, 2)
-                    row["var"] = _pct(ff.ptv.scores(m.target, truth))
-                    u, _ = correlation_predictor(p1, p2)
-                    dist, nn = cKDTree(p2).query(p1 + u)
-                    tau = m.info["cutoff"]
-                    row["pred_nn"] = _pct(ff.ptv.scores(np.where(dist <= tau, nn, -1), truth))
-                    if thesis_schedule:
-                        m0 = ff.ptv.track(p1, p2, predictor=None)
-                        row["var_nopred"] = _pct(ff.ptv.scores(m0.target, truth))
-                    else:
-                        m0 = ff.ptv.track(p1, p2, predictor=None, inlier_step=0.01)
-                        row["var_nopred"] = _pct(ff.ptv.scores(m0.target, truth))
-                if baselines:
-                    row["nn"] = _pct(ff.ptv.scores(ff.ptv.nearest_neighbour(p1, p2).target,
-                                                   truth))
-                    t0 = time.perf_counter()
-                    tp = ff.ptv.trackpy_link(p1, p2, search_range=1.2 * dmax)
-                    row["trackpy_s"] = round(time.perf_counter() - t0, 2)
-                    row["trackpy"] = _pct(ff.ptv.scores(tp.target, truth))
-                rows.append(row)
+    cases = [(2, "vortex-jet", f) for f in factors2]
+    cases += [(3, fl, f) for fl in ("abc", "kinematic") for f in factors3]
+    for d, flow, f in cases:
+        for seed in seeds:
+            (p1, p2, truth), loss = _case(d, f, seed, n2=n2, n3=n3, flow=flow)
+            ok = truth >= 0
+            s = mean_spacing(p1)
+            dmax = float(np.max(np.linalg.norm(p2[truth[ok]] - p1[ok], axis=1)))
+            row = {"d": d, "flow": flow, "factor": f, "seed": seed, "n": len(p1),
+                   "loss": loss,
+                   "spacing": round(s, 2), "max_disp_spacings": round(dmax / s, 2)}
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                t0 = time.perf_counter()
+                m = ff.ptv.track(p1, p2)
+                row["var_s"] = round(time.perf_counter() - t0, 2)
+                row["var"] = _pct(ff.ptv.scores(m.target, truth))
+                u, _ = correlation_predictor(p1, p2)
+                dist, nn = cKDTree(p2).query(p1 + u)
+                tau = m.info["cutoff"]
+                row["pred_nn"] = _pct(ff.ptv.scores(np.where(dist <= tau, nn, -1), truth))
+                if thesis_schedule:
+                    m0 = ff.ptv.track(p1, p2, predictor=None)
+                    row["var_nopred"] = _pct(ff.ptv.scores(m0.target, truth))
+                else:
+                    m0 = ff.ptv.track(p1, p2, predictor=None, inlier_step=0.01)
+                    row["var_nopred"] = _pct(ff.ptv.scores(m0.target, truth))
+            if baselines:
+                row["nn"] = _pct(ff.ptv.scores(ff.ptv.nearest_neighbour(p1, p2).target,
+                                               truth))
+                t0 = time.perf_counter()
+                tp = ff.ptv.trackpy_link(p1, p2, search_range=1.2 * dmax)
+                row["trackpy_s"] = round(time.perf_counter() - t0, 2)
+                row["trackpy"] = _pct(ff.ptv.scores(tp.target, truth))
+            rows.append(row)
     return {"rows": rows, "thesis_schedule": thesis_schedule}
 
 
@@ -96,17 +98,20 @@ def to_markdown(res: dict) -> str:
     sched = "0.1 %" if res["thesis_schedule"] else "1 %"
     lines = ["# Large displacements: the correlation predictor (held-out flows)", "",
              "2-D: vortex + sinusoidal jet, 4,000 particles on 512² px, 5 % lost per frame; "
-             "3-D: ABC flow, 10,000 particles in 256³ voxels, 10 % lost per frame. Peak "
+             "3-D: ABC flow and kinematic-simulation turbulence (64 random divergence-free "
+             "modes, E ∝ k^-5/3, 1–6 periods per view), 10,000 particles in 256³ voxels, "
+             "10 % lost per frame. Peak "
              "displacement in mean spacings s = (V/N)^(1/d). Yield / reliability in %. "
              "VAR = `ff.ptv.track` defaults (predictor, 1 %/iteration); VAR no pred. = the "
              f"thesis algorithm without predictor at {sched}/iteration; pred.+NN = nearest "
              "neighbour of the predicted position within the cut-off; trackpy with search "
              "range 1.2 × true peak displacement (oracle).", "",
-             "| d | peak/s | seed | N | VAR | VAR no pred. | pred.+NN | NN | trackpy "
+             "| flow | peak/s | seed | N | VAR | VAR no pred. | pred.+NN | NN | trackpy "
              "| VAR s | trackpy s |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     f = lambda v: "–" if v is None else f"{v[0]:.2f} / {v[1]:.2f}"  # noqa: E731
     for r in res["rows"]:
-        lines.append(f"| {r['d']} | {r['max_disp_spacings']} | {r['seed']} | {r['n']} | "
+        lines.append(f"| {r['d']}-D {r['flow']} | {r['max_disp_spacings']} | {r['seed']} | "
+                     f"{r['n']} | "
                      f"{f(r['var'])} | {f(r.get('var_nopred'))} | {f(r['pred_nn'])} | "
                      f"{f(r.get('nn'))} | {f(r.get('trackpy'))} | {r['var_s']} | "
                      f"{r.get('trackpy_s', '–')} |")

@@ -166,9 +166,15 @@ def _block_pass(s: np.ndarray, t: np.ndarray, *, h: float, w: int, r: int, step:
     n_in = np.zeros(nblk)
     big = w + 2 * r
     half = w // 2
-    zero = big // 2                                          # zero lag after fftshift
-    lag = np.indices((big,) * d).reshape(d, -1).T - zero
-    allowed = np.all(np.abs(lag) < r, axis=1).reshape((big,) * d)
+    # frame-1 block zero-padded at the end: a displacement δ peaks at index δ + r (no wrap
+    # for |δ| < r since big > 2r); lags outside the search range are masked
+    idx1 = np.arange(big)
+    lag1 = idx1 - r
+    allowed = np.ones((big,) * d, bool)
+    for ax in range(d):
+        shp = [1] * d
+        shp[ax] = big
+        allowed &= (np.abs(lag1) < r).reshape(shp)
     axes = tuple(range(1, d + 1))
     from ..estimators.correlation import _subpixel
 
@@ -178,19 +184,16 @@ def _block_pass(s: np.ndarray, t: np.ndarray, *, h: float, w: int, r: int, step:
     for c0 in range(0, nblk, chunk):
         cen = grid[c0:c0 + chunk]
         k = len(cen)
-        blk_a = win1[tuple((cen - half).T)]
-        blk_b = win2[tuple((cen - half - r).T)]
+        a = win1[tuple((cen - half).T)]
+        b = win2[tuple((cen - half - r).T)]
         n_in[c0:c0 + k] = wcnt[tuple((cen - half).T)].reshape(k, -1).sum(axis=1)
-        mean_axes = tuple(range(1, d + 1))
-        a = np.zeros((k,) + (big,) * d, np.float32)
-        a[(slice(None),) + (slice(r, r + w),) * d] = (
-            blk_a - blk_a.mean(axis=mean_axes, keepdims=True))
-        b = blk_b - blk_b.mean(axis=mean_axes, keepdims=True)
-        fa = sfft.rfftn(a, axes=axes)
+        a = a - a.mean(axis=axes, keepdims=True)
+        b = b - b.mean(axis=axes, keepdims=True)
+        fa = sfft.rfftn(a, s=(big,) * d, axes=axes)
         fb = sfft.rfftn(b, axes=axes)
-        corr = sfft.irfftn(np.conj(fa) * fb, s=(big,) * d, axes=axes)
-        corr = sfft.fftshift(corr, axes=axes)
-        corr = np.where(allowed[None], corr, -np.inf)
+        fb *= np.conj(fa)
+        corr = sfft.irfftn(fb, s=(big,) * d, axes=axes)
+        corr[:, ~allowed] = -np.inf
         flat = corr.reshape(k, -1).argmax(axis=1)
         pk = np.stack(np.unravel_index(flat, (big,) * d), axis=1)
         rows = np.arange(k)
@@ -205,7 +208,7 @@ def _block_pass(s: np.ndarray, t: np.ndarray, *, h: float, w: int, r: int, step:
             fin = np.isfinite(cm) & np.isfinite(cp)
             off = _subpixel(np.where(fin, cm, 0.0), c_0, np.where(fin, cp, 0.0), "gaussian")
             # cell indices are (x, y[, z]) axes of the points: lag along axis ax
-            disp[c0:c0 + k, ax] = (pk[:, ax] - zero + np.where(fin, off, 0.0)) * h
+            disp[c0:c0 + k, ax] = (pk[:, ax] - r + np.where(fin, off, 0.0)) * h
     gshape = tuple(len(c) for c in centres)
     valid = (peak_ok & (n_in >= min_particles)).reshape(gshape)
     field, ok = _median_validate(disp.reshape(gshape + (d,)), valid, threshold=threshold,
@@ -233,7 +236,8 @@ def _interpolate(coords: list, field: np.ndarray, points: np.ndarray) -> np.ndar
 def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
                           overlap: float = 0.5, min_particles: float = 4.0,
                           threshold: float = 2.0, epsilon: float = 0.2,
-                          initial_displacement=None) -> tuple[np.ndarray, dict]:
+                          small: float = 0.25, initial_displacement=None
+                          ) -> tuple[np.ndarray, dict]:
     """Predict per-particle displacements by multi-pass point-cloud correlation.
 
     Parameters
@@ -260,6 +264,11 @@ def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
         a block with fewer frame-1 particles is invalid (replaced).
     threshold, epsilon : float
         normalised median test threshold and noise level ε (in cells).
+    small : float
+        if the first pass finds 99 % of the displacements below ``small``
+        spacings (and no initial guess is given), the finer passes are
+        skipped: the variational matching converges from there on its own
+        (docs/ptv.md, "Limits": it holds up to ≈ 0.5 spacing).
     initial_displacement : (d,) or (M, d) array, optional
         start from this guess (input units): only the residual is measured.
 
@@ -304,6 +313,10 @@ def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
         inf.update(window_spacings=wsp, cell=h, search=r * h)
         passes.append(inf)
         logger.debug("correlation pass %d: %s", k, inf)
+        if k == 0 and initial_displacement is None and \
+                np.quantile(np.linalg.norm(u, axis=1), 0.99) < small * s:
+            # small motion everywhere: the variational matching needs no finer prediction
+            break
     info = dict(method="point-correlation", spacing=s, passes=passes,
                 time=time.perf_counter() - t0)
     return u, info

@@ -44,6 +44,7 @@ __all__ = [
     "vortex_jet_2d",
     "abc_flow_3d",
     "turbulence_2d",
+    "kinematic_turbulence_3d",
 ]
 
 
@@ -485,3 +486,47 @@ def turbulence_2d(*, n_frames: int = 5, box: int = 512, view: int = 384,
                 dt_frame=dt_frame, seed=seed)
     return ParticleSet(frames=frames, ids=idl, velocity=velocity, shape=(view, view),
                        info=info)
+
+
+def kinematic_turbulence_3d(*, size: int = 256, max_displacement: float = 8.0,
+                            n_particles: int = 10000, n_frames: int = 2, loss: float = 0.10,
+                            n_modes: int = 64, k_range: tuple = (1.0, 4.0), seed: int = 0
+                            ) -> ParticleSet:
+    """Kinematic-simulation turbulence: random divergence-free Fourier modes, E(k) ∝ k^(-5/3).
+
+    ``u(x) = Σ_m a_m cos(k_m·x) + b_m sin(k_m·x)`` with random directions of
+    k_m, |k_m| log-spaced over ``k_range`` periods per view, and a_m, b_m
+    random vectors orthogonal to k_m (so div u = 0 mode by mode) with
+    amplitudes √(E(k) Δk), E ∝ k^(-5/3) (Fung et al. 1992).  Steady and
+    frozen, but with a broadband multi-scale structure; peak speed scaled to
+    ``max_displacement``.  A held-out 3-D flow for the PTV criteria.
+    """
+    rng = np.random.default_rng(seed)
+    km = np.geomspace(k_range[0], k_range[1], n_modes)
+    dk = np.gradient(km)
+    amp = np.sqrt(km ** (-5.0 / 3.0) * dk)
+    dirs = rng.normal(size=(n_modes, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    kvec = dirs * (2 * np.pi * km / float(size))[:, None]
+
+    def ortho(v):
+        v = v - np.sum(v * dirs, axis=1, keepdims=True) * dirs
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    a = ortho(rng.normal(size=(n_modes, 3))) * amp[:, None]
+    b = ortho(rng.normal(size=(n_modes, 3))) * amp[:, None]
+
+    def raw(p):
+        ph = p @ kvec.T
+        return np.cos(ph) @ a + np.sin(ph) @ b
+
+    g = np.stack(np.meshgrid(*[np.linspace(0, size - 1, 25)] * 3, indexing="ij"),
+                 axis=-1).reshape(-1, 3)
+    scale = max_displacement / np.max(np.linalg.norm(raw(g), axis=1))
+
+    def velocity(p):
+        return scale * raw(p)
+
+    return advect(velocity, shape=(size,) * 3, n_particles=n_particles, n_frames=n_frames,
+                  loss=loss, seed=seed,
+                  info=dict(kind="kinematic-turbulence-3d", max_displacement=max_displacement))

@@ -466,12 +466,12 @@ def _initial(u0, n: int, d: int, scale: float, name: str) -> np.ndarray:
 
 
 def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
-          initial_outliers: float = 0.75, inlier_step: float | None = None,
+          initial_outliers: float | None = None, inlier_step: float | None = None,
           max_inlier_fraction: float = 1.0, max_distance: float | None = None,
           initial_displacement=None, max_iter: int = 2000, min_iter: int = 10,
           tol: float = 1e-7, patience: int = 5, unique: bool = True,
           preconditioner: str = "jacobi", rebuild_fraction: float = 0.02,
-          rtol: float = 1e-6, predictor: str | None = "correlation",
+          rtol: float = 1e-3, predictor: str | None = "correlation",
           predictor_options: dict | None = None, prior_weight: float = 1.0,
           callback: Callable | None = None) -> TrackResult:
     """Variational particle tracking between two frames (thesis §4.2).
@@ -488,12 +488,15 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
         λ of (4.9), in coordinates normalised to [0, 1] (thesis: 0.1).
     alpha : float
         α ∈ (0, 1] of the local deformation step (4.11) (thesis: 0.8).
-    initial_outliers : float
-        fraction of particles treated as outliers in the first iteration
-        (thesis: 0.75).
+    initial_outliers : float, optional
+        fraction of particles treated as outliers in the first iteration.
+        Default: 0.5 with a predictor, the thesis' 0.75 without.
     inlier_step : float, optional
         fraction of particles admitted as inliers per iteration.  Default:
-        0.01 with a predictor, the thesis' 0.001 without (``predictor=None``).
+        0.05 with a predictor (≈ 15 iterations), the thesis' 0.001 without
+        (``predictor=None``, ≈ 750 iterations).  Measured on the tuning sets:
+        with the predictor, 0.75/0.01 and 0.5/0.05 give the same yield
+        within 0.05 %.
     max_inlier_fraction : float
         upper bound of the inlier fraction of the schedule.
     max_distance : float, optional
@@ -516,7 +519,10 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
         rebuild the AMG preconditioner when this fraction of the inlier flags
         changed since it was built.
     rtol : float
-        CG tolerance of the global step.
+        relative CG tolerance of the global step (warm-started from the
+        previous iterate; the alternation needs no exact solves: 1e-3 and
+        1e-6 gave identical matchings on the tuning sets at 5–6× fewer CG
+        iterations).
     predictor : {"correlation", None}
         large-displacement predictor run before the matching:
         ``"correlation"`` (default) = multi-pass point-cloud correlation
@@ -556,8 +562,10 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     if len(p1) < d + 1:
         raise ValueError(f"points1 has {len(p1)} particles; a {d}-D Delaunay simplex needs at "
                          f"least {d + 1}")
+    if initial_outliers is None:
+        initial_outliers = 0.75 if predictor is None else 0.5
     if inlier_step is None:
-        inlier_step = 0.001 if predictor is None else 0.01
+        inlier_step = 0.001 if predictor is None else 0.05
     _check_params(smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
                   max_iter)
     check_positive(prior_weight, "prior_weight", allow_zero=True)
@@ -597,7 +605,8 @@ def _predict(predictor, options, s_n, t_n, u0):
     from .predictor import correlation_predictor
 
     opts = dict(options or {})
-    bad = set(opts) - {"windows", "cells", "overlap", "min_particles", "threshold", "epsilon"}
+    bad = set(opts) - {"windows", "cells", "overlap", "min_particles", "threshold", "epsilon",
+                       "small"}
     if bad:
         raise ValueError(f"unknown predictor_options {sorted(bad)}; see "
                          "femflow.ptv.predictor.correlation_predictor")
