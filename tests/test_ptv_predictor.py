@@ -90,3 +90,15 @@ def test_predictor_errors_are_named():
         correlation_predictor(p, p, overlap=1.0)
     with pytest.raises(ValueError, match="windows"):
         correlation_predictor(p, p, windows=(8, -1))
+
+
+def test_sequence_predicts_every_pair_at_large_displacement():
+    ps = s.vortex_jet_2d(size=320, n_particles=1600, max_displacement=10.0, loss=0.05,
+                         n_frames=3, seed=7)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        seq = ff.ptv.track_sequence(ps.frames)
+    for k, r in enumerate(seq.pairs):
+        sc = ff.ptv.scores(r.target, s.true_targets(ps.ids[k], ps.ids[k + 1]))
+        assert sc["yield"] >= 0.95 and sc["reliability"] >= 0.95
+    assert seq.info["options"]["predictor"] == "correlation"

@@ -22,6 +22,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .._validate import as_points, check_positive
 from .variational import (
@@ -30,6 +31,7 @@ from .variational import (
     _default_max_distance,
     _initial,
     _normaliser,
+    _predict,
     _result,
     _run,
     _Schedule,
@@ -104,12 +106,14 @@ def link_tracks(targets: Sequence[np.ndarray], sizes: Sequence[int]) -> np.ndarr
 
 
 def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
-                   alpha: float = 0.8, initial_outliers: float = 0.75,
-                   inlier_step: float = 0.001, max_inlier_fraction: float = 1.0,
+                   alpha: float = 0.8, initial_outliers: float | None = None,
+                   inlier_step: float | None = None, max_inlier_fraction: float = 1.0,
                    max_distance: float | None = None, initial_displacement=None,
                    max_iter: int = 2000, min_iter: int = 10, tol: float = 1e-7,
                    patience: int = 5, unique: bool = True, preconditioner: str = "jacobi",
-                   rebuild_fraction: float = 0.02, rtol: float = 1e-6,
+                   rebuild_fraction: float = 0.02, rtol: float = 1e-3,
+                   predictor: str | None = "correlation", predictor_options: dict | None = None,
+                   prior_weight: float = 1.0,
                    callback: Callable | None = None) -> SequenceResult:
     """Track particles through a sequence with spatio-temporal smoothness.
 
@@ -122,8 +126,14 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
         solved in one system).
     smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
     max_distance, max_iter, min_iter, tol, patience, unique, preconditioner,
-    rebuild_fraction, rtol, callback
+    rebuild_fraction, rtol, predictor_options, prior_weight, callback
         as in :func:`femflow.ptv.track` (the schedule runs on every pair).
+    predictor : {"correlation", None}
+        large-displacement predictor per pair; from the second pair on it
+        starts from the previous pair's prediction carried to the new frame
+        (each frame-k particle takes the prediction of the frame-(k−1)
+        particle predicted to land nearest to it), so only the change of the
+        motion is measured.
     initial_displacement : (d,) array or list of (N_k, d) arrays, optional
         initial guess per pair, input units.
 
@@ -145,6 +155,10 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
             raise ValueError(f"frames[{k}] has {len(p)} particles; a {d}-D Delaunay simplex "
                              f"needs at least {d + 1}")
     check_positive(temporal, "temporal", allow_zero=True)
+    if initial_outliers is None:
+        initial_outliers = 0.75 if predictor is None else 0.5
+    if inlier_step is None:
+        inlier_step = 0.001 if predictor is None else 0.05
     _check_params(smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
                   max_iter)
     lo, scale = _normaliser(pts)
@@ -158,6 +172,22 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
             raise ValueError(f"initial_displacement needs {len(pairs)} arrays (one per pair)")
         u0 = [_initial(g, len(pts[a]), d, scale, f"initial_displacement[{a}]")
               for g, (a, _) in zip(initial_displacement, pairs, strict=True)]
+    ref = None
+    if predictor is not None:
+        ref = []
+        for k, (a, b) in enumerate(pairs):
+            guess = u0[k]
+            if k and initial_displacement is None:
+                # carry the previous prediction to frame a: nearest predicted landing point
+                _, j = cKDTree(pts_n[a - 1] + ref[-1]).query(pts_n[a])
+                guess = ref[-1][j]
+            if initial_displacement is None and k == 0:
+                guess = None
+            u_k, _, _ = _predict(predictor, predictor_options, pts_n[a], pts_n[b],
+                                 np.zeros_like(pts_n[a]) if guess is None else guess,
+                                 guessed=guess is not None)
+            ref.append(u_k)
+        u0 = [r.copy() for r in ref]
     if max_distance is None:
         tau_max = min(_default_max_distance(pts_n[b]) for _, b in pairs)
     else:
@@ -166,10 +196,11 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
                schedule=_Schedule(initial_outliers, inlier_step, max_inlier_fraction),
                max_distance_n=tau_max, u0=u0, max_iter=int(max_iter), min_iter=int(min_iter),
                tol=tol, patience=int(patience), unique=unique, preconditioner=preconditioner,
-               rebuild_fraction=rebuild_fraction, rtol=rtol, callback=callback)
+               rebuild_fraction=rebuild_fraction, rtol=rtol, callback=callback,
+               reference=ref, prior_weight=prior_weight)
     params = dict(smoothness=smoothness, temporal=temporal, alpha=alpha,
                   initial_outliers=initial_outliers, inlier_step=inlier_step,
-                  max_distance=tau_max * scale, unique=unique)
+                  max_distance=tau_max * scale, unique=unique, predictor=predictor)
     results: list[TrackResult] = [_result(out, k, scale, params) for k in range(len(pairs))]
     tracks = link_tracks([r.target for r in results], [len(p) for p in pts])
     info = dict(method="variational-sequence", iterations=out["iterations"],

@@ -120,8 +120,9 @@ def scores(target: np.ndarray, true_target: np.ndarray) -> dict:
 
 # --------------------------------------------------------------------------- FEM pieces
 
-def _stiffness(points_n: np.ndarray, name: str) -> tuple[sp.csr_matrix, np.ndarray]:
-    """P1 stiffness K and lumped mass on the Delaunay mesh of the (normalised) particles."""
+def _stiffness(points_n: np.ndarray, name: str, *, mass: bool = True
+               ) -> tuple[sp.csr_matrix, np.ndarray | None]:
+    """P1 stiffness K and lumped mass (None if not ``mass``) on the Delaunay mesh of S."""
     from ..fem import forms, meshes, spaces
 
     try:
@@ -130,6 +131,8 @@ def _stiffness(points_n: np.ndarray, name: str) -> tuple[sp.csr_matrix, np.ndarr
         raise ValueError(f"{name}: {exc}") from exc
     basis = spaces.scalar(mesh, 1)
     K = forms.laplace.assemble(basis).tocsr()
+    if not mass:
+        return K, None
     lumped = np.asarray(forms.mass.assemble(basis).sum(axis=1)).ravel()
     return K, lumped
 
@@ -298,7 +301,8 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
     n = int(offs[-1])
     blocks, lumps = [], []
     for k, s in enumerate(srcs):
-        K, lm = _stiffness(s, name=f"points of frame {pairs[k][0]}")
+        K, lm = _stiffness(s, name=f"points of frame {pairs[k][0]}",
+                           mass=temporal > 0 and len(pairs) > 1)
         blocks.append(K)
         lumps.append(lm)
     L = 2.0 * smoothness * sp.block_diag(blocks, format="csr")
@@ -596,8 +600,11 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     return res
 
 
-def _predict(predictor, options, s_n, t_n, u0):
-    """Run the large-displacement predictor in normalised units; returns (u0, ref, info)."""
+def _predict(predictor, options, s_n, t_n, u0, guessed: bool | None = None):
+    """Run the large-displacement predictor in normalised units; returns (u0, ref, info).
+
+    ``guessed``: whether ``u0`` is a real guess (default: any non-zero entry).
+    """
     if predictor is None:
         return u0, None, None
     if predictor != "correlation":
@@ -610,7 +617,10 @@ def _predict(predictor, options, s_n, t_n, u0):
     if bad:
         raise ValueError(f"unknown predictor_options {sorted(bad)}; see "
                          "femflow.ptv.predictor.correlation_predictor")
-    u, info = correlation_predictor(s_n, t_n, initial_displacement=u0, **opts)
+    if guessed is None:
+        guessed = bool(np.any(u0))
+    u, info = correlation_predictor(s_n, t_n, initial_displacement=u0 if guessed else None,
+                                    **opts)
     return u, u, info
 
 

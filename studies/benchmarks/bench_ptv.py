@@ -1,93 +1,142 @@
-"""Benchmark: variational PTV vs trackpy linking, time per frame pair and cost growth.
+"""Benchmark: variational PTV vs trackpy linking — wall time, cost growth, peak memory.
 
-Particle sets of the synthetic jet flows with N = 1,250 … 10,000 particles;
-the view grows with N so the particle spacing (and so the difficulty) stays
-that of the study sets (2-D: ≈ 5.7 px median spacing, ≤ 10 px/frame; 3-D:
-≈ 9.4 voxels, ≤ 6 voxels/frame).  Both tools run on the same points in the
-same process, one after the other; reported: wall time per pair, the ratio,
-yield/reliability of both, and the exponent p of t ∝ N^p fitted by
-``np.polyfit(log N, log t, 1)``.  Timed results are never asserted in tests.
+Two families of frame pairs, both tools on the same points in the same
+process, one after the other:
+
+* **small motion** — the 3-D jet-shear set (:func:`femflow.ptv.synthetic.jet_shear_3d`,
+  ≤ 0.36 mean spacings per frame, the view grows with N so the spacing stays
+  that of the 3,500-particle study set), N = 5,000 … 100,000: the issue's
+  "20,000 3-D particles" case and the cost exponent p of t ∝ N^p
+  (``np.polyfit(log N, log t, 1)``);
+* **large motion** — the held-out 3-D ABC flow at 0.75 mean spacings with
+  10 % of the particles lost per frame, and the 2-D vortex + jet at 1.25
+  spacings with 5 % lost (trackpy's search range: 1.2 × the true peak
+  displacement, an oracle setting).
+
+Reported per row: wall time of VAR (``ff.ptv.track`` defaults: predictor +
+variational matching) split into predictor / mesh / nearest neighbours /
+FEM solve, trackpy's wall time, the ratio, yield / reliability of both, and
+the peak traced memory of each call (``tracemalloc``: NumPy and Python
+allocations, not qhull's internal buffers).  Timings are never asserted in
+tests.
 """
 
 from __future__ import annotations
 
 import os
 
-# single-threaded BLAS for both tools: multi-threaded OpenBLAS makes the level-1 calls
-# inside CG (vectors > ~8k entries) 20-60x slower on a busy 2-core machine (measured)
+# single-threaded BLAS for both tools (shared 2-core machine)
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import time  # noqa: E402
+import tracemalloc  # noqa: E402
+import warnings  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 import femflow as ff  # noqa: E402
 from femflow.ptv import synthetic  # noqa: E402
+from femflow.ptv.predictor import mean_spacing  # noqa: E402
 
 
-def _sets(d: int, n: int, seed: int):
-    if d == 2:
-        size = int(round(768 * np.sqrt(n / 4150)))
-        ps = synthetic.impinging_jet_2d(n_particles=n, n_frames=2, size=size, seed=seed)
-        return ps.pair(0, 1), 11.0
+def _small(n: int, seed: int):
     size = int(round(256 * (n / 3500) ** (1 / 3)))
     ps = synthetic.jet_shear_3d(n_particles=n, n_frames=2, size=size, seed=seed)
     return ps.pair(0, 1), 7.0
 
 
-def run(*, counts=(1250, 2500, 5000, 10000), dims=(2, 3), inlier_step: float = 0.01,
+def _large(d: int, n: int, seed: int):
+    if d == 2:
+        size = int(round(512 * np.sqrt(n / 4000)))
+        s = size / np.sqrt(0.95 * n)
+        ps = synthetic.vortex_jet_2d(size=size, n_particles=n, max_displacement=1.25 * s,
+                                     loss=0.05, seed=seed)
+    else:
+        size = int(round(256 * (n / 10000) ** (1 / 3)))
+        s = size / (0.9 * n) ** (1 / 3)
+        ps = synthetic.abc_flow_3d(size=size, n_particles=n, max_displacement=0.75 * s,
+                                   loss=0.10, seed=seed)
+    p1, p2, truth = ps.pair(0, 1)
+    ok = truth >= 0
+    dmax = float(np.max(np.linalg.norm(p2[truth[ok]] - p1[ok], axis=1)))
+    return (p1, p2, truth), 1.2 * dmax
+
+
+def _measure(fn):
+    tracemalloc.start()
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        out = fn()
+    dt = time.perf_counter() - t0
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    return out, dt, peak / 2**20
+
+
+def _row(kind, d, p1, p2, truth, sr):
+    m, t_var, mem_var = _measure(lambda: ff.ptv.track(p1, p2))
+    tp, t_tp, mem_tp = _measure(lambda: ff.ptv.trackpy_link(p1, p2, search_range=sr))
+    sv, st = ff.ptv.scores(m.target, truth), ff.ptv.scores(tp.target, truth)
+    tm = m.info["timings"]
+    ok = truth >= 0
+    peak = np.max(np.linalg.norm(p2[truth[ok]] - p1[ok], axis=1)) / mean_spacing(p1)
+    return {"kind": kind, "d": d, "n": len(p1), "peak_spacings": float(peak),
+            "var_s": t_var, "trackpy_s": t_tp, "ratio": t_var / t_tp,
+            "iterations": m.info["iterations"], "predictor_s": tm.get("predictor", 0.0),
+            "mesh_s": tm["mesh_assembly"], "nn_s": tm["nn_query"], "solve_s": tm["solve"],
+            "var": (100 * sv["yield"], 100 * sv["reliability"]),
+            "trackpy": (100 * st["yield"], 100 * st["reliability"]),
+            "var_mb": mem_var, "trackpy_mb": mem_tp}
+
+
+def run(*, counts=(5000, 10000, 20000, 50000, 100000), large=((2, 4000), (3, 10000)),
         seed: int = 0) -> dict:
     import trackpy  # noqa: F401 - import outside the timed region (it takes seconds)
 
-    # warm-up call so neither tool pays first-call costs inside the timings
-    (w1, w2, _), wsr = _sets(2, 300, seed)
-    ff.ptv.track(w1, w2, inlier_step=0.05)
+    (w1, w2, _), wsr = _small(500, seed)       # warm-up: first-call costs of both tools
+    ff.ptv.track(w1, w2)
     ff.ptv.trackpy_link(w1, w2, search_range=wsr)
     rows = []
-    for d in dims:
-        for n in counts:
-            (p1, p2, truth), sr = _sets(d, n, seed)
-            t0 = time.perf_counter()
-            m = ff.ptv.track(p1, p2, inlier_step=inlier_step)
-            t_var = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            tp = ff.ptv.trackpy_link(p1, p2, search_range=sr)
-            t_tp = time.perf_counter() - t0
-            sv, st = ff.ptv.scores(m.target, truth), ff.ptv.scores(tp.target, truth)
-            rows.append({"d": d, "n": len(p1), "var_s": t_var, "trackpy_s": t_tp,
-                         "ratio": t_var / t_tp, "iterations": m.info["iterations"],
-                         "var": (100 * sv["yield"], 100 * sv["reliability"]),
-                         "trackpy": (100 * st["yield"], 100 * st["reliability"]),
-                         "solve_s": m.info["timings"]["solve"],
-                         "nn_s": m.info["timings"]["nn_query"]})
+    for n in counts:
+        (p1, p2, truth), sr = _small(n, seed)
+        rows.append(_row("small motion, jet shear", 3, p1, p2, truth, sr))
+    for d, n in large:
+        (p1, p2, truth), sr = _large(d, n, seed)
+        rows.append(_row("large motion, " + ("vortex+jet" if d == 2 else "ABC"), d, p1, p2,
+                         truth, sr))
+    small = [r for r in rows if r["kind"].startswith("small")]
     fits = {}
-    for d in dims:
-        r = [x for x in rows if x["d"] == d]
-        n = np.array([x["n"] for x in r], float)
+    if len(small) >= 2:
+        n = np.array([r["n"] for r in small], float)
         for key in ("var_s", "trackpy_s"):
-            t = np.array([x[key] for x in r])
-            fits[(d, key)] = float(np.polyfit(np.log(n), np.log(t), 1)[0])
-    return {"rows": rows, "exponents": fits, "inlier_step": inlier_step}
+            t = np.array([r[key] for r in small])
+            fits[key] = float(np.polyfit(np.log(n), np.log(t), 1)[0])
+    return {"rows": rows, "exponents": fits}
 
 
 def to_markdown(res: dict) -> str:
     lines = ["# Benchmark: variational PTV vs trackpy", "",
-             f"One frame pair per row, same process, VAR with {100 * res['inlier_step']:.2f} % "
-             "admitted per iteration (the thesis' 0.1 % needs ≈ 755 iterations: multiply "
-             "s/iter), trackpy "
-             "`link_df` with adaptive search. Times in s, single-threaded BLAS "
-             "(shared 2-core machine: absolute times pessimistic, ratios meaningful).", "",
-             "| d | N | VAR s | trackpy s | VAR/trackpy | VAR iters | VAR s/iter | VAR solve s "
-             "| VAR E_Y / E_R | trackpy E_Y / E_R |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "One frame pair per row, both tools in the same process one after the other; "
+             "VAR = `ff.ptv.track` defaults (correlation predictor + variational matching). "
+             "Times in s, single-threaded BLAS, measured on a shared 2-core machine under "
+             "load from other jobs (absolute times pessimistic; the ratio of the two tools "
+             "in the same row is the meaningful number). Memory: peak traced allocation "
+             "(tracemalloc) per call, MiB.", "",
+             "| case | d | N | peak disp / s | VAR s | trackpy s | VAR / trackpy | predictor s "
+             "| mesh s | NN s | solve s | VAR E_Y / E_R | trackpy E_Y / E_R | VAR MiB | "
+             "trackpy MiB |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
-        lines.append(f"| {r['d']} | {r['n']} | {r['var_s']:.2f} | {r['trackpy_s']:.2f} | "
-                     f"{r['ratio']:.1f} | {r['iterations']} | {r['var_s'] / r['iterations']:.4f} | "
-                     f"{r['solve_s']:.2f} | "
-                     f"{r['var'][0]:.2f} / {r['var'][1]:.2f} | "
-                     f"{r['trackpy'][0]:.2f} / {r['trackpy'][1]:.2f} |")
-    lines += ["", "Fitted cost exponents p (t ∝ N^p):", ""]
-    for (d, key), p in res["exponents"].items():
-        lines.append(f"- {d}-D {key.replace('_s', '')}: p = {p:.2f}")
+        lines.append(f"| {r['kind']} | {r['d']} | {r['n']} | {r['peak_spacings']:.2f} | "
+                     f"{r['var_s']:.2f} | {r['trackpy_s']:.2f} | {r['ratio']:.1f} | "
+                     f"{r['predictor_s']:.2f} | {r['mesh_s']:.2f} | {r['nn_s']:.2f} | "
+                     f"{r['solve_s']:.2f} | {r['var'][0]:.2f} / {r['var'][1]:.2f} | "
+                     f"{r['trackpy'][0]:.2f} / {r['trackpy'][1]:.2f} | {r['var_mb']:.0f} | "
+                     f"{r['trackpy_mb']:.0f} |")
+    if res["exponents"]:
+        lines += ["", "Fitted cost exponents p (t ∝ N^p, small-motion rows):", ""]
+        for key, p in res["exponents"].items():
+            lines.append(f"- {key.replace('_s', '')}: p = {p:.2f}")
     return "\n".join(lines) + "\n"
 
 
