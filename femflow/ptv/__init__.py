@@ -6,6 +6,8 @@ Public API::
     m = ff.ptv.track(points1, points2)                               # TrackResult
     seq = ff.ptv.track_sequence([p0, p1, p2, ...], temporal=10.0)    # SequenceResult
     m = ff.ptv.track_files("a.csv", "b.csv")                         # point files or images
+    st = ff.ptv.smooth_tracks(frames, seq.tracks)                    # velocity, acceleration
+    ff.ptv.save_track_series("tracks.pvd", st)                       # ParaView time series
 
 Baselines (same TrackResult): :func:`nearest_neighbour`, :func:`relaxation`
 (Baek & Lee 1996, the thesis' NRX) and :func:`trackpy_link` (peer tool,
@@ -18,7 +20,9 @@ from . import synthetic
 from .baselines import nearest_neighbour, relaxation, trackpy_link
 from .detection import detect
 from .files import load_points_file, save_tracks, track_files
+from .predictor import correlation_predictor
 from .sequence import SequenceResult, track_sequence
+from .tracks import SmoothedTracks, save_track_series, smooth_tracks
 from .variational import TrackResult, scores, track
 
 __all__ = [
@@ -35,4 +39,8 @@ __all__ = [
     "load_points_file",
     "save_tracks",
     "synthetic",
+    "correlation_predictor",
+    "smooth_tracks",
+    "save_track_series",
+    "SmoothedTracks",
 ]
