@@ -30,7 +30,7 @@ def _pct(sc):
 
 
 def run(*, n_particles: int = 4150, n_frames: int = 10, size: int = 768,
-        inlier_step: float = 0.001, lambdas=(0.01, 0.03, 0.1, 0.3, 1.0, 3.0),
+        inlier_step: float | None = None, lambdas=(0.01, 0.03, 0.1, 0.3, 1.0, 3.0),
         sizes=(256, 512, 768), sequence: bool = True, baselines: bool = True,
         n_pairs: int | None = None, curve: bool = True, seed: int = 0) -> dict:
     """Run the 2-D study; returns a dict of tables (percentages)."""
@@ -97,12 +97,19 @@ def run(*, n_particles: int = 4150, n_frames: int = 10, size: int = 768,
     return out
 
 
+def _schedule(step) -> str:
+    if step is None:
+        return ("`ff.ptv.track` defaults (correlation predictor, 50 % initial outliers, "
+                "5 % admitted per iteration)")
+    return f"{100 * step:.2f} % admitted per iteration"
+
+
 def to_markdown(res: dict) -> str:
     p = res["params"]
     lines = ["# 2-D variational PTV — impinging-jet analogue of VSJ 301", "",
              f"{p['n_particles']} particles/frame, {p['size']}² px view, ≤ 10 px/frame, "
              f"{p['n_frames']} frames, λ = 0.1, α = 0.8, 75 % initial outliers, "
-             f"{100 * p['inlier_step']:.2f} % admitted per iteration, seed {p['seed']}. "
+             f"{_schedule(p['inlier_step'])}, seed {p['seed']}. "
              "Yield / reliability in %.", "",
              "## Table 4.4 analogue: pairs vs sequence (λ_t = 10)", "",
              "| frames | possible | VAR pair | VAR sequence | NN | trackpy | NRX | iters | s |",
@@ -138,7 +145,7 @@ def to_markdown(res: dict) -> str:
 if __name__ == "__main__":
     import pathlib
 
-    res = run(inlier_step=0.0025)
+    res = run()
     out = pathlib.Path(__file__).resolve().parents[1] / "docs" / "ptv_2d.md"
     out.write_text(to_markdown(res))
     print(out.read_text())

@@ -23,7 +23,7 @@ THESIS_0001 = {0: (100.0, 99.76), 10: (100.0, 99.60), 20: (100.0, 99.40), 40: (1
 
 
 def run(*, n_particles: int = 3500, removals=(0, 5, 10, 15, 20, 25, 30, 35, 40),
-        steps=(1, 2), inlier_step: float = 0.001, third_frame: bool = True,
+        steps=(1, 2), inlier_step: float | None = None, third_frame: bool = True,
         seed: int = 0) -> dict:
     """Run the removal × frame-spacing table; returns a dict (percentages)."""
     ps = synthetic.jet_shear_3d(n_particles=n_particles, n_frames=4, seed=seed)
@@ -52,13 +52,24 @@ def run(*, n_particles: int = 3500, removals=(0, 5, 10, 15, 20, 25, 30, 35, 40),
         ok = truth >= 0
         mean = (b[truth[ok]] - a[ok]).mean(axis=0)
         plain = ff.ptv.scores(ff.ptv.track(a, b, inlier_step=inlier_step).target, truth)
-        guess = ff.ptv.scores(ff.ptv.track(a, b, inlier_step=inlier_step,
+        guess = ff.ptv.scores(ff.ptv.track(a, b, predictor=None, inlier_step=0.0025,
                                            initial_displacement=mean).target, truth)
+        thesis = ff.ptv.scores(ff.ptv.track(a, b, predictor=None,
+                                            inlier_step=0.0025).target, truth)
         out["third"] = {"plain": (round(100 * plain["yield"], 2),
                                   round(100 * plain["reliability"], 2)),
                         "mean_guess": (round(100 * guess["yield"], 2),
-                                       round(100 * guess["reliability"], 2))}
+                                       round(100 * guess["reliability"], 2)),
+                        "thesis": (round(100 * thesis["yield"], 2),
+                                   round(100 * thesis["reliability"], 2))}
     return out
+
+
+def _schedule(step) -> str:
+    if step is None:
+        return ("`ff.ptv.track` defaults (correlation predictor, 50 % initial outliers, "
+                "5 % admitted per iteration)")
+    return f"{100 * step:.2f} % admitted per iteration"
 
 
 def to_markdown(res: dict) -> str:
@@ -66,7 +77,7 @@ def to_markdown(res: dict) -> str:
     steps = [k for k in res["rows"][0] if k != "removed"]
     lines = ["# 3-D variational PTV — jet-shear analogue of VSJ 331 (Table 4.5)", "",
              f"{p['n_particles']} particles in 256³ voxels, ≤ 6 voxels/frame, λ = 0.1, "
-             f"α = 0.8, {100 * p['inlier_step']:.2f} % admitted per iteration, seed {p['seed']}; "
+             f"α = 0.8, {_schedule(p['inlier_step'])}, seed {p['seed']}; "
              "particles removed at random from both frames. Yield / reliability in %.", "",
              "| removed % | " + " | ".join(f"00→0{s}: possible | VAR | NN" for s in steps) + " |",
              "|---|" + "---|---|---|" * len(steps)]
@@ -79,9 +90,10 @@ def to_markdown(res: dict) -> str:
         lines.append(f"| {r['removed']} | " + " | ".join(cells) + " |")
     if "third" in res:
         t = res["third"]
-        lines += ["", f"Every third frame (00→03, no removal): plain {t['plain'][0]} / "
-                  f"{t['plain'][1]}, with the mean displacement as initial guess "
-                  f"{t['mean_guess'][0]} / {t['mean_guess'][1]}."]
+        lines += ["", f"Every third frame (00→03, no removal): VAR {t['plain'][0]} / "
+                  f"{t['plain'][1]}; the thesis algorithm (no predictor, 0.25 %/iteration) "
+                  f"{t['thesis'][0]} / {t['thesis'][1]}, with the mean displacement as "
+                  f"initial guess {t['mean_guess'][0]} / {t['mean_guess'][1]}."]
     lines += ["", "Thesis (VSJ 331) 00→01: 100 / 99.76 at 0 %, ≥ 99.93 / ≥ 99.26 up to 40 %; "
               "00→02 ≥ 98.2 up to 20 %, ≈ 31–45 beyond; 00→03 fails without a guess."]
     return "\n".join(lines) + "\n"
@@ -90,7 +102,7 @@ def to_markdown(res: dict) -> str:
 if __name__ == "__main__":
     import pathlib
 
-    res = run(inlier_step=0.0025)
+    res = run()
     out = pathlib.Path(__file__).resolve().parents[1] / "docs" / "ptv_3d.md"
     out.write_text(to_markdown(res))
     print(out.read_text())

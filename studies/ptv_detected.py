@@ -32,7 +32,7 @@ def _identify(detected, true_pts, true_ids, radius):
 
 
 def run(*, n_particles: int = 4150, size: int = 768, gaps=(1, 2), diameter: float = 3.0,
-        match_radius: float = 1.0, inlier_step: float = 0.001, noise: float = 0.01,
+        match_radius: float = 1.0, inlier_step: float | None = None, noise: float = 0.01,
         seed: int = 0) -> dict:
     """Render, detect, track; returns a dict per frame gap and method."""
     ps = synthetic.impinging_jet_2d(n_particles=n_particles, n_frames=max(gaps) + 1,
@@ -82,6 +82,13 @@ def run(*, n_particles: int = 4150, size: int = 768, gaps=(1, 2), diameter: floa
     return out
 
 
+def _schedule(step) -> str:
+    if step is None:
+        return ("`ff.ptv.track` defaults (correlation predictor, 50 % initial outliers, "
+                "5 % admitted per iteration)")
+    return f"{100 * step:.2f} % admitted per iteration"
+
+
 def to_markdown(res: dict) -> str:
     p = res["params"]
     lines = ["# Detected particles: VAR vs NRX vs trackpy vs NN (Table 4.3 analogue)", "",
@@ -106,7 +113,7 @@ def to_markdown(res: dict) -> str:
 if __name__ == "__main__":
     import pathlib
 
-    res = run(inlier_step=0.0025)
+    res = run()
     out = pathlib.Path(__file__).resolve().parents[1] / "docs" / "ptv_detected.md"
     out.write_text(to_markdown(res))
     print(out.read_text())
