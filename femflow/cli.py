@@ -237,6 +237,8 @@ def cmd_track(args) -> int:
         opts["initial_displacement"] = np.asarray(args.initial_displacement)
     if args.no_unique:
         opts["unique"] = False
+    if args.no_predictor:
+        opts["predictor"] = None
     detect = {k: v for k, v in (("method", args.detect), ("diameter", args.diameter),
                                 ("mask_size", args.mask_size), ("threshold", args.threshold))
               if v is not None}
@@ -326,9 +328,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--smoothness", type=float, help="λ of the P1 smoothness prior (0.1)")
     t.add_argument("--alpha", type=float, help="α of the local deformation step (0.8)")
     t.add_argument("--initial-outliers", dest="initial_outliers", type=float,
-                   help="outlier fraction at the start of the schedule (0.75)")
+                   help="outlier fraction at the start of the schedule (0.5; 0.75 with "
+                        "--no-predictor)")
     t.add_argument("--inlier-step", dest="inlier_step", type=float,
-                   help="inlier fraction admitted per iteration (0.001)")
+                   help="inlier fraction admitted per iteration (0.05; 0.001 with "
+                        "--no-predictor)")
     t.add_argument("--max-distance", dest="max_distance", type=float,
                    help="cap of the matching cut-off (same units as the points)")
     t.add_argument("--initial-displacement", dest="initial_displacement", type=_floats,
@@ -336,6 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-iter", dest="max_iter", type=int)
     t.add_argument("--no-unique", dest="no_unique", action="store_true",
                    help="allow several particles to claim one frame-2 particle")
+    t.add_argument("--no-predictor", dest="no_predictor", action="store_true",
+                   help="skip the large-displacement correlation predictor (thesis algorithm)")
     t.add_argument("--temporal", type=float, help="λ_t of a sequence (10)")
     t.add_argument("--detect", choices=("mask-correlation", "region-growing"),
                    help="detection method when the files are images")

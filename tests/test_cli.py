@@ -64,3 +64,18 @@ def test_track_pair_and_sequence_from_point_files(tmp_path, capsys):
     assert cli.main(["track", *paths, "-o", str(tmp_path / "seq.vtu"),
                      "--inlier-step", "0.01"]) == 0
     assert "400 through every frame" in capsys.readouterr().out
+
+
+def test_track_cli_no_predictor_flag(tmp_path):
+    import numpy as _np
+
+    from femflow import cli as _cli
+
+    rng = _np.random.default_rng(3)
+    p1 = rng.uniform(0, 100, (300, 2))
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    _np.savetxt(a, p1, delimiter=",", header="x,y", comments="")
+    _np.savetxt(b, p1 + [1.0, 0.5], delimiter=",", header="x,y", comments="")
+    args = _cli.build_parser().parse_args(["track", str(a), str(b), "--no-predictor"])
+    assert args.no_predictor is True
+    assert _cli.main(["track", str(a), str(b), "--no-predictor"]) == 0
