@@ -251,10 +251,11 @@ def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
         :func:`mean_spacing`); the frame-2 block is twice as large, so a pass
         measures displacements up to half its block side (the default first
         pass: 4 s); later passes measure residuals up to a quarter of theirs.
-        Decreasing sizes refine.  Default (8, 4) in 2-D (64 and 16 particles
-        per block) and (6, 3) in 3-D (216 and 27 particles); measured on the
-        tuning sets (impinging jet, jet shear, ABC seed 1): 3-D (8, 4)
-        left 2.5× larger errors (median 0.06 vs 0.035 s) in the ABC flow.
+        Decreasing sizes refine.  Default (6, 3) (2-D: 36 and 9 particles per
+        block, 3-D: 216 and 27).  Measured on the tuning sets (impinging jet,
+        jet shear, ABC seed 1, DNS turbulence seed 5): (8, 4) left 1.7× larger
+        predictor errors in the ABC flow (median 0.06 vs 0.035 s) and 3 %
+        less yield in the DNS turbulence, and was not better anywhere.
     cells : int
         cells per block side (even); the cell side of a pass is its block
         side / ``cells``.
@@ -284,7 +285,7 @@ def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
     d = p1.shape[1]
     p2 = as_points(points2, name="points2", dim=d)
     if windows is None:
-        windows = (8.0, 4.0) if d == 2 else (6.0, 3.0)
+        windows = (6.0, 3.0)
     windows = [float(check_positive(w, "windows")) for w in np.atleast_1d(windows)]
     if int(cells) != cells or cells < 4:
         raise ValueError(f"cells must be an integer >= 4, got {cells!r}")
