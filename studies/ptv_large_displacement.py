@@ -102,7 +102,8 @@ def to_markdown(res: dict) -> str:
              "modes, E ∝ k^-5/3, 1–6 periods per view), 10,000 particles in 256³ voxels, "
              "10 % lost per frame. Peak "
              "displacement in mean spacings s = (V/N)^(1/d). Yield / reliability in %. "
-             "VAR = `ff.ptv.track` defaults (predictor, 1 %/iteration); VAR no pred. = the "
+             "VAR = `ff.ptv.track` defaults (predictor, 50 % initial outliers, 5 %/iteration); "
+             "VAR no pred. = the "
              f"thesis algorithm without predictor at {sched}/iteration; pred.+NN = nearest "
              "neighbour of the predicted position within the cut-off; trackpy with search "
              "range 1.2 × true peak displacement (oracle).", "",
