@@ -64,11 +64,12 @@ def _methods(a, b, sr):
 def run(*, n_frames: int = 4, box: int = 512, view: int = 384,
         particle_density: float = 0.015, max_displacement: float = 8.0, loss: float = 0.03,
         diameter: float = 3.0, noise: float = 0.01, seed: int = 3, sequence: bool = True,
-        match_radius: float = 1.0) -> dict:
+        match_radius: float = 1.0, k0: float = 6.0) -> dict:
     """Advect, render, detect, track; returns a dict of rows (percentages)."""
     ps = synthetic.turbulence_2d(n_frames=n_frames, box=box, view=view,
                                  particle_density=particle_density,
-                                 max_displacement=max_displacement, loss=loss, seed=seed)
+                                 max_displacement=max_displacement, loss=loss, k0=k0,
+                                 seed=seed)
     rng = np.random.default_rng(seed + 1)
     det, ids, errs = [], [], []
     for k in range(n_frames):
@@ -87,7 +88,7 @@ def run(*, n_frames: int = 4, box: int = 512, view: int = 384,
     out = {"params": dict(n_frames=n_frames, box=box, view=view,
                           particle_density=particle_density,
                           max_displacement=max_displacement, loss=loss, diameter=diameter,
-                          noise=noise, seed=seed),
+                          noise=noise, seed=seed, k0=k0),
            "spacing": round(s, 2), "true": [len(f) for f in ps.frames],
            "detected": [len(q) for q in det],
            "spurious": [int((i < 0).sum()) for i in ids],
@@ -107,7 +108,7 @@ def run(*, n_frames: int = 4, box: int = 512, view: int = 384,
                     t0 = time.perf_counter()
                     try:
                         m = fn()
-                    except ValueError as exc:      # NRX refuses a too dense candidate set
+                    except Exception as exc:  # noqa: BLE001 - a baseline may refuse a set
                         out["rows"].append({"pair": f"{k}→{k + 1}", "source": source,
                                             "method": name, "error": str(exc)[:70]})
                         continue

@@ -45,3 +45,29 @@ def test_ptv_detected_small(gaps):
     var = [r for r in res["rows"] if r["method"] == "VAR"][0]
     assert var["reliability"] > 90
     assert "VAR" in m.to_markdown(res)
+
+
+def test_ptv_large_displacement_small():
+    m = _load("ptv_large_displacement")
+    res = m.run(factors2=(1.25,), factors3=(), seeds=(21,), n2=1200)
+    (row,) = res["rows"]
+    assert row["max_disp_spacings"] > 1.1
+    assert row["var"][0] >= 95 and row["var"][1] >= 95
+    assert row["var"][0] > row["nn"][0] and row["var"][0] > row["trackpy"][0]
+    assert row["var"][0] > row["var_nopred"][0]
+    assert "| 2-D vortex-jet |" in m.to_markdown(res)
+
+
+def test_ptv_dns_small():
+    m = _load("ptv_dns")
+    # the full study's scales shrunk 4x: vortices (box / k0 = 85 px) ≈ 10 spacings
+    res = m.run(n_frames=3, box=128, view=112, particle_density=0.015, max_displacement=8.0,
+                k0=1.5, seed=4)
+    rows = {(r["pair"], r["source"], r["method"]): r for r in res["rows"] if "error" not in r}
+    for src in ("detected", "true positions"):
+        var = rows[("0→1", src, "VAR")]
+        for other in ("NN", "trackpy"):
+            assert var["yield"] > rows[("0→1", src, other)]["yield"]
+    assert rows[("0→1", "true positions", "VAR")]["yield"] > 90
+    assert ("1→2", "detected", "VAR sequence") in rows
+    assert "DNS" in m.to_markdown(res)

@@ -428,8 +428,9 @@ def turbulence_2d(*, n_frames: int = 5, box: int = 512, view: int = 384,
     """
     from ..flows import turbulence as tb
 
-    if not 0 < view <= box:
-        raise ValueError(f"view must be in (0, box], got view={view}, box={box}")
+    if not 0 < view < box:
+        raise ValueError(f"view must be in (0, box) (particles wrap around the periodic box "
+                         f"outside the view), got view={view}, box={box}")
     if not 0.0 <= loss < 1.0:
         raise ValueError(f"loss must be in [0, 1), got {loss}")
     rng = np.random.default_rng(seed)
