@@ -99,7 +99,7 @@ def to_markdown(res: dict) -> str:
     lines = ["# Large displacements: the correlation predictor (held-out flows)", "",
              "2-D: vortex + sinusoidal jet, 4,000 particles on 512² px, 5 % lost per frame; "
              "3-D: ABC flow and kinematic-simulation turbulence (64 random divergence-free "
-             "modes, E ∝ k^-5/3, 1–6 periods per view), 10,000 particles in 256³ voxels, "
+             "modes, E ∝ k^-5/3, 1–4 periods per view), 10,000 particles in 256³ voxels, "
              "10 % lost per frame. Peak "
              "displacement in mean spacings s = (V/N)^(1/d). Yield / reliability in %. "
              "VAR = `ff.ptv.track` defaults (predictor, 50 % initial outliers, 5 %/iteration); "
