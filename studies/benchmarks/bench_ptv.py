@@ -128,7 +128,7 @@ def to_markdown(res: dict) -> str:
              "trackpy MiB |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         lines.append(f"| {r['kind']} | {r['d']} | {r['n']} | {r['peak_spacings']:.2f} | "
-                     f"{r['var_s']:.2f} | {r['trackpy_s']:.2f} | {r['ratio']:.1f} | "
+                     f"{r['var_s']:.2f} | {r['trackpy_s']:.2f} | {r['ratio']:.2f} | "
                      f"{r['predictor_s']:.2f} | {r['mesh_s']:.2f} | {r['nn_s']:.2f} | "
                      f"{r['solve_s']:.2f} | {r['var'][0]:.2f} / {r['var'][1]:.2f} | "
                      f"{r['trackpy'][0]:.2f} / {r['trackpy'][1]:.2f} | {r['var_mb']:.0f} | "
