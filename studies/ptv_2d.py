@@ -108,7 +108,7 @@ def to_markdown(res: dict) -> str:
     p = res["params"]
     lines = ["# 2-D variational PTV — impinging-jet analogue of VSJ 301", "",
              f"{p['n_particles']} particles/frame, {p['size']}² px view, ≤ 10 px/frame, "
-             f"{p['n_frames']} frames, λ = 0.1, α = 0.8, 75 % initial outliers, "
+             f"{p['n_frames']} frames, λ = 0.1, α = 0.8, "
              f"{_schedule(p['inlier_step'])}, seed {p['seed']}. "
              "Yield / reliability in %.", "",
              "## Table 4.4 analogue: pairs vs sequence (λ_t = 10)", "",
