@@ -29,9 +29,17 @@ the energy (with the cut-off potential ½ min(d, τ)²) no longer decreases.
 Coordinates are normalised to [0, 1] (one scale for all axes, so
 distances stay Euclidean) — λ = 0.1 and α = 0.8 are the thesis values in
 these units.  The stiffness matrix is assembled once per call; the
-system changes only through D, so the AMG preconditioner is rebuilt only
-when the inlier set has changed by more than ``rebuild_fraction`` and CG
-is warm-started from the previous iterate.
+system changes only through D; the default Jacobi-preconditioned CG solves
+all d components at once, warm-started from the previous iterate (the AMG
+option rebuilds its hierarchy when the inlier set has changed by more than
+``rebuild_fraction``).
+
+Large displacements: by default a point-cloud correlation predictor
+(:mod:`femflow.ptv.predictor`) supplies the initial field u_p, and the
+outliers of the cut-off are pulled weakly towards it (weight ε, see
+``prior_weight``) instead of receiving only the harmonic extension of the
+inliers; with the predictor the schedule starts at 50 % outliers and admits
+5 % per iteration.  ``predictor=None`` is the thesis algorithm.
 
 The same machinery serves :func:`femflow.ptv.track_sequence` (a stack of
 pairs coupled by a temporal smoothness term).
