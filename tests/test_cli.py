@@ -138,3 +138,16 @@ def test_argument_errors_are_one_line(capsys):
         assert exc.value.code == 2
         err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
         assert len(err) == 1 and err[0].startswith("femflow: error: "), err
+def test_track_cli_no_predictor_flag(tmp_path):
+    import numpy as _np
+
+    from femflow import cli as _cli
+
+    rng = _np.random.default_rng(3)
+    p1 = rng.uniform(0, 100, (300, 2))
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    _np.savetxt(a, p1, delimiter=",", header="x,y", comments="")
+    _np.savetxt(b, p1 + [1.0, 0.5], delimiter=",", header="x,y", comments="")
+    args = _cli.build_parser().parse_args(["track", str(a), str(b), "--no-predictor"])
+    assert args.no_predictor is True
+    assert _cli.main(["track", str(a), str(b), "--no-predictor"]) == 0

@@ -200,11 +200,14 @@ def test_quenot_variant_r_needs_auto_warps():
     except datasets.DataUnavailable as exc:
         pytest.skip(str(exc))
     kw = dict(scale_space=0, max_displacement=14, backwarp=False, mask=None)
-    f1 = ff.estimate(pair.im1, pair.im2, **kw)
-    fa = ff.estimate(pair.im1, pair.im2, warps="auto", **kw)
+    f1 = ff.estimate(pair.im1, pair.im2, normalise=None, **kw)  # the thesis' raw gray values
+    fa = ff.estimate(pair.im1, pair.im2, warps="auto", normalise=None, **kw)
+    fn = ff.estimate(pair.im1, pair.im2, **kw)  # femflow's default contrast normalisation
     e1 = metrics.summary(f1.u, f1.v, pair.u, pair.v, mask=pair.mask)["endpoint_mean"]
     ea = metrics.summary(fa.u, fa.v, pair.u, pair.v, mask=pair.mask)["endpoint_mean"]
+    en = metrics.summary(fn.u, fn.v, pair.u, pair.v, mask=pair.mask)["endpoint_mean"]
     assert e1 > 1.0 and ea < 0.15, (e1, ea)  # measured 2.11 -> 0.079 px (thesis R+S 0.06)
+    assert en < 0.15, en  # measured 0.094 px with one warp: normalisation alone fixes R
 
 
 def test_estimate_sequence_pairs():

@@ -40,6 +40,11 @@ __all__ = [
     "true_targets",
     "remove_random",
     "rigid_motion",
+    "advect",
+    "vortex_jet_2d",
+    "abc_flow_3d",
+    "turbulence_2d",
+    "kinematic_turbulence_3d",
 ]
 
 
@@ -273,3 +278,256 @@ def rigid_motion(points: np.ndarray, *, shift=None, angle: float = 0.0,
     if shift is not None:
         out = out + np.asarray(shift, float)
     return out
+
+
+# --------------------------------------------------------------------------- generic advection
+
+def advect(velocity: Callable, *, shape: tuple, n_particles: int, n_frames: int = 2,
+           loss: float = 0.0, margin: float | None = None, substeps: int = 8,
+           seed: int = 0, info: dict | None = None) -> ParticleSet:
+    """Particles advected by a steady velocity field through a 2-D or 3-D view.
+
+    Particles are seeded uniformly in the view enlarged by ``margin`` on every
+    side (so particles stream in and out across the borders), integrated with
+    RK4 (``substeps`` per frame) and, in every frame independently, a random
+    fraction ``loss`` of the particles is invisible (dropped detections,
+    out-of-plane or out-of-volume loss; they reappear later, as unmatched
+    newcomers do).
+
+    Parameters
+    ----------
+    velocity : callable
+        ``velocity(p) -> (n, d)`` in view units per frame at positions (n, d).
+    shape : tuple of float
+        extent of the view along (x, y[, z]); the view is [0, shape_j − 1].
+    n_particles : int
+        mean number of visible particles per frame before losses.
+    n_frames : int
+        number of frames.
+    loss : float
+        fraction of particles invisible per frame, in [0, 1).
+    margin : float, optional
+        seeding margin (default: the largest speed on a coarse grid times
+        ``n_frames`` plus 2).
+    seed : int
+        random seed.
+    """
+    if not 0.0 <= loss < 1.0:
+        raise ValueError(f"loss must be in [0, 1), got {loss}")
+    ext = np.asarray(shape, float) - 1.0
+    d = ext.size
+    if d not in (2, 3):
+        raise ValueError(f"shape must have 2 or 3 entries, got {shape}")
+    rng = np.random.default_rng(seed)
+    if margin is None:
+        g = np.stack(np.meshgrid(*[np.linspace(0, e, 17) for e in ext], indexing="ij"),
+                     axis=-1).reshape(-1, d)
+        margin = float(np.max(np.linalg.norm(velocity(g), axis=1))) * max(n_frames, 2) + 2.0
+    lo, hi = -margin * np.ones(d), ext + margin
+    n_pool = int(round(n_particles * np.prod(hi - lo) / np.prod(ext)))
+    p = lo + (hi - lo) * rng.random((n_pool, d))
+    ids = np.arange(n_pool)
+    frames, idl = [], []
+    for k in range(n_frames):
+        if k:
+            p = _rk4(velocity, p, 1.0, substeps)
+        vis = np.all((p >= 0) & (p <= ext), axis=1) & (rng.random(n_pool) >= loss)
+        frames.append(np.ascontiguousarray(p[vis]))
+        idl.append(ids[vis].copy())
+    meta = dict(kind="advected", n_particles=n_particles, loss=loss, seed=seed)
+    meta.update(info or {})
+    return ParticleSet(frames=frames, ids=idl, velocity=velocity, shape=tuple(shape), info=meta)
+
+
+def vortex_jet_2d(*, size: int = 512, max_displacement: float = 8.0, n_particles: int = 4000,
+                  n_frames: int = 2, loss: float = 0.05, seed: int = 0) -> ParticleSet:
+    """A Lamb–Oseen vortex plus a sinusoidal jet in a ``size²`` px view.
+
+    ``u = U_j cos(2π y / L) + u_vortex``, ``v = u_vortex`` with the vortex
+    (core radius 0.12 L) at (0.4 L, 0.55 L); both parts are divergence-free.
+    The peak speed is scaled to ``max_displacement`` px/frame.  This flow is
+    not used to tune any default (a held-out flow for the large-displacement
+    criteria).
+    """
+    L = float(size)
+    xc, yc, rc = 0.4 * L, 0.55 * L, 0.12 * L
+
+    def raw(p):
+        x, y = p[:, 0] - xc, p[:, 1] - yc
+        r2 = x * x + y * y + 1e-12
+        ut = (1.0 - np.exp(-r2 / rc**2)) / r2       # Lamb–Oseen: u_θ / r
+        jet = 0.6 * np.cos(2 * np.pi * p[:, 1] / L)
+        return np.stack([jet - 2.5 * rc * ut * y, 2.5 * rc * ut * x], axis=1)
+
+    g = np.stack(np.meshgrid(np.linspace(0, L - 1, 65), np.linspace(0, L - 1, 65)),
+                 axis=-1).reshape(-1, 2)
+    scale = max_displacement / np.max(np.linalg.norm(raw(g), axis=1))
+
+    def velocity(p):
+        return scale * raw(p)
+
+    return advect(velocity, shape=(size, size), n_particles=n_particles, n_frames=n_frames,
+                  loss=loss, seed=seed,
+                  info=dict(kind="vortex-jet-2d", max_displacement=max_displacement))
+
+
+def abc_flow_3d(*, size: int = 256, max_displacement: float = 8.0, n_particles: int = 10000,
+                n_frames: int = 2, loss: float = 0.10, seed: int = 0) -> ParticleSet:
+    """Arnold–Beltrami–Childress flow (A, B, C) = (1, 0.8, 0.6), one period per view.
+
+    ``u = A sin kz + C cos ky, v = B sin kx + A cos kz, w = C sin ky + B cos kx``
+    (k = 2π / size): divergence-free, chaotic streamlines, a Beltrami field
+    (curl u = k u).  Peak speed scaled to ``max_displacement`` voxels/frame.
+    A held-out 3-D flow for the large-displacement criteria.
+    """
+    k = 2 * np.pi / float(size)
+    A, B, C = 1.0, 0.8, 0.6
+
+    def raw(p):
+        x, y, z = p[:, 0] * k, p[:, 1] * k, p[:, 2] * k
+        return np.stack([A * np.sin(z) + C * np.cos(y), B * np.sin(x) + A * np.cos(z),
+                         C * np.sin(y) + B * np.cos(x)], axis=1)
+
+    g = np.stack(np.meshgrid(*[np.linspace(0, size - 1, 25)] * 3, indexing="ij"),
+                 axis=-1).reshape(-1, 3)
+    scale = max_displacement / np.max(np.linalg.norm(raw(g), axis=1))
+
+    def velocity(p):
+        return scale * raw(p)
+
+    return advect(velocity, shape=(size,) * 3, n_particles=n_particles, n_frames=n_frames,
+                  loss=loss, seed=seed,
+                  info=dict(kind="abc-flow-3d", max_displacement=max_displacement))
+
+
+# --------------------------------------------------------------------------- DNS turbulence
+
+def turbulence_2d(*, n_frames: int = 5, box: int = 512, view: int = 384,
+                  particle_density: float = 0.015, max_displacement: float = 8.0,
+                  loss: float = 0.03, k0: float = 6.0, spinup: float = 1.0,
+                  rk_steps_per_frame: int = 4, seed: int = 0) -> ParticleSet:
+    """Particles advected through femflow's 2-D turbulence DNS (time-resolved).
+
+    Decaying 2-D turbulence (:class:`femflow.flows.turbulence.VorticitySolver`,
+    pseudo-spectral, hyperviscosity, spectral peak ``k0``, spun up for
+    ``spinup`` time units) on a periodic ``box²`` px domain; the frame
+    interval makes the peak speed of the first frame ``max_displacement``
+    px/frame.  Particles are seeded uniformly over the whole box and advected
+    with RK4 through the *time-resolved* velocity (snapshots at the RK4 stage
+    times, periodic cubic-spline interpolation), so the flow evolves between
+    frames.  The camera sees the central ``view²`` px: particles stream in
+    and out across its borders, and in every frame a random fraction
+    ``loss`` is invisible (out-of-plane loss / missed detections).
+
+    Returns
+    -------
+    ParticleSet
+        frames (x, y) in view pixels, identities, ``velocity`` = the
+        Eulerian velocity of the last snapshot (px/frame), ``info`` with the
+        frame interval and the DNS parameters.
+    """
+    from ..flows import turbulence as tb
+
+    if not 0 < view < box:
+        raise ValueError(f"view must be in (0, box) (particles wrap around the periodic box "
+                         f"outside the view), got view={view}, box={box}")
+    if not 0.0 <= loss < 1.0:
+        raise ValueError(f"loss must be in [0, 1), got {loss}")
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(0, 2**63 - 1, size=2)
+    omega0 = tb.random_vorticity(box, k0=k0, urms=1.0, seed=int(seeds[0]))
+    solver = tb.VorticitySolver(box, omega0, hyperviscosity=20.0 / (box / 3.0) ** 8,
+                                hyper_order=4)
+    solver.advance(spinup, cfl=0.5)
+    scale = box / (2.0 * np.pi)
+    dt_frame = max_displacement / (solver.max_speed() * scale)
+    h = dt_frame / int(rk_steps_per_frame)
+    sub = max(1, int(np.ceil(0.5 * h / solver.cfl_dt(0.5))))
+    k_solver = 0.5 * h / sub
+
+    def snapshot():
+        uu, vv = solver.velocity()
+        return tb._PeriodicSampler(uu * scale * dt_frame, vv * scale * dt_frame)
+
+    npart = int(round(particle_density * box * box))
+    px = rng.uniform(-0.5, box - 0.5, npart)
+    py = rng.uniform(-0.5, box - 0.5, npart)
+    off = 0.5 * (box - view)
+    ids = np.arange(npart)
+    frames, idl = [], []
+
+    def record():
+        x = np.mod(px + 0.5, box) - 0.5 - off
+        y = np.mod(py + 0.5, box) - 0.5 - off
+        vis = ((x >= 0) & (x <= view - 1) & (y >= 0) & (y <= view - 1)
+               & (rng.random(npart) >= loss))
+        frames.append(np.ascontiguousarray(np.stack([x[vis], y[vis]], axis=1)))
+        idl.append(ids[vis].copy())
+
+    record()
+    s0 = snapshot()
+    hstep = 1.0 / int(rk_steps_per_frame)
+    for _ in range(int(n_frames) - 1):
+        for _r in range(int(rk_steps_per_frame)):
+            solver.step(k_solver, sub)
+            sh = snapshot()
+            solver.step(k_solver, sub)
+            s1 = snapshot()
+            px, py = tb._rk4_positions(px, py, s0, sh, s1, hstep)
+            s0 = s1
+        record()
+    last = s0
+
+    def velocity(p: np.ndarray) -> np.ndarray:
+        u, v = last(p[:, 0] + off, p[:, 1] + off)
+        return np.stack([u, v], axis=1)
+
+    info = dict(kind="turbulence-2d", box=box, view=view, particle_density=particle_density,
+                max_displacement=max_displacement, loss=loss, k0=k0, spinup=spinup,
+                dt_frame=dt_frame, seed=seed)
+    return ParticleSet(frames=frames, ids=idl, velocity=velocity, shape=(view, view),
+                       info=info)
+
+
+def kinematic_turbulence_3d(*, size: int = 256, max_displacement: float = 8.0,
+                            n_particles: int = 10000, n_frames: int = 2, loss: float = 0.10,
+                            n_modes: int = 64, k_range: tuple = (1.0, 4.0), seed: int = 0
+                            ) -> ParticleSet:
+    """Kinematic-simulation turbulence: random divergence-free Fourier modes, E(k) ∝ k^(-5/3).
+
+    ``u(x) = Σ_m a_m cos(k_m·x) + b_m sin(k_m·x)`` with random directions of
+    k_m, |k_m| log-spaced over ``k_range`` periods per view, and a_m, b_m
+    random vectors orthogonal to k_m (so div u = 0 mode by mode) with
+    amplitudes √(E(k) Δk), E ∝ k^(-5/3) (Fung et al. 1992).  Steady and
+    frozen, but with a broadband multi-scale structure; peak speed scaled to
+    ``max_displacement``.  A held-out 3-D flow for the PTV criteria.
+    """
+    rng = np.random.default_rng(seed)
+    km = np.geomspace(k_range[0], k_range[1], n_modes)
+    dk = np.gradient(km)
+    amp = np.sqrt(km ** (-5.0 / 3.0) * dk)
+    dirs = rng.normal(size=(n_modes, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    kvec = dirs * (2 * np.pi * km / float(size))[:, None]
+
+    def ortho(v):
+        v = v - np.sum(v * dirs, axis=1, keepdims=True) * dirs
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    a = ortho(rng.normal(size=(n_modes, 3))) * amp[:, None]
+    b = ortho(rng.normal(size=(n_modes, 3))) * amp[:, None]
+
+    def raw(p):
+        ph = p @ kvec.T
+        return np.cos(ph) @ a + np.sin(ph) @ b
+
+    g = np.stack(np.meshgrid(*[np.linspace(0, size - 1, 25)] * 3, indexing="ij"),
+                 axis=-1).reshape(-1, 3)
+    scale = max_displacement / np.max(np.linalg.norm(raw(g), axis=1))
+
+    def velocity(p):
+        return scale * raw(p)
+
+    return advect(velocity, shape=(size,) * 3, n_particles=n_particles, n_frames=n_frames,
+                  loss=loss, seed=seed,
+                  info=dict(kind="kinematic-turbulence-3d", max_displacement=max_displacement))

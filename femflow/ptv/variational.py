@@ -29,9 +29,17 @@ the energy (with the cut-off potential ½ min(d, τ)²) no longer decreases.
 Coordinates are normalised to [0, 1] (one scale for all axes, so
 distances stay Euclidean) — λ = 0.1 and α = 0.8 are the thesis values in
 these units.  The stiffness matrix is assembled once per call; the
-system changes only through D, so the AMG preconditioner is rebuilt only
-when the inlier set has changed by more than ``rebuild_fraction`` and CG
-is warm-started from the previous iterate.
+system changes only through D; the default Jacobi-preconditioned CG solves
+all d components at once, warm-started from the previous iterate (the AMG
+option rebuilds its hierarchy when the inlier set has changed by more than
+``rebuild_fraction``).
+
+Large displacements: by default a point-cloud correlation predictor
+(:mod:`femflow.ptv.predictor`) supplies the initial field u_p, and the
+outliers of the cut-off are pulled weakly towards it (weight ε, see
+``prior_weight``) instead of receiving only the harmonic extension of the
+inliers; with the predictor the schedule starts at 50 % outliers and admits
+5 % per iteration.  ``predictor=None`` is the thesis algorithm.
 
 The same machinery serves :func:`femflow.ptv.track_sequence` (a stack of
 pairs coupled by a temporal smoothness term).
@@ -120,8 +128,9 @@ def scores(target: np.ndarray, true_target: np.ndarray) -> dict:
 
 # --------------------------------------------------------------------------- FEM pieces
 
-def _stiffness(points_n: np.ndarray, name: str) -> tuple[sp.csr_matrix, np.ndarray]:
-    """P1 stiffness K and lumped mass on the Delaunay mesh of the (normalised) particles."""
+def _stiffness(points_n: np.ndarray, name: str, *, mass: bool = True
+               ) -> tuple[sp.csr_matrix, np.ndarray | None]:
+    """P1 stiffness K and lumped mass (None if not ``mass``) on the Delaunay mesh of S."""
     from ..fem import forms, meshes, spaces
 
     try:
@@ -130,6 +139,8 @@ def _stiffness(points_n: np.ndarray, name: str) -> tuple[sp.csr_matrix, np.ndarr
         raise ValueError(f"{name}: {exc}") from exc
     basis = spaces.scalar(mesh, 1)
     K = forms.laplace.assemble(basis).tocsr()
+    if not mass:
+        return K, None
     lumped = np.asarray(forms.mass.assemble(basis).sum(axis=1)).ravel()
     return K, lumped
 
@@ -198,6 +209,12 @@ class _SPDSystem:
         from ..fem import solvers
 
         A = (sp.diags(inlier.astype(float)) + self.L).tocsr()
+        if self.kind == "jacobi":
+            x, its, ok = _pcg_columns(A, rhs, x0, 1.0 / (self.Ldiag + inlier), rtol=self.rtol,
+                                      maxiter=20 * A.shape[0])
+            self.cg_iterations += its
+            self.unconverged += int(np.count_nonzero(~ok))
+            return x
         M = self._precond(A, inlier)
         out = np.empty_like(rhs)
         for c in range(rhs.shape[1]):
@@ -207,7 +224,7 @@ class _SPDSystem:
                 x, info = solvers.solve_spd(A, np.ascontiguousarray(rhs[:, c]),
                                             x0=np.ascontiguousarray(x0[:, c]), M=M,
                                             rtol=self.rtol, maxiter=20 * A.shape[0])
-            if not info.converged and self.kind == "amg":
+            if not info.converged:
                 M = self._precond(A, inlier, force=True)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", RuntimeWarning)
@@ -218,6 +235,43 @@ class _SPDSystem:
             self.cg_iterations += info.iterations
             out[:, c] = x
         return out
+
+
+def _pcg_columns(A: sp.csr_matrix, B: np.ndarray, X0: np.ndarray, dinv: np.ndarray, *,
+                 rtol: float, maxiter: int) -> tuple[np.ndarray, int, np.ndarray]:
+    """Jacobi-preconditioned CG on all d displacement components at once.
+
+    The d systems share the matrix, so one sparse matrix × (n, d) block product
+    serves all columns per iteration (one pass over A instead of d); every column
+    keeps its own CG coefficients and stops at ``‖r‖ ≤ rtol ‖b‖``.
+
+    Returns
+    -------
+    X : (n, d) solution, iterations (max over columns), converged (d,) bool.
+    """
+    X = np.array(X0, dtype=float, order="C")
+    R = B - A @ X
+    bn = np.linalg.norm(B, axis=0)
+    bn[bn == 0] = 1.0
+    Z = dinv[:, None] * R
+    P = Z.copy()
+    rz = np.einsum("ij,ij->j", R, Z)
+    active = np.linalg.norm(R, axis=0) > rtol * bn
+    it = 0
+    while active.any() and it < maxiter:
+        Q = A @ P
+        pq = np.einsum("ij,ij->j", P, Q)
+        alpha = np.divide(rz, pq, out=np.zeros_like(rz), where=active & (pq > 0))
+        X += alpha * P
+        R -= alpha * Q
+        active &= np.linalg.norm(R, axis=0) > rtol * bn
+        Z = dinv[:, None] * R
+        rz_new = np.einsum("ij,ij->j", R, Z)
+        beta = np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0)
+        P = Z + beta * P
+        rz = rz_new
+        it += 1
+    return X, it, ~active
 
 
 # --------------------------------------------------------------------------- core loop
@@ -242,7 +296,8 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
          temporal: float, alpha: float, schedule: _Schedule, max_distance_n: float,
          u0: list[np.ndarray], max_iter: int, min_iter: int, tol: float, patience: int,
          unique: bool, preconditioner: str, rebuild_fraction: float, rtol: float,
-         callback: Callable | None) -> dict:
+         callback: Callable | None, reference: list[np.ndarray] | None = None,
+         prior_weight: float = 0.1) -> dict:
     """Alternating minimisation for a stack of pairs (k1 → k2), optionally coupled in time."""
     t_start = time.perf_counter()
     timings = {"mesh_assembly": 0.0, "nn_query": 0.0, "solve": 0.0}
@@ -254,7 +309,8 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
     n = int(offs[-1])
     blocks, lumps = [], []
     for k, s in enumerate(srcs):
-        K, lm = _stiffness(s, name=f"points of frame {pairs[k][0]}")
+        K, lm = _stiffness(s, name=f"points of frame {pairs[k][0]}",
+                           mass=temporal > 0 and len(pairs) > 1)
         blocks.append(K)
         lumps.append(lm)
     L = 2.0 * smoothness * sp.block_diag(blocks, format="csr")
@@ -275,6 +331,13 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
 
     src = np.concatenate(srcs)
     u = np.concatenate(u0)
+    # regularise the correction u − u_ref of a predicted field (u_ref = 0: the thesis' (4.12))
+    # predicted field u_ref: outliers keep a weak pull ε |u − u_ref|² towards it instead of
+    # the pure harmonic extension of the inliers (which obeys a maximum principle and so
+    # cannot keep a predicted fast region); ε = prior_weight · median diag(2λK), the same
+    # fraction of the local smoothing strength in 2-D and 3-D
+    ref = None if reference is None else np.concatenate(reference)
+    eps = prior_weight * float(np.median(L.diagonal())) if ref is not None else 0.0
     system = _SPDSystem(L, preconditioner=preconditioner, rebuild_fraction=rebuild_fraction,
                         rtol=rtol)
     energy: list[float] = []
@@ -302,6 +365,8 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
         tau_node = np.repeat(tau, sizes)
         cut = 0.5 * np.minimum(dist, tau_node) ** 2
         e = float(cut.sum() + 0.5 * np.einsum("ic,ic->", u, L @ u))
+        if ref is not None:
+            e += 0.5 * eps * float(np.sum(((u - ref) ** 2)[~inlier]))
         energy.append(e)
         if callback is not None:
             callback(it, _state(u, nn, inlier, offs, pairs))
@@ -324,7 +389,11 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
         # global regularisation (4.12)
         t2 = time.perf_counter()
         rhs = u_aux * inlier[:, None]
-        u = system.solve(inlier, rhs, u)
+        if ref is not None:
+            rhs = rhs + (eps * ~inlier)[:, None] * ref
+            u = system.solve(np.where(inlier, 1.0, eps), rhs, u)
+        else:
+            u = system.solve(inlier, rhs, u)
         timings["solve"] += time.perf_counter() - t2
         fraction += schedule.inlier_step
 
@@ -409,12 +478,13 @@ def _initial(u0, n: int, d: int, scale: float, name: str) -> np.ndarray:
 
 
 def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
-          initial_outliers: float = 0.75, inlier_step: float = 0.001,
+          initial_outliers: float | None = None, inlier_step: float | None = None,
           max_inlier_fraction: float = 1.0, max_distance: float | None = None,
           initial_displacement=None, max_iter: int = 2000, min_iter: int = 10,
           tol: float = 1e-7, patience: int = 5, unique: bool = True,
           preconditioner: str = "jacobi", rebuild_fraction: float = 0.02,
-          rtol: float = 1e-6,
+          rtol: float = 1e-3, predictor: str | None = "correlation",
+          predictor_options: dict | None = None, prior_weight: float = 1.0,
           callback: Callable | None = None) -> TrackResult:
     """Variational particle tracking between two frames (thesis §4.2).
 
@@ -430,11 +500,15 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
         λ of (4.9), in coordinates normalised to [0, 1] (thesis: 0.1).
     alpha : float
         α ∈ (0, 1] of the local deformation step (4.11) (thesis: 0.8).
-    initial_outliers : float
-        fraction of particles treated as outliers in the first iteration
-        (thesis: 0.75).
-    inlier_step : float
-        fraction of particles admitted as inliers per iteration (thesis: 0.001).
+    initial_outliers : float, optional
+        fraction of particles treated as outliers in the first iteration.
+        Default: 0.5 with a predictor, the thesis' 0.75 without.
+    inlier_step : float, optional
+        fraction of particles admitted as inliers per iteration.  Default:
+        0.05 with a predictor (≈ 15 iterations), the thesis' 0.001 without
+        (``predictor=None``, ≈ 750 iterations).  Measured on the tuning sets:
+        with the predictor, 0.75/0.01 and 0.5/0.05 give the same yield
+        within 0.05 %.
     max_inlier_fraction : float
         upper bound of the inlier fraction of the schedule.
     max_distance : float, optional
@@ -457,7 +531,26 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
         rebuild the AMG preconditioner when this fraction of the inlier flags
         changed since it was built.
     rtol : float
-        CG tolerance of the global step.
+        relative CG tolerance of the global step (warm-started from the
+        previous iterate; the alternation needs no exact solves: 1e-3 and
+        1e-6 gave identical matchings on the tuning sets at 5–6× fewer CG
+        iterations).
+    predictor : {"correlation", None}
+        large-displacement predictor run before the matching:
+        ``"correlation"`` (default) = multi-pass point-cloud correlation
+        (:func:`femflow.ptv.predictor.correlation_predictor`, 2-D and 3-D),
+        started from ``initial_displacement`` if given; ``None`` = the thesis
+        algorithm (start from ``initial_displacement`` or 0).
+    predictor_options : dict, optional
+        keyword options of the predictor (``windows``, ``cells``, ``overlap``,
+        ``min_particles``, ``threshold``, ``epsilon``).
+    prior_weight : float
+        with a predictor, outliers of the robust cut-off are pulled towards
+        the predicted field with weight ε = ``prior_weight`` · median of
+        diag(2λK) (instead of receiving only the harmonic extension of the
+        inliers, which cannot keep a fast region the inliers have not reached).
+        Measured (tuning sets): 0.1 → 96.9 %, 1 → 98.9 %, 3 → 99.2 % yield on
+        the 3-D ABC flow at 1 spacing; 2-D sets within ±0.3 % over 0.3–3.
     callback : callable, optional
         ``callback(iteration, state)`` with ``state[0]`` a dict of the
         normalised ``field``, ``nearest`` index and ``inlier`` mask — for
@@ -466,6 +559,7 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     Returns
     -------
     TrackResult
+        ``info["predictor"]`` holds the predictor's diagnostics.
 
     Raises
     ------
@@ -480,11 +574,17 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     if len(p1) < d + 1:
         raise ValueError(f"points1 has {len(p1)} particles; a {d}-D Delaunay simplex needs at "
                          f"least {d + 1}")
+    if initial_outliers is None:
+        initial_outliers = 0.75 if predictor is None else 0.5
+    if inlier_step is None:
+        inlier_step = 0.001 if predictor is None else 0.05
     _check_params(smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
                   max_iter)
+    check_positive(prior_weight, "prior_weight", allow_zero=True)
     lo, scale = _normaliser([p1, p2])
     s_n, t_n = (p1 - lo) / scale, (p2 - lo) / scale
     u0 = _initial(initial_displacement, len(p1), d, scale, "initial_displacement")
+    u0, ref, pinfo = _predict(predictor, predictor_options, s_n, t_n, u0)
     if max_distance is None:
         tau_max = _default_max_distance(t_n)
     else:
@@ -495,11 +595,41 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
                max_distance_n=tau_max, u0=[u0], max_iter=int(max_iter), min_iter=int(min_iter),
                tol=tol, patience=int(patience), unique=unique,
                preconditioner=preconditioner, rebuild_fraction=rebuild_fraction, rtol=rtol,
-               callback=callback)
-    return _result(out, 0, scale, dict(smoothness=smoothness, alpha=alpha,
-                                        initial_outliers=initial_outliers,
-                                        inlier_step=inlier_step, max_distance=tau_max * scale,
-                                        unique=unique))
+               callback=callback, reference=None if ref is None else [ref],
+               prior_weight=prior_weight)
+    res = _result(out, 0, scale, dict(smoothness=smoothness, alpha=alpha,
+                                       initial_outliers=initial_outliers,
+                                       inlier_step=inlier_step, max_distance=tau_max * scale,
+                                       unique=unique, predictor=predictor))
+    if pinfo is not None:
+        res.info["predictor"] = pinfo
+        res.info["timings"]["predictor"] = pinfo["time"]
+        res.info["timings"]["total"] += pinfo["time"]
+    return res
+
+
+def _predict(predictor, options, s_n, t_n, u0, guessed: bool | None = None):
+    """Run the large-displacement predictor in normalised units; returns (u0, ref, info).
+
+    ``guessed``: whether ``u0`` is a real guess (default: any non-zero entry).
+    """
+    if predictor is None:
+        return u0, None, None
+    if predictor != "correlation":
+        raise ValueError(f"predictor must be 'correlation' or None, got {predictor!r}")
+    from .predictor import correlation_predictor
+
+    opts = dict(options or {})
+    bad = set(opts) - {"windows", "cells", "overlap", "min_particles", "threshold", "epsilon",
+                       "small"}
+    if bad:
+        raise ValueError(f"unknown predictor_options {sorted(bad)}; see "
+                         "femflow.ptv.predictor.correlation_predictor")
+    if guessed is None:
+        guessed = bool(np.any(u0))
+    u, info = correlation_predictor(s_n, t_n, initial_displacement=u0 if guessed else None,
+                                    **opts)
+    return u, u, info
 
 
 def _result(out: dict, k: int, scale: float, params: dict) -> TrackResult:
