@@ -52,6 +52,8 @@ nav:
       - PTV 2-D: ptv_2d.md
       - PTV 3-D: ptv_3d.md
       - PTV on detected particles: ptv_detected.md
+      - PTV at large displacements: ptv_large_displacement.md
+      - PTV on DNS turbulence particles: ptv_dns.md
       - PTV benchmark: bench_ptv.md
       - Vorticity transport, 64² sequence: vorticity_results.md
       - Vorticity transport, 128² sequence: vorticity_results_128.md
