@@ -621,17 +621,17 @@ def estimate_sequence(
                                     initial=initial)
         return flow
 
+    def prior(mid, im1, im2):
+        """ω_T: transported from the previous pair, else the first pair's start (ω₀)."""
+        if mid is not None:
+            return predict(mid, nu=nu)
+        return _hs_vorticity(im1, im2, params) if initial == "horn-schunck" else None
+
     if mode == "online":
         mid = None
         for k, im1, im2 in _frame_pairs(frames):
             t0 = time.perf_counter()
-            if mid is not None:
-                pred = predict(mid, nu=nu)
-            elif initial == "horn-schunck":
-                pred = _hs_vorticity(im1, im2, params)
-            else:
-                pred = None
-            flow, mid = estimate_pair(im1, im2, omega_pred=pred, **params)
+            flow, mid = estimate_pair(im1, im2, omega_pred=prior(mid, im1, im2), **params)
             yield _tag(flow, k, "online", t0)
         return
 
@@ -640,13 +640,7 @@ def estimate_sequence(
     mid = prev = None
     npairs = 0
     for _k, im1, im2 in _frame_pairs(items):
-        if mid is not None:
-            pred = predict(mid, nu=nu)
-        elif initial == "horn-schunck":
-            pred = _hs_vorticity(im1, im2, params)
-        else:
-            pred = None
-        prev, mid = mid, estimate_pair(im1, im2, omega_pred=pred, **params)[1]
+        prev, mid = mid, estimate_pair(im1, im2, omega_pred=prior(mid, im1, im2), **params)[1]
         npairs += 1
     out: list[Flow | None] = [None] * npairs
     back = None

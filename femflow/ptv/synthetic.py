@@ -339,6 +339,22 @@ def advect(velocity: Callable, *, shape: tuple, n_particles: int, n_frames: int 
     return ParticleSet(frames=frames, ids=idl, velocity=velocity, shape=tuple(shape), info=meta)
 
 
+def _advect_scaled(raw: Callable, shape: tuple, max_displacement: float, kind: str,
+                   **options) -> ParticleSet:
+    """:func:`advect` through ``raw`` scaled so that its peak speed over ``shape`` is
+    ``max_displacement`` (sampled on a 65² / 25³ grid)."""
+    n = 65 if len(shape) == 2 else 25
+    g = np.stack(np.meshgrid(*[np.linspace(0, s - 1, n) for s in shape], indexing="ij"),
+                 axis=-1).reshape(-1, len(shape))
+    scale = max_displacement / np.max(np.linalg.norm(raw(g), axis=1))
+
+    def velocity(p):
+        return scale * raw(p)
+
+    return advect(velocity, shape=shape, info=dict(kind=kind, max_displacement=max_displacement),
+                  **options)
+
+
 def vortex_jet_2d(*, size: int = 512, max_displacement: float = 8.0, n_particles: int = 4000,
                   n_frames: int = 2, loss: float = 0.05, seed: int = 0) -> ParticleSet:
     """A Lamb–Oseen vortex plus a sinusoidal jet in a ``size²`` px view.
@@ -359,16 +375,8 @@ def vortex_jet_2d(*, size: int = 512, max_displacement: float = 8.0, n_particles
         jet = 0.6 * np.cos(2 * np.pi * p[:, 1] / L)
         return np.stack([jet - 2.5 * rc * ut * y, 2.5 * rc * ut * x], axis=1)
 
-    g = np.stack(np.meshgrid(np.linspace(0, L - 1, 65), np.linspace(0, L - 1, 65)),
-                 axis=-1).reshape(-1, 2)
-    scale = max_displacement / np.max(np.linalg.norm(raw(g), axis=1))
-
-    def velocity(p):
-        return scale * raw(p)
-
-    return advect(velocity, shape=(size, size), n_particles=n_particles, n_frames=n_frames,
-                  loss=loss, seed=seed,
-                  info=dict(kind="vortex-jet-2d", max_displacement=max_displacement))
+    return _advect_scaled(raw, (size, size), max_displacement, "vortex-jet-2d",
+                          n_particles=n_particles, n_frames=n_frames, loss=loss, seed=seed)
 
 
 def abc_flow_3d(*, size: int = 256, max_displacement: float = 8.0, n_particles: int = 10000,
@@ -388,16 +396,8 @@ def abc_flow_3d(*, size: int = 256, max_displacement: float = 8.0, n_particles: 
         return np.stack([A * np.sin(z) + C * np.cos(y), B * np.sin(x) + A * np.cos(z),
                          C * np.sin(y) + B * np.cos(x)], axis=1)
 
-    g = np.stack(np.meshgrid(*[np.linspace(0, size - 1, 25)] * 3, indexing="ij"),
-                 axis=-1).reshape(-1, 3)
-    scale = max_displacement / np.max(np.linalg.norm(raw(g), axis=1))
-
-    def velocity(p):
-        return scale * raw(p)
-
-    return advect(velocity, shape=(size,) * 3, n_particles=n_particles, n_frames=n_frames,
-                  loss=loss, seed=seed,
-                  info=dict(kind="abc-flow-3d", max_displacement=max_displacement))
+    return _advect_scaled(raw, (size,) * 3, max_displacement, "abc-flow-3d",
+                          n_particles=n_particles, n_frames=n_frames, loss=loss, seed=seed)
 
 
 # --------------------------------------------------------------------------- DNS turbulence
@@ -521,13 +521,5 @@ def kinematic_turbulence_3d(*, size: int = 256, max_displacement: float = 8.0,
         ph = p @ kvec.T
         return np.cos(ph) @ a + np.sin(ph) @ b
 
-    g = np.stack(np.meshgrid(*[np.linspace(0, size - 1, 25)] * 3, indexing="ij"),
-                 axis=-1).reshape(-1, 3)
-    scale = max_displacement / np.max(np.linalg.norm(raw(g), axis=1))
-
-    def velocity(p):
-        return scale * raw(p)
-
-    return advect(velocity, shape=(size,) * 3, n_particles=n_particles, n_frames=n_frames,
-                  loss=loss, seed=seed,
-                  info=dict(kind="kinematic-turbulence-3d", max_displacement=max_displacement))
+    return _advect_scaled(raw, (size,) * 3, max_displacement, "kinematic-turbulence-3d",
+                          n_particles=n_particles, n_frames=n_frames, loss=loss, seed=seed)
