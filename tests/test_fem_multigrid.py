@@ -23,7 +23,7 @@ def _data_blocks(shape, c, seed, fraction=1.0):
     return (g[:, :, None] * g[:, None, :]) * m[:, None, None]
 
 
-@pytest.mark.parametrize("shape, c", [((5, 8), 2), ((7, 4), 3), ((6, 6), 1)])
+@pytest.mark.parametrize("shape, c", [((5, 8), 2), ((7, 4), 3), ((6, 6), 1), ((2, 5), 2)])
 def test_operator_equals_skfem_assembly_plus_blocks(shape, c):
     w = [5e-3, 7e-3, 10.0][:c]
     D = _data_blocks(shape, c, seed=1)
@@ -42,10 +42,14 @@ def test_galerkin_coarse_operators_are_exact_triple_products():
     shape = (9, 6)  # odd sizes: aggregates of 1 or 2 pixels at the far border
     hier = multigrid.grid_hierarchy(shape, max_coarse=4)
     assert len(hier.K) >= 3
-    assert abs(hier.K[0] - grid.grid_stiffness(shape)).max() <= 1e-15
+    X0 = np.random.default_rng(9).normal(size=(shape[0] * shape[1], 2))
+    Kref = grid.grid_stiffness(shape)
+    np.testing.assert_allclose(hier.K[0] @ X0, Kref @ X0, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(hier.K[0] @ X0[:, 0], Kref @ X0[:, 0], rtol=1e-13, atol=1e-13)
+    np.testing.assert_array_equal(hier.K[0].diagonal(), Kref.diagonal())
     for lvl in range(len(hier.K) - 1):
         P = hier.prolongation(lvl)
-        ref = (P.T @ hier.K[lvl] @ P).toarray()
+        ref = (P.T @ hier.stiffness(lvl) @ P).toarray()
         X = np.random.default_rng(lvl).normal(size=(P.shape[0], 3))
         np.testing.assert_allclose(hier.restrict(lvl, X), P.T @ X, rtol=1e-14, atol=1e-14)
         E = X[:P.shape[1]]

@@ -53,7 +53,7 @@ import scipy.sparse.linalg as spla
 from . import grid as fgrid
 from . import solvers
 
-__all__ = ["GridMultigrid", "grid_hierarchy", "GridHierarchy", "DEFAULT_MAX_COARSE"]
+__all__ = ["GridMultigrid", "grid_hierarchy", "GridHierarchy", "Q1Stencil", "DEFAULT_MAX_COARSE"]
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +107,64 @@ def _kron_sum_dia(terms, h: int, w: int) -> sp.dia_matrix:
     return sp.dia_matrix((data, np.array(offsets)), shape=(n, n))
 
 
+class Q1Stencil:
+    """Matrix-free Q1 stiffness K of an ``(H, W)`` pixel grid (level 0 of the hierarchy).
+
+    With zero padding, the interior 9-point stencil S (8/3 at the centre, −1/3
+    around, for any spacing) is one compiled ``scipy.ndimage.correlate``; K
+    differs from it only on the border::
+
+        K = S − E_y ⊗ T_x − T_y ⊗ E_x + (2/3) E_y ⊗ E_x,
+
+    with ``E`` the projector on the first and last node of a line and
+    ``T = tridiag(−1/6, 4/3, −1/6)`` (from ``K1 = K1_int − E/h`` and
+    ``M1 = M1_int − (h/3) E`` in ``K = M1 ⊗ K1 + K1 ⊗ M1``).  No matrix is
+    stored: at 2048² the DIA form would hold 9 values per pixel (300 MB); the
+    product costs about the same (5.2 vs 4.6 ms at 512², two components).
+    """
+
+    _S = np.array([[-1.0, -1.0, -1.0], [-1.0, 8.0, -1.0], [-1.0, -1.0, -1.0]]) / 3.0
+    _T = np.array([-1.0, 8.0, -1.0]) / 6.0
+
+    def __init__(self, shape, spacing: float = 1.0) -> None:
+        self.grid = (int(shape[0]), int(shape[1]))
+        self.spacing = float(spacing)
+        n = self.grid[0] * self.grid[1]
+        self.shape = (n, n)
+
+    def __matmul__(self, X: np.ndarray) -> np.ndarray:
+        from scipy import ndimage
+
+        H, W = self.grid
+        X = np.asarray(X, dtype=np.float64)
+        flat = X.ndim == 1
+        Xg = X.reshape(H, W, -1)
+        out = ndimage.correlate(Xg, self._S[:, :, None], mode="constant")
+        for r in (0, H - 1):
+            out[r] -= ndimage.correlate1d(Xg[r], self._T, axis=0, mode="constant")
+        for c in (0, W - 1):
+            out[:, c] -= ndimage.correlate1d(Xg[:, c], self._T, axis=0, mode="constant")
+        for r in (0, H - 1):
+            for c in (0, W - 1):
+                out[r, c] += (2.0 / 3.0) * Xg[r, c]
+        return out.reshape(-1) if flat else out.reshape(X.shape)
+
+    def diagonal(self) -> np.ndarray:
+        H, W = self.grid
+        d = np.full((H, W), 8.0 / 3.0)
+        d[[0, -1], :] -= 4.0 / 3.0
+        d[:, [0, -1]] -= 4.0 / 3.0
+        d[[0, 0, -1, -1], [0, -1, 0, -1]] += 2.0 / 3.0
+        return d.ravel()
+
+    def tosparse(self) -> sp.csr_matrix:
+        """The same K as a CSR matrix (:func:`femflow.fem.grid.grid_stiffness`)."""
+        return fgrid.grid_stiffness(self.grid, spacing=self.spacing)
+
+    def toarray(self) -> np.ndarray:
+        return self.tosparse().toarray()
+
+
 @dataclass(frozen=True)
 class GridHierarchy:
     """Grid-only part of the multigrid hierarchy (shared by every linearisation).
@@ -121,8 +179,9 @@ class GridHierarchy:
     ----------
     shapes : list of (h, w)
         Level grids, finest first.
-    K : list of (n_l, n_l) DIA matrices
-        Stiffness of each level.
+    K : list
+        Stiffness of each level: :class:`Q1Stencil` (matrix-free) on level 0,
+        DIA matrices below (:meth:`stiffness` gives sparse matrices).
     K_diag : list of (n_l,) arrays
     """
 
@@ -151,6 +210,11 @@ class GridHierarchy:
         Y = np.repeat(np.repeat(Y, 2, axis=0)[:h], 2, axis=1)[:, :w]
         return Y.reshape(h * w, -1)
 
+    def stiffness(self, lvl: int) -> sp.spmatrix:
+        """K of level ``lvl`` as a sparse matrix (for tests and dense coarse solves)."""
+        K = self.K[lvl]
+        return K.tosparse() if isinstance(K, Q1Stencil) else K
+
     def prolongation(self, lvl: int) -> sp.csr_matrix:
         """``P`` of level ``lvl`` as a sparse matrix (for tests; the cycle uses :meth:`prolong`)."""
         h, w = self.shapes[lvl]
@@ -164,8 +228,11 @@ def _hierarchy(shape: tuple[int, int], spacing: float, max_coarse: int) -> GridH
     shapes, Ks = [], []
     while True:
         shapes.append((h, w))
-        terms = [(_diagonals(My), _diagonals(Kx)), (_diagonals(Ky), _diagonals(Mx))]
-        Ks.append(_kron_sum_dia(terms, h, w))
+        if not Ks:
+            Ks.append(Q1Stencil((h, w), spacing))  # the finest level: matrix-free
+        else:
+            terms = [(_diagonals(My), _diagonals(Kx)), (_diagonals(Ky), _diagonals(Mx))]
+            Ks.append(_kron_sum_dia(terms, h, w))
         if h * w <= max_coarse or min(h, w) < 2:
             break
         Py, Px = _aggregation_1d(h), _aggregation_1d(w)
@@ -315,7 +382,7 @@ class GridMultigrid:
             B = D + hier.K_diag[lvl][:, None, None] * wdiag[None]
             self._Binv.append(_block_diagonal(_block_inverse(B)))
         # coarsest level: dense matrix (interleaved), Cholesky or pseudo-inverse
-        Kc = hier.K[-1].toarray()
+        Kc = hier.stiffness(len(hier.K) - 1).toarray()
         nc = Kc.shape[0]
         A = np.kron(Kc, wdiag)
         for k in range(nc):
@@ -458,7 +525,7 @@ class GridMultigrid:
         """The fine operator as an interleaved CSR matrix (for tests and small problems)."""
         self._require()
         c = self.components
-        A = sp.kron(self.hierarchy.K[0], sp.diags(self.weights), format="csr")
+        A = sp.kron(self.hierarchy.stiffness(0), sp.diags(self.weights), format="csr")
         n = self.n
         D = sp.bsr_matrix((self._D[0], np.arange(n), np.arange(n + 1)), shape=(c * n, c * n))
         return (A + D.tocsr()).tocsr()
