@@ -12,15 +12,19 @@ with K the exact Q1 stiffness matrix of the grid
 term of pixel k (a rank-one 2×2 or 3×3 block).  :class:`GridMultigrid` keeps
 exactly this structure instead of a general sparse matrix:
 
-* ``A x`` is one scalar CSR product ``K @ X`` on the ``(N, c)`` array of
-  unknowns (all components at once) plus the pointwise blocks — about 4×
-  faster than the same operator stored as a 2×2 BSR matrix;
+* ``A x`` is one product of K with the ``(N, c)`` array of unknowns (all
+  components at once) plus the pointwise blocks as a block-diagonal BSR
+  product — about 4× faster than the same operator stored as a 2×2 BSR
+  matrix.  On the finest level K is applied matrix-free (:class:`Q1Stencil`:
+  a compiled 3×3 stencil plus an exact border correction), below it is a DIA
+  matrix;
 * the hierarchy aggregates 2×2 pixels per level (piecewise-constant
   prolongation P).  The Galerkin coarse operator ``Pᵀ A P`` is again of the
   same form: ``(Pᵀ K P) ⊗ diag(w)`` plus the *sums* of the data blocks over
-  each aggregate.  ``Pᵀ K P`` depends only on the grid and is built once per
-  shape (cached); a new linearisation only sums its data blocks down the
-  levels (a few sparse sums) — there is no per-linearisation setup;
+  each aggregate.  ``Pᵀ K P`` depends only on the grid and is a Kronecker sum
+  of 1-D Galerkin factors, built once per :class:`GridMultigrid`; a new
+  linearisation only sums its data blocks down the levels — there is no
+  per-linearisation setup;
 * smoothing is Chebyshev-accelerated block Jacobi with the pointwise c×c
   diagonal blocks.  Every level's K is an M-matrix with zero row sums (Q1
   stiffness and its aggregates), so the block-Jacobi-scaled operator has its
