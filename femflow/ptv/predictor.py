@@ -41,7 +41,10 @@ from scipy.interpolate import RegularGridInterpolator
 
 from .._validate import as_points, check_positive
 
-__all__ = ["correlation_predictor", "mean_spacing"]
+__all__ = ["correlation_predictor", "mean_spacing", "MAX_GRID_CELLS"]
+
+#: the largest density grid a pass may use (outliers far from the cloud would need more)
+MAX_GRID_CELLS = 2 ** 25
 
 logger = logging.getLogger(__name__)
 
@@ -306,6 +309,15 @@ def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
         r = w // 2 if k == 0 else max(2, w // 4)
         step = max(1, int(round(w * (1.0 - overlap))))
         chunk = max(1, int(2_000_000 // (w + 2 * r) ** d))
+        both = np.concatenate([p1 + u, p2])
+        with np.errstate(over="ignore", invalid="ignore"):
+            ncell = (np.ptp(both, axis=0) / h + 2 * (w // 2 + r) + 1).astype(float)
+        if not np.all(np.isfinite(ncell)) or np.prod(ncell) > MAX_GRID_CELLS:
+            # outliers or a degenerate box would need an absurd grid: predict nothing more
+            passes.append(dict(window_spacings=wsp, cell=h, skipped="grid of "
+                               f"{np.prod(ncell):.3g} cells exceeds {MAX_GRID_CELLS:.3g}"))
+            logger.info("correlation pass %d skipped: %s", k, passes[-1]["skipped"])
+            break
         coords, field, inf = _block_pass(p1 + u, p2, h=h, w=w, r=r, step=step,
                                          min_particles=min_particles, threshold=threshold,
                                          epsilon=epsilon, chunk=chunk)
