@@ -20,6 +20,7 @@ METHODS: dict[str, str] = {
     "cross-correlation": "correlation:estimate",
     "div-curl": "div_curl:estimate_div_curl",
     "second-order": "div_curl:estimate_second_order",
+    "stokes": "stokes:estimate",
 }
 
 _SEQUENCE_METHODS: dict[str, str] = {}

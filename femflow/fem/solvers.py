@@ -362,6 +362,21 @@ class StokesSolver:
         Dirichlet rows and columns)."""
         return self._K
 
+    @property
+    def velocity_matrix(self) -> sp.csr_matrix:
+        """Unconstrained viscous block ``μA`` ``(Nu, Nu)`` (before the Dirichlet condensation)."""
+        return self._A
+
+    @property
+    def divergence_matrix(self) -> sp.csr_matrix:
+        """``B = −∫ q div φ`` ``(Np, Nu)`` (before the Dirichlet condensation)."""
+        return self._B
+
+    @property
+    def dirichlet_scale(self) -> float:
+        """Diagonal entry of the Dirichlet rows of :attr:`operator` (``b_D = s · g``)."""
+        return self._dscale
+
     def preconditioner(self) -> spla.LinearOperator:
         """Block-diagonal preconditioner ``diag(AMG V-cycle of μA, μ diag(M_p)⁻¹)``
         (built on first use, then cached)."""
@@ -416,6 +431,7 @@ class StokesSolver:
         g=None,
         *,
         rhs: np.ndarray | None = None,
+        rhs_p: np.ndarray | None = None,
         x0: np.ndarray | None = None,
         rtol: float | None = None,
         maxiter: int | None = None,
@@ -433,6 +449,10 @@ class StokesSolver:
             :attr:`dirichlet_dofs` in that order.  Default 0.
         rhs : (Nu,) array, optional, keyword-only
             Extra assembled velocity load ``∫ r · v`` (adjoint right-hand sides).
+        rhs_p : (Np,) array, optional, keyword-only
+            Assembled load of the continuity row, ``−∫ q div u = ∫ q d`` (a prescribed
+            divergence ``div u = −d``, e.g. the relaxed incompressibility of §5.3.1:
+            pass ``M_p d``).
         x0 : (Nu+Np,) array, optional
             Initial guess ``[u; p]``.
 
@@ -467,6 +487,11 @@ class StokesSolver:
         b_u = bu_rhs - self._A @ gd
         b_u[D] = self._dscale * gd[D]
         b_p = -(self._B @ gd)
+        if rhs_p is not None:
+            rhs_p = np.asarray(rhs_p, dtype=np.float64)
+            if rhs_p.shape != (self._np,):
+                raise ValueError(f"rhs_p must have shape ({self._np},), got {rhs_p.shape}")
+            b_p = b_p + rhs_p
         if self.pressure_nullspace:
             # compatibility ∮ g·n = 0 at the discrete level: project out the constant
             b_p = b_p - b_p.mean()

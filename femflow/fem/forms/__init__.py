@@ -8,7 +8,8 @@ Scalar forms (:mod:`femflow.fem.forms.basic`): :func:`laplace`, :func:`mass`,
 :func:`source`, :func:`weighted_mass`, :func:`weighted_laplace`, :func:`advection`.
 Vector / Stokes forms (:mod:`femflow.fem.forms.stokes`): :func:`vector_laplace`,
 :func:`vector_mass`, :func:`divergence`, :func:`vector_source`, :func:`viscous`,
-:func:`convection`.
+:func:`convection`; Optical Stokes Flow control terms :func:`tangential_stiffness`,
+:func:`force_penalty_mass`.
 Div-curl forms (:mod:`femflow.fem.forms.divcurl`): :func:`div_div`, :func:`curl_curl`,
 :func:`div_scalar`, :func:`curl_scalar`.
 """
@@ -18,6 +19,8 @@ from .divcurl import curl_curl, curl_scalar, div_div, div_scalar
 from .stokes import (
     convection,
     divergence,
+    force_penalty_mass,
+    tangential_stiffness,
     vector_laplace,
     vector_mass,
     vector_source,
@@ -37,6 +40,8 @@ __all__ = [
     "vector_source",
     "viscous",
     "convection",
+    "tangential_stiffness",
+    "force_penalty_mass",
     "div_div",
     "curl_curl",
     "div_scalar",

@@ -5,7 +5,8 @@ from __future__ import annotations
 from skfem import BilinearForm, LinearForm
 from skfem.helpers import ddot, div, dot, grad, mul, sym_grad
 
-__all__ = ["vector_laplace", "vector_mass", "divergence", "vector_source", "viscous", "convection"]
+__all__ = ["vector_laplace", "vector_mass", "divergence", "vector_source", "viscous", "convection",
+           "tangential_stiffness", "force_penalty_mass"]
 
 
 @BilinearForm
@@ -48,3 +49,20 @@ def convection(u, v, w):
     ``w['b']`` (vector dofs or quadrature values ``(d, nelems, nqp)``), e.g. the
     previous iterate of a Navier–Stokes / vorticity-transport prior."""
     return dot(mul(grad(u), w["b"]), v)
+
+
+@BilinearForm
+def tangential_stiffness(u, v, w):
+    """Tangential smoothness of boundary data ``∫_Γ ∂_t u · ∂_t v dΓ`` (the
+    ``γ/2 ∫_Γ |∇_T g|² dΓ`` term of Optical Stokes Flow, eq. 5.15; its first variation
+    gives the ``−γ Δ_Γ g`` part of the boundary gradient, eq. 5.23b).  Assemble on a
+    facet basis of the vector velocity space; ``t = (−n_y, n_x)`` is the unit tangent."""
+    t = [-w.n[1], w.n[0]]
+    return dot(mul(grad(u), t), mul(grad(v), t))
+
+
+@BilinearForm
+def force_penalty_mass(u, v, w):
+    """Weighted vector mass ``∫_Ω χ f · g dx`` with the indicator (or weight) ``w['chi']``
+    of Ω ∖ Ω₀: the body-force penalty ``α/2 ∫_{Ω∖Ω₀} |f|² dx`` of eq. 5.15 for α = 1."""
+    return w["chi"] * dot(u, v)

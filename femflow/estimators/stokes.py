@@ -1,0 +1,745 @@
+"""Optical Stokes Flow: motion estimation as optimal control of the Stokes equations (§5.3, App. B).
+
+At one linearisation of the symmetric data term (the coarse-to-fine driver
+supplies ``Ix, Iy, It`` and the field ``u0`` it linearised at), the controls
+body force f, boundary velocity g (and, relaxed, the divergence d) minimise
+(eq. 5.15, with the β-term of §5.3.1)::
+
+    J(f, g, d) = ½ ∫_Ω (Ix (u − u0) + Iy (v − v0) + It)² dx
+                 + α/2 ∫_{Ω∖Ω₀} |f|² dx + γ/2 ∫_Γ |∂_t g|² dΓ + β/2 ∫_Ω d² dx
+
+subject to the state equation (5.14 / 5.24)::
+
+    −μ Δu + ∇p = f,   ∇·u = −d (d = 0 unless β is given),   u = g on Γ.
+
+The reduced gradient (5.23) needs one adjoint Stokes solve with the data
+residual as right-hand side; the Stokes operator is self-adjoint, so state and
+adjoint share one assembled Taylor–Hood operator and one preconditioner per
+pyramid level (:class:`femflow.fem.solvers.StokesSolver`).
+
+Discretisation
+--------------
+* One Q2–Q1 element per 2×2 pixel block (mesh spacing 2 px): the nine Q2
+  velocity nodes are pixel centres, the Q1 pressure nodes every second pixel.
+  An even side gets one extra row/column (bottom/right) that carries no data
+  term; it is cropped from the result.
+* The data term is integrated with pixel quadrature (one point per pixel
+  centre with the pixel-area weights of the image grid: ¼ at corners, ½ on
+  edges) — the velocity nodes are the pixels, so the data term and the adjoint
+  load are pointwise; everything else is assembled from the forms in
+  :mod:`femflow.fem.forms.stokes` (consistent vector mass for the force load,
+  :func:`~femflow.fem.forms.force_penalty_mass` for α,
+  :func:`~femflow.fem.forms.tangential_stiffness` on a facet basis for γ,
+  the Q1 mass for d).
+* Controls: f at the velocity nodes, g at the boundary velocity nodes, d at
+  the pressure nodes.  The gradients of the discrete J are dual vectors; the
+  descent directions are their L² Riesz representers (lumped masses of Ω, Γ
+  and the pressure space), so step sizes and L-BFGS mean the same on every
+  level.  g is kept flux-free (``∫_Γ g·n = 0``, the discrete form
+  ``∑ g_i ∫_Ω div φ_i = 0``) and d mean-free by L²-orthogonal projections
+  (the thesis' mean subtraction in 5.23b), after every update.
+* At one linearisation J is quadratic in the controls, so a line search along
+  a direction p costs one state solve (``δu = S p``) and is exact; L-BFGS
+  (default) then needs one state and one adjoint solve per iteration, the
+  gradient Algorithm 1 (``optimizer="gradient"``, two adaptive step sizes
+  halved on increase and ×3/2 on success) two of each.
+* Coarse-to-fine: Horn–Schunck on the coarse levels (the thesis' cheaper
+  option), Optical Stokes Flow on the ``stokes_levels`` finest ones.  The
+  first Stokes level starts from the controls that reproduce the prolongated
+  field (g its boundary trace, f its lumped ``−μΔu``); finer Stokes levels
+  start from the prolongated controls.  Forces are stored in finest-level
+  units (px/frame per px², μ = viscosity), pressure is level-independent.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from .._validate import as_mask, check_positive
+from ..fem import forms, meshes, solvers
+from ..fem import grid as fgrid
+from ..flow import Flow
+from ..imaging import pyramid
+from .coarse_to_fine import Linearisation, coarse_to_fine
+from .horn_schunck import HornSchunckSolver
+
+log = logging.getLogger(__name__)
+
+__all__ = ["estimate", "StokesLevel", "StokesControlSolver", "Controls", "DEFAULT_VISCOSITY",
+           "DEFAULT_FORCE_PENALTY", "DEFAULT_BOUNDARY_SMOOTHNESS", "PRESSURE_UNITS", "FORCE_UNITS"]
+
+#: thesis §5.3.3: μ = 1, α = 10⁻³, γ = 2·10⁻³ (gray values in [0, 1])
+DEFAULT_VISCOSITY = 1.0
+DEFAULT_FORCE_PENALTY = 1e-3
+DEFAULT_BOUNDARY_SMOOTHNESS = 2e-3
+#: units of the outputs (the image grid: lengths in px, time in frame intervals)
+PRESSURE_UNITS = "viscosity * (px/frame) / px"
+FORCE_UNITS = "viscosity * (px/frame) / px^2"
+_OPTIMIZERS = ("lbfgs", "gradient")
+
+
+@dataclass
+class Controls:
+    """Control vector of one level: body force f (Nu,), boundary values g (n_D,), divergence d.
+
+    ``d`` is ``None`` for the incompressible model (β = None).
+    """
+
+    f: np.ndarray
+    g: np.ndarray
+    d: np.ndarray | None = None
+
+    def copy(self) -> Controls:
+        return Controls(self.f.copy(), self.g.copy(), None if self.d is None else self.d.copy())
+
+    def axpy(self, t: float, p: Controls) -> Controls:
+        """``self + t p``."""
+        return Controls(self.f + t * p.f, self.g + t * p.g,
+                        None if self.d is None else self.d + t * p.d)
+
+    def scaled(self, t: float) -> Controls:
+        return Controls(t * self.f, t * self.g, None if self.d is None else t * self.d)
+
+
+class StokesLevel:
+    """The Taylor–Hood discretisation of one image-grid level, assembled once.
+
+    Parameters
+    ----------
+    shape : (h, w)
+        Pixel grid of the level; an even side is padded by one row/column.
+    viscosity : float
+        μ.
+    force_penalty : float
+        α.
+    boundary_smoothness : float
+        γ.
+    divergence_penalty : float or None
+        β; ``None`` = incompressible (no d control).
+    no_penalty : (h, w) bool or None
+        Ω₀ (True = no force penalty).
+    rtol : float
+        Relative MINRES tolerance of the state and adjoint solves.
+
+    Attributes
+    ----------
+    solver : StokesSolver
+        The one operator/preconditioner of the level (state and adjoint).
+    dof_x, dof_y : (hp·wp,) int
+        Velocity dof of each (padded) pixel, per component.
+    """
+
+    def __init__(self, shape, *, viscosity: float, force_penalty: float,
+                 boundary_smoothness: float, divergence_penalty: float | None,
+                 no_penalty: np.ndarray | None, rtol: float = 1e-6, maxiter: int = 500) -> None:
+        from skfem import FacetBasis, asm
+
+        h, w = (int(s) for s in shape)
+        self.shape = (h, w)
+        self.padded = (h + 1 - h % 2, w + 1 - w % 2)
+        hp, wp = self.padded
+        self.mu = float(viscosity)
+        self.alpha = float(force_penalty)
+        self.gamma = float(boundary_smoothness)
+        self.beta = None if divergence_penalty is None else float(divergence_penalty)
+        mesh = meshes.image_grid(((hp + 1) // 2, (wp + 1) // 2), spacing=2.0)
+        self.solver = solvers.StokesSolver(mesh, mu=self.mu, rtol=rtol, maxiter=maxiter)
+        bu, bp = self.solver.basis_u, self.solver.basis_p
+        self.nu, self.np_ = bu.N, bp.N
+        # pixel <-> dof maps (Q2 nodes are the pixel centres)
+        loc = np.rint(bu.doflocs).astype(np.int64)
+        pix = loc[1] * wp + loc[0]
+        cx, cy = bu.split_indices()
+        self.dof_x = np.empty(hp * wp, dtype=np.int64)
+        self.dof_y = np.empty(hp * wp, dtype=np.int64)
+        self.dof_x[pix[cx]] = cx
+        self.dof_y[pix[cy]] = cy
+        # pixel-area weights: data quadrature and the lumped mass of the Riesz map on Ω
+        self.m_pix = np.asarray(fgrid.grid_operators(self.padded).m_lumped)
+        self.m_u = np.empty(self.nu)
+        self.m_u[self.dof_x] = self.m_pix
+        self.m_u[self.dof_y] = self.m_pix
+        self.Mc = asm(forms.vector_mass, bu).tocsr()
+        chi = np.ones(self.padded, dtype=bool)
+        if no_penalty is not None:
+            chi = ~self.pad(no_penalty.astype(bool))
+        self.no_penalty = ~chi
+        xq = np.asarray(bu.global_coordinates())  # (2, nelems, nqp), x = col, y = row
+        rq = np.clip(np.rint(xq[1]).astype(np.int64), 0, hp - 1)
+        cq = np.clip(np.rint(xq[0]).astype(np.int64), 0, wp - 1)
+        self.Malpha = asm(forms.force_penalty_mass, bu, chi=chi[rq, cq].astype(np.float64)).tocsr()
+        # boundary Γ: all boundary velocity dofs are controls
+        D = self.solver.dirichlet_dofs
+        self.D = D
+        keep = np.ones(self.nu)
+        keep[D] = 0.0
+        self.keep = keep
+        fb = FacetBasis(mesh, bu.elem, intorder=4)
+        self.L = asm(forms.tangential_stiffness, fb).tocsr()[D][:, D].tocsr()
+        self.m_g = np.asarray(asm(forms.vector_mass, fb).sum(axis=1)).ravel()[D]
+        # ∫_Ω div φ_i = ∫_Γ φ_i · n: the discrete flux functional of g
+        self.flux = -np.asarray(self.solver.divergence_matrix.sum(axis=0)).ravel()[D]
+        self.n_hat = self.flux / self.m_g  # Riesz representer of the flux in L²(Γ)
+        self._flux_norm = float(self.flux @ self.n_hat)
+        self.Mp = asm(forms.mass, bp).tocsr()
+        self.m_p = np.asarray(self.Mp.sum(axis=1)).ravel()
+        self.p_shape = ((hp + 1) // 2, (wp + 1) // 2)
+        self.A = self.solver.velocity_matrix
+        self.B = self.solver.divergence_matrix
+        self.s = self.solver.dirichlet_scale
+        self.stats = {"state_solves": 0, "adjoint_solves": 0, "state_time": 0.0,
+                      "adjoint_time": 0.0, "minres_iterations": 0, "minres_failures": 0}
+
+    # ------------------------------------------------------------ pixel <-> dofs
+    def pad(self, a: np.ndarray) -> np.ndarray:
+        """(h, w) pixel field -> (hp, wp), edge-replicated in the extra row/column."""
+        h, w = self.shape
+        hp, wp = self.padded
+        return np.pad(a, ((0, hp - h), (0, wp - w)), mode="edge")
+
+    def crop(self, a: np.ndarray) -> np.ndarray:
+        h, w = self.shape
+        return a[:h, :w]
+
+    def to_dofs(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Padded pixel fields (hp, wp) -> velocity dof vector (Nu,)."""
+        x = np.empty(self.nu)
+        x[self.dof_x] = u.ravel()
+        x[self.dof_y] = v.ravel()
+        return x
+
+    def to_pixels(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Velocity dof vector -> padded pixel fields (hp, wp)."""
+        return x[self.dof_x].reshape(self.padded), x[self.dof_y].reshape(self.padded)
+
+    def pressure_pixels(self, p: np.ndarray) -> np.ndarray:
+        """Q1 pressure dofs -> bilinear values at the padded pixel centres (hp, wp)."""
+        hp, wp = self.padded
+        r, c = np.mgrid[0:hp, 0:wp].astype(np.float64)
+        return ndimage.map_coordinates(p.reshape(self.p_shape), [r / 2, c / 2], order=1)
+
+    # ------------------------------------------------------------ projections
+    def project_g(self, g: np.ndarray) -> np.ndarray:
+        """L²(Γ)-orthogonal projection onto flux-free boundary data (∫_Γ g·n = 0)."""
+        return g - self.n_hat * (self.flux @ g) / self._flux_norm
+
+    def project_d(self, d: np.ndarray) -> np.ndarray:
+        """L²-orthogonal projection onto mean-free divergence controls (∫ d = 0)."""
+        return d - (self.m_p @ d) / self.m_p.sum()
+
+    def project(self, x: Controls) -> Controls:
+        return Controls(x.f, self.project_g(x.g), None if x.d is None else self.project_d(x.d))
+
+    def zero_controls(self) -> Controls:
+        return Controls(np.zeros(self.nu), np.zeros(self.D.size),
+                        None if self.beta is None else np.zeros(self.np_))
+
+    def inner(self, a: Controls, b: Controls) -> float:
+        """L² inner product of two controls (lumped masses of Ω, Γ, pressure space)."""
+        out = float(np.sum(self.m_u * a.f * b.f) + np.sum(self.m_g * a.g * b.g))
+        if a.d is not None:
+            out += float(np.sum(self.m_p * a.d * b.d))
+        return out
+
+    # ------------------------------------------------------------ state / adjoint
+    def _solve(self, kind: str, **kw):
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            u, p, info = self.solver.solve(**kw)
+        st = self.stats
+        st[kind + "_solves"] += 1
+        st[kind + "_time"] += time.perf_counter() - t0
+        st["minres_iterations"] += info.iterations
+        st["minres_failures"] += int(not info.converged)
+        return u, p
+
+    def state(self, x: Controls, x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Solve ``−μΔu + ∇p = f, ∇·u = −d, u = g on Γ`` -> (u (Nu,), p (Np,))."""
+        x = self.project(x)
+        return self._solve("state", g=x.g, rhs=self.Mc @ x.f,
+                           rhs_p=None if x.d is None else self.Mp @ x.d, x0=x0)
+
+    def adjoint(self, e: np.ndarray, x0: np.ndarray | None = None):
+        """Solve ``K λ = [e; 0]`` (adjoint Stokes with the data-term load ``e``, same operator).
+
+        Returns ``(λ_u (Nu,), λ_p (Np,))``; on Γ ``λ_u = e / s`` (identity rows).
+        """
+        lu, lp = self._solve("adjoint", rhs=e, x0=x0)
+        lu[self.D] = e[self.D] / self.s
+        return lu, lp - lp.mean()  # the transpose of the solver's mean projection of b_p
+
+    def gradient(self, x: Controls, lu: np.ndarray, lp: np.ndarray) -> Controls:
+        """Dual gradient of the reduced J (eq. 5.23 discretised) at controls ``x`` given λ."""
+        lu_in = self.keep * lu
+        gf = self.Mc @ lu_in + self.alpha * (self.Malpha @ x.f)
+        D = self.D
+        gg = (-(self.A @ lu_in) + self.s * (1.0 - self.keep) * lu - self.B.T @ lp)[D]
+        gg = gg + self.gamma * (self.L @ x.g)
+        gd = None
+        if x.d is not None:
+            gd = self.Mp @ lp + self.beta * self.m_p * x.d
+        return Controls(gf, gg, gd)
+
+    def riesz(self, dual: Controls) -> Controls:
+        """L² Riesz representer of a dual gradient, projected onto the admissible controls
+        (the gradient of ``J(P x)``)."""
+        d = None if dual.d is None else self.project_d(dual.d / self.m_p)
+        return Controls(dual.f / self.m_u, self.project_g(dual.g / self.m_g), d)
+
+    def dual_projected(self, dual: Controls) -> Controls:
+        """Dual gradient of ``x ↦ J(P x)``: ``Pᵀ`` applied to the g and d blocks."""
+        g = dual.g - self.flux * (self.n_hat @ dual.g) / self._flux_norm
+        d = None if dual.d is None else dual.d - self.m_p * dual.d.sum() / self.m_p.sum()
+        return Controls(dual.f, g, d)
+
+    def penalty(self, x: Controls) -> float:
+        """``α/2 ∫_{Ω∖Ω₀}|f|² + γ/2 ∫_Γ |∂_t g|² + β/2 ∫ d²``."""
+        out = 0.5 * self.alpha * float(x.f @ (self.Malpha @ x.f))
+        out += 0.5 * self.gamma * float(x.g @ (self.L @ x.g))
+        if x.d is not None:
+            out += 0.5 * self.beta * float(np.sum(self.m_p * x.d * x.d))
+        return out
+
+
+@dataclass
+class _Data:
+    """Pixel-quadrature data term of one linearisation on the padded grid."""
+
+    ix: np.ndarray
+    iy: np.ndarray
+    r0: np.ndarray  # residual at u = 0: It − Ix u0 − Iy v0
+    w: np.ndarray   # pixel weight × valid
+
+    @classmethod
+    def from_lin(cls, lin: Linearisation, level: StokesLevel) -> _Data:
+        hp, wp = level.padded
+        valid = np.zeros(level.padded, dtype=bool)
+        valid[: lin.shape[0], : lin.shape[1]] = lin.valid
+        ix, iy = level.pad(lin.Ix).ravel(), level.pad(lin.Iy).ravel()
+        r0 = level.pad(lin.It - lin.Ix * lin.u0 - lin.Iy * lin.v0).ravel()
+        return cls(ix, iy, r0, level.m_pix * valid.ravel())
+
+    def rho(self, level: StokesLevel, u: np.ndarray) -> np.ndarray:
+        return self.ix * u[level.dof_x] + self.iy * u[level.dof_y] + self.r0
+
+    def drho(self, level: StokesLevel, du: np.ndarray) -> np.ndarray:
+        return self.ix * du[level.dof_x] + self.iy * du[level.dof_y]
+
+    def energy(self, rho: np.ndarray) -> float:
+        return 0.5 * float(np.sum(self.w * rho * rho))
+
+    def load(self, level: StokesLevel, rho: np.ndarray) -> np.ndarray:
+        """``∂J_data/∂u`` as a velocity dual vector (adjoint right-hand side, 5.17b)."""
+        e = np.zeros(level.nu)
+        wr = self.w * rho
+        e[level.dof_x] = wr * self.ix
+        e[level.dof_y] = wr * self.iy
+        return e
+
+
+def reduced_functional(level: StokesLevel, lin: Linearisation, x: Controls) -> float:
+    """``J(P x)`` at one linearisation (one state solve); for checks such as Taylor tests."""
+    data = _Data.from_lin(lin, level)
+    x = level.project(x)
+    u, _ = level.state(x)
+    return data.energy(data.rho(level, u)) + level.penalty(x)
+
+
+def reduced_gradient(level: StokesLevel, lin: Linearisation, x: Controls) -> Controls:
+    """Dual gradient of ``x ↦ J(P x)`` (one state and one adjoint solve)."""
+    data = _Data.from_lin(lin, level)
+    x = level.project(x)
+    u, _ = level.state(x)
+    lu, lp = level.adjoint(data.load(level, data.rho(level, u)))
+    return level.dual_projected(level.gradient(x, lu, lp))
+
+
+@dataclass
+class StokesControlSolver:
+    """The per-level solve of Optical Stokes Flow plugged into :func:`coarse_to_fine`.
+
+    Parameters
+    ----------
+    viscosity, force_penalty, boundary_smoothness, divergence_penalty
+        μ, α, γ, β (see :func:`estimate`).
+    no_penalty_mask : (H, W) bool or None
+        Ω₀ on the finest grid.
+    optimizer : {"lbfgs", "gradient"}
+    stokes_levels : int
+        Number of finest pyramid levels solved with Stokes (H&S below).
+    max_iterations : int
+        Optimiser iterations per linearisation at the last scale-space step of a
+        level; earlier steps get ``max(2, max_iterations // 4)`` (their solution
+        is only a starting point for the next step).
+    tol : float
+        Stop when the relative decrease of J in one iteration falls below ``tol``
+        (thesis' ε of Algorithm 1).
+    rtol : float
+        MINRES tolerance of the state and adjoint solves.
+    memory : int
+        L-BFGS memory (pairs).
+    hs : HornSchunckSolver
+        Solver of the coarse levels.
+    """
+
+    viscosity: float = DEFAULT_VISCOSITY
+    force_penalty: float = DEFAULT_FORCE_PENALTY
+    boundary_smoothness: float = DEFAULT_BOUNDARY_SMOOTHNESS
+    divergence_penalty: float | None = None
+    no_penalty_mask: np.ndarray | None = None
+    optimizer: str = "lbfgs"
+    stokes_levels: int = 2
+    max_iterations: int = 40
+    tol: float = 1e-4
+    rtol: float = 1e-6
+    memory: int = 10
+    hs: HornSchunckSolver = field(default_factory=HornSchunckSolver)
+    levels: list = field(default_factory=list)
+    max_cutoff: float = math.pi
+
+    def _no_penalty(self, level: int, shape) -> np.ndarray | None:
+        if self.no_penalty_mask is None:
+            return None
+        m = self.no_penalty_mask.astype(np.float64)
+        for _ in range(level):
+            m = pyramid.reduce(m)
+        if m.shape != tuple(shape):
+            raise RuntimeError(f"no-penalty mask {m.shape} does not match level {shape}")
+        return m > 0.25
+
+    def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
+        if lin.level >= self.stokes_levels:
+            return self.hs(lin, state, cache)
+        scale = 2.0 ** lin.level  # forces of level L = 2^L × finest-level units
+        if "level" not in cache:
+            lev = StokesLevel(lin.shape, viscosity=self.viscosity,
+                              force_penalty=self.force_penalty,
+                              boundary_smoothness=self.boundary_smoothness,
+                              divergence_penalty=self.divergence_penalty,
+                              no_penalty=self._no_penalty(lin.level, lin.shape), rtol=self.rtol)
+            cache["level"] = lev
+            self.levels.append(lev)
+            x = self._initial_controls(lev, state, scale)
+            u, p = lev.state(x)
+            cache.update(x=lev.project(x), u=u, p=p, memory=[], tau=None)
+        lev: StokesLevel = cache["level"]
+        data = _Data.from_lin(lin, lev)
+        last = lin.cutoff >= self.max_cutoff - 1e-12
+        maxit = self.max_iterations if last else max(2, self.max_iterations // 4)
+        run = self._lbfgs if self.optimizer == "lbfgs" else self._gradient
+        rec = run(lev, data, cache, maxit)
+        x, u, p = cache["x"], cache["u"], cache["p"]
+        uu, vv = lev.to_pixels(u)
+        out = dict(state)
+        out["u"], out["v"] = lev.crop(uu), lev.crop(vv)
+        fx, fy = lev.to_pixels(x.f)
+        out["force_x"], out["force_y"] = lev.crop(fx) / scale, lev.crop(fy) / scale
+        if x.d is not None:
+            out["divergence_control"] = lev.crop(lev.pressure_pixels(x.d))
+        out["pressure"] = lev.crop(lev.pressure_pixels(p))
+        rec["stokes"] = True
+        final = last and lin.level == 0
+        if not final:
+            # earlier steps stop on purpose after a few iterations (warm starts for the next
+            # step); only the finest level's last step decides the result's convergence
+            rec["optimizer_converged"] = rec.pop("converged")
+        elif not rec["converged"]:
+            rec["warning"] = (f"Optical Stokes Flow ({self.optimizer}) did not converge at the "
+                              f"finest level: relative decrease of J "
+                              f"{rec['relative_decrease']:.2e} > tol {self.tol:.1e} after "
+                              f"{rec['iterations']} iterations; raise max_iterations")
+        if lev.stats["minres_failures"] and "warning" not in rec and final:
+            rec["warning"] = (f"{lev.stats['minres_failures']} Stokes solves did not reach "
+                              f"rtol {self.rtol:.0e}")
+        return out, rec
+
+    # ------------------------------------------------------------ initial controls
+    def _initial_controls(self, lev: StokesLevel, state: dict, scale: float) -> Controls:
+        """Controls that reproduce the prolongated state: g = its boundary trace, f the
+        prolongated force (finer Stokes levels) or the lumped ``−μΔu`` of the field."""
+        u = lev.to_dofs(lev.pad(state["u"]), lev.pad(state["v"]))
+        x = lev.zero_controls()
+        x.g = lev.project_g(u[lev.D])
+        if "force_x" in state:
+            x.f = lev.to_dofs(lev.pad(state["force_x"]), lev.pad(state["force_y"])) * scale
+        else:
+            x.f = lev.keep * (lev.A @ u) / lev.m_u
+        if x.d is not None and "divergence_control" in state:
+            dp = state["divergence_control"]
+            dpad = lev.pad(dp)[::2, ::2]
+            x.d = lev.project_d(dpad.ravel())
+        return x
+
+    # ------------------------------------------------------------ optimisers
+    @staticmethod
+    def _curvature(lev: StokesLevel, data: _Data, p: Controls, drho: np.ndarray) -> float:
+        return 2.0 * (data.energy(drho) + lev.penalty(p))
+
+    def _lbfgs(self, lev: StokesLevel, data: _Data, cache: dict, maxit: int) -> dict:
+        """L-BFGS in the L² inner product with exact line search (J is quadratic here)."""
+        x, u, p = cache["x"], cache["u"], cache["p"]
+        rho = data.rho(lev, u)
+        J = data.energy(rho) + lev.penalty(x)
+        J0 = J
+        lu, lp = lev.adjoint(data.load(lev, rho), x0=cache.get("adj"))
+        dual = lev.gradient(x, lu, lp)
+        G = lev.riesz(dual)
+        mem: list = cache["memory"]
+        it, rel, converged = 0, np.inf, False
+        for k in range(maxit):
+            it = k + 1
+            # two-loop recursion in the L² inner product
+            q = G.copy()
+            alphas = []
+            for s, y, ry in reversed(mem):
+                a = ry * lev.inner(s, q)
+                alphas.append(a)
+                q = q.axpy(-a, y)
+            if mem:
+                s, y, _ = mem[-1]
+                q = q.scaled(lev.inner(s, y) / lev.inner(y, y))
+            for (s, y, ry), a in zip(mem, reversed(alphas), strict=True):
+                b = ry * lev.inner(y, q)
+                q = q.axpy(a - b, s)
+            d = lev.project(q.scaled(-1.0))
+            slope = lev.inner(G, d)
+            if slope >= 0:  # not a descent direction (stale memory): steepest descent
+                mem.clear()
+                d = G.scaled(-1.0)
+                slope = lev.inner(G, d)
+            if slope == 0.0:
+                converged, rel = True, 0.0
+                break
+            du, dp = lev.state(d)
+            drho = data.drho(lev, du)
+            curv = self._curvature(lev, data, d, drho)
+            t = -slope / curv
+            x = x.axpy(t, d)
+            u, p, rho = u + t * du, p + t * dp, rho + t * drho
+            J_new = data.energy(rho) + lev.penalty(x)
+            rel = (J - J_new) / max(abs(J_new), 1e-300)
+            J = J_new
+            lu, lp = lev.adjoint(data.load(lev, rho), x0=np.concatenate([lu, lp]))
+            G_new = lev.riesz(lev.gradient(x, lu, lp))
+            s, y = d.scaled(t), G_new.axpy(-1.0, G)
+            sy = lev.inner(s, y)
+            if sy > 0:
+                mem.append((s, y, 1.0 / sy))
+                if len(mem) > self.memory:
+                    mem.pop(0)
+            G = G_new
+            if rel < self.tol:
+                converged = True
+                break
+        cache.update(x=x, u=u, p=p, adj=np.concatenate([lu, lp]))
+        return {"iterations": it, "energy": J, "energy_start": J0,
+                "relative_decrease": float(rel), "converged": converged,
+                "gradient_norm": math.sqrt(max(lev.inner(G, G), 0.0))}
+
+    def _gradient(self, lev: StokesLevel, data: _Data, cache: dict, maxit: int) -> dict:
+        """Algorithm 1: alternating f-, g- (and d-) steps with separate adaptive step sizes."""
+        x, u, p = cache["x"], cache["u"], cache["p"]
+        blocks = ["f", "g"] + ([] if x.d is None else ["d"])
+        tau = cache["tau"] or {b: 1.0 for b in blocks}
+        rho = data.rho(lev, u)
+        J = data.energy(rho) + lev.penalty(x)
+        J0 = J
+        adj = cache.get("adj")
+        it, rel, converged = 0, np.inf, False
+        for k in range(maxit):
+            it = k + 1
+            J_start = J
+            for b in blocks:
+                lu, lp = lev.adjoint(data.load(lev, rho), x0=adj)
+                adj = np.concatenate([lu, lp])
+                G = lev.riesz(lev.gradient(x, lu, lp))
+                d = lev.zero_controls()
+                setattr(d, b, -getattr(G, b))
+                slope = lev.inner(G, d)
+                if slope == 0.0:
+                    continue
+                du, dp = lev.state(d)
+                drho = data.drho(lev, du)
+                curv = self._curvature(lev, data, d, drho)
+                for _ in range(60):  # J(x + τ d) is a parabola in τ: trials cost no solve
+                    if tau[b] * slope + 0.5 * tau[b] ** 2 * curv < 0:
+                        break
+                    tau[b] *= 0.5
+                t = tau[b]
+                x = x.axpy(t, d)
+                u, p, rho = u + t * du, p + t * dp, rho + t * drho
+                tau[b] *= 1.5
+            J = data.energy(rho) + lev.penalty(x)
+            rel = (J_start - J) / max(abs(J), 1e-300)
+            if rel < self.tol:
+                converged = True
+                break
+        cache.update(x=x, u=u, p=p, adj=adj, tau=tau)
+        return {"iterations": it, "energy": J, "energy_start": J0,
+                "relative_decrease": float(rel), "converged": converged}
+
+
+def _wall_forces(no_penalty: np.ndarray, fx: np.ndarray, fy: np.ndarray) -> list[dict]:
+    """Integrated force ``∫ f dx`` over each connected part of Ω₀ (pixel-area quadrature)."""
+    labels, n = ndimage.label(no_penalty, structure=np.ones((3, 3)))
+    m = np.asarray(fgrid.grid_operators(no_penalty.shape).m_lumped).reshape(no_penalty.shape)
+    out = []
+    for k in range(1, n + 1):
+        sel = labels == k
+        rows, cols = np.nonzero(sel)
+        out.append({"part": k, "pixels": int(sel.sum()),
+                    "force": [float(np.sum(m[sel] * fx[sel])), float(np.sum(m[sel] * fy[sel]))],
+                    "centroid": [float(cols.mean()), float(rows.mean())],
+                    "bbox": [int(cols.min()), int(rows.min()), int(cols.max()), int(rows.max())]})
+    return out
+
+
+def estimate(
+    im1: np.ndarray,
+    im2: np.ndarray,
+    *,
+    mask: np.ndarray | None = None,
+    viscosity: float = DEFAULT_VISCOSITY,
+    force_penalty: float = DEFAULT_FORCE_PENALTY,
+    boundary_smoothness: float = DEFAULT_BOUNDARY_SMOOTHNESS,
+    no_penalty_mask: np.ndarray | None = None,
+    divergence_penalty: float | None = None,
+    optimizer: str = "lbfgs",
+    stokes_levels: int = 2,
+    max_iterations: int = 40,
+    tol: float = 1e-4,
+    rtol: float = 1e-6,
+    levels: int | None = None,
+    scale_space: int = 5,
+    max_displacement: float | None = None,
+    warps: int | str = 1,
+    backwarp: bool = True,
+    interpolation_order: int = 3,
+    initial: dict | None = None,
+    progress=None,
+) -> Flow:
+    """Optical Stokes Flow estimate (thesis §5.3): the flow is a Stokes flow driven by
+    the body force f and the boundary velocity g found by an adjoint gradient method.
+
+    Parameters
+    ----------
+    im1, im2 : (H, W) float
+        Frames jointly scaled to [0, 1] (done by :func:`femflow.estimate`).
+    mask : (H, W) bool, optional
+        True = fluid; no data term elsewhere (the Stokes prior fills in).
+    viscosity : float
+        μ (thesis 1).  Only the ratios α/μ², γ/μ² matter for the velocity;
+        pressure and forces scale with μ.
+    force_penalty : float
+        α of ``α/2 ∫_{Ω∖Ω₀} |f|²`` (thesis 10⁻³).
+    boundary_smoothness : float
+        γ of ``γ/2 ∫_Γ |∂_t g|²`` (thesis 2·10⁻³).
+    no_penalty_mask : (H, W) bool, optional
+        Ω₀: where forces are expected (thin bands along solid–fluid interfaces),
+        the force is not penalised.  Must not cover the whole image.
+    divergence_penalty : float, optional
+        β of the relaxed model ``∇·u = −d`` with ``β/2 ∫ d²`` (§5.3.1) for
+        out-of-plane motion; ``None`` (default) = incompressible.
+    optimizer : {"lbfgs", "gradient"}
+        L-BFGS on the reduced functional in the L² inner product (default) or the
+        thesis' gradient Algorithm 1 with two adaptive step sizes.
+    stokes_levels : int
+        Number of finest pyramid levels solved with Optical Stokes Flow; coarser
+        levels use Horn–Schunck (default λ) to supply the large displacements.
+    max_iterations : int
+        Optimiser iterations per linearisation (last scale-space step of a
+        level; earlier steps a quarter, at least 2).
+    tol : float
+        Relative decrease of J per iteration below which a linearisation stops.
+    rtol : float
+        MINRES tolerance of the state and adjoint Stokes solves.
+    levels, scale_space, max_displacement, warps, backwarp, interpolation_order, initial, progress
+        Coarse-to-fine options as for Horn–Schunck
+        (:func:`femflow.estimators.horn_schunck.estimate`).
+
+    Returns
+    -------
+    Flow
+        ``u, v`` (px/frame, frame-1 grid) and ``fields``: ``"pressure"`` (zero
+        mean, units μ·(px/frame)/px), ``"force_x"``, ``"force_y"`` (units
+        μ·(px/frame)/px²), ``"boundary_u"``, ``"boundary_v"`` (g on the image
+        border, NaN inside), ``"divergence_control"`` (d, 1/frame, with β).
+        These fields live on the midpoint grid of the symmetric data term (not
+        back-warped).  ``info["wall_forces"]``: the integrated force per connected
+        part of Ω₀; ``info["stokes"]``: state/adjoint solve counts and times,
+        MINRES iterations, optimiser iterations.
+    """
+    mu = check_positive(viscosity, "viscosity")
+    alpha = check_positive(force_penalty, "force_penalty")
+    gamma = check_positive(boundary_smoothness, "boundary_smoothness", allow_zero=True)
+    beta = check_positive(divergence_penalty, "divergence_penalty", allow_none=True)
+    check_positive(tol, "tol")
+    check_positive(rtol, "rtol")
+    if not isinstance(optimizer, str) or optimizer.lower() not in _OPTIMIZERS:
+        raise ValueError(f"optimizer must be one of {_OPTIMIZERS}, got {optimizer!r}")
+    optimizer = optimizer.lower()
+    for name, val in (("stokes_levels", stokes_levels), ("max_iterations", max_iterations)):
+        if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 1:
+            raise ValueError(f"{name} must be a positive integer, got {val!r}")
+    omega0 = as_mask(no_penalty_mask, im1.shape, name="no_penalty_mask")
+    if omega0 is not None:
+        if omega0.all():
+            raise ValueError("no_penalty_mask covers the whole image: the body force would be "
+                             "unregularised; mark only thin bands along solid-fluid interfaces")
+        if not omega0.any():
+            omega0 = None
+    if max_displacement is not None:
+        check_positive(max_displacement, "max_displacement")
+    solver = StokesControlSolver(viscosity=mu, force_penalty=alpha, boundary_smoothness=gamma,
+                                 divergence_penalty=beta, no_penalty_mask=omega0,
+                                 optimizer=optimizer, stokes_levels=int(stokes_levels),
+                                 max_iterations=int(max_iterations), tol=float(tol),
+                                 rtol=float(rtol))
+    res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
+                         scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
+                         order=interpolation_order, initial=initial, progress=progress)
+    st = res.state
+    fields = {k: st[k] for k in ("pressure", "force_x", "force_y", "divergence_control")
+              if k in st}
+    if "pressure" in fields:
+        fields["pressure"] = fields["pressure"] - fields["pressure"].mean()
+        border = np.zeros(im1.shape, dtype=bool)
+        border[[0, -1], :] = True
+        border[:, [0, -1]] = True
+        fin = solver.levels[-1]
+        hp, wp = fin.padded
+        border[-1, :] &= hp == im1.shape[0]  # a padded side has its Γ outside the image
+        border[:, -1] &= wp == im1.shape[1]
+        for k, comp in (("boundary_u", "u"), ("boundary_v", "v")):
+            fields[k] = np.where(border, st[comp], np.nan)
+    info = res.info
+    stats = {"state_solves": 0, "adjoint_solves": 0, "state_time": 0.0, "adjoint_time": 0.0,
+             "minres_iterations": 0, "minres_failures": 0}
+    for lev in solver.levels:
+        for k in stats:
+            stats[k] += lev.stats[k]
+    stokes_steps = [s for s in info["steps"] if s.get("stokes")]
+    stats["optimizer_iterations"] = int(sum(s["iterations"] for s in stokes_steps))
+    stats["levels"] = [lev.shape for lev in solver.levels]
+    stats["padded"] = [lev.padded for lev in solver.levels]
+    if stokes_steps:
+        stats["energy"] = stokes_steps[-1]["energy"]
+    info["stokes"] = stats
+    info["units"] = {"pressure": PRESSURE_UNITS, "force": FORCE_UNITS}
+    info["wall_forces"] = ([] if omega0 is None or "force_x" not in fields
+                           else _wall_forces(omega0, fields["force_x"], fields["force_y"]))
+    options = dict(viscosity=mu, force_penalty=alpha, boundary_smoothness=gamma,
+                   no_penalty_mask=None if omega0 is None else "given",
+                   divergence_penalty=beta, optimizer=optimizer, stokes_levels=stokes_levels,
+                   max_iterations=max_iterations, tol=tol, rtol=rtol, levels=info["levels"],
+                   scale_space=scale_space, max_displacement=max_displacement, warps=warps,
+                   backwarp=backwarp, interpolation_order=interpolation_order)
+    return res.to_flow("stokes", options, mask=mask, fields=fields)
