@@ -117,7 +117,10 @@ def _write_outputs(flow, out: Path | None, plot: Path | None) -> list[Path]:
         from femflow import plot as fplot
 
         if fplot.offscreen_rendering_available():
-            written.append(fplot.speed_figure(flow, plot))
+            if "pressure" in flow.fields:  # Optical Stokes Flow: pressure + velocity glyphs
+                written.append(fplot.pressure_figure(flow, plot))
+            else:
+                written.append(fplot.speed_figure(flow, plot))
         else:  # no OpenGL: fall back to matplotlib rather than fail
             log.warning("off-screen VTK rendering unavailable; writing a matplotlib quiver plot")
             fplot.quiver_plot(flow, plot)

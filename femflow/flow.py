@@ -85,6 +85,13 @@ class Flow:
 
         return io.save_flow(self, path, **kwargs)
 
+    def save_fem(self, path: str | Path, **kwargs) -> Path:
+        """Write an Optical Stokes Flow result in its Taylor–Hood layout (Q2 velocity on
+        ``quad9`` cells, Q1 pressure) as .vtu or .xdmf (:func:`femflow.io.save_fem`)."""
+        from . import io
+
+        return io.save_fem(self, path, **kwargs)
+
     def __repr__(self) -> str:
         h, w = self.shape
         m = self.info.get("method", "?")

@@ -48,7 +48,7 @@ import xarray as xr
 from ._validate import as_points
 from .flow import CONVENTIONS, Flow
 
-__all__ = ["save_flow", "load_flow", "save_points", "load_points", "PointData",
+__all__ = ["save_flow", "load_flow", "save_fem", "save_points", "load_points", "PointData",
            "FLOW_SUFFIXES", "POINT_SUFFIXES"]
 
 log = logging.getLogger(__name__)
@@ -450,6 +450,79 @@ def save_flow(flow: Flow, path: str | Path, *, compress: bool = True) -> Path:
     writer = {".vtu": _save_vtu, ".xdmf": _save_xdmf, ".nc": _save_nc, ".npz": _save_npz}[suf]
     writer(flow, path, bool(compress))
     log.info("wrote %s (%s, %d x %d)", path, suf, *flow.shape)
+    return path
+
+
+def save_fem(flow: Flow, path: str | Path, *, compress: bool = True) -> Path:
+    """Write the Taylor–Hood layout of an Optical Stokes Flow result (``.vtu`` / ``.xdmf``).
+
+    One biquadratic ``quad9`` cell per 2×2 pixel block (the Q2 velocity element of
+    :mod:`femflow.estimators.stokes`): its nine nodes are pixel centres at
+    ``(x, y, z) = (col, row, 0)``, so ``u``, ``v`` and the forces are the nodal
+    values, and ParaView interpolates them biquadratically.  The Q1 pressure lives on
+    the cell corners (every second pixel); the mid-edge and centre nodes carry its
+    bilinear interpolant, i.e. the same piecewise bilinear field.  An even image side
+    has no whole last element: its last row/column is left out.  With
+    ``backwarp=False`` the velocity written is exactly the Q2 solution (otherwise the
+    field moved to the frame-1 grid).  Metadata as in :func:`save_flow`.
+
+    Parameters
+    ----------
+    flow : Flow
+        A result with ``fields["pressure"]`` (``method="stokes"``).
+    path : str or Path
+        ``.vtu`` or ``.xdmf`` (+ ``.h5``).
+
+    Returns
+    -------
+    Path
+    """
+    _check_flow(flow)
+    path = Path(path)
+    suf = _suffix(path, (".vtu", ".xdmf"), "save a Taylor–Hood solution as")
+    if "pressure" not in flow.fields:
+        raise ValueError("save_fem needs a Stokes result with fields['pressure'] "
+                         "(estimate with method='stokes'); use save_flow for other methods")
+    if not path.parent.exists():
+        raise ValueError(f"directory {str(path.parent)!r} does not exist; create it first")
+    h, w = flow.shape
+    h, w = h - 1 + h % 2, w - 1 + w % 2  # whole 2x2 elements only
+    if min(h, w) < 3:
+        raise ValueError(f"flow {flow.shape} is too small for a Q2 element (need 3 x 3 pixels)")
+    rows, cols = np.mgrid[0:h, 0:w]
+    points = np.column_stack([cols.ravel(), rows.ravel(), np.zeros(h * w)]).astype(np.float64)
+    idx = np.arange(h * w).reshape(h, w)
+    r, c = np.mgrid[0:h - 1:2, 0:w - 1:2]
+    r, c = r.ravel(), c.ravel()
+    # VTK/meshio quad9 order: 4 corners (counter-clockwise), 4 edge midpoints, centre
+    q9 = np.column_stack([idx[r, c], idx[r, c + 2], idx[r + 2, c + 2], idx[r + 2, c],
+                          idx[r, c + 1], idx[r + 1, c + 2], idx[r + 2, c + 1], idx[r + 1, c],
+                          idx[r + 1, c + 1]])
+    crop = (slice(0, h), slice(0, w))
+    pd = {"u": flow.u[crop].ravel(), "v": flow.v[crop].ravel(),
+          "displacement": np.column_stack([flow.u[crop].ravel(), flow.v[crop].ravel(),
+                                           np.zeros(h * w)])}
+    for name, a in _field_arrays(flow, _MESH_RESERVED).items():
+        pd[name] = np.asarray(a)[crop].ravel()
+    if "force_x" in flow.fields and "force_y" in flow.fields:
+        pd["force"] = np.column_stack([pd["force_x"], pd["force_y"], np.zeros(h * w)])
+    mesh = meshio.Mesh(points, [("quad9", q9)], point_data=pd)
+    meta = _metadata(flow)
+    meta["layout"] = ("Taylor-Hood Q2-Q1: quad9 cells, one per 2x2 pixel block; velocity "
+                      "biquadratic at the nine nodes, pressure bilinear from the corners")
+    if suf == ".vtu":
+        meshio.write(path, mesh, file_format="vtu", binary=True,
+                     compression="zlib" if compress else None)
+        _insert_vtu_field_data(path, {k: _str_to_bytes_array(v) for k, v in meta.items()},
+                               _xml_comment(meta))
+    else:
+        meshio.write(path, mesh, file_format="xdmf", data_format="HDF",
+                     compression="gzip" if compress else None)
+        with _h5py().File(path.with_suffix(".h5"), "a") as f:
+            for k, v in meta.items():
+                f.attrs[k] = v
+        _insert_comment(path, _xml_comment(meta), "Xdmf")
+    log.info("wrote %s (Taylor-Hood, %d quad9 cells)", path, len(q9))
     return path
 
 

@@ -22,7 +22,8 @@ from matplotlib.figure import Figure
 
 from .flow import Flow
 
-__all__ = ["speed_figure", "quiver_plot", "error_map", "offscreen_rendering_available"]
+__all__ = ["speed_figure", "pressure_figure", "quiver_plot", "error_map",
+           "offscreen_rendering_available"]
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +91,8 @@ def _check_stride(stride, shape) -> int:
 # --------------------------------------------------------------------------- pyvista
 def speed_figure(flow: Flow, path: str | Path, *, glyph_stride: int | None = None,
                  title: str | None = None, window_size: tuple[int, int] | None = None,
-                 cmap: str = "viridis", clim: tuple[float, float] | None = None) -> Path:
+                 cmap: str = "viridis", clim: tuple[float, float] | None = None,
+                 scalar: str | None = None) -> Path:
     """Render the speed ``|u|`` with arrow glyphs off-screen to a PNG (pyvista).
 
     The image plane is viewed so that row 0 is at the top and x to the right,
@@ -113,7 +115,9 @@ def speed_figure(flow: Flow, path: str | Path, *, glyph_stride: int | None = Non
     cmap : str
         Matplotlib colour map name.
     clim : (lo, hi), optional
-        Colour range (default: 0 … max speed).
+        Colour range (default: 0 … max speed; symmetric about 0 for ``scalar``).
+    scalar : str, optional
+        Colour by ``flow.fields[scalar]`` (e.g. ``"pressure"``) instead of the speed.
 
     Returns
     -------
@@ -151,13 +155,22 @@ def speed_figure(flow: Flow, path: str | Path, *, glyph_stride: int | None = Non
     grid = pv.ImageData(dimensions=(w, h, 1), spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0.0))
     grid.point_data["speed"] = speed.ravel()  # ImageData: x (columns) fastest = C order (H, W)
     lim = clim if clim is not None else (0.0, smax if smax > 0 else 1.0)
+    bar_title = "px/frame"
+    if scalar is not None:
+        if scalar not in flow.fields:
+            raise ValueError(f"flow has no field {scalar!r}; available: {sorted(flow.fields)}")
+        values = np.asarray(flow.fields[scalar], dtype=np.float64)
+        grid.point_data["speed"] = values.ravel()
+        amax = float(np.nanmax(np.abs(values))) if np.isfinite(values).any() else 0.0
+        lim = clim if clim is not None else (-amax or -1.0, amax or 1.0)
+        bar_title = scalar
 
     p = pv.Plotter(off_screen=True, window_size=window_size)
     try:
         p.set_background("white")
         p.add_mesh(grid, scalars="speed", cmap=cmap, clim=lim, nan_color="lightgray",
                    show_scalar_bar=True, lighting=False,
-                   scalar_bar_args={"title": "px/frame", "color": "black",
+                   scalar_bar_args={"title": bar_title, "color": "black",
                                     "vertical": True, "position_x": 0.86, "position_y": 0.1,
                                     "height": 0.8, "width": 0.08, "n_labels": 5,
                                     "fmt": "%.3g"})
@@ -199,6 +212,13 @@ def speed_figure(flow: Flow, path: str | Path, *, glyph_stride: int | None = Non
         p.close()
     log.info("wrote %s (%d x %d px)", path, *window_size)
     return path
+
+
+def pressure_figure(flow: Flow, path: str | Path, **options) -> Path:
+    """Pressure (Optical Stokes Flow, ``flow.fields["pressure"]``) with velocity glyphs,
+    off-screen to a PNG (pyvista); ``options`` as for :func:`speed_figure`."""
+    options.setdefault("cmap", "coolwarm")
+    return speed_figure(flow, path, scalar="pressure", **options)
 
 
 # --------------------------------------------------------------------------- matplotlib

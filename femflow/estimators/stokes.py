@@ -377,7 +377,7 @@ class StokesControlSolver:
         Number of finest pyramid levels solved with Stokes (H&S below).
     max_iterations : int
         Optimiser iterations per linearisation at the last scale-space step of a
-        level; earlier steps get ``max(2, max_iterations // 4)`` (their solution
+        level; earlier steps get ``max(2, max_iterations // 6)`` (their solution
         is only a starting point for the next step).
     tol : float
         Stop when the relative decrease of J in one iteration falls below ``tol``
@@ -397,9 +397,9 @@ class StokesControlSolver:
     no_penalty_mask: np.ndarray | None = None
     optimizer: str = "lbfgs"
     stokes_levels: int = 2
-    max_iterations: int = 40
+    max_iterations: int = 12
     tol: float = 1e-4
-    rtol: float = 1e-6
+    rtol: float = 1e-5
     memory: int = 10
     hs: HornSchunckSolver = field(default_factory=HornSchunckSolver)
     levels: list = field(default_factory=list)
@@ -433,7 +433,7 @@ class StokesControlSolver:
         lev: StokesLevel = cache["level"]
         data = _Data.from_lin(lin, lev)
         last = lin.cutoff >= self.max_cutoff - 1e-12
-        maxit = self.max_iterations if last else max(2, self.max_iterations // 4)
+        maxit = self.max_iterations if last else max(2, self.max_iterations // 6)
         run = self._lbfgs if self.optimizer == "lbfgs" else self._gradient
         rec = run(lev, data, cache, maxit)
         x, u, p = cache["x"], cache["u"], cache["p"]
@@ -511,7 +511,7 @@ class StokesControlSolver:
                 q = q.axpy(a - b, s)
             d = lev.project(q.scaled(-1.0))
             slope = lev.inner(G, d)
-            if slope >= 0:  # not a descent direction (stale memory): steepest descent
+            if slope >= 0:  # not a descent direction (stale memory): restart
                 mem.clear()
                 d = G.scaled(-1.0)
                 slope = lev.inner(G, d)
@@ -614,9 +614,9 @@ def estimate(
     divergence_penalty: float | None = None,
     optimizer: str = "lbfgs",
     stokes_levels: int = 2,
-    max_iterations: int = 40,
+    max_iterations: int = 12,
     tol: float = 1e-4,
-    rtol: float = 1e-6,
+    rtol: float = 1e-5,
     levels: int | None = None,
     scale_space: int = 5,
     max_displacement: float | None = None,
@@ -656,7 +656,7 @@ def estimate(
         levels use Horn–Schunck (default λ) to supply the large displacements.
     max_iterations : int
         Optimiser iterations per linearisation (last scale-space step of a
-        level; earlier steps a quarter, at least 2).
+        level; earlier steps a sixth, at least 2).
     tol : float
         Relative decrease of J per iteration below which a linearisation stops.
     rtol : float

@@ -1,0 +1,285 @@
+"""Optical Stokes Flow (thesis §5.3, App. B): adjoint gradients, duality, optimisers, estimator."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import femflow as ff
+from femflow.estimators.coarse_to_fine import Linearisation
+from femflow.estimators.stokes import (
+    StokesControlSolver,
+    StokesLevel,
+    reduced_functional,
+    reduced_gradient,
+)
+
+
+def _level(shape, beta=None, *, alpha=1e-3, gamma=2e-3, rtol=1e-13):
+    npm = np.zeros(shape, dtype=bool)
+    npm[:2] = True  # a band without force penalty (Ω₀)
+    return StokesLevel(shape, viscosity=1.3, force_penalty=alpha, boundary_smoothness=gamma,
+                       divergence_penalty=beta, no_penalty=npm, rtol=rtol, maxiter=5000)
+
+
+def _random_lin(shape, rng, *, valid_fraction=0.9):
+    return Linearisation(Ix=rng.normal(size=shape), Iy=rng.normal(size=shape),
+                         It=rng.normal(size=shape), valid=rng.random(shape) < valid_fraction,
+                         u0=rng.normal(size=shape), v0=rng.normal(size=shape), level=0,
+                         cutoff=np.pi)
+
+
+def _random_controls(lev, rng):
+    x = lev.zero_controls()
+    x.f = rng.normal(size=lev.nu)
+    x.g = rng.normal(size=lev.D.size)
+    if x.d is not None:
+        x.d = rng.normal(size=lev.np_)
+    return x
+
+
+@pytest.mark.parametrize("shape, beta", [((13, 17), None), ((12, 16), 0.05)])
+def test_taylor_reduced_gradient(shape, beta):
+    """Taylor test of the reduced gradient in f, g (flux projection, tangential smoothness)
+    and d, perturbed separately; odd and (padded) even image sizes."""
+    rng = np.random.default_rng(3)
+    lev = _level(shape, beta)
+    lin = _random_lin(shape, rng)
+    x = _random_controls(lev, rng)
+    J0 = reduced_functional(lev, lin, x)
+    G = reduced_gradient(lev, lin, x)
+    hs = 1e-3 * 0.5 ** np.arange(4)
+    for block in ["f", "g"] + ([] if beta is None else ["d"]):
+        dx = lev.zero_controls()
+        setattr(dx, block, getattr(_random_controls(lev, rng), block))
+        slope = float(getattr(G, block) @ getattr(dx, block))
+        J = np.array([reduced_functional(lev, lin, x.axpy(h, dx)) for h in hs])
+        r1 = np.abs(J - J0)
+        r2 = np.abs(J - J0 - hs * slope)
+        rate0 = np.polyfit(np.log(hs), np.log(r1), 1)[0]
+        rate = np.polyfit(np.log(hs), np.log(r2), 1)[0]
+        assert abs(rate0 - 1.0) < 0.1, (block, rate0)  # the first-order term is resolved
+        assert rate >= 1.9, (block, rate)
+
+
+def test_state_adjoint_duality():
+    """⟨e, S δx⟩ = ⟨Sᵀ e, δx⟩: the adjoint solve and the transposed control map agree with
+    the state solve for random data loads e and random control directions δx."""
+    rng = np.random.default_rng(5)
+    lev = _level((15, 19), beta=0.1, alpha=0.0, gamma=0.0)
+    for _ in range(3):
+        e = rng.normal(size=lev.nu)
+        dx = lev.project(_random_controls(lev, rng))
+        du, _ = lev.state(dx)
+        lu, lp = lev.adjoint(e)
+        st = lev.gradient(lev.zero_controls(), lu, lp)
+        lhs = float(e @ du)
+        rhs = float(st.f @ dx.f + st.g @ dx.g + st.d @ dx.d)
+        assert abs(lhs - rhs) <= 1e-9 * (abs(lhs) + np.linalg.norm(e) * np.linalg.norm(du))
+
+
+def test_stokes_operator_symmetric_on_random_fields():
+    """⟨K x, y⟩ = ⟨x, K y⟩ for the assembled Taylor–Hood operator shared by state and adjoint."""
+    rng = np.random.default_rng(6)
+    K = _level((11, 13)).solver.operator
+    x, y = rng.normal(size=(2, K.shape[0]))
+    assert abs(float((K @ x) @ y) - float(x @ (K @ y))) < 1e-12 * np.abs(K).sum()
+
+
+def test_controls_stay_admissible():
+    """Projected g is flux-free and projected d mean-free; the state then has ∇·u = −d."""
+    rng = np.random.default_rng(7)
+    lev = _level((13, 13), beta=0.1)
+    x = lev.project(_random_controls(lev, rng))
+    assert abs(lev.flux @ x.g) < 1e-10 * np.abs(lev.flux).sum() * np.abs(x.g).max()
+    assert abs(lev.m_p @ x.d) < 1e-12 * lev.m_p.sum() * np.abs(x.d).max()
+    u, _ = lev.state(x)
+    # −∫ q div u = ∫ q d for every pressure test function q
+    assert np.allclose(lev.B @ u, lev.Mp @ x.d, atol=1e-8 * np.abs(lev.Mp @ x.d).max())
+
+
+def _manufactured(shape, rng):
+    """A Stokes flow with smooth f and flux-free g, and an exact linearised data term
+    (random gradients, so one constraint per pixel: the Stokes prior supplies the rest)."""
+    lev = _level(shape, rtol=1e-10)
+    H, W = lev.padded
+    yy, xx = np.mgrid[0:H, 0:W] / (H - 1)
+    x = lev.zero_controls()
+    x.f = lev.to_dofs(0.02 * np.sin(3 * xx) * np.cos(2 * yy), 0.02 * np.cos(2 * xx + yy))
+    bx = lev.to_dofs(0.5 + 0.3 * yy, 0.2 * np.sin(2 * xx))
+    x.g = lev.project_g(bx[lev.D])
+    u_true, _ = lev.state(x)
+    ut, vt = (lev.crop(a) for a in lev.to_pixels(u_true))
+    Ix, Iy = rng.normal(size=(2,) + shape)
+    zeros = np.zeros(shape)
+    lin = Linearisation(Ix=Ix, Iy=Iy, It=-(Ix * ut + Iy * vt), valid=np.ones(shape, bool),
+                        u0=zeros, v0=zeros, level=0, cutoff=np.pi)
+    return lev, lin, x, ut, vt
+
+
+def _optimise(lev, lin, optimizer, max_iterations, tol):
+    x0 = lev.zero_controls()
+    u0, p0 = lev.state(x0)
+    cache = {"level": lev, "x": x0, "u": u0, "p": p0, "memory": [], "tau": None}
+    solver = StokesControlSolver(optimizer=optimizer, max_iterations=max_iterations, tol=tol)
+    out, rec = solver(lin, {"u": np.zeros(lin.shape), "v": np.zeros(lin.shape)}, cache)
+    return out, rec, cache["x"]
+
+
+def test_manufactured_flow_recovered():
+    """Clean data of a Stokes flow with known f and g (thesis penalties α, γ): from zero
+    controls the optimiser recovers the flow and the boundary control g to ~1 %.
+    (The body force itself is not identifiable pointwise from one pair — α picks the
+    smallest force that explains the data — so it is checked through the flow it drives.)"""
+    rng = np.random.default_rng(11)
+    lev, lin, x_true, ut, vt = _manufactured((17, 21), rng)
+    out, rec, x = _optimise(lev, lin, "lbfgs", 200, 1e-12)
+    assert rec["energy"] < 1e-5 * rec["energy_start"]
+    err = np.hypot(out["u"] - ut, out["v"] - vt).max() / np.hypot(ut, vt).max()
+    assert err < 0.03, err
+    g_err = np.abs(x.g - x_true.g).max() / np.abs(x_true.g).max()
+    assert g_err < 0.03, g_err
+
+
+def test_lbfgs_and_gradient_reach_the_same_energy():
+    """Algorithm 1 (two adaptive step sizes) and L-BFGS minimise the same reduced J (on a
+    well-conditioned problem, where the gradient method converges in a few hundred steps)."""
+    rng = np.random.default_rng(12)
+    shape = (9, 11)
+    lin = _random_lin(shape, rng)
+    lev = StokesLevel(shape, viscosity=30.0, force_penalty=0.3, boundary_smoothness=0.3,
+                      divergence_penalty=None, no_penalty=None, rtol=1e-10)
+    e_lbfgs = _optimise(lev, lin, "lbfgs", 300, 1e-13)[1]["energy"]
+    e_grad = _optimise(lev, lin, "gradient", 400, 1e-11)[1]["energy"]
+    assert e_grad == pytest.approx(e_lbfgs, rel=1e-5)
+
+
+# ---------------------------------------------------------------- the estimator
+
+
+def _poiseuille_pair(seed, height=65):
+    flow = ff.flows.Poiseuille(height=float(height), dpdx=-8.0 * 2.0 / height**2)  # max 1 px
+    return flow, ff.imaging.synthetic.make_pair((height, 64), flow, ppp=0.08, diameter=3.0,
+                                                seed=seed)
+
+
+@pytest.fixture(scope="module")
+def poiseuille_result():
+    flow, pair = _poiseuille_pair(21)
+    npm = np.zeros(pair.im1.shape, dtype=bool)
+    npm[:2] = npm[-2:] = True
+    res = ff.estimate(pair.im1, pair.im2, method="stokes", no_penalty_mask=npm)
+    return flow, pair, res
+
+
+def test_estimate_poiseuille_small(poiseuille_result):
+    """Small Poiseuille pair (thesis §5.3.3 geometry scaled down): the Stokes estimate beats
+    H&S, its pressure falls linearly along the channel with dp/dx near the truth."""
+    flow, pair, res = poiseuille_result
+    hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck")
+    rms = np.sqrt(np.mean((res.u - pair.u) ** 2 + (res.v - pair.v) ** 2))
+    rms_hs = np.sqrt(np.mean((hs.u - pair.u) ** 2 + (hs.v - pair.v) ** 2))
+    assert rms < 0.05 and rms < rms_hs, (rms, rms_hs)
+    p = res.fields["pressure"]
+    assert abs(p.mean()) < 1e-12
+    x = np.arange(p.shape[1], dtype=float)
+    dpdx = np.polyfit(x[8:-8], p[8:-8, 8:-8].mean(axis=0), 1)[0]
+    assert dpdx == pytest.approx(flow.dpdx, rel=0.3)
+    for k in ("force_x", "force_y", "boundary_u", "boundary_v"):
+        assert res.fields[k].shape == pair.im1.shape
+    assert np.isnan(res.fields["boundary_u"][5, 5]) and np.isfinite(res.fields["boundary_u"][0, 5])
+    st = res.info["stokes"]
+    assert st["state_solves"] > 0 and st["adjoint_solves"] > 0
+    assert len(res.info["wall_forces"]) == 2
+    # friction on the plates acts against the flow (−x), on both walls
+    assert all(w["force"][0] < 0 for w in res.info["wall_forces"])
+
+
+@pytest.mark.parametrize("suffix", [".vtu", ".xdmf"])
+def test_save_and_save_fem_round_trip(poiseuille_result, tmp_path, suffix):
+    """Pixel-grid files carry pressure and forces; the Taylor–Hood file has quad9 cells whose
+    nodes are the pixel centres, read back through meshio."""
+    import meshio
+
+    _, _, res = poiseuille_result
+    back = ff.io.load_flow(res.save(tmp_path / ("grid" + suffix)))
+    for k in ("pressure", "force_x", "force_y"):
+        np.testing.assert_allclose(back.fields[k], res.fields[k])
+    path = res.save_fem(tmp_path / ("th" + suffix))
+    mesh = meshio.read(path)
+    (block,) = mesh.cells
+    assert block.type == "quad9"
+    h, w = res.shape
+    hh, ww = h - 1 + h % 2, w - 1 + w % 2
+    assert block.data.shape[0] == (hh - 1) // 2 * ((ww - 1) // 2)
+    pts = mesh.points
+    rows, cols = np.rint(pts[:, 1]).astype(int), np.rint(pts[:, 0]).astype(int)
+    np.testing.assert_allclose(mesh.point_data["u"], res.u[rows, cols])
+    np.testing.assert_allclose(mesh.point_data["pressure"], res.fields["pressure"][rows, cols])
+    # the centre node of every cell sits at the centre of its four corners
+    c = pts[block.data]
+    np.testing.assert_allclose(c[:, 8], c[:, :4].mean(axis=1))
+
+
+def test_save_fem_needs_a_stokes_result(tmp_path):
+    f = ff.Flow(np.zeros((5, 5)), np.zeros((5, 5)))
+    with pytest.raises(ValueError, match="method='stokes'"):
+        f.save_fem(tmp_path / "x.vtu")
+
+
+def test_pressure_figure(poiseuille_result, tmp_path):
+    from femflow import plot
+
+    if not plot.offscreen_rendering_available():
+        pytest.fail("off-screen rendering unavailable: install the GL libraries (see .ci/run)")
+    _, _, res = poiseuille_result
+    path = plot.pressure_figure(res, tmp_path / "p.png", window_size=(320, 320))
+    img = plot_png = __import__("matplotlib.image", fromlist=["imread"]).imread(path)
+    assert plot_png.shape[:2] == (320, 320)
+    # pressure falls along x: the coolwarm map is red on the left, blue on the right
+    mid = img[160, :, :3]
+    assert mid[40, 0] > mid[40, 2] and mid[220, 2] > mid[220, 0]
+
+
+def test_cli_estimate_stokes(tmp_path, capsys):
+    from femflow import cli
+
+    pair = tmp_path / "pair"
+    assert cli.main(["synth", "--flow", "uniform", "--size", "48", "--out", str(pair)]) == 0
+    out, png = tmp_path / "out.vtu", tmp_path / "out.png"
+    assert cli.main(["estimate", str(pair / "frame1.tif"), str(pair / "frame2.tif"),
+                     "--method", "stokes", "-o", str(out), "--plot", str(png), "-q"]) == 0
+    back = ff.io.load_flow(out)
+    assert "pressure" in back.fields and png.exists()
+    truth = np.load(pair / "truth.npz")
+    inner = (slice(8, -8), slice(8, -8))
+    assert np.abs(back.u[inner] - truth["u"][inner]).mean() < 0.1
+    assert "stokes" in capsys.readouterr().out
+
+
+def test_bad_options_name_the_fix():
+    rng = np.random.default_rng(0)
+    a, b = rng.random((2, 24, 24))
+    with pytest.raises(ValueError, match="viscosity"):
+        ff.estimate(a, b, method="stokes", viscosity=-1.0)
+    with pytest.raises(ValueError, match="force_penalty"):
+        ff.estimate(a, b, method="stokes", force_penalty=0.0)
+    with pytest.raises(ValueError, match="no_penalty_mask"):
+        ff.estimate(a, b, method="stokes", no_penalty_mask=np.ones((10, 10), bool))
+    with pytest.raises(ValueError, match="thin bands"):
+        ff.estimate(a, b, method="stokes", no_penalty_mask=np.ones((24, 24), bool))
+    with pytest.raises(ValueError, match="mask"):
+        ff.estimate(a, b, method="stokes", mask=np.ones((5, 24), bool))
+    with pytest.raises(ValueError, match="optimizer"):
+        ff.estimate(a, b, method="stokes", optimizer="newton")
+    with pytest.raises(ValueError, match="max_iterations"):
+        ff.estimate(a, b, method="stokes", max_iterations=0)
+
+
+def test_non_convergence_is_reported():
+    _, pair = _poiseuille_pair(4, height=33)
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        res = ff.estimate(pair.im1, pair.im2, method="stokes", max_iterations=1, tol=1e-14,
+                          levels=1, scale_space=0)
+    assert res.info["converged"] is False
+    assert any("did not converge" in w for w in res.info["warnings"])
