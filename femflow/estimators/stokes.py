@@ -60,6 +60,7 @@ import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 from scipy import ndimage
 
 from .._validate import as_mask, check_positive
@@ -248,6 +249,19 @@ class StokesLevel:
             out += float(np.sum(self.m_p * a.d * b.d))
         return out
 
+    def solenoidal_part(self, h: np.ndarray) -> np.ndarray:
+        """``h − ∇p₀`` with p₀ minimising ``‖h − ∇p₀‖²`` (lumped L², interior nodes): the
+        discrete Helmholtz split of a force into the part a pressure cannot balance.
+        ``∇p`` is the velocity field ``M_L⁻¹ P Bᵀ p``; p₀ solves the pressure Poisson
+        system ``B P M_L⁻¹ P Bᵀ p₀ = B P h`` (AMG-CG)."""
+        PBt = sp.diags(self.keep / self.m_u) @ self.B.T.tocsr()
+        S = (self.B @ sp.diags(self.keep) @ PBt).tocsr()
+        rhs = self.B @ (self.keep * h)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            p0, _ = solvers.solve_spd(S, rhs - rhs.mean(), rtol=1e-8, maxiter=500)
+        return h - PBt @ p0
+
     # ------------------------------------------------------------ state / adjoint
     def _solve(self, kind: str, **kw):
         t0 = time.perf_counter()
@@ -396,8 +410,8 @@ class StokesControlSolver:
     divergence_penalty: float | None = None
     no_penalty_mask: np.ndarray | None = None
     optimizer: str = "lbfgs"
-    stokes_levels: int = 2
-    max_iterations: int = 12
+    stokes_levels: int = 1
+    max_iterations: int = 25
     tol: float = 1e-4
     rtol: float = 1e-5
     memory: int = 10
@@ -416,7 +430,9 @@ class StokesControlSolver:
         return m > 0.25
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
-        if lin.level >= self.stokes_levels:
+        last = lin.cutoff >= self.max_cutoff - 1e-12
+        if lin.level >= self.stokes_levels or (not last and "level" not in cache):
+            # coarse levels and the scale-space steps before the last one: Horn–Schunck
             return self.hs(lin, state, cache)
         scale = 2.0 ** lin.level  # forces of level L = 2^L × finest-level units
         if "level" not in cache:
@@ -427,13 +443,12 @@ class StokesControlSolver:
                               no_penalty=self._no_penalty(lin.level, lin.shape), rtol=self.rtol)
             cache["level"] = lev
             self.levels.append(lev)
-            x = self._initial_controls(lev, state, scale)
+            x = self._initial_controls(lev, state)
             u, p = lev.state(x)
             cache.update(x=lev.project(x), u=u, p=p, memory=[], tau=None)
         lev: StokesLevel = cache["level"]
         data = _Data.from_lin(lin, lev)
-        last = lin.cutoff >= self.max_cutoff - 1e-12
-        maxit = self.max_iterations if last else max(2, self.max_iterations // 6)
+        maxit = self.max_iterations
         run = self._lbfgs if self.optimizer == "lbfgs" else self._gradient
         rec = run(lev, data, cache, maxit)
         x, u, p = cache["x"], cache["u"], cache["p"]
@@ -462,20 +477,19 @@ class StokesControlSolver:
         return out, rec
 
     # ------------------------------------------------------------ initial controls
-    def _initial_controls(self, lev: StokesLevel, state: dict, scale: float) -> Controls:
-        """Controls that reproduce the prolongated state: g = its boundary trace, f the
-        prolongated force (finer Stokes levels) or the lumped ``−μΔu`` of the field."""
+    def _initial_controls(self, lev: StokesLevel, state: dict) -> Controls:
+        """Controls that reproduce the current (Horn–Schunck) field's divergence-free part:
+        g = its boundary trace (flux-projected), f = the solenoidal part of its viscous
+        force ``M⁻¹ μA₀ u`` (CG on the well-conditioned mass matrix; the gradient part is
+        the pressure's, which costs no penalty), d = its divergence ``−∇·u`` with β."""
         u = lev.to_dofs(lev.pad(state["u"]), lev.pad(state["v"]))
         x = lev.zero_controls()
         x.g = lev.project_g(u[lev.D])
-        if "force_x" in state:
-            x.f = lev.to_dofs(lev.pad(state["force_x"]), lev.pad(state["force_y"])) * scale
-        else:
-            x.f = lev.keep * (lev.A @ u) / lev.m_u
-        if x.d is not None and "divergence_control" in state:
-            dp = state["divergence_control"]
-            dpad = lev.pad(dp)[::2, ::2]
-            x.d = lev.project_d(dpad.ravel())
+        h, _ = solvers.solve_spd(lev.Mc, lev.keep * (lev.A @ u), M=False, rtol=1e-8)
+        x.f = lev.solenoidal_part(h)
+        if x.d is not None:
+            # −∫ q div u = (B u)_q = ∫ q d  ->  d = M_L⁻¹ B u
+            x.d = lev.project_d((lev.B @ u) / lev.m_p)
         return x
 
     # ------------------------------------------------------------ optimisers
@@ -613,8 +627,8 @@ def estimate(
     no_penalty_mask: np.ndarray | None = None,
     divergence_penalty: float | None = None,
     optimizer: str = "lbfgs",
-    stokes_levels: int = 2,
-    max_iterations: int = 12,
+    stokes_levels: int = 1,
+    max_iterations: int = 25,
     tol: float = 1e-4,
     rtol: float = 1e-5,
     levels: int | None = None,
