@@ -289,3 +289,15 @@ def test_non_convergence_is_reported():
                           levels=1, scale_space=0)
     assert res.info["converged"] is False
     assert any("did not converge" in w for w in res.info["warnings"])
+
+
+def test_relaxed_model_outputs_divergence_control():
+    """β given: d is a control, its field is returned and its mean vanishes (∫ d = 0 with
+    flux-free g)."""
+    _, pair = _poiseuille_pair(5, height=33)
+    res = ff.estimate(pair.im1, pair.im2, method="stokes", divergence_penalty=1e-2,
+                      max_iterations=3, tol=1e-3, levels=1, scale_space=0)
+    d = res.fields["divergence_control"]
+    assert d.shape == pair.im1.shape and np.isfinite(d).all()
+    assert abs(d.mean()) < 0.05 * np.abs(d).max() + 1e-12
+    assert res.info["options"]["divergence_penalty"] == 1e-2
