@@ -43,12 +43,14 @@ Discretisation
   (default) then needs one state and one adjoint solve per iteration, the
   gradient Algorithm 1 (``optimizer="gradient"``, two adaptive step sizes
   halved on increase and ×3/2 on success) two of each.
-* Coarse-to-fine: Horn–Schunck on the coarse levels (the thesis' cheaper
-  option), Optical Stokes Flow on the ``stokes_levels`` finest ones.  The
-  first Stokes level starts from the controls that reproduce the prolongated
-  field (g its boundary trace, f its lumped ``−μΔu``); finer Stokes levels
-  start from the prolongated controls.  Forces are stored in finest-level
-  units (px/frame per px², μ = viscosity), pressure is level-independent.
+* Coarse-to-fine: Horn–Schunck on the coarse levels and on the scale-space
+  steps before the last one (the thesis' cheaper option), Optical Stokes Flow
+  on the last scale-space step (and its warps) of the ``stokes_levels`` finest
+  levels.  Each Stokes step starts from the controls that reproduce the
+  current field's divergence-free part (g its boundary trace, f the solenoidal
+  part of its viscous force; the gradient part is carried by the pressure).
+  Forces are reported in finest-level units (μ·(px/frame)/px²), the pressure
+  is level-independent.
 """
 
 from __future__ import annotations
@@ -390,9 +392,7 @@ class StokesControlSolver:
     stokes_levels : int
         Number of finest pyramid levels solved with Stokes (H&S below).
     max_iterations : int
-        Optimiser iterations per linearisation at the last scale-space step of a
-        level; earlier steps get ``max(2, max_iterations // 6)`` (their solution
-        is only a starting point for the next step).
+        Optimiser iterations per Stokes linearisation.
     tol : float
         Stop when the relative decrease of J in one iteration falls below ``tol``
         (thesis' ε of Algorithm 1).
@@ -666,11 +666,13 @@ def estimate(
         L-BFGS on the reduced functional in the L² inner product (default) or the
         thesis' gradient Algorithm 1 with two adaptive step sizes.
     stokes_levels : int
-        Number of finest pyramid levels solved with Optical Stokes Flow; coarser
-        levels use Horn–Schunck (default λ) to supply the large displacements.
+        Number of finest pyramid levels whose last scale-space step is solved with
+        Optical Stokes Flow; everything before uses Horn–Schunck (default λ) to
+        supply the large displacements and the starting field.
     max_iterations : int
-        Optimiser iterations per linearisation (last scale-space step of a
-        level; earlier steps a sixth, at least 2).
+        Optimiser iterations per Stokes linearisation (default 25: a budget, not a
+        convergence guarantee; a warning says when the relative decrease of J is
+        still above ``tol``).
     tol : float
         Relative decrease of J per iteration below which a linearisation stops.
     rtol : float
