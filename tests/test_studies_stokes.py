@@ -1,0 +1,35 @@
+"""Small versions of the Optical Stokes Flow studies (docs/stokes.md).
+
+They assert what the full studies show, not their numbers: on a Poiseuille pair the
+Stokes estimate beats default H&S and the integrated force in the Ω₀ bands at the
+plates acts against the flow (friction); the benchmark script runs and reports its
+solve counts (timings are measured, never asserted).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+STUDIES = Path(__file__).resolve().parents[1] / "studies"
+sys.path.insert(0, str(STUDIES))
+sys.path.insert(0, str(STUDIES / "benchmarks"))
+
+import bench_stokes  # noqa: E402
+import stokes_analytic  # noqa: E402
+
+
+def test_poiseuille_study_small():
+    r = stokes_analytic.run("poiseuille", scale=0.25, seed=3, with_penalised=False)
+    om = r["omega0"]
+    assert om["rms"] < r["hs"]["rms"], (om["rms"], r["hs"]["rms"])
+    assert len(om["friction_per_length"]) == 2
+    assert all(f < 0 for f in om["friction_per_length"])  # against the flow (+x)
+    assert r["shape"] == (65, 65)
+
+
+def test_benchmark_runs_small():
+    res = bench_stokes.run(sizes=(48,))
+    s = res["results"][48]["stokes"]
+    assert s["state_solves"] > 0 and s["adjoint_solves"] > 0
+    assert "| 48² |" in bench_stokes.to_markdown(res)
