@@ -94,6 +94,12 @@ class Flow:
         module, name = WRITER.split(":")
         return getattr(importlib.import_module(module), name)(self, path, **kwargs)
 
+    def save_fem(self, path: str | Path, **kwargs) -> Path:
+        """Write an Optical Stokes Flow result in its Taylor–Hood layout (Q2 velocity on
+        ``quad9`` cells, Q1 pressure) as .vtu or .xdmf (:func:`femflow.io.save_fem`)."""
+        module, _ = WRITER.split(":")
+        return importlib.import_module(module).save_fem(self, path, **kwargs)
+
     def __repr__(self) -> str:
         h, w = self.shape
         m = self.info.get("method", "?")
