@@ -44,6 +44,7 @@ nav:
       - Horn–Schunck: horn_schunck.md
       - Cross-correlation: correlation.md
       - Div-curl and second order: turbulence.md
+      - Optical Stokes Flow: stokes.md
       - Vorticity transport (sequences): vorticity.md
       - Particle tracking: ptv.md
       - FEM core: fem.md
