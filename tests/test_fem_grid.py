@@ -69,3 +69,25 @@ def test_grid_operators_bad_input():
         grid.grid_operators((4, 4), spacing=-1.0)
     with pytest.raises(TypeError):
         grid.grid_operators(4)
+
+
+def test_taylor_hood_pixel_layout():
+    """Q2 dofs are the pixels (each once); Q1 -> pixel interpolation is exact for bilinear."""
+    from femflow.fem import grid as fg
+    from femflow.fem import meshes, spaces
+
+    assert fg.odd_shape((8, 9)) == (9, 9)
+    shape = fg.odd_shape((10, 7))
+    mesh = meshes.image_grid(((shape[0] + 1) // 2, (shape[1] + 1) // 2), spacing=2.0)
+    bu, bp = spaces.taylor_hood(mesh)
+    iu, iv = fg.taylor_hood_pixel_dofs(bu, shape)
+    assert np.array_equal(np.sort(np.concatenate([iu, iv])), np.arange(bu.N))
+    rr, cc = np.mgrid[0:shape[0], 0:shape[1]]
+    np.testing.assert_allclose(bu.doflocs[0, iu], cc.ravel())
+    np.testing.assert_allclose(bu.doflocs[1, iv], rr.ravel())
+    x, y = bp.doflocs
+    f = lambda c, r: 1.0 + 0.3 * c - 0.2 * r + 0.05 * c * r  # noqa: E731 - bilinear
+    np.testing.assert_allclose(fg.q1_to_pixels_matrix(shape) @ f(x, y), f(cc, rr).ravel(),
+                               atol=1e-12)
+    a = np.arange(6.0).reshape(2, 3)
+    assert fg.pad_to(a, (3, 3)).tolist() == [[0, 1, 2], [3, 4, 5], [3, 4, 5]]

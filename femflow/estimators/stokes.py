@@ -146,7 +146,7 @@ class StokesLevel:
 
         h, w = (int(s) for s in shape)
         self.shape = (h, w)
-        self.padded = (h + 1 - h % 2, w + 1 - w % 2)
+        self.padded = fgrid.odd_shape((h, w))
         hp, wp = self.padded
         self.mu = float(viscosity)
         self.alpha = float(force_penalty)
@@ -157,13 +157,7 @@ class StokesLevel:
         bu, bp = self.solver.basis_u, self.solver.basis_p
         self.nu, self.np_ = bu.N, bp.N
         # pixel <-> dof maps (Q2 nodes are the pixel centres)
-        loc = np.rint(bu.doflocs).astype(np.int64)
-        pix = loc[1] * wp + loc[0]
-        cx, cy = bu.split_indices()
-        self.dof_x = np.empty(hp * wp, dtype=np.int64)
-        self.dof_y = np.empty(hp * wp, dtype=np.int64)
-        self.dof_x[pix[cx]] = cx
-        self.dof_y[pix[cy]] = cy
+        self.dof_x, self.dof_y = fgrid.taylor_hood_pixel_dofs(bu, self.padded)
         # pixel-area weights: data quadrature and the lumped mass of the Riesz map on Ω
         self.m_pix = np.asarray(fgrid.grid_operators(self.padded).m_lumped)
         self.m_u = np.empty(self.nu)
@@ -194,6 +188,7 @@ class StokesLevel:
         self.Mp = asm(forms.mass, bp).tocsr()
         self.m_p = np.asarray(self.Mp.sum(axis=1)).ravel()
         self.p_shape = ((hp + 1) // 2, (wp + 1) // 2)
+        self.P1 = fgrid.q1_to_pixels_matrix(self.padded)  # Q1 pressure -> pixel centres
         self.A = self.solver.velocity_matrix
         self.B = self.solver.divergence_matrix
         self.s = self.solver.dirichlet_scale
@@ -203,9 +198,7 @@ class StokesLevel:
     # ------------------------------------------------------------ pixel <-> dofs
     def pad(self, a: np.ndarray) -> np.ndarray:
         """(h, w) pixel field -> (hp, wp), edge-replicated in the extra row/column."""
-        h, w = self.shape
-        hp, wp = self.padded
-        return np.pad(a, ((0, hp - h), (0, wp - w)), mode="edge")
+        return fgrid.pad_to(a, self.padded)
 
     def crop(self, a: np.ndarray) -> np.ndarray:
         h, w = self.shape
@@ -224,9 +217,7 @@ class StokesLevel:
 
     def pressure_pixels(self, p: np.ndarray) -> np.ndarray:
         """Q1 pressure dofs -> bilinear values at the padded pixel centres (hp, wp)."""
-        hp, wp = self.padded
-        r, c = np.mgrid[0:hp, 0:wp].astype(np.float64)
-        return ndimage.map_coordinates(p.reshape(self.p_shape), [r / 2, c / 2], order=1)
+        return (self.P1 @ p).reshape(self.padded)
 
     # ------------------------------------------------------------ projections
     def project_g(self, g: np.ndarray) -> np.ndarray:

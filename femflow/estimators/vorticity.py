@@ -83,10 +83,6 @@ DEFAULT_NU = 1.0
 DEFAULT_KAPPA = 5e-4
 
 
-def _odd(n: int) -> int:
-    return n if n % 2 else n + 1
-
-
 @dataclass(frozen=True)
 class TaylorHoodGrid:
     """Taylor–Hood (Q2–Q1) operators on a pixel grid with 2 × 2-pixel cells.
@@ -146,17 +142,6 @@ class TaylorHoodGrid:
         return (self.P1 @ w).reshape(self.shape)
 
 
-def _line_interpolation(n: int) -> sp.csr_matrix:
-    """Linear interpolation from the ``(n+1)/2`` even nodes to all ``n`` pixels of a line."""
-    i = np.arange(n)
-    lo, hi = i // 2, (i + 1) // 2
-    w = np.where(lo == hi, 1.0, 0.5)
-    rows = np.concatenate([i, i])
-    cols = np.concatenate([lo, hi])
-    data = np.concatenate([np.where(lo == hi, 1.0, w), np.where(lo == hi, 0.0, w)])
-    return sp.csr_matrix((data, (rows, cols)), shape=(n, (n + 1) // 2))
-
-
 @functools.lru_cache(maxsize=4)
 def _th_grid(shape: tuple[int, int]) -> TaylorHoodGrid:
     from skfem import asm
@@ -166,17 +151,13 @@ def _th_grid(shape: tuple[int, int]) -> TaylorHoodGrid:
     Hp, Wp = shape
     mesh = meshes.image_grid(((Hp + 1) // 2, (Wp + 1) // 2), spacing=2.0)
     bu, bp = spaces.taylor_hood(mesh)
-    iu = np.empty(Hp * Wp, dtype=np.int64)
-    iv = np.empty(Hp * Wp, dtype=np.int64)
-    for comp, target in zip(bu.split_indices(), (iu, iv), strict=True):
-        xy = np.rint(bu.doflocs[:, comp]).astype(np.int64)
-        target[xy[1] * Wp + xy[0]] = comp
+    iu, iv = fgrid.taylor_hood_pixel_dofs(bu, shape)
     q1 = np.rint(bp.doflocs).astype(np.int64)
     q1_pixels = q1[1] * Wp + q1[0]
     if not np.array_equal(q1_pixels, (2 * np.arange((Hp + 1) // 2)[:, None] * Wp
                                       + 2 * np.arange((Wp + 1) // 2)[None, :]).ravel()):
         raise RuntimeError("unexpected Q1 dof order (expected node k = row*Wc + col)")
-    P1 = sp.kron(_line_interpolation(Hp), _line_interpolation(Wp), format="csr")
+    P1 = fgrid.q1_to_pixels_matrix(shape)
     csr = functools.partial(sp.csr_matrix)
     return TaylorHoodGrid(
         shape=(Hp, Wp), nu=bu.N, n1=bp.N, iu=iu, iv=iv, q1_pixels=q1_pixels,
@@ -190,14 +171,7 @@ def taylor_hood_grid(shape: tuple[int, int]) -> TaylorHoodGrid:
     (H, W), _ = fgrid.check_grid(shape)
     if H < 3 or W < 3:
         raise ValueError(f"the Taylor–Hood grid needs at least 3x3 pixels, got {(H, W)}")
-    return _th_grid((_odd(H), _odd(W)))
-
-
-def _pad(a: np.ndarray, shape) -> np.ndarray:
-    ph, pw = shape[0] - a.shape[0], shape[1] - a.shape[1]
-    if not (ph or pw):
-        return a
-    return np.pad(a, ((0, ph), (0, pw)), mode="edge")
+    return _th_grid(fgrid.odd_shape((H, W)))
 
 
 def _padded_lin(lin: Linearisation, shape) -> Linearisation:
@@ -205,9 +179,11 @@ def _padded_lin(lin: Linearisation, shape) -> Linearisation:
         return lin
     valid = np.zeros(shape, dtype=bool)
     valid[: lin.shape[0], : lin.shape[1]] = lin.valid
-    return Linearisation(Ix=_pad(lin.Ix, shape), Iy=_pad(lin.Iy, shape), It=_pad(lin.It, shape),
-                         valid=valid, u0=_pad(lin.u0, shape), v0=_pad(lin.v0, shape),
-                         level=lin.level, cutoff=lin.cutoff)
+    def pad(a):
+        return fgrid.pad_to(a, shape)
+
+    return Linearisation(Ix=pad(lin.Ix), Iy=pad(lin.Iy), It=pad(lin.It), valid=valid,
+                         u0=pad(lin.u0), v0=pad(lin.v0), level=lin.level, cutoff=lin.cutoff)
 
 
 @dataclass
@@ -334,7 +310,8 @@ class VorticityTransportSolver:
         f[th.iu] = rhs[:, 0]
         f[th.iv] = rhs[:, 1]
         if self.omega_pred is not None:
-            wT = th.q1_from_pixels(_pad(self._prior_at(lin0.level, (H, W), cache), th.shape))
+            prior = self._prior_at(lin0.level, (H, W), cache)
+            wT = th.q1_from_pixels(fgrid.pad_to(prior, th.shape))
             f[nu:] = self.smoothness * (th.M @ wT)
         ts = time.perf_counter()
         inner = solvers.InnerSolve(A, method=self.inner, rtol=self.inner_rtol)

@@ -20,7 +20,8 @@ import numpy as np
 import scipy.sparse as sp
 
 __all__ = ["check_grid", "to_nodes", "to_grid", "GridOperators", "grid_operators", "line_operators",
-           "grid_aggregates", "grid_stiffness", "lumped_mass"]
+           "grid_aggregates", "grid_stiffness", "lumped_mass", "odd_shape", "pad_to",
+           "taylor_hood_pixel_dofs", "q1_to_pixels_matrix"]
 
 
 def check_grid(shape, spacing: float = 1.0) -> tuple[tuple[int, int], float]:
@@ -251,3 +252,53 @@ def grid_aggregates(shape: tuple[int, int], *, size: int = 3,
         out.append(sp.csr_matrix((np.ones(h * w), (np.arange(h * w), ids)), shape=(h * w, hc * wc)))
         h, w = hc, wc
     return out
+
+
+# ------------------------------------------------------------------ Taylor–Hood on pixels
+# One Q2–Q1 element per 2×2 pixel block (``meshes.image_grid(((H+1)/2, (W+1)/2),
+# spacing=2)``): the nine Q2 velocity nodes are pixel centres, the Q1 nodes every second
+# pixel.  Shared by the Optical Stokes Flow and vorticity-transport estimators.
+
+def odd_shape(shape) -> tuple[int, int]:
+    """The pixel shape padded to whole 2×2-pixel Q2 elements (odd sides)."""
+    h, w = (int(s) for s in shape)
+    return h + 1 - h % 2, w + 1 - w % 2
+
+
+def pad_to(a: np.ndarray, shape) -> np.ndarray:
+    """Pad an (h, w) field at the bottom/right to ``shape`` by edge replication."""
+    ph, pw = shape[0] - a.shape[0], shape[1] - a.shape[1]
+    if not (ph or pw):
+        return a
+    return np.pad(a, ((0, ph), (0, pw)), mode="edge")
+
+
+def taylor_hood_pixel_dofs(basis_u, shape) -> tuple[np.ndarray, np.ndarray]:
+    """Velocity dofs ``(iu, iv)`` of each pixel ``row*W + col`` of an odd ``shape`` grid.
+
+    ``basis_u`` is the Q2 vector basis on the 2×2-pixel mesh (doflocs in px).
+    """
+    h, w = shape
+    iu = np.empty(h * w, dtype=np.int64)
+    iv = np.empty(h * w, dtype=np.int64)
+    for comp, target in zip(basis_u.split_indices(), (iu, iv), strict=True):
+        xy = np.rint(basis_u.doflocs[:, comp]).astype(np.int64)
+        target[xy[1] * w + xy[0]] = comp
+    return iu, iv
+
+
+def _line_interpolation(n: int) -> sp.csr_matrix:
+    """Linear interpolation from the ``(n+1)/2`` even nodes to all ``n`` pixels of a line."""
+    i = np.arange(n)
+    lo, hi = i // 2, (i + 1) // 2
+    half = lo != hi
+    rows = np.concatenate([i, i[half]])
+    cols = np.concatenate([lo, hi[half]])
+    data = np.concatenate([np.where(half, 0.5, 1.0), np.full(half.sum(), 0.5)])
+    return sp.csr_matrix((data, (rows, cols)), shape=(n, (n + 1) // 2))
+
+
+def q1_to_pixels_matrix(shape) -> sp.csr_matrix:
+    """Bilinear interpolation (H·W, Hc·Wc) of Q1 nodal values (node ``row*Wc + col``)."""
+    h, w = shape
+    return sp.kron(_line_interpolation(h), _line_interpolation(w), format="csr")
