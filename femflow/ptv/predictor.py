@@ -41,7 +41,7 @@ from scipy.interpolate import RegularGridInterpolator
 
 from .._validate import as_points, check_positive
 
-__all__ = ["correlation_predictor", "mean_spacing", "MAX_GRID_CELLS"]
+__all__ = ["correlation_predictor", "consensus_predictor", "mean_spacing", "MAX_GRID_CELLS"]
 
 #: the largest density grid a pass may use (outliers far from the cloud would need more)
 MAX_GRID_CELLS = 2 ** 25
@@ -85,6 +85,90 @@ def _density(points: np.ndarray, origin: np.ndarray, h: float, shape: tuple) -> 
                          minlength=g.size)
     return ndimage.gaussian_filter(g.reshape(shape).astype(np.float32), 1.0, mode="constant",
                                    truncate=3.0)
+
+
+def _cic_weights(points: np.ndarray, origin: np.ndarray, h: float, shape: tuple
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Multi-linear (cloud-in-cell) node indices and weights, each (2^d, n), of a node grid.
+
+    Node ``k`` of axis a sits at ``origin[a] + k h``; points are clamped into the grid.
+    """
+    d = points.shape[1]
+    dims = np.array(shape)
+    q = (points - origin) / h
+    base = np.clip(np.floor(q).astype(np.int64), 0, dims - 2)
+    frac = np.clip(q - base, 0.0, 1.0)
+    idx, wts = [], []
+    for corner in itertools.product((0, 1), repeat=d):
+        c = np.array(corner)
+        idx.append(np.ravel_multi_index(tuple((base + c).T), shape))
+        wts.append(np.prod(np.where(c == 1, frac, 1.0 - frac), axis=1))
+    return np.stack(idx), np.stack(wts)
+
+
+def consensus_predictor(points1, points2, *, cell: float = 2.0, tolerance: float = 0.25,
+                        tree=None) -> tuple[np.ndarray, dict]:
+    """Nearest-neighbour displacements averaged locally, and how far they agree.
+
+    Every frame-1 particle takes the displacement to its nearest frame-2
+    particle; these are averaged on a node grid of ``cell`` mean spacings
+    (multi-linear weights, as in cloud-in-cell) and interpolated back, twice:
+    the second average uses only the particles whose displacement is within
+    ``tolerance`` spacings of the first (a trimmed mean).  Where the motion is
+    small compared with the spacing nearly every nearest neighbour is the true
+    partner and the trimmed average is the motion; where it is not, the
+    nearest neighbours disagree with their neighbourhood.
+
+    Parameters
+    ----------
+    points1, points2 : (M, d), (N, d) arrays
+    cell : float
+        node spacing of the averaging grid, in mean spacings (2-D: ≈ 4, 3-D:
+        ≈ 8 particles per cell).
+    tolerance : float
+        agreement radius, in mean spacings.
+    tree : scipy.spatial.cKDTree, optional
+        a tree of ``points2`` (reused if given).
+
+    Returns
+    -------
+    displacement : (M, d) array
+        the trimmed local average of the nearest-neighbour displacements.
+    info : dict
+        ``agreement``: fraction of particles whose nearest-neighbour
+        displacement lies within ``tolerance`` spacings of the average.
+    """
+    from scipy.spatial import cKDTree
+
+    p1 = as_points(points1, name="points1")
+    d = p1.shape[1]
+    p2 = as_points(points2, name="points2", dim=d)
+    s = mean_spacing(p1)
+    tree = cKDTree(p2) if tree is None else tree
+    _, nn = tree.query(p1, k=1)
+    disp = p2[nn] - p1
+    h = float(cell) * s
+    lo = p1.min(axis=0)
+    shape = tuple(int(n) for n in np.maximum(np.ceil((p1.max(axis=0) - lo) / h) + 1, 2))
+    idx, wts = _cic_weights(p1, lo, h, shape)
+    size = int(np.prod(shape))
+    keep = np.ones(len(p1))
+    avg = np.zeros_like(disp)
+    for _ in range(2):
+        den = np.zeros(size)
+        for j in range(idx.shape[0]):
+            den += np.bincount(idx[j], weights=wts[j] * keep, minlength=size)
+        den_p = np.einsum("jn,jn->n", wts, den[idx])
+        for c in range(d):
+            num = np.zeros(size)
+            for j in range(idx.shape[0]):
+                num += np.bincount(idx[j], weights=wts[j] * keep * disp[:, c], minlength=size)
+            num_p = np.einsum("jn,jn->n", wts, num[idx])
+            avg[:, c] = np.divide(num_p, den_p, out=np.zeros(len(p1)), where=den_p > 0)
+        close = np.linalg.norm(disp - avg, axis=1) <= tolerance * s
+        keep = close.astype(float)
+    info = dict(method="nn-consensus", spacing=s, cell=h, agreement=float(close.mean()))
+    return avg, info
 
 
 def _neighbour_stack(f: np.ndarray) -> np.ndarray:
@@ -239,8 +323,8 @@ def _interpolate(coords: list, field: np.ndarray, points: np.ndarray) -> np.ndar
 def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
                           overlap: float = 0.5, min_particles: float = 4.0,
                           threshold: float = 2.0, epsilon: float = 0.2,
-                          small: float = 0.25, initial_displacement=None
-                          ) -> tuple[np.ndarray, dict]:
+                          small: float = 0.25, consensus: float | None = 0.9,
+                          initial_displacement=None, tree=None) -> tuple[np.ndarray, dict]:
     """Predict per-particle displacements by multi-pass point-cloud correlation.
 
     Parameters
@@ -273,8 +357,20 @@ def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
         spacings (and no initial guess is given), the finer passes are
         skipped: the variational matching converges from there on its own
         (docs/ptv.md, "Limits": it holds up to ≈ 0.5 spacing).
+    consensus : float or None
+        small-motion shortcut, tried first when no initial guess is given:
+        if at least this fraction of the nearest-neighbour displacements agree
+        with their trimmed local average (:func:`consensus_predictor`), that
+        average is the prediction and no correlation runs.  Measured on the
+        tuning sets (impinging jet, jet shear, vortex + jet seed 1, ABC seed 1,
+        kinematic turbulence seed 5, peaks 0.25–1.5 spacings): agreement ≥ 0.9
+        occurred only at peaks ≤ 0.36 spacings, where the average alone gave
+        99.7–100 % yield; at 0.5 spacings and beyond, or with 10 % lost
+        particles, the agreement was 0.26–0.89.  ``None`` disables it.
     initial_displacement : (d,) or (M, d) array, optional
         start from this guess (input units): only the residual is measured.
+    tree : scipy.spatial.cKDTree, optional
+        a tree of ``points2`` for the shortcut (reused if given).
 
     Returns
     -------
@@ -302,6 +398,14 @@ def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
         if not np.isfinite(u).all():
             raise ValueError("initial_displacement contains NaN/inf")
     passes = []
+    cinfo = None
+    if consensus is not None and initial_displacement is None:
+        check_positive(consensus, "consensus")
+        u_c, cinfo = consensus_predictor(p1, p2, tree=tree)
+        if cinfo["agreement"] >= consensus:
+            logger.debug("small motion: nearest-neighbour consensus %.3f", cinfo["agreement"])
+            return u_c, dict(method="nn-consensus", spacing=s, passes=passes, consensus=cinfo,
+                             time=time.perf_counter() - t0)
     w = 2 * int(round(0.5 * cells))
     for k, wsp in enumerate(windows):
         h = wsp * s / w
@@ -330,6 +434,6 @@ def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
                 np.quantile(np.linalg.norm(u, axis=1), 0.99) < small * s:
             # small motion everywhere: the variational matching needs no finer prediction
             break
-    info = dict(method="point-correlation", spacing=s, passes=passes,
+    info = dict(method="point-correlation", spacing=s, passes=passes, consensus=cinfo,
                 time=time.perf_counter() - t0)
     return u, info

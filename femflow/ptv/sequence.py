@@ -27,6 +27,8 @@ from scipy.spatial import cKDTree
 from .._validate import as_points, check_positive
 from .variational import (
     TrackResult,
+    _check_frame1,
+    _check_mesh,
     _check_params,
     _default_max_distance,
     _initial,
@@ -113,7 +115,7 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
                    patience: int = 5, unique: bool = True, preconditioner: str = "jacobi",
                    rebuild_fraction: float = 0.02, rtol: float = 1e-3,
                    predictor: str | None = "correlation", predictor_options: dict | None = None,
-                   prior_weight: float = 1.0,
+                   prior_weight: float = 1.0, mesh: str = "grid", grid_spacing: float = 2.0,
                    callback: Callable | None = None) -> SequenceResult:
     """Track particles through a sequence with spatio-temporal smoothness.
 
@@ -128,6 +130,10 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
     max_distance, max_iter, min_iter, tol, patience, unique, preconditioner,
     rebuild_fraction, rtol, predictor_options, prior_weight, callback
         as in :func:`femflow.ptv.track` (the schedule runs on every pair).
+    mesh, grid_spacing
+        as in :func:`femflow.ptv.track`; with ``"grid"`` all pairs share one
+        grid, so the temporal term is the lumped-mass weighted difference of
+        the node values of consecutive pairs.
     predictor : {"correlation", None}
         large-displacement predictor per pair; from the second pair on it
         starts from the previous pair's prediction carried to the new frame
@@ -161,6 +167,10 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
         inlier_step = 0.001 if predictor is None else 0.05
     _check_params(smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
                   max_iter)
+    _check_mesh(mesh, grid_spacing)
+    if mesh == "grid":
+        for k, p in enumerate(pts[:-1]):
+            _check_frame1(p, f"frames[{k}]")
     lo, scale = _normaliser(pts)
     pts_n = [(p - lo) / scale for p in pts]
     pairs = [(k, k + 1) for k in range(len(pts) - 1)]
@@ -172,6 +182,7 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
             raise ValueError(f"initial_displacement needs {len(pairs)} arrays (one per pair)")
         u0 = [_initial(g, len(pts[a]), d, scale, f"initial_displacement[{a}]")
               for g, (a, _) in zip(initial_displacement, pairs, strict=True)]
+    trees = [cKDTree(pts_n[b]) for _, b in pairs]
     ref = None
     if predictor is not None:
         ref = []
@@ -185,11 +196,12 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
                 guess = None
             u_k, _, _ = _predict(predictor, predictor_options, pts_n[a], pts_n[b],
                                  np.zeros_like(pts_n[a]) if guess is None else guess,
-                                 guessed=guess is not None)
+                                 guessed=guess is not None, tree=trees[k])
             ref.append(u_k)
         u0 = [r.copy() for r in ref]
     if max_distance is None:
-        tau_max = min(_default_max_distance(pts_n[b]) for _, b in pairs)
+        tau_max = min(_default_max_distance(pts_n[b], trees[k])
+                      for k, (_, b) in enumerate(pairs))
     else:
         tau_max = check_positive(max_distance, "max_distance") / scale
     out = _run(pts_n, pairs=pairs, smoothness=smoothness, temporal=float(temporal), alpha=alpha,
@@ -197,10 +209,12 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
                max_distance_n=tau_max, u0=u0, max_iter=int(max_iter), min_iter=int(min_iter),
                tol=tol, patience=int(patience), unique=unique, preconditioner=preconditioner,
                rebuild_fraction=rebuild_fraction, rtol=rtol, callback=callback,
-               reference=ref, prior_weight=prior_weight)
+               reference=ref, prior_weight=prior_weight, mesh=mesh,
+               grid_spacing=float(grid_spacing), trees=trees)
     params = dict(smoothness=smoothness, temporal=temporal, alpha=alpha,
                   initial_outliers=initial_outliers, inlier_step=inlier_step,
-                  max_distance=tau_max * scale, unique=unique, predictor=predictor)
+                  max_distance=tau_max * scale, unique=unique, predictor=predictor,
+                  mesh=mesh, grid_spacing=grid_spacing)
     results: list[TrackResult] = [_result(out, k, scale, params) for k in range(len(pairs))]
     tracks = link_tracks([r.target for r in results], [len(p) for p in pts])
     info = dict(method="variational-sequence", iterations=out["iterations"],

@@ -169,13 +169,14 @@ def _interpolation_matrix(nodes: np.ndarray, query: np.ndarray) -> tuple[sp.csr_
 
 
 class _SPDSystem:
-    """(D + 2λK + C) u = D u_aux with warm-started preconditioned CG.
+    """(W + 2λK + C) x = b with warm-started preconditioned CG (W the data weights).
 
     ``preconditioner="jacobi"`` (default) uses diag(A)⁻¹ — cheap and, with the
-    previous iterate as warm start, the fastest on Delaunay meshes of random
-    particles (measured: fewer seconds than AMG, whose aggregation is poor for
-    the 0/1 data diagonal); ``"amg"`` uses :func:`femflow.fem.solvers.amg`,
-    rebuilt only when ``rebuild_fraction`` of the inlier flags changed.
+    previous iterate as warm start, the fastest here (measured on Delaunay
+    meshes of random particles: fewer seconds than AMG, whose aggregation is
+    poor for the 0/1 data diagonal); ``"amg"`` uses
+    :func:`femflow.fem.solvers.amg` of the assembled matrix, rebuilt only when
+    ``rebuild_fraction`` of the data weights changed since it was built.
     """
 
     def __init__(self, L: sp.csr_matrix, *, preconditioner: str, rebuild_fraction: float,
@@ -188,34 +189,35 @@ class _SPDSystem:
         self.rebuild_fraction = rebuild_fraction
         self.rtol = rtol
         self._M = None
-        self._mask_built: np.ndarray | None = None
+        self._w_built: np.ndarray | None = None
         self.n_builds = 0
         self.cg_iterations = 0
         self.unconverged = 0
 
-    def _precond(self, A, inlier, force=False):
+    def _precond(self, A, w, force=False):
         from ..fem import solvers
 
-        if self.kind == "jacobi":
-            return sp.diags(1.0 / (self.Ldiag + inlier))
         if (force or self._M is None
-                or np.mean(inlier != self._mask_built) > self.rebuild_fraction):
+                or np.mean(w != self._w_built) > self.rebuild_fraction):
             self._M = solvers.amg(A)
-            self._mask_built = inlier.copy()
+            self._w_built = w.copy()
             self.n_builds += 1
         return self._M
 
-    def solve(self, inlier: np.ndarray, rhs: np.ndarray, x0: np.ndarray) -> np.ndarray:
+    def solve(self, A, diag: np.ndarray, w: np.ndarray, rhs: np.ndarray,
+              x0: np.ndarray) -> np.ndarray:
+        """Solve ``A x = rhs`` for all columns; ``A`` sparse (or, for Jacobi, any
+        object with ``@`` and ``shape``), ``diag`` its diagonal, ``w`` the data
+        weights (they decide when the AMG hierarchy is rebuilt)."""
         from ..fem import solvers
 
-        A = (sp.diags(inlier.astype(float)) + self.L).tocsr()
         if self.kind == "jacobi":
-            x, its, ok = _pcg_columns(A, rhs, x0, 1.0 / (self.Ldiag + inlier), rtol=self.rtol,
+            x, its, ok = _pcg_columns(A, rhs, x0, 1.0 / diag, rtol=self.rtol,
                                       maxiter=20 * A.shape[0])
             self.cg_iterations += its
             self.unconverged += int(np.count_nonzero(~ok))
             return x
-        M = self._precond(A, inlier)
+        M = self._precond(A, w)
         out = np.empty_like(rhs)
         for c in range(rhs.shape[1]):
             with warnings.catch_warnings():
@@ -225,7 +227,7 @@ class _SPDSystem:
                                             x0=np.ascontiguousarray(x0[:, c]), M=M,
                                             rtol=self.rtol, maxiter=20 * A.shape[0])
             if not info.converged:
-                M = self._precond(A, inlier, force=True)
+                M = self._precond(A, w, force=True)
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", RuntimeWarning)
                     x, info = solvers.solve_spd(A, np.ascontiguousarray(rhs[:, c]), x0=x, M=M,
@@ -235,6 +237,117 @@ class _SPDSystem:
             self.cg_iterations += info.iterations
             out[:, c] = x
         return out
+
+
+class _ParticleField:
+    """Unknowns at the particles: P1 on the Delaunay mesh of S (the thesis' (4.12)).
+
+    ``solve(w, b)`` minimises ``½ Σ_i w_i |u_i|² − b_i·u_i + ½ uᵀ L u``, i.e.
+    ``(diag(w) + L) u = b``.
+    """
+
+    def __init__(self, L: sp.csr_matrix, u0: np.ndarray, **solver):
+        self.L = L
+        self.system = _SPDSystem(L, **solver)
+        self.u = np.array(u0, dtype=float)
+
+    def values(self) -> np.ndarray:
+        return self.u
+
+    def regulariser(self) -> float:
+        return 0.5 * float(np.einsum("ic,ic->", self.u, self.L @ self.u))
+
+    def solve(self, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+        A = (sp.diags(w) + self.L).tocsr()
+        self.u = self.system.solve(A, self.system.Ldiag + w, w, b, self.u)
+        return self.u
+
+
+class _NormalOperator:
+    """``Pᵀ diag(w) P + L`` applied without assembling it (one pass over P each way)."""
+
+    def __init__(self, P: sp.csr_matrix, PT: sp.csr_matrix, w: np.ndarray, L: sp.csr_matrix):
+        self.P, self.PT, self.w, self.L = P, PT, w, L
+        self.shape = L.shape
+
+    def __matmul__(self, X: np.ndarray) -> np.ndarray:
+        return self.PT @ (self.w[:, None] * (self.P @ X)) + self.L @ X
+
+
+class _GridField:
+    """Unknowns at the nodes of a regular Q1 grid, sampled at the particles: u = P U.
+
+    The same energy (4.9) with the field discretised on a tensor-product grid
+    of ``grid_spacing`` mean particle spacings instead of the Delaunay mesh of
+    S: the smoothness term is ``λ Uᵀ K U`` (K the exact Q1 stiffness, a
+    Kronecker sum of 1-D P1 matrices, no mesh generation or quadrature), the
+    data terms sample the field at the particles by multi-linear
+    interpolation P.  The global step solves the normal equations
+    ``(Pᵀ W P + L) U = Pᵀ b`` matrix-free by Jacobi CG warm-started from the
+    previous U (``"amg"``: assembled, shared-solver AMG).
+    """
+
+    def __init__(self, P: sp.csr_matrix, L: sp.csr_matrix, u0: np.ndarray, **solver):
+        self.P = P.tocsr()
+        self.PT = self.P.T.tocsr()
+        self.P2T = self.P.multiply(self.P).T.tocsr()
+        self.L = L
+        self.system = _SPDSystem(L, **solver)
+        d = u0.shape[1]
+        # start: least-squares fit of the initial particle field, (PᵀP + L) U = Pᵀ u0
+        self.U = np.zeros((L.shape[0], d))
+        if np.any(u0):
+            self.solve(np.ones(len(u0)), np.asarray(u0, float))
+        self.u = self.P @ self.U
+
+    def values(self) -> np.ndarray:
+        return self.u
+
+    def regulariser(self) -> float:
+        return 0.5 * float(np.einsum("ic,ic->", self.U, self.L @ self.U))
+
+    def solve(self, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+        diag = self.P2T @ w + self.system.Ldiag
+        if self.system.kind == "jacobi":
+            A = _NormalOperator(self.P, self.PT, w, self.L)
+        else:
+            A = (self.PT @ sp.diags(w) @ self.P + self.L).tocsr()
+        self.U = self.system.solve(A, diag, w, self.PT @ b, self.U)
+        self.u = self.P @ self.U
+        return self.u
+
+
+def _grid_operators(lo: np.ndarray, shape: tuple, h: float) -> tuple[sp.csr_matrix, np.ndarray]:
+    """Q1 stiffness K and lumped mass of a tensor grid with ``shape`` nodes of spacing h.
+
+    ``K = Σ_a M_1 ⊗ … ⊗ K_1(axis a) ⊗ … ⊗ M_1`` (exact; node index in C order over
+    the axes (x, y[, z]), the first axis slowest, as ``np.ravel_multi_index``).
+    """
+    from ..fem.grid import line_operators
+
+    ops = [line_operators(int(n), h) for n in shape]
+    K = None
+    for a in range(len(shape)):
+        term = None
+        for b, (K1, M1) in enumerate(ops):
+            f = K1 if a == b else M1
+            term = f if term is None else sp.kron(term, f, format="csr")
+        K = term if K is None else K + term
+    lumped = np.ones(1)
+    for _, M1 in ops:
+        lumped = np.kron(lumped, np.asarray(M1.sum(axis=1)).ravel())
+    return K.tocsr(), lumped
+
+
+def _grid_interpolation(points: np.ndarray, lo: np.ndarray, shape: tuple,
+                        h: float) -> sp.csr_matrix:
+    """(n_points, n_nodes) multi-linear interpolation matrix of the grid at ``points``."""
+    from .predictor import _cic_weights
+
+    idx, wts = _cic_weights(points, lo, h, shape)
+    n = len(points)
+    rows = np.tile(np.arange(n), idx.shape[0])
+    return sp.csr_matrix((wts.ravel(), (rows, idx.ravel())), shape=(n, int(np.prod(shape))))
 
 
 def _pcg_columns(A: sp.csr_matrix, B: np.ndarray, X0: np.ndarray, dinv: np.ndarray, *,
@@ -292,12 +405,25 @@ def _normaliser(frames: Sequence[np.ndarray]) -> tuple[np.ndarray, float]:
     return lo, scale
 
 
+def _query(tree: cKDTree, points: np.ndarray, bound: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest neighbour within ``bound`` (beyond it: distance inf, index -1).
+
+    Only matches within the cap of the cut-off are ever used, and the bounded
+    search prunes the tree early (measured: 20k 3-D particles ≈ 2× faster).
+    """
+    dist, nn = tree.query(points, k=1, distance_upper_bound=bound)
+    far = ~np.isfinite(dist)
+    nn[far] = -1
+    return dist, nn
+
+
 def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness: float,
          temporal: float, alpha: float, schedule: _Schedule, max_distance_n: float,
          u0: list[np.ndarray], max_iter: int, min_iter: int, tol: float, patience: int,
          unique: bool, preconditioner: str, rebuild_fraction: float, rtol: float,
          callback: Callable | None, reference: list[np.ndarray] | None = None,
-         prior_weight: float = 0.1) -> dict:
+         prior_weight: float = 0.1, mesh: str = "grid", grid_spacing: float = 2.0,
+         trees: list | None = None) -> dict:
     """Alternating minimisation for a stack of pairs (k1 → k2), optionally coupled in time."""
     t_start = time.perf_counter()
     timings = {"mesh_assembly": 0.0, "nn_query": 0.0, "solve": 0.0}
@@ -307,39 +433,66 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
     sizes = [len(s) for s in srcs]
     offs = np.concatenate([[0], np.cumsum(sizes)])
     n = int(offs[-1])
-    blocks, lumps = [], []
-    for k, s in enumerate(srcs):
-        K, lm = _stiffness(s, name=f"points of frame {pairs[k][0]}",
-                           mass=temporal > 0 and len(pairs) > 1)
-        blocks.append(K)
-        lumps.append(lm)
-    L = 2.0 * smoothness * sp.block_diag(blocks, format="csr")
-    if temporal > 0 and len(pairs) > 1:
-        # λ_t ∫ |∂_t u|²: u^{k+1} interpolated (P1) at S^k minus u^k, lumped-mass weighted
-        rows = []
-        for k in range(len(pairs) - 1):
-            P, inside = _interpolation_matrix(srcs[k + 1], srcs[k])
-            W = sp.diags(lumps[k] * inside)
-            G = sp.hstack([sp.csr_matrix((sizes[k], offs[k])), -sp.identity(sizes[k]),
-                           sp.csr_matrix((sizes[k], offs[k + 1] - offs[k] - sizes[k])), P,
-                           sp.csr_matrix((sizes[k], n - offs[k + 2]))], format="csr")
-            rows.append((G, W))
-        C = sum(G.T @ W @ G for G, W in rows)
-        L = (L + 2.0 * temporal * C).tocsr()
-    trees = [cKDTree(t) for t in dsts]
+    solver = dict(preconditioner=preconditioner, rebuild_fraction=rebuild_fraction, rtol=rtol)
+    u_start = np.concatenate(u0)
+    if mesh == "grid":
+        # one grid over every frame-1 set (a sequence shares it, so ∂_t u is a node difference)
+        from .predictor import mean_spacing
+
+        allsrc = np.concatenate(srcs)
+        lo = allsrc.min(axis=0)
+        h = grid_spacing * float(np.mean([mean_spacing(s) for s in srcs]))
+        shape = tuple(int(m) for m in np.maximum(np.ceil((allsrc.max(axis=0) - lo) / h) + 1, 2))
+        K, lumped = _grid_operators(lo, shape, h)
+        nodes = K.shape[0]
+        L = 2.0 * smoothness * sp.block_diag([K] * len(pairs), format="csr")
+        if temporal > 0 and len(pairs) > 1:
+            # λ_t ∫ |∂_t u|² ≈ λ_t Σ_k (U^{k+1} − U^k)ᵀ M_lumped (U^{k+1} − U^k)
+            G = sp.diags([-np.ones(len(pairs) - 1), np.ones(len(pairs) - 1)], [0, 1],
+                         shape=(len(pairs) - 1, len(pairs)))
+            C = sp.kron(G.T @ G, sp.diags(lumped), format="csr")
+            L = (L + 2.0 * temporal * C).tocsr()
+        P = sp.block_diag([_grid_interpolation(s, lo, shape, h) for s in srcs], format="csr")
+        field_ = _GridField(P, L, u_start, **solver)
+        grid_info = dict(shape=shape, spacing=h, nodes=int(nodes * len(pairs)))
+    elif mesh == "delaunay":
+        blocks, lumps = [], []
+        for k, s in enumerate(srcs):
+            K, lm = _stiffness(s, name=f"points of frame {pairs[k][0]}",
+                               mass=temporal > 0 and len(pairs) > 1)
+            blocks.append(K)
+            lumps.append(lm)
+        L = 2.0 * smoothness * sp.block_diag(blocks, format="csr")
+        if temporal > 0 and len(pairs) > 1:
+            # λ_t ∫ |∂_t u|²: u^{k+1} interpolated (P1) at S^k minus u^k, lumped-mass weighted
+            rows = []
+            for k in range(len(pairs) - 1):
+                Pk, inside = _interpolation_matrix(srcs[k + 1], srcs[k])
+                W = sp.diags(lumps[k] * inside)
+                G = sp.hstack([sp.csr_matrix((sizes[k], offs[k])), -sp.identity(sizes[k]),
+                               sp.csr_matrix((sizes[k], offs[k + 1] - offs[k] - sizes[k])), Pk,
+                               sp.csr_matrix((sizes[k], n - offs[k + 2]))], format="csr")
+                rows.append((G, W))
+            C = sum(G.T @ W @ G for G, W in rows)
+            L = (L + 2.0 * temporal * C).tocsr()
+        field_ = _ParticleField(L, u_start, **solver)
+        grid_info = None
+    else:
+        raise ValueError(f"mesh must be 'grid' or 'delaunay', got {mesh!r}")
+    if trees is None:
+        trees = [cKDTree(t) for t in dsts]
     timings["mesh_assembly"] = time.perf_counter() - t0
 
     src = np.concatenate(srcs)
-    u = np.concatenate(u0)
-    # regularise the correction u − u_ref of a predicted field (u_ref = 0: the thesis' (4.12))
+    u = field_.values()
     # predicted field u_ref: outliers keep a weak pull ε |u − u_ref|² towards it instead of
     # the pure harmonic extension of the inliers (which obeys a maximum principle and so
     # cannot keep a predicted fast region); ε = prior_weight · median diag(2λK), the same
     # fraction of the local smoothing strength in 2-D and 3-D
     ref = None if reference is None else np.concatenate(reference)
     eps = prior_weight * float(np.median(L.diagonal())) if ref is not None else 0.0
-    system = _SPDSystem(L, preconditioner=preconditioner, rebuild_fraction=rebuild_fraction,
-                        rtol=rtol)
+    # matches beyond the cap of the cut-off are never used: bounded nearest-neighbour search
+    bound = max_distance_n * (1.0 + 1e-9)
     energy: list[float] = []
     fraction = 1.0 - schedule.initial_outliers
     tau = np.zeros(len(pairs))
@@ -354,17 +507,19 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
         t1 = time.perf_counter()
         for k in range(len(pairs)):
             sl = slice(offs[k], offs[k + 1])
-            dist[sl], nn[sl] = trees[k].query(src[sl] + u[sl], k=1)
+            dist[sl], nn[sl] = _query(trees[k], src[sl] + u[sl], bound)
         timings["nn_query"] += time.perf_counter() - t1
-        # annealed robust cut-off, per pair
+        # annealed robust cut-off, per pair (distances beyond the cap count as the cap:
+        # τ ≤ the cap either way)
         for k in range(len(pairs)):
             sl = slice(offs[k], offs[k + 1])
-            q = float(np.quantile(dist[sl], min(fraction, schedule.max_fraction)))
+            dk = np.minimum(dist[sl], 2.0 * bound)
+            q = float(np.quantile(dk, min(fraction, schedule.max_fraction)))
             tau[k] = min(q, max_distance_n)
             inlier[sl] = dist[sl] <= tau[k]
         tau_node = np.repeat(tau, sizes)
         cut = 0.5 * np.minimum(dist, tau_node) ** 2
-        e = float(cut.sum() + 0.5 * np.einsum("ic,ic->", u, L @ u))
+        e = float(cut.sum() + field_.regulariser())
         if ref is not None:
             e += 0.5 * eps * float(np.sum(((u - ref) ** 2)[~inlier]))
         energy.append(e)
@@ -383,24 +538,25 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
             best = min(best, e)
         if not inlier.any():
             break
-        # local deformation (4.11)
-        target_pos = np.concatenate([dsts[k][nn[offs[k]:offs[k + 1]]] for k in range(len(pairs))])
+        # local deformation (4.11) (only inliers' u_aux is used)
+        target_pos = np.concatenate([dsts[k][np.maximum(nn[offs[k]:offs[k + 1]], 0)]
+                                     for k in range(len(pairs))])
         u_aux = u + alpha * (target_pos - src - u)
         # global regularisation (4.12)
         t2 = time.perf_counter()
         rhs = u_aux * inlier[:, None]
         if ref is not None:
             rhs = rhs + (eps * ~inlier)[:, None] * ref
-            u = system.solve(np.where(inlier, 1.0, eps), rhs, u)
+            u = field_.solve(np.where(inlier, 1.0, eps), rhs)
         else:
-            u = system.solve(inlier, rhs, u)
+            u = field_.solve(inlier.astype(float), rhs)
         timings["solve"] += time.perf_counter() - t2
         fraction += schedule.inlier_step
 
     # final matching with the converged field
     for k in range(len(pairs)):
         sl = slice(offs[k], offs[k + 1])
-        dist[sl], nn[sl] = trees[k].query(src[sl] + u[sl], k=1)
+        dist[sl], nn[sl] = _query(trees[k], src[sl] + u[sl], bound)
     targets, inls, disps, fields = [], [], [], []
     for k in range(len(pairs)):
         sl = slice(offs[k], offs[k + 1])
@@ -416,10 +572,11 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
         disps.append(disp)
         fields.append(u[sl].copy())
     timings["total"] = time.perf_counter() - t_start
+    system = field_.system
     return dict(targets=targets, inliers=inls, disps=disps, fields=fields, energy=energy,
                 iterations=it, converged=converged, timings=timings,
                 amg_builds=system.n_builds, cg_iterations=system.cg_iterations,
-                unconverged_solves=system.unconverged, tau=tau.copy())
+                unconverged_solves=system.unconverged, tau=tau.copy(), grid=grid_info)
 
 
 def _state(u, nn, inlier, offs, pairs):
@@ -440,11 +597,18 @@ def _resolve_conflicts(target: np.ndarray, dist: np.ndarray) -> np.ndarray:
     return tgt
 
 
-def _default_max_distance(points2_n: np.ndarray) -> float:
-    """Cap of the cut-off: half the median nearest-neighbour spacing of frame 2."""
+def _default_max_distance(points2_n: np.ndarray, tree: cKDTree | None = None) -> float:
+    """Cap of the cut-off: half the median nearest-neighbour spacing of frame 2.
+
+    Above 8,192 particles the median is taken over an evenly strided subset of at
+    least 4,096 of them (the median of a few thousand samples is within ≈ 1 % of
+    the full one; the full query cost as much as three tracking iterations).
+    """
     if len(points2_n) < 2:
         return 1.0
-    dd, _ = cKDTree(points2_n).query(points2_n, k=2)
+    tree = cKDTree(points2_n) if tree is None else tree
+    stride = max(1, len(points2_n) // 4096) if len(points2_n) > 8192 else 1
+    dd, _ = tree.query(points2_n[::stride], k=2)
     return 0.5 * float(np.median(dd[:, 1]))
 
 
@@ -485,6 +649,7 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
           preconditioner: str = "jacobi", rebuild_fraction: float = 0.02,
           rtol: float = 1e-3, predictor: str | None = "correlation",
           predictor_options: dict | None = None, prior_weight: float = 1.0,
+          mesh: str = "grid", grid_spacing: float = 2.0,
           callback: Callable | None = None) -> TrackResult:
     """Variational particle tracking between two frames (thesis §4.2).
 
@@ -551,10 +716,24 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
         inliers, which cannot keep a fast region the inliers have not reached).
         Measured (tuning sets): 0.1 → 96.9 %, 1 → 98.9 %, 3 → 99.2 % yield on
         the 3-D ABC flow at 1 spacing; 2-D sets within ±0.3 % over 0.3–3.
+    mesh : {"grid", "delaunay"}
+        discretisation of the displacement field of the smoothness prior:
+        ``"grid"`` (default) = Q1 on a regular grid of ``grid_spacing`` mean
+        particle spacings, sampled at the particles by multi-linear
+        interpolation; ``"delaunay"`` = P1 on the Delaunay mesh of the
+        frame-1 particles (the thesis).  Both discretise the same energy
+        (4.9); the grid needs no mesh generation (qhull alone cost as much as
+        trackpy's whole linking of 20,000 3-D particles) and has ≈ 2^d times
+        fewer unknowns.  Measured on the tuning sets (docs/ptv.md): equal or
+        higher yield than the Delaunay mesh at 5–30× less time.
+    grid_spacing : float
+        node spacing of the grid in mean particle spacings
+        ``s = (V/N)^(1/d)`` (tuning sets: 1.5 and 2 gave the same yield within
+        0.1 %, 1 and 0.5 up to 0.1 % less at 2–20× the solve time).
     callback : callable, optional
         ``callback(iteration, state)`` with ``state[0]`` a dict of the
-        normalised ``field``, ``nearest`` index and ``inlier`` mask — for
-        yield-vs-iteration curves (Fig. 4.28).
+        normalised ``field``, ``nearest`` index (-1 beyond the cut-off cap)
+        and ``inlier`` mask — for yield-vs-iteration curves (Fig. 4.28).
 
     Returns
     -------
@@ -581,12 +760,16 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     _check_params(smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
                   max_iter)
     check_positive(prior_weight, "prior_weight", allow_zero=True)
+    _check_mesh(mesh, grid_spacing)
+    if mesh == "grid":
+        _check_frame1(p1, "points1")
     lo, scale = _normaliser([p1, p2])
     s_n, t_n = (p1 - lo) / scale, (p2 - lo) / scale
+    tree = cKDTree(t_n)
     u0 = _initial(initial_displacement, len(p1), d, scale, "initial_displacement")
-    u0, ref, pinfo = _predict(predictor, predictor_options, s_n, t_n, u0)
+    u0, ref, pinfo = _predict(predictor, predictor_options, s_n, t_n, u0, tree=tree)
     if max_distance is None:
-        tau_max = _default_max_distance(t_n)
+        tau_max = _default_max_distance(t_n, tree)
     else:
         check_positive(max_distance, "max_distance")
         tau_max = float(max_distance) / scale
@@ -596,11 +779,13 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
                tol=tol, patience=int(patience), unique=unique,
                preconditioner=preconditioner, rebuild_fraction=rebuild_fraction, rtol=rtol,
                callback=callback, reference=None if ref is None else [ref],
-               prior_weight=prior_weight)
+               prior_weight=prior_weight, mesh=mesh, grid_spacing=float(grid_spacing),
+               trees=[tree])
     res = _result(out, 0, scale, dict(smoothness=smoothness, alpha=alpha,
                                        initial_outliers=initial_outliers,
                                        inlier_step=inlier_step, max_distance=tau_max * scale,
-                                       unique=unique, predictor=predictor))
+                                       unique=unique, predictor=predictor, mesh=mesh,
+                                       grid_spacing=grid_spacing))
     if pinfo is not None:
         res.info["predictor"] = pinfo
         res.info["timings"]["predictor"] = pinfo["time"]
@@ -608,7 +793,32 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     return res
 
 
-def _predict(predictor, options, s_n, t_n, u0, guessed: bool | None = None):
+def _check_frame1(points: np.ndarray, name: str) -> None:
+    """The grid's counterpart of the Delaunay mesh checks: duplicates, flat sets."""
+    d = points.shape[1]
+    order = np.lexsort(points.T[::-1])
+    srt = points[order]
+    same = np.all(srt[1:] == srt[:-1], axis=1)
+    if same.any():
+        first = np.flatnonzero(same)[:5]
+        groups = [sorted(order[[i, i + 1]].tolist()) for i in first]
+        raise ValueError(f"{name}: {int(same.sum())} duplicate point(s); identical index "
+                         f"groups {groups}{' ...' if same.sum() > 5 else ''}; remove "
+                         "duplicates first")
+    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    if sv[-1] <= 1e-12 * sv[0]:
+        what = "collinear" if d == 2 else "coplanar (or collinear)"
+        raise ValueError(f"{name}: points are {what}: the set spans fewer than {d} "
+                         "dimensions")
+
+
+def _check_mesh(mesh: str, grid_spacing: float) -> None:
+    if mesh not in ("grid", "delaunay"):
+        raise ValueError(f"mesh must be 'grid' or 'delaunay', got {mesh!r}")
+    check_positive(grid_spacing, "grid_spacing")
+
+
+def _predict(predictor, options, s_n, t_n, u0, guessed: bool | None = None, tree=None):
     """Run the large-displacement predictor in normalised units; returns (u0, ref, info).
 
     ``guessed``: whether ``u0`` is a real guess (default: any non-zero entry).
@@ -621,14 +831,14 @@ def _predict(predictor, options, s_n, t_n, u0, guessed: bool | None = None):
 
     opts = dict(options or {})
     bad = set(opts) - {"windows", "cells", "overlap", "min_particles", "threshold", "epsilon",
-                       "small"}
+                       "small", "consensus"}
     if bad:
         raise ValueError(f"unknown predictor_options {sorted(bad)}; see "
                          "femflow.ptv.predictor.correlation_predictor")
     if guessed is None:
         guessed = bool(np.any(u0))
     u, info = correlation_predictor(s_n, t_n, initial_displacement=u0 if guessed else None,
-                                    **opts)
+                                    tree=tree, **opts)
     return u, u, info
 
 
@@ -653,7 +863,7 @@ def _result(out: dict, k: int, scale: float, params: dict) -> TrackResult:
                 converged=out["converged"], timings=out["timings"], warnings=warns,
                 field=out["fields"][k] * scale, options=params,
                 amg_builds=out["amg_builds"], cg_iterations=out["cg_iterations"],
-                cutoff=float(out["tau"][k] * scale), scale=scale,
+                cutoff=float(out["tau"][k] * scale), scale=scale, grid=out.get("grid"),
                 n_matches=int((target >= 0).sum()))
     return TrackResult(displacement=out["disps"][k] * scale, target=target,
                        inlier=out["inliers"][k], energy=list(out["energy"]), info=info)
