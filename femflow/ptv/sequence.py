@@ -111,8 +111,8 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
                    alpha: float = 0.8, initial_outliers: float | None = None,
                    inlier_step: float | None = None, max_inlier_fraction: float = 1.0,
                    max_distance: float | None = None, initial_displacement=None,
-                   max_iter: int = 2000, min_iter: int = 10, tol: float = 1e-7,
-                   patience: int = 5, unique: bool = True, preconditioner: str = "jacobi",
+                   max_iter: int = 2000, min_iter: int = 6, tol: float = 1e-7,
+                   patience: int | None = None, unique: bool = True, preconditioner: str = "jacobi",
                    rebuild_fraction: float = 0.02, rtol: float = 1e-3,
                    predictor: str | None = "correlation", predictor_options: dict | None = None,
                    prior_weight: float = 1.0, mesh: str = "grid", grid_spacing: float = 2.0,
@@ -164,7 +164,9 @@ def track_sequence(frames, *, temporal: float = 10.0, smoothness: float = 0.1,
     if initial_outliers is None:
         initial_outliers = 0.75 if predictor is None else 0.5
     if inlier_step is None:
-        inlier_step = 0.001 if predictor is None else 0.05
+        inlier_step = 0.001 if predictor is None else 0.1
+    if patience is None:
+        patience = 5 if predictor is None else 2
     _check_params(smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
                   max_iter)
     _check_mesh(mesh, grid_spacing)

@@ -1,10 +1,10 @@
 """Variational particle tracking (thesis §4.2, METHODS.md §3).
 
 Energy (4.9) for particles S (frame 1, M of them) and T (frame 2) in 2-D
-or 3-D, with u = (u_1 … u_M) the per-particle displacements interpolated
-by P1 finite elements on the Delaunay mesh of S::
+or 3-D, with u(x) a finite-element displacement field sampled at the
+particles, u_i = u(S_i)::
 
-    E(u) = Σ_i ½ d_T(S_i + u_i)²  +  λ ∫ Σ_j |∇u_j|² ds,
+    E(u) = Σ_i ½ d_T(S_i + u_i)²  +  λ ∫ Σ_j |∇u_j|² dx,
 
 d_T(p) = min_k |p − T_k|.  The data term is discrete and not
 differentiable; following the thesis (auxiliary variable u_aux, Cohen
@@ -14,10 +14,24 @@ differentiable; following the thesis (auxiliary variable u_aux, Cohen
   from S_i + u_i towards its nearest neighbour in T,
   ``u_aux_i = u_i + α (NN_T(S_i + u_i) − S_i − u_i)``;
 * global regularisation (4.12): ``E_II(u) = Σ_{i∈inliers} ½|u_i − u_aux_i|²
-  + λ uᵀ K u`` per component, K the P1 stiffness matrix on the Delaunay
-  mesh of S, i.e. the sparse SPD system ``(D + 2λK) u = D u_aux`` with
-  D = diag(inlier).  Outliers have no data row, so they receive the
-  finite-element (harmonic) interpolation of their neighbours' field.
+  + λ ∫ |∇u|²`` per component, a sparse SPD system.  Outliers have no data
+  row, so they receive the finite-element (harmonic) interpolation of
+  their neighbours' field.
+
+Two discretisations of u (``mesh``):
+
+* ``"grid"`` (default): Q1 on a regular grid of 2 mean particle spacings,
+  ``u_i = (P U)_i`` with P the multi-linear interpolation to the
+  particles; ``(Pᵀ D P + 2λK) U = Pᵀ D u_aux`` with K the exact Q1
+  stiffness (a Kronecker sum of 1-D P1 matrices), solved matrix-free;
+* ``"delaunay"``: P1 on the Delaunay mesh of S, one unknown per particle
+  (the thesis), ``(D + 2λK) u = D u_aux``.
+
+D = diag(inlier).  Both assemble the stiffness once per call; the system
+changes only through D; the default Jacobi-preconditioned CG solves all d
+components at once, warm-started from the previous iterate (the AMG option
+rebuilds its hierarchy when the inlier set has changed by more than
+``rebuild_fraction``).
 
 Robust cut-off (§4.2.1): particles whose matching distance exceeds a
 threshold τ are outliers.  τ is annealed: the first iteration treats
@@ -28,18 +42,15 @@ the energy (with the cut-off potential ½ min(d, τ)²) no longer decreases.
 
 Coordinates are normalised to [0, 1] (one scale for all axes, so
 distances stay Euclidean) — λ = 0.1 and α = 0.8 are the thesis values in
-these units.  The stiffness matrix is assembled once per call; the
-system changes only through D; the default Jacobi-preconditioned CG solves
-all d components at once, warm-started from the previous iterate (the AMG
-option rebuilds its hierarchy when the inlier set has changed by more than
-``rebuild_fraction``).
+these units.
 
-Large displacements: by default a point-cloud correlation predictor
-(:mod:`femflow.ptv.predictor`) supplies the initial field u_p, and the
-outliers of the cut-off are pulled weakly towards it (weight ε, see
+Large displacements: by default a predictor (:mod:`femflow.ptv.predictor`:
+the nearest-neighbour consensus where the motion is small, else a
+point-cloud correlation) supplies the initial field u_p, and the outliers
+of the cut-off are pulled weakly towards it (weight ε, see
 ``prior_weight``) instead of receiving only the harmonic extension of the
 inliers; with the predictor the schedule starts at 50 % outliers and admits
-5 % per iteration.  ``predictor=None`` is the thesis algorithm.
+10 % per iteration.  ``predictor=None`` is the thesis algorithm.
 
 The same machinery serves :func:`femflow.ptv.track_sequence` (a stack of
 pairs coupled by a temporal smoothness term).
@@ -644,8 +655,8 @@ def _initial(u0, n: int, d: int, scale: float, name: str) -> np.ndarray:
 def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
           initial_outliers: float | None = None, inlier_step: float | None = None,
           max_inlier_fraction: float = 1.0, max_distance: float | None = None,
-          initial_displacement=None, max_iter: int = 2000, min_iter: int = 10,
-          tol: float = 1e-7, patience: int = 5, unique: bool = True,
+          initial_displacement=None, max_iter: int = 2000, min_iter: int = 6,
+          tol: float = 1e-7, patience: int | None = None, unique: bool = True,
           preconditioner: str = "jacobi", rebuild_fraction: float = 0.02,
           rtol: float = 1e-3, predictor: str | None = "correlation",
           predictor_options: dict | None = None, prior_weight: float = 1.0,
@@ -657,8 +668,7 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     ----------
     points1 : (M, d) array
         particle positions S of frame 1, (x, y[, z]), d = 2 or 3; at least
-        d + 1 particles in general position (their Delaunay mesh carries the
-        smoothness prior).
+        d + 1 particles in general position, no duplicates.
     points2 : (N, d) array
         particle positions T of frame 2.
     smoothness : float
@@ -670,10 +680,10 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
         Default: 0.5 with a predictor, the thesis' 0.75 without.
     inlier_step : float, optional
         fraction of particles admitted as inliers per iteration.  Default:
-        0.05 with a predictor (≈ 15 iterations), the thesis' 0.001 without
+        0.1 with a predictor (≈ 8 iterations), the thesis' 0.001 without
         (``predictor=None``, ≈ 750 iterations).  Measured on the tuning sets:
-        with the predictor, 0.75/0.01 and 0.5/0.05 give the same yield
-        within 0.05 %.
+        with the predictor, 0.75/0.01, 0.5/0.05 and 0.5/0.1 (with patience
+        2) give the same yield within 0.05 %.
     max_inlier_fraction : float
         upper bound of the inlier fraction of the schedule.
     max_distance : float, optional
@@ -688,7 +698,8 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
         iteration bounds.
     tol, patience : float, int
         stop after ``patience`` iterations without a relative energy decrease
-        of ``tol`` once the outlier schedule is finished.
+        of ``tol`` once the outlier schedule is finished (default patience: 2
+        with a predictor, 5 without).
     unique : bool
         report each frame-2 particle for at most one frame-1 particle (the
         closest); the other claimants get target -1.
@@ -756,7 +767,9 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
     if initial_outliers is None:
         initial_outliers = 0.75 if predictor is None else 0.5
     if inlier_step is None:
-        inlier_step = 0.001 if predictor is None else 0.05
+        inlier_step = 0.001 if predictor is None else 0.1
+    if patience is None:
+        patience = 5 if predictor is None else 2
     _check_params(smoothness, alpha, initial_outliers, inlier_step, max_inlier_fraction,
                   max_iter)
     check_positive(prior_weight, "prior_weight", allow_zero=True)
