@@ -7,7 +7,7 @@ import pytest
 
 import femflow as ff
 from femflow.ptv import synthetic as s
-from femflow.ptv.predictor import correlation_predictor, mean_spacing
+from femflow.ptv.predictor import consensus_predictor, correlation_predictor, mean_spacing
 
 
 def test_mean_spacing_of_a_regular_lattice():
@@ -38,6 +38,26 @@ def test_predictor_follows_a_solid_body_rotation():
     sp = mean_spacing(p1)
     err = np.linalg.norm(u - (p2 - p1), axis=1) / sp
     assert np.quantile(err, 0.95) < 0.25
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_small_motion_takes_the_nearest_neighbour_consensus(d):
+    rng = np.random.default_rng(10 + d)
+    p1 = rng.uniform(0, 200, (3000, d))
+    sp = mean_spacing(p1)
+    p2 = s.rigid_motion(p1, angle=0.2 * sp / 100.0, center=np.full(d, 100.0))   # ≤ 0.3 s
+    u, info = correlation_predictor(p1, p2)
+    assert info["method"] == "nn-consensus" and info["consensus"]["agreement"] > 0.95
+    err = np.linalg.norm(u - (p2 - p1), axis=1) / sp
+    assert np.median(err) < 0.02 and np.quantile(err, 0.99) < 0.1
+    # two spacings: the nearest neighbours disagree, the correlation runs
+    shift = np.array([1.6, -1.1, 0.5][:d]) * sp
+    _, cinfo = consensus_predictor(p1, p1 + shift)
+    assert cinfo["agreement"] < 0.5
+    _, info = correlation_predictor(p1, p1 + shift)
+    assert info["method"] == "point-correlation"
+    _, info = correlation_predictor(p1, p2, consensus=None)
+    assert info["method"] == "point-correlation" and info["consensus"] is None
 
 
 def test_initial_displacement_is_refined_not_replaced():

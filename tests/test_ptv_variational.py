@@ -7,7 +7,7 @@ import pytest
 
 import femflow as ff
 from femflow.ptv import synthetic as s
-from femflow.ptv.variational import _stiffness
+from femflow.ptv.variational import _grid_interpolation, _grid_operators, _stiffness
 
 
 def _uniform(n=400, d=2, seed=0, extent=100.0):
@@ -48,6 +48,77 @@ def test_smoothness_matrix_is_the_p1_dirichlet_energy(d):
     g = np.array([0.3, -0.7, 0.2][:d])
     lin = p @ g + 0.1
     np.testing.assert_allclose(lin @ K @ lin, g @ g * lumped.sum(), rtol=1e-10)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_grid_stiffness_is_the_q1_assembly(d):
+    # the Kronecker-sum stiffness equals scikit-fem's Q1 assembly of the Laplace form on the
+    # same tensor mesh (node order mapped), and its lumped mass sums to the box volume
+    from skfem import Basis, ElementHex1, ElementQuad1, MeshHex, MeshQuad
+
+    from femflow.fem import forms
+
+    shape, h = (4, 3, 5)[:d], 0.3
+    axes = [h * np.arange(n) for n in shape]
+    mesh = (MeshQuad if d == 2 else MeshHex).init_tensor(*axes)
+    basis = Basis(mesh, ElementQuad1() if d == 2 else ElementHex1())
+    K_ref = forms.laplace.assemble(basis).toarray()
+    order = np.ravel_multi_index(tuple(np.rint(mesh.p / h).astype(int)), shape)
+    K, lumped = _grid_operators(np.zeros(d), shape, h)
+    K = K.toarray()[np.ix_(order, order)]
+    np.testing.assert_allclose(K, K_ref, atol=1e-12)
+    assert lumped.sum() == pytest.approx(np.prod([h * (n - 1) for n in shape]))
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_grid_interpolation_is_exact_for_linear_fields(d):
+    rng = np.random.default_rng(8)
+    shape, h, lo = (6, 5, 4)[:d], 0.25, np.full(d, -0.1)
+    pts = lo + rng.uniform(0, 1, (200, d)) * h * (np.array(shape) - 1)
+    nodes = lo + h * np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"),
+                              -1).reshape(-1, d)
+    g = np.array([0.3, -0.7, 0.2][:d])
+    P = _grid_interpolation(pts, lo, shape, h)
+    np.testing.assert_allclose(P.sum(axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(P @ (nodes @ g + 0.1), pts @ g + 0.1, atol=1e-12)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_grid_and_delaunay_discretisations_both_track_a_rotation(d):
+    p1 = _uniform(n=600, d=d, seed=9)
+    p2 = s.rigid_motion(p1, angle=0.04)
+    for mesh in ("grid", "delaunay"):
+        m = ff.ptv.track(p1, p2, mesh=mesh)
+        assert m.info["options"]["mesh"] == mesh
+        np.testing.assert_array_equal(m.target, np.arange(len(p1)))
+    # the grid field itself is close to the motion (2 spacings, Q1)
+    m = ff.ptv.track(p1, p2)
+    err = np.linalg.norm(m.info["field"] - (p2 - p1), axis=1)
+    assert np.median(err) < 0.05 * ff.ptv.predictor.mean_spacing(p1)
+    assert m.info["grid"]["nodes"] < len(p1)
+
+
+def test_grid_matches_delaunay_on_the_3d_jet_with_losses():
+    ps = s.jet_shear_3d(n_frames=3, seed=2)
+    rng = np.random.default_rng(3)
+    a, ia = s.remove_random(ps.frames[0], ps.ids[0], 0.10, rng=rng)
+    b, ib = s.remove_random(ps.frames[2], ps.ids[2], 0.10, rng=rng)   # 0 -> 2: 0.7 spacings
+    truth = s.true_targets(ia, ib)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        grid = ff.ptv.scores(ff.ptv.track(a, b).target, truth)
+        dela = ff.ptv.scores(ff.ptv.track(a, b, mesh="delaunay").target, truth)
+    # measured: grid 99.96 / 99.81, Delaunay 99.96 / 99.85, nearest neighbour 85.7 / 75.7
+    assert grid["yield"] >= 0.99 and grid["reliability"] >= 0.99
+    assert grid["yield"] >= dela["yield"] - 0.003
+
+
+def test_mesh_options_are_checked():
+    p = _uniform(n=50)
+    with pytest.raises(ValueError, match="mesh must be"):
+        ff.ptv.track(p, p, mesh="voronoi")
+    with pytest.raises(ValueError, match="grid_spacing"):
+        ff.ptv.track(p, p, grid_spacing=0.0)
 
 
 def test_jet_shear_3d_with_10_percent_removal_yield_reliability_above_99():
