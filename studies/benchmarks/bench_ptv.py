@@ -5,7 +5,7 @@ process, one after the other:
 
 * **small motion** — the 3-D jet-shear set (:func:`femflow.ptv.synthetic.jet_shear_3d`,
   ≤ 0.36 mean spacings per frame, the view grows with N so the spacing stays
-  that of the 3,500-particle study set), N = 5,000 … 100,000: the issue's
+  that of the 3,500-particle study set), N = 2,000 … 100,000: the issue's
   "20,000 3-D particles" case and the cost exponent p of t ∝ N^p
   (``np.polyfit(log N, log t, 1)``);
 * **large motion** — the held-out 3-D ABC flow at 0.75 mean spacings with
@@ -16,9 +16,14 @@ process, one after the other:
 Reported per row: wall time of VAR (``ff.ptv.track`` defaults: predictor +
 variational matching) split into predictor / mesh / nearest neighbours /
 FEM solve, trackpy's wall time, the ratio, yield / reliability of both, and
-the peak traced memory of each call (``tracemalloc``: NumPy and Python
-allocations, not qhull's internal buffers).  Timings are never asserted in
-tests.
+the peak resident memory of one call of each tool in a fresh process
+(the high-water mark VmHWM, reset just before the call, minus the resident
+size then, and the whole process' peak; a warm process reuses freed pages
+and its high-water mark remembers earlier calls).  Times are the minimum over ``repeat`` calls of each tool,
+alternating, so a burst of load from other jobs does not decide a ratio;
+no tracing is active while timing (tracemalloc slows Python-level
+allocations, i.e. trackpy, several times more than NumPy code).  Timings
+are never asserted in tests.
 """
 
 from __future__ import annotations
@@ -29,7 +34,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import time  # noqa: E402
-import tracemalloc  # noqa: E402
 import warnings  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -62,36 +66,109 @@ def _large(d: int, n: int, seed: int):
     return (p1, p2, truth), 1.2 * dmax
 
 
-def _measure(fn):
-    tracemalloc.start()
-    t0 = time.perf_counter()
+def _rss() -> int:
+    """Resident set size of this process in bytes (Linux /proc; 0 elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _hwm() -> int:
+    """Peak resident set size (VmHWM) of this process in bytes (Linux; 0 elsewhere)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def _child_peak(tool: str, p1, p2, sr, conn) -> None:
+    """Run one call in this (fresh) process; send its peak RSS above the start, bytes."""
+    # first-call costs (lazy imports, caches) before the baseline, as in the timed runs
+    (w1, w2, _), wsr = _small(500, 0)
+    if tool == "var":
+        ff.ptv.track(w1, w2)
+    else:
+        ff.ptv.trackpy_link(w1, w2, search_range=wsr)
+    import gc
+
+    gc.collect()
+    try:                # reset the high-water mark to the current RSS (Linux >= 4.0)
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        pass
+    base = _rss()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
+        if tool == "var":
+            ff.ptv.track(p1, p2)
+        else:
+            ff.ptv.trackpy_link(p1, p2, search_range=sr)
+    peak = _hwm()
+    conn.send((max(peak - base, 0), peak))
+    conn.close()
+
+
+def _peak_rss(tool: str, p1, p2, sr) -> tuple[float, float]:
+    """Peak resident memory of one call in a fresh process: (above its start, total), MiB.
+
+    A fresh (spawned) process per call, because a warm process reuses freed pages and
+    its high-water mark remembers earlier calls.
+    """
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    a, b = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_child_peak, args=(tool, p1, p2, sr, b))
+    proc.start()
+    extra, total = a.recv()
+    proc.join()
+    return extra / 2**20, total / 2**20
+
+
+def _timed(fn):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        t0 = time.perf_counter()
         out = fn()
-    dt = time.perf_counter() - t0
-    peak = tracemalloc.get_traced_memory()[1]
-    tracemalloc.stop()
-    return out, dt, peak / 2**20
+        return out, time.perf_counter() - t0
 
 
-def _row(kind, d, p1, p2, truth, sr):
-    m, t_var, mem_var = _measure(lambda: ff.ptv.track(p1, p2))
-    tp, t_tp, mem_tp = _measure(lambda: ff.ptv.trackpy_link(p1, p2, search_range=sr))
+def _row(kind, d, p1, p2, truth, sr, repeat):
+    var = lambda: ff.ptv.track(p1, p2)  # noqa: E731
+    tpk = lambda: ff.ptv.trackpy_link(p1, p2, search_range=sr)  # noqa: E731
+    t_var, t_tp = np.inf, np.inf
+    for _ in range(repeat):             # alternate the tools; keep each one's fastest call
+        m, t = _timed(var)
+        t_var = min(t_var, t)
+        if t == t_var:
+            tm = dict(m.info["timings"])
+        tp, t = _timed(tpk)
+        t_tp = min(t_tp, t)
+    mem_var, rss_var = _peak_rss("var", p1, p2, sr)
+    mem_tp, rss_tp = _peak_rss("trackpy", p1, p2, sr)
     sv, st = ff.ptv.scores(m.target, truth), ff.ptv.scores(tp.target, truth)
-    tm = m.info["timings"]
     ok = truth >= 0
     peak = np.max(np.linalg.norm(p2[truth[ok]] - p1[ok], axis=1)) / mean_spacing(p1)
     return {"kind": kind, "d": d, "n": len(p1), "peak_spacings": float(peak),
             "var_s": t_var, "trackpy_s": t_tp, "ratio": t_var / t_tp,
-            "iterations": m.info["iterations"], "predictor_s": tm.get("predictor", 0.0),
+            "iterations": m.info["iterations"], "predictor": m.info["predictor"]["method"],
+            "predictor_s": tm.get("predictor", 0.0),
             "mesh_s": tm["mesh_assembly"], "nn_s": tm["nn_query"], "solve_s": tm["solve"],
             "var": (100 * sv["yield"], 100 * sv["reliability"]),
             "trackpy": (100 * st["yield"], 100 * st["reliability"]),
-            "var_mb": mem_var, "trackpy_mb": mem_tp}
+            "var_mb": mem_var, "trackpy_mb": mem_tp, "var_rss_mb": rss_var,
+            "trackpy_rss_mb": rss_tp}
 
 
-def run(*, counts=(5000, 10000, 20000, 50000, 100000), large=((2, 4000), (3, 10000)),
-        seed: int = 0) -> dict:
+def run(*, counts=(2000, 5000, 10000, 20000, 50000, 100000),
+        large=((2, 4000), (3, 10000)), seed: int = 0, repeat: int = 3) -> dict:
     import trackpy  # noqa: F401 - import outside the timed region (it takes seconds)
 
     (w1, w2, _), wsr = _small(500, seed)       # warm-up: first-call costs of both tools
@@ -100,11 +177,11 @@ def run(*, counts=(5000, 10000, 20000, 50000, 100000), large=((2, 4000), (3, 100
     rows = []
     for n in counts:
         (p1, p2, truth), sr = _small(n, seed)
-        rows.append(_row("small motion, jet shear", 3, p1, p2, truth, sr))
+        rows.append(_row("small motion, jet shear", 3, p1, p2, truth, sr, repeat))
     for d, n in large:
         (p1, p2, truth), sr = _large(d, n, seed)
         rows.append(_row("large motion, " + ("vortex+jet" if d == 2 else "ABC"), d, p1, p2,
-                         truth, sr))
+                         truth, sr, repeat))
     small = [r for r in rows if r["kind"].startswith("small")]
     fits = {}
     if len(small) >= 2:
@@ -117,24 +194,33 @@ def run(*, counts=(5000, 10000, 20000, 50000, 100000), large=((2, 4000), (3, 100
 
 def to_markdown(res: dict) -> str:
     lines = ["# Benchmark: variational PTV vs trackpy", "",
-             "One frame pair per row, both tools in the same process one after the other; "
-             "VAR = `ff.ptv.track` defaults (correlation predictor + variational matching). "
-             "Times in s, single-threaded BLAS, measured on a shared 2-core machine under "
-             "load from other jobs (absolute times pessimistic; the ratio of the two tools "
-             "in the same row is the meaningful number). Memory: peak traced allocation "
-             "(tracemalloc) per call, MiB.", "",
-             "| case | d | N | peak disp / s | VAR s | trackpy s | VAR / trackpy | predictor s "
-             "| mesh s | NN s | solve s | VAR E_Y / E_R | trackpy E_Y / E_R | VAR MiB | "
-             "trackpy MiB |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "One frame pair per row, both tools in the same process; VAR = `ff.ptv.track` "
+             "defaults (predictor + variational matching on the Q1 grid). Times in s: the "
+             "fastest of 3 alternating calls of each tool, single-threaded BLAS, no tracing "
+             "while timing, on a shared 2-core machine under load from other jobs (absolute "
+             "times vary by 2× with the load; the ratio of the two tools in the same row is "
+             "the meaningful number). Memory: peak resident memory of one call in a fresh "
+             "process above its resident size before the call (in brackets: the whole "
+             "process' peak RSS, Python and libraries included), MiB. Predictor: "
+             "`nn-consensus` = the small-motion shortcut, `point-correlation` = the "
+             "correlation passes.", "",
+             "| case | d | N | peak disp / s | VAR s | trackpy s | VAR / trackpy | predictor "
+             "| predictor s | mesh s | NN s | solve s | VAR E_Y / E_R | trackpy E_Y / E_R "
+             "| VAR MiB | trackpy MiB |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         lines.append(f"| {r['kind']} | {r['d']} | {r['n']} | {r['peak_spacings']:.2f} | "
                      f"{r['var_s']:.2f} | {r['trackpy_s']:.2f} | {r['ratio']:.2f} | "
+                     f"{r['predictor']} | "
                      f"{r['predictor_s']:.2f} | {r['mesh_s']:.2f} | {r['nn_s']:.2f} | "
                      f"{r['solve_s']:.2f} | {r['var'][0]:.2f} / {r['var'][1]:.2f} | "
-                     f"{r['trackpy'][0]:.2f} / {r['trackpy'][1]:.2f} | {r['var_mb']:.0f} | "
-                     f"{r['trackpy_mb']:.0f} |")
+                     f"{r['trackpy'][0]:.2f} / {r['trackpy'][1]:.2f} | {r['var_mb']:.0f} "
+                     f"({r['var_rss_mb']:.0f}) | {r['trackpy_mb']:.0f} "
+                     f"({r['trackpy_rss_mb']:.0f}) |")
     if res["exponents"]:
-        lines += ["", "Fitted cost exponents p (t ∝ N^p, small-motion rows):", ""]
+        small = [r["n"] for r in res["rows"] if r["kind"].startswith("small")]
+        lines += ["", f"Fitted cost exponents p (t ∝ N^p, small-motion rows, N = {min(small):,}"
+                  f" … {max(small):,}, `np.polyfit(log N, log t, 1)`):", ""]
         for key, p in res["exponents"].items():
             lines.append(f"- {key.replace('_s', '')}: p = {p:.2f}")
     return "\n".join(lines) + "\n"
