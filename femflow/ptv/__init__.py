@@ -20,7 +20,7 @@ from . import synthetic
 from .baselines import nearest_neighbour, relaxation, trackpy_link
 from .detection import detect
 from .files import load_points_file, save_tracks, track_files
-from .predictor import correlation_predictor
+from .predictor import consensus_predictor, correlation_predictor
 from .sequence import SequenceResult, track_sequence
 from .tracks import SmoothedTracks, save_track_series, smooth_tracks
 from .variational import TrackResult, scores, track
@@ -40,6 +40,7 @@ __all__ = [
     "save_tracks",
     "synthetic",
     "correlation_predictor",
+    "consensus_predictor",
     "smooth_tracks",
     "save_track_series",
     "SmoothedTracks",
