@@ -67,8 +67,8 @@ def run(*, n_particles: int = 3500, removals=(0, 5, 10, 15, 20, 25, 30, 35, 40),
 
 def _schedule(step) -> str:
     if step is None:
-        return ("`ff.ptv.track` defaults (correlation predictor, 50 % initial outliers, "
-                "5 % admitted per iteration)")
+        return ("`ff.ptv.track` defaults (predictor, Q1 grid of 2 spacings, 50 % initial "
+                "outliers, 10 % admitted per iteration)")
     return f"{100 * step:.2f} % admitted per iteration"
 
 

@@ -84,8 +84,8 @@ def run(*, n_particles: int = 4150, size: int = 768, gaps=(1, 2), diameter: floa
 
 def _schedule(step) -> str:
     if step is None:
-        return ("`ff.ptv.track` defaults (correlation predictor, 50 % initial outliers, "
-                "5 % admitted per iteration)")
+        return ("`ff.ptv.track` defaults (predictor, Q1 grid of 2 spacings, 50 % initial "
+                "outliers, 10 % admitted per iteration)")
     return f"{100 * step:.2f} % admitted per iteration"
 
 
