@@ -736,11 +736,12 @@ def track(points1, points2, *, smoothness: float = 0.1, alpha: float = 0.8,
         (4.9); the grid needs no mesh generation (qhull alone cost as much as
         trackpy's whole linking of 20,000 3-D particles) and has ≈ 2^d times
         fewer unknowns.  Measured on the tuning sets (docs/ptv.md): equal or
-        higher yield than the Delaunay mesh at 5–30× less time.
+        higher yield than the Delaunay mesh; 4–13× less mesh + solve time.
     grid_spacing : float
         node spacing of the grid in mean particle spacings
-        ``s = (V/N)^(1/d)`` (tuning sets: 1.5 and 2 gave the same yield within
-        0.1 %, 1 and 0.5 up to 0.1 % less at 2–20× the solve time).
+        ``s = (V/N)^(1/d)`` (measured: 1.5 and 2 gave the same yield within
+        0.1 %, 1 and 0.5 up to 0.1 % less at 5–40× the solve time, 3 up to
+        0.6 % less).
     callback : callable, optional
         ``callback(iteration, state)`` with ``state[0]`` a dict of the
         normalised ``field``, ``nearest`` index (-1 beyond the cut-off cap)
