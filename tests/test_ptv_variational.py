@@ -113,6 +113,17 @@ def test_grid_matches_delaunay_on_the_3d_jet_with_losses():
     assert grid["yield"] >= dela["yield"] - 0.003
 
 
+def test_grid_of_a_nearly_flat_set_stays_small():
+    # a 3-D set 1e-7 thick has a tiny mean spacing s but a large extent: the grid of 2 s
+    # would need ~10^9 nodes; it is coarsened to at most about one node per particle
+    p1 = _uniform(n=2000, d=3, seed=11)
+    p1[:, 2] *= 1e-7
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        m = ff.ptv.track(p1, p1 + [0.5, 0.2, 0.0])
+    assert m.info["grid"]["nodes"] <= len(p1) + 64
+
+
 def test_mesh_options_are_checked():
     p = _uniform(n=50)
     with pytest.raises(ValueError, match="mesh must be"):

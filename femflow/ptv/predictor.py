@@ -106,6 +106,24 @@ def _cic_weights(points: np.ndarray, origin: np.ndarray, h: float, shape: tuple
     return np.stack(idx), np.stack(wts)
 
 
+def node_grid(lo: np.ndarray, hi: np.ndarray, h: float, max_nodes: int
+              ) -> tuple[tuple[int, ...], float]:
+    """Node counts per axis of a grid of spacing ≥ h over the box [lo, hi], and that spacing.
+
+    The spacing grows where the grid would exceed ``max_nodes`` nodes (a nearly flat
+    point set has a tiny mean spacing but a large extent).
+    """
+    ext = np.asarray(hi, float) - np.asarray(lo, float)
+    h = float(h)
+    for _ in range(64):
+        shape = tuple(int(n) for n in np.maximum(np.ceil(ext / h) + 1, 2))
+        total = float(np.prod(shape))
+        if total <= max_nodes:
+            break
+        h *= max(1.01, (total / max_nodes) ** (1.0 / len(shape)))
+    return shape, h
+
+
 def consensus_predictor(points1, points2, *, cell: float = 2.0, tolerance: float = 0.25,
                         tree=None) -> tuple[np.ndarray, dict]:
     """Nearest-neighbour displacements averaged locally, and how far they agree.
@@ -147,9 +165,8 @@ def consensus_predictor(points1, points2, *, cell: float = 2.0, tolerance: float
     tree = cKDTree(p2) if tree is None else tree
     _, nn = tree.query(p1, k=1)
     disp = p2[nn] - p1
-    h = float(cell) * s
     lo = p1.min(axis=0)
-    shape = tuple(int(n) for n in np.maximum(np.ceil((p1.max(axis=0) - lo) / h) + 1, 2))
+    shape, h = node_grid(lo, p1.max(axis=0), float(cell) * s, 4 * len(p1) + 64)
     idx, wts = _cic_weights(p1, lo, h, shape)
     size = int(np.prod(shape))
     keep = np.ones(len(p1))

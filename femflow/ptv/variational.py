@@ -448,12 +448,13 @@ def _run(frames_n: list[np.ndarray], *, pairs: list[tuple[int, int]], smoothness
     u_start = np.concatenate(u0)
     if mesh == "grid":
         # one grid over every frame-1 set (a sequence shares it, so ∂_t u is a node difference)
-        from .predictor import mean_spacing
+        from .predictor import mean_spacing, node_grid
 
         allsrc = np.concatenate(srcs)
         lo = allsrc.min(axis=0)
         h = grid_spacing * float(np.mean([mean_spacing(s) for s in srcs]))
-        shape = tuple(int(m) for m in np.maximum(np.ceil((allsrc.max(axis=0) - lo) / h) + 1, 2))
+        # at most ≈ one node per particle (nearly flat sets would otherwise ask for more)
+        shape, h = node_grid(lo, allsrc.max(axis=0), h, max(sizes) + 64)
         K, lumped = _grid_operators(lo, shape, h)
         nodes = K.shape[0]
         L = 2.0 * smoothness * sp.block_diag([K] * len(pairs), format="csr")
