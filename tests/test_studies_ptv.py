@@ -21,7 +21,8 @@ def test_ptv_2d_small():
                 sizes=(230,))
     assert len(res["pairs"]) == 2 and "sequence" in res["pairs"][0]
     y, r = res["pairs"][0]["var"]
-    # small view = steep jet gradients, fast schedule: a smoke check (measured 86.8 / 96.1)
+    # small view = steep jet gradients, fast schedule: a smoke check (measured 97.9 / 98.9;
+    # 86.8 / 96.1 on the Delaunay mesh)
     assert y > 80 and r > 93
     assert r > res["pairs"][0]["nn"][1]
     assert res["curve"] and res["curve"][-1][0] == len(res["curve"])
