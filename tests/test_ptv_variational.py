@@ -113,6 +113,16 @@ def test_grid_matches_delaunay_on_the_3d_jet_with_losses():
     assert grid["yield"] >= dela["yield"] - 0.003
 
 
+def test_grid_solve_with_the_shared_amg_preconditioner_agrees():
+    p1 = _uniform(n=800, d=3, seed=12)
+    p2 = s.rigid_motion(p1, angle=0.03)
+    jac = ff.ptv.track(p1, p2)
+    amg = ff.ptv.track(p1, p2, preconditioner="amg")
+    np.testing.assert_array_equal(amg.target, np.arange(len(p1)))
+    np.testing.assert_array_equal(amg.target, jac.target)
+    assert amg.info["amg_builds"] >= 1
+
+
 def test_grid_of_a_nearly_flat_set_stays_small():
     # a 3-D set 1e-7 thick has a tiny mean spacing s but a large extent: the grid of 2 s
     # would need ~10^9 nodes; it is coarsened to at most about one node per particle
