@@ -60,6 +60,32 @@ def test_small_motion_takes_the_nearest_neighbour_consensus(d):
     assert info["method"] == "point-correlation" and info["consensus"] is None
 
 
+def test_consensus_is_refused_where_a_fast_jet_hides_in_a_slow_field():
+    # impinging jet 00→01 (peak 0.87 spacings in the jet core): globally most nearest
+    # neighbours agree, locally the core does not; tracking from the consensus would give
+    # 89.5 % (measured), so the correlation must run
+    p1, p2, _ = s.impinging_jet_2d(n_frames=2).pair(0, 1)
+    _, info = consensus_predictor(p1, p2)
+    assert info["agreement"] > 0.8 and info["local_agreement"] < 0.5   # measured 0.86, 0.25
+    _, info = correlation_predictor(p1, p2)
+    assert info["method"] == "point-correlation"
+
+
+def test_consensus_is_taken_for_small_motion_with_lost_particles():
+    rng = np.random.default_rng(13)
+    p1 = rng.uniform(0, 200, (4000, 3))
+    sp = mean_spacing(p1)
+    p2 = s.rigid_motion(p1, angle=0.2 * sp / 100.0, center=np.full(3, 100.0))
+    keep = rng.random(len(p1)) >= 0.10                  # 10 % of the partners lost
+    truth = np.where(keep, np.cumsum(keep) - 1, -1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        m = ff.ptv.track(p1, p2[keep])
+    assert m.info["predictor"]["method"] == "nn-consensus"
+    sc = ff.ptv.scores(m.target, truth)
+    assert sc["yield"] >= 0.99 and sc["reliability"] >= 0.99
+
+
 def test_initial_displacement_is_refined_not_replaced():
     rng = np.random.default_rng(4)
     p1 = rng.uniform(0, 200, (1500, 2))

@@ -124,6 +124,30 @@ def node_grid(lo: np.ndarray, hi: np.ndarray, h: float, max_nodes: int
     return shape, h
 
 
+def _grid_average(points: np.ndarray, values: np.ndarray, weights: np.ndarray, h: float
+                  ) -> np.ndarray:
+    """Multi-linear (cloud-in-cell) local weighted mean of ``values`` (n, c) at the points.
+
+    Deposited on a node grid of spacing ≥ h over the points and interpolated back.
+    """
+    lo = points.min(axis=0)
+    shape, h = node_grid(lo, points.max(axis=0), h, 4 * len(points) + 64)
+    idx, wts = _cic_weights(points, lo, h, shape)
+    size = int(np.prod(shape))
+    den = np.zeros(size)
+    for j in range(idx.shape[0]):
+        den += np.bincount(idx[j], weights=wts[j] * weights, minlength=size)
+    den_p = np.einsum("jn,jn->n", wts, den[idx])
+    out = np.zeros(values.shape)
+    for c in range(values.shape[1]):
+        num = np.zeros(size)
+        for j in range(idx.shape[0]):
+            num += np.bincount(idx[j], weights=wts[j] * weights * values[:, c], minlength=size)
+        out[:, c] = np.divide(np.einsum("jn,jn->n", wts, num[idx]), den_p,
+                              out=np.zeros(len(points)), where=den_p > 0)
+    return out
+
+
 def consensus_predictor(points1, points2, *, cell: float = 2.0, tolerance: float = 0.25,
                         tree=None) -> tuple[np.ndarray, dict]:
     """Nearest-neighbour displacements averaged locally, and how far they agree.
@@ -135,7 +159,11 @@ def consensus_predictor(points1, points2, *, cell: float = 2.0, tolerance: float
     ``tolerance`` spacings of the first (a trimmed mean).  Where the motion is
     small compared with the spacing nearly every nearest neighbour is the true
     partner and the trimmed average is the motion; where it is not, the
-    nearest neighbours disagree with their neighbourhood.
+    nearest neighbours disagree with their neighbourhood.  The agreement is
+    reported globally and *locally*: the fraction of agreeing particles
+    averaged over neighbourhoods of 2 ``cell`` spacings, whose 1 % quantile
+    over the particles exposes a fast region (a jet) that a global fraction
+    hides, while random losses lower it evenly.
 
     Parameters
     ----------
@@ -154,7 +182,9 @@ def consensus_predictor(points1, points2, *, cell: float = 2.0, tolerance: float
         the trimmed local average of the nearest-neighbour displacements.
     info : dict
         ``agreement``: fraction of particles whose nearest-neighbour
-        displacement lies within ``tolerance`` spacings of the average.
+        displacement lies within ``tolerance`` spacings of the average;
+        ``local_agreement``: 1 % quantile over the particles of that
+        fraction averaged over neighbourhoods of 2 ``cell`` spacings.
     """
     from scipy.spatial import cKDTree
 
@@ -165,26 +195,15 @@ def consensus_predictor(points1, points2, *, cell: float = 2.0, tolerance: float
     tree = cKDTree(p2) if tree is None else tree
     _, nn = tree.query(p1, k=1)
     disp = p2[nn] - p1
-    lo = p1.min(axis=0)
-    shape, h = node_grid(lo, p1.max(axis=0), float(cell) * s, 4 * len(p1) + 64)
-    idx, wts = _cic_weights(p1, lo, h, shape)
-    size = int(np.prod(shape))
+    h = float(cell) * s
     keep = np.ones(len(p1))
-    avg = np.zeros_like(disp)
     for _ in range(2):
-        den = np.zeros(size)
-        for j in range(idx.shape[0]):
-            den += np.bincount(idx[j], weights=wts[j] * keep, minlength=size)
-        den_p = np.einsum("jn,jn->n", wts, den[idx])
-        for c in range(d):
-            num = np.zeros(size)
-            for j in range(idx.shape[0]):
-                num += np.bincount(idx[j], weights=wts[j] * keep * disp[:, c], minlength=size)
-            num_p = np.einsum("jn,jn->n", wts, num[idx])
-            avg[:, c] = np.divide(num_p, den_p, out=np.zeros(len(p1)), where=den_p > 0)
+        avg = _grid_average(p1, disp, keep, h)
         close = np.linalg.norm(disp - avg, axis=1) <= tolerance * s
         keep = close.astype(float)
-    info = dict(method="nn-consensus", spacing=s, cell=h, agreement=float(close.mean()))
+    local = _grid_average(p1, keep[:, None], np.ones(len(p1)), 2.0 * h)[:, 0]
+    info = dict(method="nn-consensus", spacing=s, cell=h, agreement=float(close.mean()),
+                local_agreement=float(np.quantile(local, 0.01)))
     return avg, info
 
 
@@ -340,7 +359,7 @@ def _interpolate(coords: list, field: np.ndarray, points: np.ndarray) -> np.ndar
 def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
                           overlap: float = 0.5, min_particles: float = 4.0,
                           threshold: float = 2.0, epsilon: float = 0.2,
-                          small: float = 0.25, consensus: float | None = 0.9,
+                          small: float = 0.25, consensus: float | None = 0.7,
                           initial_displacement=None, tree=None) -> tuple[np.ndarray, dict]:
     """Predict per-particle displacements by multi-pass point-cloud correlation.
 
@@ -376,14 +395,17 @@ def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
         (docs/ptv.md, "Limits": it holds up to ≈ 0.5 spacing).
     consensus : float or None
         small-motion shortcut, tried first when no initial guess is given:
-        if at least this fraction of the nearest-neighbour displacements agree
-        with their trimmed local average (:func:`consensus_predictor`), that
-        average is the prediction and no correlation runs.  Measured on the
-        tuning sets (impinging jet, jet shear, vortex + jet seed 1, ABC seed 1,
-        kinematic turbulence seed 5, peaks 0.25–1.5 spacings): agreement ≥ 0.9
-        occurred only at peaks ≤ 0.36 spacings, where the average alone gave
-        99.7–100 % yield; at 0.5 spacings and beyond, or with 10 % lost
-        particles, the agreement was 0.26–0.89.  ``None`` disables it.
+        if the local agreement of the nearest-neighbour displacements with
+        their trimmed local average (:func:`consensus_predictor`: the 1 %
+        quantile of the agreeing fraction over neighbourhoods of 4 spacings)
+        is at least this, that average is the prediction and no correlation
+        runs.  Measured on the tuning sets (impinging jet, jet shear, vortex +
+        jet seed 1, ABC seed 1, kinematic turbulence seed 5; peaks 0.25–1.7
+        spacings, 0–10 % lost): local agreement ≥ 0.72 only at peaks ≤ 0.5
+        spacings, where tracking from the average gave ≥ 99.96 % yield; the
+        cases where it would have failed (the impinging jet at 0.87 spacings:
+        89.5 % instead of 100 %, global agreement 0.86) had ≤ 0.54.  ``None``
+        disables it.
     initial_displacement : (d,) or (M, d) array, optional
         start from this guess (input units): only the residual is measured.
     tree : scipy.spatial.cKDTree, optional
@@ -419,8 +441,9 @@ def correlation_predictor(points1, points2, *, windows=None, cells: int = 16,
     if consensus is not None and initial_displacement is None:
         check_positive(consensus, "consensus")
         u_c, cinfo = consensus_predictor(p1, p2, tree=tree)
-        if cinfo["agreement"] >= consensus:
-            logger.debug("small motion: nearest-neighbour consensus %.3f", cinfo["agreement"])
+        if cinfo["local_agreement"] >= consensus:
+            logger.debug("small motion: nearest-neighbour consensus %.3f",
+                         cinfo["local_agreement"])
             return u_c, dict(method="nn-consensus", spacing=s, passes=passes, consensus=cinfo,
                              time=time.perf_counter() - t0)
     w = 2 * int(round(0.5 * cells))

@@ -7,7 +7,8 @@ process, one after the other:
   ≤ 0.36 mean spacings per frame, the view grows with N so the spacing stays
   that of the 3,500-particle study set), N = 2,000 … 100,000: the issue's
   "20,000 3-D particles" case and the cost exponent p of t ∝ N^p
-  (``np.polyfit(log N, log t, 1)``);
+  (``np.polyfit(log N, log t, 1)``); and the 20,000-particle pair with 10 %
+  of the particles lost in each frame (partners missing);
 * **large motion** — the held-out 3-D ABC flow at 0.75 mean spacings with
   10 % of the particles lost per frame, and the 2-D vortex + jet at 1.25
   spacings with 5 % lost (trackpy's search range: 1.2 × the true peak
@@ -43,10 +44,15 @@ from femflow.ptv import synthetic  # noqa: E402
 from femflow.ptv.predictor import mean_spacing  # noqa: E402
 
 
-def _small(n: int, seed: int):
+def _small(n: int, seed: int, loss: float = 0.0):
     size = int(round(256 * (n / 3500) ** (1 / 3)))
     ps = synthetic.jet_shear_3d(n_particles=n, n_frames=2, size=size, seed=seed)
-    return ps.pair(0, 1), 7.0
+    if not loss:
+        return ps.pair(0, 1), 7.0
+    rng = np.random.default_rng(seed + 1)
+    a, ia = synthetic.remove_random(ps.frames[0], ps.ids[0], loss, rng=rng)
+    b, ib = synthetic.remove_random(ps.frames[1], ps.ids[1], loss, rng=rng)
+    return (a, b, synthetic.true_targets(ia, ib)), 7.0
 
 
 def _large(d: int, n: int, seed: int):
@@ -167,7 +173,7 @@ def _row(kind, d, p1, p2, truth, sr, repeat):
             "trackpy_rss_mb": rss_tp}
 
 
-def run(*, counts=(2000, 5000, 10000, 20000, 50000, 100000),
+def run(*, counts=(2000, 5000, 10000, 20000, 50000, 100000), lossy=(20000,),
         large=((2, 4000), (3, 10000)), seed: int = 0, repeat: int = 3) -> dict:
     import trackpy  # noqa: F401 - import outside the timed region (it takes seconds)
 
@@ -178,11 +184,14 @@ def run(*, counts=(2000, 5000, 10000, 20000, 50000, 100000),
     for n in counts:
         (p1, p2, truth), sr = _small(n, seed)
         rows.append(_row("small motion, jet shear", 3, p1, p2, truth, sr, repeat))
+    for n in lossy:
+        (p1, p2, truth), sr = _small(n, seed, loss=0.10)
+        rows.append(_row("small motion, jet shear, 10 % lost", 3, p1, p2, truth, sr, repeat))
     for d, n in large:
         (p1, p2, truth), sr = _large(d, n, seed)
         rows.append(_row("large motion, " + ("vortex+jet" if d == 2 else "ABC"), d, p1, p2,
                          truth, sr, repeat))
-    small = [r for r in rows if r["kind"].startswith("small")]
+    small = [r for r in rows if r["kind"] == "small motion, jet shear"]
     fits = {}
     if len(small) >= 2:
         n = np.array([r["n"] for r in small], float)
@@ -218,7 +227,7 @@ def to_markdown(res: dict) -> str:
                      f"({r['var_rss_mb']:.0f}) | {r['trackpy_mb']:.0f} "
                      f"({r['trackpy_rss_mb']:.0f}) |")
     if res["exponents"]:
-        small = [r["n"] for r in res["rows"] if r["kind"].startswith("small")]
+        small = [r["n"] for r in res["rows"] if r["kind"] == "small motion, jet shear"]
         lines += ["", f"Fitted cost exponents p (t ∝ N^p, small-motion rows, N = {min(small):,}"
                   f" … {max(small):,}, `np.polyfit(log N, log t, 1)`):", ""]
         for key, p in res["exponents"].items():
