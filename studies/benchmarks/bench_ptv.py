@@ -16,7 +16,8 @@ process, one after the other:
 
 Reported per row: wall time of VAR (``ff.ptv.track`` defaults: predictor +
 variational matching) split into predictor / mesh / nearest neighbours /
-FEM solve, trackpy's wall time, the ratio, yield / reliability of both, and
+FEM solve, trackpy's wall time, the ratio, the same for the CPU time of the
+process (less sensitive to other jobs), yield / reliability of both, and
 the peak resident memory of one call of each tool in a fresh process
 (the high-water mark VmHWM, reset just before the call, minus the resident
 size then, and the whole process' peak; a warm process reuses freed pages
@@ -139,24 +140,25 @@ def _peak_rss(tool: str, p1, p2, sr) -> tuple[float, float]:
 
 
 def _timed(fn):
+    """(result, wall time, CPU time of this process) of one call."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
-        return out, time.perf_counter() - t0
+        return out, time.perf_counter() - t0, time.process_time() - c0
 
 
 def _row(kind, d, p1, p2, truth, sr, repeat):
     var = lambda: ff.ptv.track(p1, p2)  # noqa: E731
     tpk = lambda: ff.ptv.trackpy_link(p1, p2, search_range=sr)  # noqa: E731
-    t_var, t_tp = np.inf, np.inf
+    t_var = t_tp = c_var = c_tp = np.inf
     for _ in range(repeat):             # alternate the tools; keep each one's fastest call
-        m, t = _timed(var)
-        t_var = min(t_var, t)
+        m, t, c = _timed(var)
+        t_var, c_var = min(t_var, t), min(c_var, c)
         if t == t_var:
             tm = dict(m.info["timings"])
-        tp, t = _timed(tpk)
-        t_tp = min(t_tp, t)
+        tp, t, c = _timed(tpk)
+        t_tp, c_tp = min(t_tp, t), min(c_tp, c)
     mem_var, rss_var = _peak_rss("var", p1, p2, sr)
     mem_tp, rss_tp = _peak_rss("trackpy", p1, p2, sr)
     sv, st = ff.ptv.scores(m.target, truth), ff.ptv.scores(tp.target, truth)
@@ -164,6 +166,7 @@ def _row(kind, d, p1, p2, truth, sr, repeat):
     peak = np.max(np.linalg.norm(p2[truth[ok]] - p1[ok], axis=1)) / mean_spacing(p1)
     return {"kind": kind, "d": d, "n": len(p1), "peak_spacings": float(peak),
             "var_s": t_var, "trackpy_s": t_tp, "ratio": t_var / t_tp,
+            "var_cpu_s": c_var, "trackpy_cpu_s": c_tp, "cpu_ratio": c_var / c_tp,
             "iterations": m.info["iterations"], "predictor": m.info["predictor"]["method"],
             "predictor_s": tm.get("predictor", 0.0),
             "mesh_s": tm["mesh_assembly"], "nn_s": tm["nn_query"], "solve_s": tm["solve"],
@@ -195,7 +198,7 @@ def run(*, counts=(2000, 5000, 10000, 20000, 50000, 100000), lossy=(20000,),
     fits = {}
     if len(small) >= 2:
         n = np.array([r["n"] for r in small], float)
-        for key in ("var_s", "trackpy_s"):
+        for key in ("var_s", "trackpy_s", "var_cpu_s", "trackpy_cpu_s"):
             t = np.array([r[key] for r in small])
             fits[key] = float(np.polyfit(np.log(n), np.log(t), 1)[0])
     return {"rows": rows, "exponents": fits}
@@ -208,18 +211,22 @@ def to_markdown(res: dict) -> str:
              "fastest of 3 alternating calls of each tool, single-threaded BLAS, no tracing "
              "while timing, on a shared 2-core machine under load from other jobs (absolute "
              "times vary by 2× with the load; the ratio of the two tools in the same row is "
-             "the meaningful number). Memory: peak resident memory of one call in a fresh "
-             "process above its resident size before the call (in brackets: the whole "
+             "the meaningful number). CPU: the same calls' CPU time of the (single-threaded) "
+             "process, less sensitive to other jobs than wall time. Memory: peak resident "
+             "memory of one call in a fresh process above its resident size before the call "
+             "(in brackets: the whole "
              "process' peak RSS, Python and libraries included), MiB. Predictor: "
              "`nn-consensus` = the small-motion shortcut, `point-correlation` = the "
              "correlation passes.", "",
-             "| case | d | N | peak disp / s | VAR s | trackpy s | VAR / trackpy | predictor "
+             "| case | d | N | peak disp / s | VAR s | trackpy s | VAR / trackpy "
+             "| CPU: VAR / trackpy | predictor "
              "| predictor s | mesh s | NN s | solve s | VAR E_Y / E_R | trackpy E_Y / E_R "
              "| VAR MiB | trackpy MiB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
         lines.append(f"| {r['kind']} | {r['d']} | {r['n']} | {r['peak_spacings']:.2f} | "
                      f"{r['var_s']:.2f} | {r['trackpy_s']:.2f} | {r['ratio']:.2f} | "
+                     f"{r['var_cpu_s']:.2f} / {r['trackpy_cpu_s']:.2f} = {r['cpu_ratio']:.2f} | "
                      f"{r['predictor']} | "
                      f"{r['predictor_s']:.2f} | {r['mesh_s']:.2f} | {r['nn_s']:.2f} | "
                      f"{r['solve_s']:.2f} | {r['var'][0]:.2f} / {r['var'][1]:.2f} | "
@@ -230,8 +237,10 @@ def to_markdown(res: dict) -> str:
         small = [r["n"] for r in res["rows"] if r["kind"] == "small motion, jet shear"]
         lines += ["", f"Fitted cost exponents p (t ∝ N^p, small-motion rows, N = {min(small):,}"
                   f" … {max(small):,}, `np.polyfit(log N, log t, 1)`):", ""]
+        names = {"var_s": "VAR, wall", "trackpy_s": "trackpy, wall",
+                 "var_cpu_s": "VAR, CPU", "trackpy_cpu_s": "trackpy, CPU"}
         for key, p in res["exponents"].items():
-            lines.append(f"- {key.replace('_s', '')}: p = {p:.2f}")
+            lines.append(f"- {names[key]}: p = {p:.2f}")
     return "\n".join(lines) + "\n"
 
 
