@@ -91,7 +91,8 @@ def to_markdown(res: dict) -> str:
     if "third" in res:
         t = res["third"]
         lines += ["", f"Every third frame (00→03, no removal): VAR {t['plain'][0]} / "
-                  f"{t['plain'][1]}; the thesis algorithm (no predictor, 0.25 %/iteration) "
+                  f"{t['plain'][1]}; the thesis schedule without predictor (0.25 %/iteration, "
+                  "on the Q1 grid) "
                   f"{t['thesis'][0]} / {t['thesis'][1]}, with the mean displacement as "
                   f"initial guess {t['mean_guess'][0]} / {t['mean_guess'][1]}."]
     lines += ["", "Thesis (VSJ 331) 00→01: 100 / 99.76 at 0 %, ≥ 99.93 / ≥ 99.26 up to 40 %; "
