@@ -180,6 +180,22 @@ def test_energy_history_callback_and_info():
     assert set(m.info["timings"]) >= {"mesh_assembly", "nn_query", "solve", "total"}
 
 
+def test_callback_and_results_are_in_the_callers_particle_order():
+    # the grid path works internally in a spatial order; nothing of it may leak out
+    rng = np.random.default_rng(14)
+    p1 = rng.uniform(0, 100, (3000, 3))
+    perm = rng.permutation(len(p1))
+    p2 = s.rigid_motion(p1, angle=0.01)[perm]          # frame 2 shuffled
+    truth = np.argsort(perm)
+    last = []
+    m = ff.ptv.track(p1, p2, callback=lambda k, st: last.append(st[0]))
+    np.testing.assert_array_equal(m.target, truth)
+    np.testing.assert_allclose(m.displacement, p2[truth] - p1, atol=1e-9)
+    st = last[-1]
+    np.testing.assert_array_equal(np.where(st["inlier"], st["nearest"], truth), truth)
+    np.testing.assert_allclose(st["field"] * m.info["scale"], m.info["field"], atol=1e-12)
+
+
 def test_no_match_possible_is_reported_not_guessed():
     p1 = _uniform(n=50, seed=5)
     p2 = _uniform(n=50, seed=6) + 1000.0
