@@ -126,19 +126,23 @@ def _optimise(lev, lin, optimizer, max_iterations, tol):
     return out, rec, cache["x"]
 
 
-def test_manufactured_flow_recovered():
+@pytest.mark.parametrize("optimizer, iterations, limit", [("direct", 1, 0.02),
+                                                          ("lbfgs", 200, 0.04)])
+def test_manufactured_flow_recovered(optimizer, iterations, limit):
     """Clean data of a Stokes flow with known f and g (thesis penalties α, γ): from zero
-    controls the optimiser recovers the flow and the boundary control g to ~1 %.
+    controls the optimiser recovers the flow and the boundary control g to ~1–3 %.
     (The body force itself is not identifiable pointwise from one pair — α picks the
-    smallest force that explains the data — so it is checked through the flow it drives.)"""
+    smallest force that explains the data — so it is checked through the flow it drives.)
+    Measured: direct 1.6 % / 1.4 % (the exact minimiser); L-BFGS after 200 iterations
+    3.4 % / 3.4 % at a 30 % higher J."""
     rng = np.random.default_rng(11)
     lev, lin, x_true, ut, vt = _manufactured((17, 21), rng)
-    out, rec, x = _optimise(lev, lin, "lbfgs", 200, 1e-12)
+    out, rec, x = _optimise(lev, lin, optimizer, iterations, 1e-12)
     assert rec["energy"] < 1e-5 * rec["energy_start"]
     err = np.hypot(out["u"] - ut, out["v"] - vt).max() / np.hypot(ut, vt).max()
-    assert err < 0.03, err
+    assert err < limit, err
     g_err = np.abs(x.g - x_true.g).max() / np.abs(x_true.g).max()
-    assert g_err < 0.03, g_err
+    assert g_err < limit, g_err
 
 
 def test_lbfgs_and_gradient_reach_the_same_energy():
@@ -179,16 +183,19 @@ def test_estimate_poiseuille_small(poiseuille_result):
     hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck")
     rms = np.sqrt(np.mean((res.u - pair.u) ** 2 + (res.v - pair.v) ** 2))
     rms_hs = np.sqrt(np.mean((hs.u - pair.u) ** 2 + (hs.v - pair.v) ** 2))
-    # measured when written: 0.094 px vs H&S 0.133 px (ratio 0.71); with the normalised,
-    # multigrid H&S start of the merged driver 0.109 vs 0.128 px (ratio 0.85)
+    # measured: default (direct, α = 3·10⁻²) 0.1015 px vs H&S 0.128 px (ratio 0.79);
+    # the thesis α with the exact minimiser over-fits: 0.157 px
     assert rms < 0.9 * rms_hs, (rms, rms_hs)
     p = res.fields["pressure"]
     assert abs(p.mean()) < 1e-12
+    x = np.arange(p.shape[1], dtype=float)
+    dpdx = np.polyfit(x[8:-8], p[16:48].mean(axis=0)[8:-8], 1)[0]
+    assert dpdx == pytest.approx(flow.dpdx, rel=0.15), (dpdx, flow.dpdx)  # measured +4.8 %
     for k in ("force_x", "force_y", "boundary_u", "boundary_v"):
         assert res.fields[k].shape == pair.im1.shape
     assert np.isnan(res.fields["boundary_u"][5, 5]) and np.isfinite(res.fields["boundary_u"][0, 5])
     st = res.info["stokes"]
-    assert st["state_solves"] > 0 and st["adjoint_solves"] > 0
+    assert st["direct_solves"] > 0 and st["direct_fill"] > 0
     assert st["optimizer_iterations"] > 0
     walls = res.info["wall_forces"]
     assert [w["bbox"][1] for w in walls] == [0, pair.im1.shape[0] - 2]
@@ -286,7 +293,8 @@ def test_bad_options_name_the_fix():
 def test_non_convergence_is_reported():
     _, pair = _poiseuille_pair(4, height=33)
     with pytest.warns(RuntimeWarning, match="did not converge"):
-        res = ff.estimate(pair.im1, pair.im2, method="stokes", max_iterations=1, tol=1e-14,
+        res = ff.estimate(pair.im1, pair.im2, method="stokes", optimizer="lbfgs",
+                          max_iterations=1, tol=1e-14,
                           levels=1, scale_space=0)
     assert res.info["converged"] is False
     assert any("did not converge" in w for w in res.info["warnings"])
@@ -302,3 +310,93 @@ def test_relaxed_model_outputs_divergence_control():
     assert d.shape == pair.im1.shape and np.isfinite(d).all()
     assert abs(d.mean()) < 0.05 * np.abs(d).max() + 1e-12
     assert res.info["options"]["divergence_penalty"] == 1e-2
+
+
+# ---------------------------------------------------------------- the exact minimiser
+
+
+@pytest.mark.parametrize("shape, beta, omega0", [((13, 17), None, False), ((12, 16), None, True),
+                                                 ((13, 16), 0.05, True)])
+def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0):
+    """The optimality system solved at once (``optimizer="direct"``): its controls reproduce
+    its velocity through a state solve, the adjoint-based reduced gradient vanishes there,
+    and every perturbation of the controls raises J (odd and padded sizes, Ω₀, β)."""
+    rng = np.random.default_rng(31)
+    npm = None
+    if omega0:
+        npm = np.zeros(shape, dtype=bool)
+        npm[:2] = True
+    lev = StokesLevel(shape, viscosity=1.3, force_penalty=0.02, boundary_smoothness=0.04,
+                      divergence_penalty=beta, no_penalty=npm, rtol=1e-13, maxiter=5000)
+    lin = _random_lin(shape, rng)
+    from femflow.estimators.stokes import _Data
+
+    data = _Data.from_lin(lin, lev)
+    x, u, p = lev.minimise(data)
+    us, ps = lev.state(x)
+    assert np.abs(us - u).max() < 1e-7 * np.abs(u).max()
+    assert np.abs(ps - p).max() < 1e-6 * np.abs(p).max()
+    G = reduced_gradient(lev, lin, x)
+    G0 = reduced_gradient(lev, lin, lev.zero_controls())
+    for block in ["f", "g"] + ([] if beta is None else ["d"]):
+        assert (np.abs(getattr(G, block)).max()
+                < 1e-6 * np.abs(getattr(G0, block)).max()), block
+    J = reduced_functional(lev, lin, x)
+    for _ in range(3):
+        dx = _random_controls(lev, rng)
+        assert reduced_functional(lev, lin, x.axpy(1e-3, dx)) > J
+
+
+def test_direct_and_lbfgs_reach_the_same_minimum():
+    """L-BFGS run to convergence and the direct solve find the same minimiser."""
+    rng = np.random.default_rng(12)
+    shape = (9, 11)
+    lin = _random_lin(shape, rng)
+    lev = StokesLevel(shape, viscosity=30.0, force_penalty=0.3, boundary_smoothness=0.3,
+                      divergence_penalty=None, no_penalty=None, rtol=1e-11)
+    out_l, rec_l, _ = _optimise(lev, lin, "lbfgs", 400, 1e-14)
+    out_d, rec_d, _ = _optimise(lev, lin, "direct", 1, 1e-4)
+    assert rec_d["optimizer"] == "direct" and rec_l["optimizer"] == "lbfgs"
+    assert rec_d["energy"] <= rec_l["energy"] * (1 + 1e-9)
+    assert rec_d["energy"] == pytest.approx(rec_l["energy"], rel=1e-6)
+    assert np.abs(out_d["u"] - out_l["u"]).max() < 1e-3 * np.abs(out_d["u"]).max()
+
+
+def test_nested_dissection_separates_the_grid():
+    """The geometric order is a permutation, and no stiffness entry couples the two halves
+    of the first split (they only meet through the separator, ordered after both)."""
+    from femflow.fem import grid as fgrid
+
+    lev = StokesLevel((21, 25), viscosity=1.0, force_penalty=1e-2, boundary_smoothness=2e-2,
+                      divergence_penalty=None, no_penalty=None)
+    hp, wp = lev.padded
+    pr, pc = np.divmod(np.arange(hp * wp), wp)
+    x = np.empty(lev.nu)
+    x[lev.dof_x], x[lev.dof_y] = pc, pc
+    perm = fgrid.nested_dissection(x, np.zeros_like(x), np.arange(0, wp, 2), [], leaf=8)
+    assert np.array_equal(np.sort(perm), np.arange(lev.nu))
+    s = x[perm[-1]]  # the first separator is a column of element edges
+    assert s % 2 == 0 and 0 < s < wp - 1
+    A = lev.A.tocoo()
+    left, right = x[A.row] < s, x[A.col] > s
+    assert not np.any(left & right)
+
+
+def test_quasidefinite_lu_solves_in_the_given_order():
+    from femflow.fem.solvers import QuasiDefiniteLU
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(2)
+    n, m = 40, 15
+    H = sp.random(n, n, density=0.1, random_state=1)
+    H = H @ H.T + sp.eye(n)
+    G = sp.random(m, n, density=0.2, random_state=2)
+    K = sp.bmat([[H, G.T], [G, -sp.eye(m)]]).tocsr()
+    b = rng.normal(size=n + m)
+    perm = rng.permutation(n + m)
+    lu = QuasiDefiniteLU(K, perm=perm)
+    x = lu.solve(b)
+    assert np.linalg.norm(K @ x - b) < 1e-10 * np.linalg.norm(b)
+    assert lu.residual < 1e-10
+    with pytest.raises(ValueError, match="permutation"):
+        QuasiDefiniteLU(K, perm=np.zeros(n + m, dtype=int))

@@ -31,5 +31,8 @@ def test_poiseuille_study_small():
 def test_benchmark_runs_small():
     res = bench_stokes.run(sizes=(48,))
     s = res["results"][48]["stokes"]
-    assert s["state_solves"] > 0 and s["adjoint_solves"] > 0
-    assert "| 48² |" in bench_stokes.to_markdown(res)
+    assert s["direct_solves"] > 0 and s["optimizer"] == ["direct"]
+    lb = res["results"][48]["stokes-lbfgs"]
+    assert lb["state_solves"] > 0 and lb["adjoint_solves"] > 0 and lb["direct_solves"] == 0
+    table = bench_stokes.to_markdown(res)
+    assert "| 48² | stokes |" in table and "| 48² | stokes-lbfgs |" in table

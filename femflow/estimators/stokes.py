@@ -78,14 +78,26 @@ log = logging.getLogger(__name__)
 __all__ = ["estimate", "StokesLevel", "StokesControlSolver", "Controls", "DEFAULT_VISCOSITY",
            "DEFAULT_FORCE_PENALTY", "DEFAULT_BOUNDARY_SMOOTHNESS", "PRESSURE_UNITS", "FORCE_UNITS"]
 
-#: thesis §5.3.3: μ = 1, α = 10⁻³, γ = 2·10⁻³ (gray values in [0, 1])
+#: thesis §5.3.3: μ = 1, α = 10⁻³, γ = 2·10⁻³ (gray values in [0, 1]).  femflow's default
+#: α is 30× the thesis': the thesis stopped its gradient method early, which regularises
+#: on its own; the *exact* minimiser with the thesis α over-fits (turbulence: vorticity
+#: error 1.2× H&S's).  α = 3·10⁻² (γ = 2α as in the thesis) was chosen on two 128² crops
+#: of femflow's turbulence pair (seeds 7, 11) and one small Poiseuille pair, and checked
+#: on seeds and flows not used for it (docs/stokes.md).
+THESIS_FORCE_PENALTY = 1e-3
+THESIS_BOUNDARY_SMOOTHNESS = 2e-3
 DEFAULT_VISCOSITY = 1.0
-DEFAULT_FORCE_PENALTY = 1e-3
-DEFAULT_BOUNDARY_SMOOTHNESS = 2e-3
+DEFAULT_FORCE_PENALTY = 3e-2
+DEFAULT_BOUNDARY_SMOOTHNESS = 6e-2
 #: units of the outputs (the image grid: lengths in px, time in frame intervals)
 PRESSURE_UNITS = "viscosity * (px/frame) / px"
 FORCE_UNITS = "viscosity * (px/frame) / px^2"
-_OPTIMIZERS = ("lbfgs", "gradient")
+_OPTIMIZERS = ("auto", "direct", "lbfgs", "gradient")
+#: force penalty inside Ω₀ relative to α: an exactly unpenalised force leaves the velocity
+#: in Ω₀ undetermined wherever the image has no texture (the exact minimiser is singular)
+NO_PENALTY_FACTOR = 1e-3
+#: largest padded finest level (pixels) solved by the direct optimiser under "auto"
+DIRECT_MAX_PIXELS = 320 * 320
 
 
 @dataclass
@@ -141,7 +153,8 @@ class StokesLevel:
 
     def __init__(self, shape, *, viscosity: float, force_penalty: float,
                  boundary_smoothness: float, divergence_penalty: float | None,
-                 no_penalty: np.ndarray | None, rtol: float = 1e-6, maxiter: int = 500) -> None:
+                 no_penalty: np.ndarray | None, rtol: float = 1e-6, maxiter: int = 500,
+                 lumped: bool = True) -> None:
         from skfem import FacetBasis, asm
 
         h, w = (int(s) for s in shape)
@@ -163,15 +176,27 @@ class StokesLevel:
         self.m_u = np.empty(self.nu)
         self.m_u[self.dof_x] = self.m_pix
         self.m_u[self.dof_y] = self.m_pix
-        self.Mc = asm(forms.vector_mass, bu).tocsr()
         chi = np.ones(self.padded, dtype=bool)
         if no_penalty is not None:
             chi = ~self.pad(no_penalty.astype(bool))
         self.no_penalty = ~chi
-        xq = np.asarray(bu.global_coordinates())  # (2, nelems, nqp), x = col, y = row
-        rq = np.clip(np.rint(xq[1]).astype(np.int64), 0, hp - 1)
-        cq = np.clip(np.rint(xq[0]).astype(np.int64), 0, wp - 1)
-        self.Malpha = asm(forms.force_penalty_mass, bu, chi=chi[rq, cq].astype(np.float64)).tocsr()
+        self.lumped = bool(lumped)
+        # force-penalty weight per pixel: 1 outside Ω₀, NO_PENALTY_FACTOR inside
+        pen = np.where(chi, 1.0, NO_PENALTY_FACTOR).ravel()
+        self.pen_u = np.empty(self.nu)
+        self.pen_u[self.dof_x] = pen
+        self.pen_u[self.dof_y] = pen
+        if self.lumped:
+            # pixel quadrature for the force too (the data term's rule): diagonal masses
+            self.Mc = sp.diags(self.m_u).tocsr()
+            self.Malpha = sp.diags(self.m_u * self.pen_u).tocsr()
+        else:
+            self.Mc = asm(forms.vector_mass, bu).tocsr()
+            xq = np.asarray(bu.global_coordinates())  # (2, nelems, nqp), x = col, y = row
+            rq = np.clip(np.rint(xq[1]).astype(np.int64), 0, hp - 1)
+            cq = np.clip(np.rint(xq[0]).astype(np.int64), 0, wp - 1)
+            self.Malpha = asm(forms.force_penalty_mass, bu,
+                              chi=np.where(chi, 1.0, NO_PENALTY_FACTOR)[rq, cq]).tocsr()
         # boundary Γ: all boundary velocity dofs are controls
         D = self.solver.dirichlet_dofs
         self.D = D
@@ -187,12 +212,15 @@ class StokesLevel:
         self._flux_norm = float(self.flux @ self.n_hat)
         self.Mp = asm(forms.mass, bp).tocsr()
         self.m_p = np.asarray(self.Mp.sum(axis=1)).ravel()
+        if self.lumped:
+            self.Mp = sp.diags(self.m_p).tocsr()
         self.p_shape = ((hp + 1) // 2, (wp + 1) // 2)
         self.P1 = fgrid.q1_to_pixels_matrix(self.padded)  # Q1 pressure -> pixel centres
         self.A = self.solver.velocity_matrix
         self.B = self.solver.divergence_matrix
         self.s = self.solver.dirichlet_scale
-        self.stats = {"state_solves": 0, "adjoint_solves": 0, "state_time": 0.0,
+        self.stats = {"direct_solves": 0, "direct_time": 0.0, "direct_fill": 0,
+                      "state_solves": 0, "adjoint_solves": 0, "state_time": 0.0,
                       "adjoint_time": 0.0, "minres_iterations": 0, "minres_failures": 0}
 
     # ------------------------------------------------------------ pixel <-> dofs
@@ -307,6 +335,100 @@ class StokesLevel:
         d = None if dual.d is None else dual.d - self.m_p * dual.d.sum() / self.m_p.sum()
         return Controls(dual.f, g, d)
 
+    def minimise(self, data: _Data) -> tuple[Controls, np.ndarray, np.ndarray]:
+        """Exact minimiser of J at one linearisation (``lumped=True`` only): the first-order
+        optimality system solved at once by a sparse LU factorisation.
+
+        With the pixel-quadrature masses the force of the state equation is nodal,
+        ``m_i f_i = (μA u + Bᵀp)_i`` on the interior velocity dofs, so eliminating the
+        state leaves ``min ½‖ρ(u)‖²_W + α/2 Σ_i χ_i (μA u + Bᵀp)_i² / m_i + γ/2 ‖∂_t u_Γ‖²``
+        over (u, p) with ``B u = M_p d`` (β-penalised d, or d = 0).  In mixed form with the
+        multipliers ``λ = α χ f`` (momentum rows) and ``λ_p = β d`` (continuity rows) the
+        optimality system keeps the Taylor–Hood stencils and is quasi-definite::
+
+            [ H_data + γL + εM_u   0             G_uᵀ         Bᵀ        ] [u  ]   [−∇data(0)]
+            [ 0                    εM_p + ε'K_p  G_pᵀ         0         ] [p  ] = [ 0       ]
+            [ G_u                  G_p           −M_u/(αχ)    0         ] [λ  ]   [ 0       ]
+            [ B                    0             0            −M_p/β    ] [λ_p]   [ 0       ]
+
+        (β = None: ``−δ M_p`` with δ = 10⁻¹⁰/α, i.e. ∇·u = 0 to that relative accuracy;
+        ε = 10⁻¹⁰ and ε' = 10⁻⁸α only remove the constant pressure and the undetermined
+        parts of u and p; the pressure's mean is removed afterwards).  It is factorised
+        without pivoting in a geometric nested-dissection order
+        (:class:`femflow.fem.solvers.QuasiDefiniteLU`), one refinement step.
+        Returns ``(controls, u, p)``; the controls reproduce ``u`` through :meth:`state`.
+        """
+        if not self.lumped:
+            raise RuntimeError("the exact minimiser needs the pixel-quadrature masses "
+                               "(StokesLevel(..., lumped=True))")
+        from skfem import asm
+
+        nu, n_p, D = self.nu, self.np_, self.D
+        dx, dy = self.dof_x, self.dof_y
+        w, ix, iy = data.w, data.ix, data.iy
+        rows = np.concatenate([dx, dx, dy, dy])
+        cols = np.concatenate([dx, dy, dx, dy])
+        vals = np.concatenate([w * ix * ix, w * ix * iy, w * iy * ix, w * iy * iy])
+        Lc = sp.coo_matrix(self.L)
+        Huu = (sp.coo_matrix((vals, (rows, cols)), shape=(nu, nu))
+               + sp.coo_matrix((self.gamma * Lc.data, (D[Lc.row], D[Lc.col])),
+                               shape=(nu, nu))
+               + sp.diags(1e-10 * self.m_u)).tocsr()
+        if not hasattr(self, "_Kp"):
+            self._Kp = asm(forms.laplace, self.solver.basis_p).tocsr()
+        Hpp = (1e-8 * self.alpha) * self._Kp + sp.diags(1e-10 * self.m_p)
+        rows_m = np.flatnonzero(self.keep > 0)  # momentum rows (interior velocity dofs)
+        G = sp.hstack([self.A, self.B.T]).tocsr()[rows_m]
+        C = sp.hstack([self.B, sp.csr_matrix((n_p, n_p))]).tocsr()
+        weight = self.alpha * self.pen_u[rows_m]
+        Zc = (-(1e-10 / self.alpha) * self.m_p if self.beta is None
+              else -self.m_p / self.beta)
+        blocks = [[sp.block_diag([Huu, Hpp]), G.T, C.T],
+                  [G, sp.diags(-self.m_u[rows_m] / weight), None],
+                  [C, None, sp.diags(Zc)]]
+        if self.beta is not None:
+            # ∫_Γ g·n = 0 (so that d is mean-free, as the projections of the controls ask)
+            fl = np.zeros(nu + n_p)
+            fl[D] = self.flux
+            E = sp.csr_matrix(fl[None])
+            blocks[0].append(E.T)
+            blocks[1].append(None)
+            blocks[2].append(None)
+            blocks.append([E, None, None, sp.csr_matrix(([-1e-10 / self.alpha], ([0], [0])),
+                                                        shape=(1, 1))])
+        K = sp.bmat(blocks, format="csr")
+        b = np.zeros(K.shape[0])
+        b[:nu] = -data.load(self, data.r0)  # −∂ data/∂u at u = 0
+        if not hasattr(self, "_perm"):
+            hp, wp = self.padded
+            pr, pc = np.divmod(np.arange(hp * wp), wp)
+            ux, uy = np.empty(nu), np.empty(nu)
+            ux[dx], ux[dy], uy[dx], uy[dy] = pc, pc, pr, pr
+            px, py = self.solver.basis_p.doflocs[:2]
+            X = np.concatenate([ux, px, ux[rows_m], px])
+            Y = np.concatenate([uy, py, uy[rows_m], py])
+            # no Taylor–Hood entry couples across an element edge (even pixel lines)
+            self._perm = fgrid.nested_dissection(X, Y, np.arange(0, wp, 2),
+                                                 np.arange(0, hp, 2))
+            if self.beta is not None:  # the dense flux row last
+                self._perm = np.append(self._perm, X.size)
+        lu = solvers.QuasiDefiniteLU(K, perm=self._perm, refine=1)
+        z = lu.solve(b)
+        st = self.stats
+        st["direct_solves"] += 1
+        st["direct_time"] += lu.setup_time
+        st["direct_fill"] = max(st["direct_fill"], lu.fill)
+        st["direct_residual"] = lu.residual
+        u, p = z[:nu], z[nu:nu + n_p]
+        p = p - (self.m_p @ p) / self.m_p.sum()
+        lam = z[nu + n_p:nu + n_p + rows_m.size]
+        f = np.zeros(nu)
+        f[rows_m] = lam / weight
+        d = None
+        if self.beta is not None:
+            d = self.project_d(z[nu + n_p + rows_m.size:nu + 2 * n_p + rows_m.size] / self.beta)
+        return Controls(f, u[D].copy(), d), u, p
+
     def penalty(self, x: Controls) -> float:
         """``α/2 ∫_{Ω∖Ω₀}|f|² + γ/2 ∫_Γ |∂_t g|² + β/2 ∫ d²``."""
         out = 0.5 * self.alpha * float(x.f @ (self.Malpha @ x.f))
@@ -400,7 +522,7 @@ class StokesControlSolver:
     boundary_smoothness: float = DEFAULT_BOUNDARY_SMOOTHNESS
     divergence_penalty: float | None = None
     no_penalty_mask: np.ndarray | None = None
-    optimizer: str = "lbfgs"
+    optimizer: str = "auto"
     stokes_levels: int = 1
     max_iterations: int = 25
     tol: float = 1e-4
@@ -409,6 +531,7 @@ class StokesControlSolver:
     hs: HornSchunckSolver = field(default_factory=HornSchunckSolver)
     levels: list = field(default_factory=list)
     max_cutoff: float = math.pi
+    lumped: bool = True
 
     def _no_penalty(self, level: int, shape) -> np.ndarray | None:
         if self.no_penalty_mask is None:
@@ -431,7 +554,8 @@ class StokesControlSolver:
                               force_penalty=self.force_penalty,
                               boundary_smoothness=self.boundary_smoothness,
                               divergence_penalty=self.divergence_penalty,
-                              no_penalty=self._no_penalty(lin.level, lin.shape), rtol=self.rtol)
+                              no_penalty=self._no_penalty(lin.level, lin.shape), rtol=self.rtol,
+                              lumped=self.lumped)
             cache["level"] = lev
             self.levels.append(lev)
             x = self._initial_controls(lev, state)
@@ -440,7 +564,10 @@ class StokesControlSolver:
         lev: StokesLevel = cache["level"]
         data = _Data.from_lin(lin, lev)
         maxit = self.max_iterations
-        run = self._lbfgs if self.optimizer == "lbfgs" else self._gradient
+        opt = self.optimizer
+        if opt == "auto":
+            opt = "direct" if lev.padded[0] * lev.padded[1] <= DIRECT_MAX_PIXELS else "lbfgs"
+        run = {"lbfgs": self._lbfgs, "gradient": self._gradient, "direct": self._direct}[opt]
         rec = run(lev, data, cache, maxit)
         x, u, p = cache["x"], cache["u"], cache["p"]
         uu, vv = lev.to_pixels(u)
@@ -452,13 +579,14 @@ class StokesControlSolver:
             out["divergence_control"] = lev.crop(lev.pressure_pixels(x.d))
         out["pressure"] = lev.crop(lev.pressure_pixels(p))
         rec["stokes"] = True
+        rec["optimizer"] = opt
         final = last and lin.level == 0
         if not final:
             # earlier steps stop on purpose after a few iterations (warm starts for the next
             # step); only the finest level's last step decides the result's convergence
             rec["optimizer_converged"] = rec.pop("converged")
         elif not rec["converged"]:
-            rec["warning"] = (f"Optical Stokes Flow ({self.optimizer}) did not converge at the "
+            rec["warning"] = (f"Optical Stokes Flow ({opt}) did not converge at the "
                               f"finest level: relative decrease of J "
                               f"{rec['relative_decrease']:.2e} > tol {self.tol:.1e} after "
                               f"{rec['iterations']} iterations; raise max_iterations")
@@ -549,6 +677,15 @@ class StokesControlSolver:
                 "relative_decrease": float(rel), "converged": converged,
                 "gradient_norm": math.sqrt(max(lev.inner(G, G), 0.0))}
 
+    def _direct(self, lev: StokesLevel, data: _Data, cache: dict, maxit: int) -> dict:
+        """The exact minimiser of this linearisation (:meth:`StokesLevel.minimise`)."""
+        J0 = data.energy(data.rho(lev, cache["u"])) + lev.penalty(cache["x"])
+        x, u, p = lev.minimise(data)
+        J = data.energy(data.rho(lev, u)) + lev.penalty(x)
+        cache.update(x=x, u=u, p=p)
+        return {"iterations": 1, "energy": J, "energy_start": J0, "relative_decrease": 0.0,
+                "converged": True}
+
     def _gradient(self, lev: StokesLevel, data: _Data, cache: dict, maxit: int) -> dict:
         """Algorithm 1: alternating f-, g- (and d-) steps with separate adaptive step sizes."""
         x, u, p = cache["x"], cache["u"], cache["p"]
@@ -617,7 +754,7 @@ def estimate(
     boundary_smoothness: float = DEFAULT_BOUNDARY_SMOOTHNESS,
     no_penalty_mask: np.ndarray | None = None,
     divergence_penalty: float | None = None,
-    optimizer: str = "lbfgs",
+    optimizer: str = "auto",
     stokes_levels: int = 1,
     max_iterations: int = 25,
     tol: float = 1e-4,
@@ -644,26 +781,33 @@ def estimate(
         μ (thesis 1).  Only the ratios α/μ², γ/μ² matter for the velocity;
         pressure and forces scale with μ.
     force_penalty : float
-        α of ``α/2 ∫_{Ω∖Ω₀} |f|²`` (thesis 10⁻³).
+        α of ``α/2 ∫_{Ω∖Ω₀} |f|²`` (default 3·10⁻²; thesis 10⁻³, see
+        :data:`DEFAULT_FORCE_PENALTY`).
     boundary_smoothness : float
-        γ of ``γ/2 ∫_Γ |∂_t g|²`` (thesis 2·10⁻³).
+        γ of ``γ/2 ∫_Γ |∂_t g|²`` (default 6·10⁻², = 2α as in the thesis).
     no_penalty_mask : (H, W) bool, optional
         Ω₀: where forces are expected (thin bands along solid–fluid interfaces),
-        the force is not penalised.  Must not cover the whole image.
+        the force penalty is reduced to ``NO_PENALTY_FACTOR`` α (10⁻³ α; exactly zero
+        would leave the velocity there undetermined where the image has no texture).
+        Must not cover the whole image.
     divergence_penalty : float, optional
         β of the relaxed model ``∇·u = −d`` with ``β/2 ∫ d²`` (§5.3.1) for
         out-of-plane motion; ``None`` (default) = incompressible.
-    optimizer : {"lbfgs", "gradient"}
-        L-BFGS on the reduced functional in the L² inner product (default) or the
-        thesis' gradient Algorithm 1 with two adaptive step sizes.
+    optimizer : {"auto", "direct", "lbfgs", "gradient"}
+        ``"direct"``: the exact minimiser of every linearisation, the optimality system
+        factorised once in a nested-dissection order (:meth:`StokesLevel.minimise`;
+        memory grows like N log N: about 3.4 GB peak at 256²).  ``"lbfgs"``: L-BFGS on the
+        reduced functional in the L² inner product (state and adjoint Stokes solves);
+        ``"gradient"``: the thesis' Algorithm 1 with two adaptive step sizes.
+        ``"auto"`` (default): direct up to 320² pixels, L-BFGS above.
     stokes_levels : int
         Number of finest pyramid levels whose last scale-space step is solved with
         Optical Stokes Flow; everything before uses Horn–Schunck (default λ) to
         supply the large displacements and the starting field.
     max_iterations : int
-        Optimiser iterations per Stokes linearisation (default 25: a budget, not a
-        convergence guarantee; a warning says when the relative decrease of J is
-        still above ``tol``).
+        L-BFGS / gradient iterations per Stokes linearisation (default 25: a budget, not
+        a convergence guarantee; a warning says when the relative decrease of J is
+        still above ``tol``).  The direct optimiser needs none.
     tol : float
         Relative decrease of J per iteration below which a linearisation stops.
     rtol : float
@@ -728,13 +872,15 @@ def estimate(
         for k, comp in (("boundary_u", "u"), ("boundary_v", "v")):
             fields[k] = np.where(border, st[comp], np.nan)
     info = res.info
-    stats = {"state_solves": 0, "adjoint_solves": 0, "state_time": 0.0, "adjoint_time": 0.0,
+    stats = {"direct_solves": 0, "direct_time": 0.0, "direct_fill": 0,
+             "state_solves": 0, "adjoint_solves": 0, "state_time": 0.0, "adjoint_time": 0.0,
              "minres_iterations": 0, "minres_failures": 0}
     for lev in solver.levels:
         for k in stats:
             stats[k] += lev.stats[k]
     stokes_steps = [s for s in info["steps"] if s.get("stokes")]
     stats["optimizer_iterations"] = int(sum(s["iterations"] for s in stokes_steps))
+    stats["optimizer"] = sorted({s.get("optimizer", optimizer) for s in stokes_steps})
     stats["levels"] = [lev.shape for lev in solver.levels]
     stats["padded"] = [lev.padded for lev in solver.levels]
     if stokes_steps:

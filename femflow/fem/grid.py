@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["check_grid", "to_nodes", "to_grid", "GridOperators", "grid_operators", "line_operators",
+__all__ = ["nested_dissection", "check_grid", "to_nodes", "to_grid", "GridOperators", "grid_operators", "line_operators",
            "grid_aggregates", "grid_stiffness", "lumped_mass", "odd_shape", "pad_to",
            "taylor_hood_pixel_dofs", "q1_to_pixels_matrix"]
 
@@ -302,3 +302,50 @@ def q1_to_pixels_matrix(shape) -> sp.csr_matrix:
     """Bilinear interpolation (H·W, Hc·Wc) of Q1 nodal values (node ``row*Wc + col``)."""
     h, w = shape
     return sp.kron(_line_interpolation(h), _line_interpolation(w), format="csr")
+
+
+def nested_dissection(x: np.ndarray, y: np.ndarray, cuts_x: np.ndarray, cuts_y: np.ndarray,
+                      *, leaf: int = 64) -> np.ndarray:
+    """Fill-reducing elimination order of a grid system by geometric nested dissection.
+
+    Unknown ``k`` sits at ``(x[k], y[k])``; ``cuts_x``/``cuts_y`` are grid lines no
+    matrix entry couples across (for one element per 2×2 pixel block: the element
+    edges, every second pixel).  The set is split at the cut line nearest the median
+    of its longer extent, both halves are ordered recursively and the unknowns *on*
+    the line (the separator) come last, so the factor of a 2-D grid system fills
+    ``O(N log N)`` instead of the bandwidth-bound fill of a general ordering
+    (SuperLU's COLAMD/MMD on Taylor–Hood optimality systems: 4–5× more fill, 5× the
+    time at 64²).
+
+    Returns a permutation ``perm`` (``K[perm][:, perm]`` is the reordered matrix).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    cuts = (np.sort(np.asarray(cuts_x, dtype=np.float64)),
+            np.sort(np.asarray(cuts_y, dtype=np.float64)))
+    out: list[np.ndarray] = []
+    stack: list[tuple[np.ndarray, bool]] = [(np.arange(x.size), False)]
+    # iterative post-order: (set, expanded) — separators are emitted after both halves
+    while stack:
+        idx, done = stack.pop()
+        if done:
+            out.append(idx)
+            continue
+        if idx.size <= leaf:
+            out.append(idx)
+            continue
+        xs, ys = x[idx], y[idx]
+        axis = 0 if np.ptp(xs) >= np.ptp(ys) else 1
+        c = xs if axis == 0 else ys
+        lines = cuts[axis]
+        lines = lines[(lines > c.min()) & (lines < c.max())]
+        if lines.size == 0:
+            out.append(idx)
+            continue
+        s = lines[np.argmin(np.abs(lines - np.median(c)))]
+        # push in reverse: separator last in the order, so it is pushed first
+        stack.append((idx[c == s], True))
+        stack.append((idx[c > s], False))
+        stack.append((idx[c < s], False))
+    perm = np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
+    return perm.astype(np.int64)

@@ -22,7 +22,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["SolveInfo", "solve_spd", "amg", "StokesSolver", "InnerSolve", "solve_schur_cg"]
+__all__ = ["SolveInfo", "solve_spd", "amg", "StokesSolver", "InnerSolve", "solve_schur_cg",
+           "QuasiDefiniteLU"]
 
 logger = logging.getLogger(__name__)
 
@@ -673,3 +674,58 @@ def solve_schur_cg(
             stacklevel=2,
         )
     return x, y, info
+
+
+class QuasiDefiniteLU:
+    """Sparse LU of a symmetric quasi-definite matrix ``[[H, Gᵀ], [G, −Z]]`` (H, Z SPD)
+    in a given fill-reducing order, without pivoting.
+
+    Quasi-definite matrices are strongly factorisable: every symmetric permutation has
+    an LDLᵀ (here LU, SuperLU) factorisation with diagonal pivots, so a geometric order
+    (:func:`femflow.fem.grid.nested_dissection`) is kept as given.  :meth:`solve` adds
+    ``refine`` steps of iterative refinement against the original matrix.
+
+    Parameters
+    ----------
+    K : (n, n) sparse matrix
+    perm : (n,) int array, optional
+        Elimination order (default: SuperLU's MMD on ``Kᵀ + K``).
+    refine : int
+        Iterative refinement steps per solve.
+
+    Attributes
+    ----------
+    fill : int
+        Nonzeros of L + U.
+    setup_time : float
+    """
+
+    def __init__(self, K, *, perm: np.ndarray | None = None, refine: int = 1) -> None:
+        self.K = sp.csr_matrix(K)
+        n = self.K.shape[0]
+        self.perm = np.arange(n) if perm is None else np.asarray(perm, dtype=np.int64)
+        if self.perm.shape != (n,) or np.unique(self.perm).size != n:
+            raise ValueError("perm must be a permutation of the matrix rows")
+        t0 = time.perf_counter()
+        Kp = self.K[self.perm][:, self.perm].tocsc()
+        spec = "MMD_AT_PLUS_A" if perm is None else "NATURAL"
+        self._lu = spla.splu(Kp, permc_spec=spec, diag_pivot_thresh=0.0,
+                             options={"SymmetricMode": True})
+        self.fill = int(self._lu.L.nnz + self._lu.U.nnz)
+        self.setup_time = time.perf_counter() - t0
+        self.refine = int(refine)
+        self.residual = np.nan
+
+    def _raw(self, b: np.ndarray) -> np.ndarray:
+        x = np.empty_like(b)
+        x[self.perm] = self._lu.solve(b[self.perm])
+        return x
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b = np.asarray(b, dtype=np.float64)
+        x = self._raw(b)
+        for _ in range(self.refine):
+            x = x + self._raw(b - self.K @ x)
+        bn = float(np.linalg.norm(b))
+        self.residual = float(np.linalg.norm(b - self.K @ x) / bn) if bn > 0 else 0.0
+        return x

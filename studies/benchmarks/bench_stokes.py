@@ -1,11 +1,12 @@
 """Cost of Optical Stokes Flow against Horn–Schunck and second order, same pairs, same run.
 
-All three estimators run on the same Cemagref-like turbulent pairs
+H&S, second order, Optical Stokes Flow with its default (direct) optimiser and with
+L-BFGS (25 iterations) run on the same Cemagref-like turbulent pairs
 (:func:`femflow.flows.turbulence.cemagref_like_pair`, centre crop of ``n``²)
-through the same coarse-to-fine driver.  Reported: wall time, its ratio to
-H&S, the Stokes state/adjoint solve counts and times from ``flow.info["stokes"]``,
-the cost per optimiser iteration (one state + one adjoint solve for L-BFGS),
-and the fitted scaling exponent of the Stokes time against the pixel count.
+through the same coarse-to-fine driver.  Reported: wall time, its ratio to H&S,
+the mean endpoint error over the interior (8 px border removed), the Stokes
+factorisations (time, fill of L + U) and state/adjoint solves from
+``flow.info["stokes"]``, and the fitted scaling exponent of the default Stokes time.
 
 ``python studies/benchmarks/bench_stokes.py [n ...]`` prints the markdown table
 and writes it into its section of docs/stokes.md.
@@ -22,31 +23,36 @@ import numpy as np
 import femflow as ff
 from femflow.flows.turbulence import cemagref_like_pair
 
-METHODS = {"horn-schunck": {}, "second-order": {}, "stokes": {}}
+METHODS = {"horn-schunck": ("horn-schunck", {}), "second-order": ("second-order", {}),
+           "stokes": ("stokes", {}),  # default: the direct optimiser up to 320²
+           "stokes-lbfgs": ("stokes", {"optimizer": "lbfgs"})}
 
 
-def run(*, sizes=(128, 256), seed: int = 2006) -> dict:
+def run(*, sizes=(128, 256), seed: int = 2006, methods=None) -> dict:
     pair = cemagref_like_pair(seed=seed)
     out: dict = {"sizes": list(sizes), "results": {}}
+    names = list(METHODS) if methods is None else list(methods)
     for n in sizes:
         o = (pair.im1.shape[0] - n) // 2
         sl = (slice(o, o + n), slice(o, o + n))
+        inner = (slice(8, -8), slice(8, -8))
         res = {}
-        for m, opts in METHODS.items():
+        for name in names:
+            m, opts = METHODS[name]
             t0 = time.perf_counter()
             flow = ff.estimate(pair.im1[sl], pair.im2[sl], method=m, **opts)
-            rec = {"time": time.perf_counter() - t0}
+            rec = {"time": time.perf_counter() - t0,
+                   "epe": float(np.hypot(flow.u - pair.u[sl], flow.v - pair.v[sl])[inner].mean())}
             if m == "stokes":
                 st = flow.info["stokes"]
-                rec.update({k: st[k] for k in ("state_solves", "adjoint_solves", "state_time",
+                rec.update({k: st[k] for k in ("direct_solves", "direct_time", "direct_fill",
+                                               "state_solves", "adjoint_solves", "state_time",
                                                "adjoint_time", "minres_iterations",
-                                               "optimizer_iterations")})
-                rec["per_iteration"] = ((st["state_time"] + st["adjoint_time"])
-                                        / max(st["optimizer_iterations"], 1))
+                                               "optimizer_iterations", "optimizer")})
                 rec["converged"] = flow.info["converged"]
-            res[m] = rec
+            res[name] = rec
         out["results"][n] = res
-    if len(sizes) > 1:
+    if len(sizes) > 1 and "stokes" in names:
         npx = np.array(sizes, dtype=float) ** 2
         t = np.array([out["results"][n]["stokes"]["time"] for n in sizes])
         out["stokes_exponent"] = float(np.polyfit(np.log(npx), np.log(t), 1)[0])
@@ -54,19 +60,23 @@ def run(*, sizes=(128, 256), seed: int = 2006) -> dict:
 
 
 def to_markdown(res: dict) -> str:
-    lines = ["| size | H&S (s) | 2nd order (s) | Stokes (s) | Stokes / H&S | state + adjoint "
-             "solves | solve time (s) | per L-BFGS iteration (s) | converged |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| size | method | time (s) | / H&S | EPE (px) | factorisations (s, fill) | "
+             "state + adjoint solves (s) | converged |", "|---|---|---|---|---|---|---|---|"]
     for n in res["sizes"]:
         r = res["results"][n]
-        s = r["stokes"]
-        lines.append(f"| {n}² | {r['horn-schunck']['time']:.1f} | {r['second-order']['time']:.1f}"
-                     f" | {s['time']:.1f} | {s['time'] / r['horn-schunck']['time']:.0f}× | "
-                     f"{s['state_solves']} + {s['adjoint_solves']} | "
-                     f"{s['state_time'] + s['adjoint_time']:.1f} | {s['per_iteration']:.2f} | "
-                     f"{s['converged']} |")
+        t_hs = r["horn-schunck"]["time"] if "horn-schunck" in r else float("nan")
+        for name, s in r.items():
+            fact = solves = conv = "—"
+            if "direct_solves" in s:
+                fact = (f"{s['direct_solves']} ({s['direct_time']:.1f} s, "
+                        f"{s['direct_fill'] / 1e6:.0f} M)" if s["direct_solves"] else "0")
+                solves = (f"{s['state_solves']} + {s['adjoint_solves']} "
+                          f"({s['state_time'] + s['adjoint_time']:.1f} s)")
+                conv = str(s["converged"])
+            lines.append(f"| {n}² | {name} | {s['time']:.1f} | {s['time'] / t_hs:.1f}× | "
+                         f"{s['epe']:.4f} | {fact} | {solves} | {conv} |")
     if "stokes_exponent" in res:
-        lines.append(f"\nStokes time ∝ pixels^{res['stokes_exponent']:.2f}.")
+        lines.append(f"\nDefault Stokes time ∝ pixels^{res['stokes_exponent']:.2f}.")
     return "\n".join(lines) + "\n"
 
 
