@@ -105,21 +105,30 @@ def run(case: str = "poiseuille", *, scale: float = 0.5, seed: int = 0,
     return out
 
 
+def _physics(case: str, rec: dict) -> str:
+    if case == "poiseuille":
+        return f"dp/dx {rec['dpdx']:.3g}"
+    return f"std p / τ_w {rec['spread_over_shear']:.3f}"
+
+
 def _table(results: list[dict]) -> str:
     lines = ["| case | image | seed | H&S RMS | Stokes RMS (f penalised) | Stokes RMS (Ω₀) | "
-             "thesis (penalised → Ω₀) | physics (Ω₀) | solves | time (s) |",
+             "thesis (penalised → Ω₀) | physics (penalised / Ω₀) | truth | time Ω₀ (s) |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         th = THESIS[r["case"]]
         om = r["omega0"]
-        pen = r.get("penalised", {}).get("rms")
-        if r["case"] == "poiseuille":
-            phys = f"dp/dx {om['dpdx']:.3g} (true {om['dpdx_true']:.3g})"
-        else:
-            phys = f"std p / τ_w = {om['spread_over_shear']:.3f}"
+        pen = r.get("penalised")
+        phys = _physics(r["case"], om)
+        if pen is not None:
+            phys = f"{_physics(r['case'], pen)} / {phys}"
+        truth = (f"dp/dx {om['dpdx_true']:.3g}, friction/length {om['friction_true']:.3g} "
+                 f"(Ω₀: {', '.join(f'{f:.3g}' for f in om['friction_per_length'])})"
+                 if r["case"] == "poiseuille" else "p ≡ 0")
+        pen_rms = "—" if pen is None else f"{pen['rms']:.4f}"
         lines.append(f"| {r['case']} | {r['shape'][0]}² | {r['seed']} | {r['hs']['rms']:.4f} | "
-                     f"{'—' if pen is None else f'{pen:.4f}'} | {om['rms']:.4f} | "
-                     f"{th['penalised']} → {th['omega0']} | {phys} | {om['solves']} | "
+                     f"{pen_rms} | {om['rms']:.4f} | "
+                     f"{th['penalised']} → {th['omega0']} | {phys} | {truth} | "
                      f"{om['seconds']:.0f} |")
     return "\n".join(lines) + "\n"
 

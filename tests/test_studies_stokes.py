@@ -36,3 +36,18 @@ def test_benchmark_runs_small():
     assert lb["state_solves"] > 0 and lb["adjoint_solves"] > 0 and lb["direct_solves"] == 0
     table = bench_stokes.to_markdown(res)
     assert "| 48² | stokes |" in table and "| 48² | stokes-lbfgs |" in table
+
+
+def test_robustness_study_small():
+    """Noise and out-of-plane studies run small; every method gives a finite error below
+    the motion's size, and the tables name every row."""
+    import stokes_robustness
+
+    rows = stokes_robustness.noise_study(scale=0.2, levels=(0.0, 25.0))
+    assert [r["noise"] for r in rows] == [0.0, 25.0]
+    assert all(0 < r["stokes"] < 2.0 and 0 < r["hs"] < 2.0 for r in rows)
+    assert "| 25 |" in stokes_robustness._noise_table(rows)
+    res = stokes_robustness.out_of_plane_study(n=72, betas=(1e-1,))
+    assert set(res["rows"]) == {"cross-correlation", "horn-schunck", "stokes", "stokes β=0.1"}
+    assert all(0 < v < 1.5 for v in res["rows"].values()), res
+    assert "| stokes β=0.1 |" in stokes_robustness._oop_table(res)
