@@ -533,6 +533,11 @@ class StokesControlSolver:
     max_cutoff: float = math.pi
     lumped: bool = True
 
+    def _resolve(self, lev: StokesLevel) -> str:
+        if self.optimizer != "auto":
+            return self.optimizer
+        return "direct" if lev.padded[0] * lev.padded[1] <= DIRECT_MAX_PIXELS else "lbfgs"
+
     def _no_penalty(self, level: int, shape) -> np.ndarray | None:
         if self.no_penalty_mask is None:
             return None
@@ -558,15 +563,15 @@ class StokesControlSolver:
                               lumped=self.lumped)
             cache["level"] = lev
             self.levels.append(lev)
-            x = self._initial_controls(lev, state)
-            u, p = lev.state(x)
-            cache.update(x=lev.project(x), u=u, p=p, memory=[], tau=None)
+            cache.update(memory=[], tau=None)
+            if self._resolve(lev) != "direct":  # the iterative optimisers need a start
+                x = self._initial_controls(lev, state)
+                u, p = lev.state(x)
+                cache.update(x=lev.project(x), u=u, p=p)
         lev: StokesLevel = cache["level"]
         data = _Data.from_lin(lin, lev)
         maxit = self.max_iterations
-        opt = self.optimizer
-        if opt == "auto":
-            opt = "direct" if lev.padded[0] * lev.padded[1] <= DIRECT_MAX_PIXELS else "lbfgs"
+        opt = self._resolve(lev)
         run = {"lbfgs": self._lbfgs, "gradient": self._gradient, "direct": self._direct}[opt]
         rec = run(lev, data, cache, maxit)
         x, u, p = cache["x"], cache["u"], cache["p"]
@@ -678,8 +683,13 @@ class StokesControlSolver:
                 "gradient_norm": math.sqrt(max(lev.inner(G, G), 0.0))}
 
     def _direct(self, lev: StokesLevel, data: _Data, cache: dict, maxit: int) -> dict:
-        """The exact minimiser of this linearisation (:meth:`StokesLevel.minimise`)."""
-        J0 = data.energy(data.rho(lev, cache["u"])) + lev.penalty(cache["x"])
+        """The exact minimiser of this linearisation (:meth:`StokesLevel.minimise`).
+        ``energy_start`` is J at the previous iterate, or at zero controls on a level's
+        first step (the minimiser needs no starting controls)."""
+        if "x" in cache:
+            J0 = data.energy(data.rho(lev, cache["u"])) + lev.penalty(cache["x"])
+        else:
+            J0 = data.energy(data.rho(lev, np.zeros(lev.nu)))
         x, u, p = lev.minimise(data)
         J = data.energy(data.rho(lev, u)) + lev.penalty(x)
         cache.update(x=x, u=u, p=p)
