@@ -314,7 +314,18 @@ class VorticityTransportSolver:
             wT = th.q1_from_pixels(fgrid.pad_to(prior, th.shape))
             f[nu:] = self.smoothness * (th.M @ wT)
         ts = time.perf_counter()
-        inner = solvers.InnerSolve(A, method=self.inner, rtol=self.inner_rtol)
+        if self.inner == "direct" and "perm" not in cache:
+            # geometric nested dissection: separators on element edges (even pixel lines)
+            Hp, Wp = th.shape
+            pr, pc = np.divmod(np.arange(Hp * Wp), Wp)
+            X, Y = np.empty(ntot), np.empty(ntot)
+            X[th.iu], X[th.iv], Y[th.iu], Y[th.iv] = pc, pc, pr, pr
+            qr, qc = np.divmod(th.q1_pixels, Wp)
+            X[nu:], Y[nu:] = qc, qr
+            cache["perm"] = fgrid.nested_dissection(X, Y, np.arange(0, Wp, 2),
+                                                    np.arange(0, Hp, 2))
+        inner = solvers.InnerSolve(A, method=self.inner, rtol=self.inner_rtol,
+                                   perm=cache.get("perm"))
         y0 = cache.get("multipliers")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)

@@ -545,6 +545,8 @@ class InnerSolve:
     ----------
     A : (n, n) sparse SPD matrix
     method : {"amg", "direct"}, keyword-only
+    perm : (n,) int array, optional, keyword-only
+        Elimination order of ``method="direct"`` (default SuperLU's MMD on ``Aᵀ + A``).
     M : LinearOperator, optional, keyword-only
         Preconditioner for ``method="amg"`` (default :func:`amg` of ``A``).
     block_size : int, optional, keyword-only
@@ -554,16 +556,16 @@ class InnerSolve:
     """
 
     def __init__(self, A, *, method: str = "amg", M=None, block_size: int | None = None,
-                 rtol: float = 1e-8, maxiter: int = 500) -> None:
+                 rtol: float = 1e-8, maxiter: int = 500, perm: np.ndarray | None = None) -> None:
         if method not in ("amg", "direct"):
             raise ValueError(f"method must be 'amg' or 'direct', got {method!r}")
         self.A = sp.csr_matrix(A)
         self.method = method
         t0 = time.perf_counter()
         if method == "direct":
-            # SPD: symmetric ordering, diagonal pivots (no partial pivoting needed)
-            self._lu = spla.splu(self.A.tocsc(), permc_spec="MMD_AT_PLUS_A",
-                                 diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            # SPD: symmetric ordering, diagonal pivots (no partial pivoting needed); a
+            # given fill-reducing order (e.g. grid.nested_dissection) is kept as it is
+            self._lu = QuasiDefiniteLU(self.A, perm=perm, refine=0)
             self.M = None
         else:
             self.M = amg(self.A, block_size=block_size) if M is None else M
@@ -577,7 +579,7 @@ class InnerSolve:
     def __call__(self, r: np.ndarray) -> np.ndarray:
         self.calls += 1
         if self.method == "direct":
-            return self._lu.solve(np.asarray(r, dtype=np.float64))
+            return self._lu._raw(np.asarray(r, dtype=np.float64))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             x, info = solve_spd(self.A, r, M=self.M, rtol=self.rtol, maxiter=self.maxiter)
