@@ -15,7 +15,17 @@ flow is not divergence-free.  The pair is a cellular flow with a solenoidal part
 interior (8 px border) of cross-correlation, H&S, incompressible Stokes and the relaxed
 model ``∇·u = −d`` with ``β/2 ∫ d²`` for two β.
 
-``python studies/stokes_robustness.py`` writes both tables into docs/stokes.md.
+Problem 3, *large displacements and what "incompressible" means for a displacement*:
+two Lamb–Oseen vortices plus a drift (the robustness study's ``vortex_drift``, max
+16 px on 256²).  Once with the common synthetic-PIV shortcut "displacement = velocity
+field at the frame-1 pixel" (the map x → x + v(x) is *not* area-preserving:
+det(I + ∇v) = 1 + det ∇v ≠ 1 in the vortex cores), once with displacements integrated
+along the trajectories of the same velocity field (RK4, 32 steps; an area-preserving
+map).  In 2-D the map is area-preserving exactly when the *midpoint* field of the
+symmetric data term — the field Optical Stokes Flow constrains — is divergence-free, so
+the incompressible model is exact for the second pair and wrong for the first.
+
+``python studies/stokes_robustness.py`` writes the three tables into docs/stokes.md.
 """
 
 from __future__ import annotations
@@ -87,6 +97,46 @@ def out_of_plane_study(*, n: int = 128, seed: int = 404, betas=(1e-2, 1e-1)) -> 
     return out
 
 
+def large_displacement_study(*, n: int = 256, d: float = 16.0, seed: int = 1005,
+                             beta: float = 1e-2) -> dict:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from robustness import interior, vortex_drift
+
+    field = vortex_drift(n, d)
+
+    class Trajectories(AnalyticFlow):
+        substeps = 32
+
+        def velocity(self, x, y):
+            return field(x, y)
+
+    sel = interior((n, n), 8 + int(d))
+    out = {"n": n, "d": d, "rows": {}}
+    for truth, disp in (("velocity as displacement", field),
+                        ("trajectory-integrated", Trajectories())):
+        pair = ff.imaging.synthetic.make_pair((n, n), disp, ppp=0.05, diameter=3.0,
+                                              diameter_std=0.5, noise=2.0, seed=seed)
+        row = {}
+        for name, opts in (("horn-schunck", dict(method="horn-schunck")),
+                           ("stokes", dict(method="stokes")),
+                           (f"stokes β={beta:g}", dict(method="stokes",
+                                                        divergence_penalty=beta))):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                est = ff.estimate(pair.im1, pair.im2, **opts)
+            row[name] = float(np.hypot(est.u - pair.u, est.v - pair.v)[sel].mean())
+        out["rows"][truth] = row
+    return out
+
+
+def _large_table(res) -> str:
+    names = list(next(iter(res["rows"].values())))
+    lines = ["| truth | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for truth, row in res["rows"].items():
+        lines.append(f"| {truth} | " + " | ".join(f"{row[k]:.4f}" for k in names) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def _noise_table(rows) -> str:
     lines = ["| noise (% of peak, std) | H&S RMS (px) | Stokes RMS (px) | Stokes / H&S |",
              "|---|---|---|---|"]
@@ -113,3 +163,6 @@ if __name__ == "__main__":
     res = out_of_plane_study()
     print(_oop_table(res))
     write_section(DOCS, "outofplane", _oop_table(res))
+    res = large_displacement_study()
+    print(_large_table(res))
+    write_section(DOCS, "largedisp", _large_table(res))
