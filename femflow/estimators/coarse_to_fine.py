@@ -16,7 +16,10 @@ Pyramid × scale space × symmetric warping:
    regulariser acts on the total field, never on the increment.
 4. Pixels whose warped samples leave the image (Ω₀) carry no data term;
    nor do pixels whose samples fall in (or within the derivative filters'
-   reach of) a masked solid body — the regulariser fills in there.
+   reach of) a masked solid body — the regulariser fills in there.  With a
+   fluid mask each level also hands the method that level's fluid pixels
+   (the mask reduced with the pyramid, :attr:`Linearisation.fluid`), so the
+   regulariser can be cut at the bodies (Horn–Schunck does).
 5. Finally the midpoint field is moved to the frame-1 grid (back-warp):
    each vector is placed at ``x − u/2`` and interpolated back to the pixel
    centres through a Delaunay triangulation of the moved positions (§4.1.2).
@@ -36,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from .._validate import as_mask
 from ..flow import Flow
 from ..imaging import filters, pyramid
 from ..imaging.warp import SplineWarper, warp
@@ -73,6 +77,9 @@ class Linearisation:
         Pyramid level, 0 = finest.
     cutoff : float
         Scale-space cut-off frequency of the pre-filter (π = none).
+    fluid : (h, w) bool or None
+        The user's fluid mask at this level (reduced with the pyramid, > 0.5),
+        ``None`` without a mask: where a method may cut its regulariser.
     """
 
     Ix: np.ndarray
@@ -83,6 +90,7 @@ class Linearisation:
     v0: np.ndarray
     level: int
     cutoff: float
+    fluid: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -143,8 +151,8 @@ SATURATION_MIN_PIXELS = 8
 SATURATION_MARGIN = 0
 
 
-def _reduce_mask(mask: np.ndarray | None, levels: int) -> list[np.ndarray | None]:
-    """Data support per level: the mask reduced, minus the filters' reach into the body."""
+def _fluid_pyramid(mask: np.ndarray | None, levels: int) -> list[np.ndarray | None]:
+    """The fluid mask per level: reduced with the image pyramid, fluid where > 0.5."""
     if mask is None:
         return [None] * levels
     out = []
@@ -152,9 +160,15 @@ def _reduce_mask(mask: np.ndarray | None, levels: int) -> list[np.ndarray | None
     for lev in range(levels):
         if lev:
             m = pyramid.reduce(m)
-        support = m > 0.5
-        out.append(ndimage.binary_erosion(support, iterations=MASK_MARGIN, border_value=1))
+        out.append(m > 0.5)
     return out
+
+
+def _reduce_mask(fluid: list, levels: int) -> list[np.ndarray | None]:
+    """Data support per level: the level's fluid mask minus the filters' reach into the body."""
+    if fluid[0] is None:
+        return [None] * levels
+    return [ndimage.binary_erosion(f, iterations=MASK_MARGIN, border_value=1) for f in fluid]
 
 
 def coarse_to_fine(
@@ -256,7 +270,9 @@ def coarse_to_fine(
     pyr1 = pyramid.build_pyramid(im1, levels)
     pyr2 = pyramid.build_pyramid(im2, levels)
     # data support per frame: the fluid mask minus saturated pixels (and the filters' reach)
-    mpyr = _reduce_mask(mask, levels)
+    mask = as_mask(mask, shape)
+    fluid = _fluid_pyramid(mask, levels)
+    mpyr = _reduce_mask(fluid, levels)
     mpyr1 = _with_saturation(mpyr, saturated(im1))
     mpyr2 = _with_saturation(mpyr, saturated(im2))
 
@@ -284,7 +300,7 @@ def coarse_to_fine(
             del g2
             for k in range(max_warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr1[level], mpyr2[level],
-                                 level, cutoff, order)
+                                 level, cutoff, order, fluid[level])
                 if k == max_warps - 1:
                     d1 = d2 = None  # last warp of the step: free the splines before the solve
                 ts = time.perf_counter()
@@ -445,7 +461,8 @@ def _with_saturation(mpyr: list, sat: np.ndarray | None) -> list:
     return out
 
 
-def _linearise(d1, d2, u0, v0, mask1, mask2, level, cutoff, order) -> Linearisation:
+def _linearise(d1, d2, u0, v0, mask1, mask2, level, cutoff, order,
+               fluid=None) -> Linearisation:
     """Warp frames and their derivatives symmetrically and form Ix, Iy, It.
 
     ``mask1``, ``mask2`` are the level's data supports of frame 1 and frame 2
@@ -465,7 +482,7 @@ def _linearise(d1, d2, u0, v0, mask1, mask2, level, cutoff, order) -> Linearisat
     Iy = 0.5 * (y1 + y2)
     It = s2 - s1
     return Linearisation(Ix=Ix, Iy=Iy, It=It, valid=valid, u0=u0, v0=v0, level=level,
-                         cutoff=float(cutoff))
+                         cutoff=float(cutoff), fluid=fluid)
 
 
 _MAX_TRIANGLE_SPAN = 16

@@ -15,6 +15,17 @@ built for the pixel grid (:mod:`femflow.fem.multigrid`: 2×2 aggregates,
 exact Galerkin coarse operators, Chebyshev block-Jacobi smoothing with the
 pointwise blocks); its grid part is built once per level shape, and a new
 linearisation only replaces the data blocks.
+
+With a fluid mask Ω_f the energy is restricted to it: no data term outside
+(nor within the derivative filters' reach of a body), and the regulariser
+integrates over the fluid cells only — a cell (the square between four
+pixel centres) belongs to the fluid when its four corners do — so nothing
+is smoothed across a solid body and the mask edge is a natural boundary.
+The cut stiffness has its own Galerkin hierarchy
+(:func:`femflow.fem.multigrid.masked_grid_hierarchy`, built once per
+pyramid level from that level's reduced mask).  Pixels of no fluid cell
+take the value of the nearest fluid pixel, at every level (what the next
+level's prolongation and warps see) and in the result.
 """
 
 from __future__ import annotations
@@ -34,8 +45,8 @@ from .coarse_to_fine import DEFAULT_NORMALISE, Linearisation, coarse_to_fine
 
 log = logging.getLogger(__name__)
 
-__all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "DEFAULT_SMOOTHNESS",
-           "DEFAULT_BRIGHTNESS"]
+__all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "fluid_cells",
+           "nearest_fill_index", "DEFAULT_SMOOTHNESS", "DEFAULT_BRIGHTNESS"]
 
 #: thesis §4.1.4: λ = 5·10⁻³ (gray values in [0, 1])
 DEFAULT_SMOOTHNESS = 5e-3
@@ -76,6 +87,31 @@ def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
     return blocks, rhs
 
 
+def fluid_cells(fluid: np.ndarray | None) -> np.ndarray | None:
+    """Cell weights ``(h-1, w-1)`` of the cut regulariser: 1 where all four corners are fluid.
+
+    ``None`` (the uncut regulariser) without a mask, when every cell is fluid,
+    or when no cell is (a level too coarse for the mask; logged).
+    """
+    if fluid is None:
+        return None
+    f = np.asarray(fluid, dtype=bool)
+    cells = f[:-1, :-1] & f[1:, :-1] & f[:-1, 1:] & f[1:, 1:]
+    if cells.all():
+        return None
+    if not cells.any():
+        log.info("no fluid cell on a %s level: the regulariser is not cut there", f.shape)
+        return None
+    return cells.astype(np.float64)
+
+
+def nearest_fill_index(active: np.ndarray) -> np.ndarray:
+    """Flat index of the nearest ``active`` pixel of every pixel (itself where active)."""
+    h, w = active.shape
+    r, c = ndimage.distance_transform_edt(~active, return_distances=False, return_indices=True)
+    return (r * w + c).ravel()
+
+
 @dataclass
 class HornSchunckSolver:
     """The per-level solve of H&S (+B) plugged into :func:`coarse_to_fine`.
@@ -114,10 +150,15 @@ class HornSchunckSolver:
         c = self.components
         if "mg" not in cache:
             w = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
-            cache["mg"] = multigrid.GridMultigrid(shape, w)
-        mg = cache["mg"]
+            cells = fluid_cells(lin.fluid)
+            cache["mg"] = multigrid.GridMultigrid(shape, w, cell_weights=cells)
+            cache["fill"] = None if cells is None else \
+                nearest_fill_index(cache["mg"].hierarchy.active[0].reshape(shape))
+        mg, fill = cache["mg"], cache["fill"]
         mg.release()  # the previous linearisation's blocks go before the new ones come
         weight = fgrid.lumped_mass(shape) * lin.valid.ravel()
+        if fill is not None:
+            weight = weight * mg.hierarchy.active[0]
         blocks, rhs = pointwise_data_blocks(lin, weight, c == 3, self.integration)
         del weight
         mg.update(blocks)  # only the pointwise blocks change between linearisations
@@ -127,9 +168,15 @@ class HornSchunckSolver:
         x0[:, 1] = state["v"].ravel()
         if c == 3:
             x0[:, 2] = state["b"].ravel() if "b" in state else 0.0
+        if fill is not None:  # decoupled nodes outside the fluid: rhs 0, solution 0
+            off = ~mg.hierarchy.active[0]
+            rhs[off] = 0.0
+            x0[off] = 0.0
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             x, info = mg.solve(rhs, x0=x0, rtol=self.rtol, maxiter=self.maxiter)
+        if fill is not None:
+            x = x[fill]
         out = dict(state)
         out["u"] = x[:, 0].reshape(shape)
         out["v"] = x[:, 1].reshape(shape)

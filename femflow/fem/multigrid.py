@@ -57,7 +57,8 @@ import scipy.sparse.linalg as spla
 from . import grid as fgrid
 from . import solvers
 
-__all__ = ["GridMultigrid", "grid_hierarchy", "GridHierarchy", "Q1Stencil", "DEFAULT_MAX_COARSE"]
+__all__ = ["GridMultigrid", "grid_hierarchy", "GridHierarchy", "Q1Stencil", "DEFAULT_MAX_COARSE",
+           "cell_stiffness", "masked_grid_hierarchy", "MaskedGridHierarchy"]
 
 log = logging.getLogger(__name__)
 
@@ -260,6 +261,121 @@ def grid_hierarchy(shape, *, spacing: float = 1.0,
     return _hierarchy((H, W), spacing, int(max_coarse))
 
 
+def cell_stiffness(cell_weights: np.ndarray) -> sp.dia_matrix:
+    """Q1 stiffness ``Σ_e w_e K_e`` of a pixel grid whose cells carry weights.
+
+    Parameters
+    ----------
+    cell_weights : (H-1, W-1) array
+        Non-negative weight of each cell (the square between four pixel
+        centres, row-major as :func:`femflow.fem.meshes.image_grid` numbers
+        them); 0 removes the cell from the regulariser (a solid body: no
+        smoothing across it, a natural boundary at its edge), 1 everywhere
+        gives :func:`femflow.fem.grid.grid_stiffness`.
+
+    Returns
+    -------
+    (H·W, H·W) DIA matrix
+        Nine diagonals.  The square Q1 element stiffness does not depend on
+        the spacing in 2-D: 2/3 on the diagonal, −1/6 along the cell's
+        edges, −1/3 across its diagonals.
+    """
+    wc = np.asarray(cell_weights, dtype=np.float64)
+    if wc.ndim != 2 or min(wc.shape) < 1:
+        raise ValueError(f"cell_weights must be a 2-D array of shape (H-1, W-1), got "
+                         f"shape {wc.shape}")
+    if not np.all(np.isfinite(wc)) or np.any(wc < 0):
+        raise ValueError("cell_weights must be finite and non-negative")
+    H, W = wc.shape[0] + 1, wc.shape[1] + 1
+    n = H * W
+    # zero-padded cell weights: cell (r, c) of the grid is wp[r + 1, c + 1]
+    wp = np.zeros((H + 1, W + 1))
+    wp[1:-1, 1:-1] = wc
+    nw, ne = wp[:-1, :-1], wp[:-1, 1:]   # cells up-left / up-right of every node
+    sw, se = wp[1:, :-1], wp[1:, 1:]     # cells down-left / down-right
+    centre = (2.0 / 3.0) * (nw + ne + sw + se)
+    east = -(ne + se) / 6.0              # node (r, c) – (r, c + 1)
+    south = -(sw + se) / 6.0             # node (r, c) – (r + 1, c)
+    south_east = -se / 3.0               # node (r, c) – (r + 1, c + 1)
+    south_west = -sw / 3.0               # node (r, c) – (r + 1, c − 1)
+    diags = {0: centre.ravel()}
+    for off, a in ((1, east), (W, south), (W + 1, south_east), (W - 1, south_west)):
+        flat = a.ravel()[:n - off]       # entry (i, i + off) belongs to node i
+        up = np.zeros(n)
+        up[off:] = flat                  # DIA: data[k, i + off] = A[i, i + off]
+        low = np.zeros(n)
+        low[:n - off] = flat             # the symmetric entry (i + off, i)
+        diags[off] = diags.get(off, 0) + up
+        diags[-off] = diags.get(-off, 0) + low
+    offsets = sorted(diags)
+    return sp.dia_matrix((np.stack([diags[o] for o in offsets]), np.array(offsets)),
+                         shape=(n, n))
+
+
+@dataclass(frozen=True)
+class MaskedGridHierarchy(GridHierarchy):
+    """:class:`GridHierarchy` of a regulariser cut at a mask (cell weights).
+
+    Level 0 is the cell-weighted stiffness (:func:`cell_stiffness`); below it
+    the Galerkin products ``Pᵀ K P`` of the 2×2 aggregation, computed as
+    sparse triple products once per hierarchy (the coefficients are no
+    longer a Kronecker sum).  A node of no weighted cell is *inactive*: its
+    row of K vanishes, and the transfers skip it (the prolongation is
+    ``diag(active) P``), so whatever the caller puts there never reaches the
+    coarse levels.  A coarse node is active when one of its aggregate's
+    nodes is.  Every level's K is still an M-matrix with zero row sums.
+
+    Attributes
+    ----------
+    active : list of (n_l,) bool
+    """
+
+    active: list
+
+    def restrict(self, lvl: int, X: np.ndarray) -> np.ndarray:
+        """``(diag(a) P)ᵀ X``: sums of the active nodes over the 2×2 aggregates."""
+        a = self.active[lvl]
+        Y = np.asarray(X).reshape(a.size, -1) * a[:, None]
+        return super().restrict(lvl, Y)
+
+    def prolong(self, lvl: int, E: np.ndarray) -> np.ndarray:
+        """``diag(a) P E``: piecewise-constant prolongation, zero on inactive nodes."""
+        out = super().prolong(lvl, E)
+        out *= self.active[lvl][:, None]
+        return out
+
+    def prolongation(self, lvl: int) -> sp.csr_matrix:
+        return (sp.diags(self.active[lvl].astype(np.float64))
+                @ super().prolongation(lvl)).tocsr()
+
+
+def masked_grid_hierarchy(cell_weights: np.ndarray, *,
+                          max_coarse: int = DEFAULT_MAX_COARSE) -> MaskedGridHierarchy:
+    """:class:`MaskedGridHierarchy` of an ``(H, W)`` grid with cell weights ``(H-1, W-1)``.
+
+    The grid hierarchy of :func:`grid_hierarchy` with the regulariser cut at
+    the cells of weight 0 (a solid body in the image): Galerkin coarse
+    operators of the weighted stiffness, built once (a few sparse products
+    over the grid) and shared by every linearisation, as the uncut hierarchy.
+    """
+    if int(max_coarse) < 1:
+        raise ValueError(f"max_coarse must be a positive integer, got {max_coarse!r}")
+    K = cell_stiffness(cell_weights)
+    h, w = cell_weights.shape[0] + 1, cell_weights.shape[1] + 1
+    shapes, Ks = [], []
+    active = [K.diagonal() > 0]
+    while True:
+        shapes.append((h, w))
+        Ks.append(K)
+        if h * w <= int(max_coarse) or min(h, w) < 2:
+            break
+        P = sp.kron(_aggregation_1d(h), _aggregation_1d(w), format="csr")
+        K = sp.dia_matrix((P.T @ K.tocsr() @ P).tocsr())
+        active.append((P.T @ active[-1].astype(np.float64)) > 0)
+        h, w = (h + 1) // 2, (w + 1) // 2
+    return MaskedGridHierarchy(shapes, Ks, [K.diagonal() for K in Ks], active)
+
+
 def _block_diagonal(D: np.ndarray) -> sp.bsr_matrix:
     """Block-diagonal BSR matrix of ``D (n, c, c)`` (shares D's memory).
 
@@ -318,6 +434,13 @@ class GridMultigrid:
         iterations on data-sparse grids from 20–35 to 15–16 (32²–256², rtol
         10⁻⁸, tests/test_fem_multigrid.py's blocks on 5 % and 0.01 % of the
         pixels) and changed nothing where data cover every pixel (10).
+    cell_weights : (H-1, W-1) array, keyword-only, optional
+        Cut the regulariser: ``K = Σ_e w_e K_e`` (:func:`cell_stiffness`;
+        0 = a solid cell) with the Galerkin hierarchy of
+        :func:`masked_grid_hierarchy`.  A node of no weighted cell is
+        decoupled: :meth:`update` gives it a unit block, so its solution is
+        its right-hand side (fill such nodes afterwards).  ``None`` (default)
+        is the uncut grid with the matrix-free finest level.
 
     Notes
     -----
@@ -329,7 +452,7 @@ class GridMultigrid:
 
     def __init__(self, shape, weights, *, spacing: float = 1.0, degree: int = 1,
                  smoothing_range: float = 4.0, max_coarse: int = DEFAULT_MAX_COARSE,
-                 coarse_scale: float = 1.6) -> None:
+                 coarse_scale: float = 1.6, cell_weights: np.ndarray | None = None) -> None:
         w = np.atleast_1d(np.asarray(weights, dtype=np.float64))
         if w.ndim != 1 or w.size < 1 or not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError(f"weights must be a 1-D sequence of non-negative numbers, got "
@@ -341,7 +464,15 @@ class GridMultigrid:
         if not 0 < coarse_scale < 2:
             raise ValueError(f"coarse_scale must lie in (0, 2), got {coarse_scale!r}")
         self.coarse_scale = float(coarse_scale)
-        self.hierarchy = grid_hierarchy(shape, spacing=spacing, max_coarse=max_coarse)
+        if cell_weights is None:
+            self.hierarchy = grid_hierarchy(shape, spacing=spacing, max_coarse=max_coarse)
+        else:
+            (H, W), _ = fgrid.check_grid(shape, spacing)
+            cw = np.asarray(cell_weights)
+            if cw.shape != (H - 1, W - 1):
+                raise ValueError(f"cell_weights must have shape {(H - 1, W - 1)} (one per cell "
+                                 f"of the {(H, W)} grid), got {cw.shape}")
+            self.hierarchy = masked_grid_hierarchy(cw, max_coarse=max_coarse)
         self.shape = self.hierarchy.shapes[0]
         self.weights = w
         self.components = int(w.size)
@@ -375,6 +506,12 @@ class GridMultigrid:
             raise ValueError(f"blocks must have shape {(self.n, c, c)}, got {blocks.shape}")
         if not np.all(np.isfinite(blocks)):
             raise ValueError("blocks contain NaN/inf")
+        masked = isinstance(hier, MaskedGridHierarchy)
+        if masked:  # decouple the nodes of no weighted cell (the transfers skip them)
+            off = ~hier.active[0]
+            if off.any():
+                blocks = blocks.copy()
+                blocks[off] = np.eye(c)
         Ds = [blocks]
         for lvl in range(len(hier.K) - 1):
             Ds.append(hier.restrict(lvl, Ds[-1].reshape(-1, c * c)).reshape(-1, c, c))
@@ -384,6 +521,15 @@ class GridMultigrid:
         self._Binv = []
         for lvl, D in enumerate(Ds[:-1]):
             B = D + hier.K_diag[lvl][:, None, None] * wdiag[None]
+            if masked:
+                # a coarse node of inactive nodes only, or whose aggregate is a closed
+                # island of the cut grid, has no stiffness: keep its smoother block
+                # invertible (its residual is zero or it is decoupled)
+                lone = hier.K_diag[lvl] <= 0
+                if lvl == 0:
+                    lone &= hier.active[0]  # the decoupled fine nodes have their unit block
+                if lone.any():
+                    B[lone] += wdiag[None] + np.eye(c)[None]
             self._Binv.append(_block_diagonal(_block_inverse(B)))
         # coarsest level: dense matrix (interleaved), Cholesky or pseudo-inverse
         Kc = hier.stiffness(len(hier.K) - 1).toarray()
@@ -391,6 +537,9 @@ class GridMultigrid:
         A = np.kron(Kc, wdiag)
         for k in range(nc):
             A[k * c:(k + 1) * c, k * c:(k + 1) * c] += Ds[-1][k]
+        if masked and len(hier.K) > 1:  # coarsest nodes of inactive nodes only: decoupled
+            for k in np.flatnonzero(~hier.active[-1]):
+                A[k * c:(k + 1) * c, k * c:(k + 1) * c] += np.eye(c)
         try:
             self._coarse = ("chol", sla.cho_factor(A, lower=True))
         except np.linalg.LinAlgError:
