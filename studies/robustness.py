@@ -27,6 +27,7 @@ from __future__ import annotations
 import sys
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +72,34 @@ def vortex_drift(size: int, max_displacement: float):
         return scale * u, scale * v
 
     return disp
+
+
+@dataclass(frozen=True)
+class CylinderPotential(flows.analytic.AnalyticFlow):
+    """Potential flow past a static cylinder: ``u − i v = U (1 − R²/z²)``, zero inside.
+
+    ``speed`` U (px/frame) far away, 2U tangentially at the cylinder's top and
+    bottom (slip: the static body borders the fastest fluid), ``center`` (x, y)
+    and ``radius`` R in px.  Particles inside the cylinder do not move: a
+    static, textured body, as in a PIV recording of a flow around a model.
+    """
+
+    center: tuple[float, float] = (128.0, 128.0)
+    radius: float = 40.0
+    speed: float = 4.0
+
+    def velocity(self, x, y):
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        z = (x - self.center[0]) + 1j * (y - self.center[1])
+        inside = np.abs(z) < self.radius
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = self.speed * (1.0 - self.radius**2 / np.where(inside, 1.0, z) ** 2)
+        w = np.where(inside, 0.0, w)
+        return w.real, -w.imag
+
+    def mask(self, shape):
+        y, x = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+        return np.hypot(x - self.center[0], y - self.center[1]) >= self.radius
 
 
 def interior(shape, border: int = 8) -> np.ndarray:

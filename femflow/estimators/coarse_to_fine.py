@@ -142,6 +142,8 @@ SolveLevel = Callable[[Linearisation, dict, dict], tuple[dict, dict]]
 
 #: pixels this close to a masked body lose their data term (derivative filter radius)
 MASK_MARGIN = 2
+#: the same margin on the coarser pyramid levels (px of the level)
+COARSE_MASK_MARGIN = 0
 #: fewest pixels at the maximum gray value that count as saturation
 SATURATION_MIN_PIXELS = 8
 #: saturated pixels also take this many neighbouring pixels out of the finest data term
@@ -149,6 +151,61 @@ SATURATION_MIN_PIXELS = 8
 #: 0.147 px with 1 px and 0.198 px with 2 px; a rotation pair 0.0077 against 0.0104 px without
 #: any exclusion)
 SATURATION_MARGIN = 0
+
+
+MASKED_NORMALISE = "split"
+MASKED_PYRAMID = True
+
+
+def _build_pyramid(image: np.ndarray, levels: int, fluid: list) -> list[np.ndarray]:
+    """Image pyramid; with a mask the fluid and the bodies are reduced apart.
+
+    A coarse fluid pixel averages fine fluid pixels only (normalised
+    convolution with the pyramid filter), a body pixel body pixels: the
+    static texture of a body does not bleed into the fluid beside it.
+    """
+    if fluid[0] is None or not MASKED_PYRAMID:
+        return pyramid.build_pyramid(image, levels)
+    out = [np.asarray(image, dtype=np.float64)]
+    for lev in range(levels - 1):
+        a = out[-1]
+        w = fluid[lev].astype(np.float64)
+        fine = np.empty(fluid[lev + 1].shape)
+        for wt, region in ((w, fluid[lev + 1]), (1.0 - w, ~fluid[lev + 1])):
+            num = pyramid.reduce(a * wt)
+            den = pyramid.reduce(wt)
+            plain = pyramid.reduce(a) if not np.all(den[region] > 1e-6) else None
+            val = num / np.maximum(den, 1e-12)
+            if plain is not None:
+                val = np.where(den > 1e-6, val, plain)
+            fine[region] = val[region]
+        out.append(fine)
+    return out
+
+
+def masked_contrast(image: np.ndarray, fluid: np.ndarray, sigma: float, *,
+                    scale: float) -> np.ndarray:
+    """:func:`~femflow.imaging.filters.local_contrast` of the fluid and the bodies apart.
+
+    The local mean and standard deviation of a fluid pixel are Gaussian
+    averages over fluid pixels only (normalised convolution), and those of a
+    body pixel over body pixels only: a bright or strongly textured static
+    body does not dim the particles beside it, nor their contrast its texture.
+    """
+    a = np.asarray(image, dtype=np.float64)
+    out = np.zeros_like(a)
+    floor2 = (filters.CONTRAST_FLOOR * scale) ** 2
+    for region in (fluid, ~fluid):
+        if not region.any():
+            continue
+        w = region.astype(np.float64)
+        g = np.maximum(ndimage.gaussian_filter(w, sigma, mode="mirror"), 1e-12)
+        high = a - ndimage.gaussian_filter(a * w, sigma, mode="mirror") / g
+        local = ndimage.gaussian_filter(high * high * w, sigma, mode="mirror") / g
+        if MASKED_NORMALISE == "zero" and region is not fluid:
+            continue
+        out[region] = (high * (scale / np.sqrt(local + floor2)))[region]
+    return out
 
 
 def _fluid_pyramid(mask: np.ndarray | None, levels: int) -> list[np.ndarray | None]:
@@ -168,7 +225,11 @@ def _reduce_mask(fluid: list, levels: int) -> list[np.ndarray | None]:
     """Data support per level: the level's fluid mask minus the filters' reach into the body."""
     if fluid[0] is None:
         return [None] * levels
-    return [ndimage.binary_erosion(f, iterations=MASK_MARGIN, border_value=1) for f in fluid]
+    out = []
+    for lev, f in enumerate(fluid):
+        margin = MASK_MARGIN if lev == 0 else COARSE_MASK_MARGIN
+        out.append(ndimage.binary_erosion(f, iterations=margin, border_value=1) if margin else f)
+    return out
 
 
 def coarse_to_fine(
@@ -267,11 +328,11 @@ def coarse_to_fine(
     cutoffs = filters.scale_space_cutoffs(scale_space) if scale_space else np.array([math.pi])
 
     t0 = time.perf_counter()
-    pyr1 = pyramid.build_pyramid(im1, levels)
-    pyr2 = pyramid.build_pyramid(im2, levels)
-    # data support per frame: the fluid mask minus saturated pixels (and the filters' reach)
     mask = as_mask(mask, shape)
     fluid = _fluid_pyramid(mask, levels)
+    pyr1 = _build_pyramid(im1, levels, fluid)
+    pyr2 = _build_pyramid(im2, levels, fluid)
+    # data support per frame: the fluid mask minus saturated pixels (and the filters' reach)
     mpyr = _reduce_mask(fluid, levels)
     mpyr1 = _with_saturation(mpyr, saturated(im1))
     mpyr2 = _with_saturation(mpyr, saturated(im2))
@@ -286,8 +347,12 @@ def coarse_to_fine(
             pyr1[level + 1] = pyr2[level + 1] = None  # coarser level done (memory)
         if normalise:
             sc = filters.contrast_scale(f1, f2, sigma=normalise)
-            f1 = filters.local_contrast(f1, normalise, scale=sc)
-            f2 = filters.local_contrast(f2, normalise, scale=sc)
+            if fluid[level] is None or MASKED_NORMALISE is None:
+                f1 = filters.local_contrast(f1, normalise, scale=sc)
+                f2 = filters.local_contrast(f2, normalise, scale=sc)
+            else:
+                f1 = masked_contrast(f1, fluid[level], normalise, scale=sc)
+                f2 = masked_contrast(f2, fluid[level], normalise, scale=sc)
         if state["u"].shape != f1.shape:
             state = _prolong_state(state, f1.shape)
         cache: dict = {}
