@@ -17,8 +17,11 @@ Pyramid × scale space × symmetric warping:
 4. Pixels whose warped samples leave the image (Ω₀) carry no data term;
    nor do pixels whose samples fall in (or within the derivative filters'
    reach of) a masked solid body — the regulariser fills in there.  With a
-   fluid mask each level also hands the method that level's fluid pixels
-   (the mask reduced with the pyramid, :attr:`Linearisation.fluid`), so the
+   fluid mask the fluid and the bodies are kept apart at every level: the
+   pyramid reduces them separately and the contrast normalisation averages
+   over each alone (a static, textured body would otherwise bleed into the
+   fluid beside it on the coarse levels), and each linearisation hands the
+   method that level's fluid pixels (:attr:`Linearisation.fluid`), so the
    regulariser can be cut at the bodies (Horn–Schunck does).
 5. Finally the midpoint field is moved to the frame-1 grid (back-warp):
    each vector is placed at ``x − u/2`` and interpolated back to the pixel
@@ -142,7 +145,11 @@ SolveLevel = Callable[[Linearisation, dict, dict], tuple[dict, dict]]
 
 #: pixels this close to a masked body lose their data term (derivative filter radius)
 MASK_MARGIN = 2
-#: the same margin on the coarser pyramid levels (px of the level)
+#: the same margin on the coarser pyramid levels (px of the level).  Their frames are reduced
+#: and normalised with the fluid and the bodies apart, so no body texture reaches the fluid;
+#: measured on the Quénot two-cylinder pair at twice its motion (frames 1→3, fluid mask):
+#: 0.77 px mean error with 0, 0.82 px with 1, 1.88 px with 2 (a 2-px band of a 1/16 level is
+#: 32 px of the image: it took the data out of the wake between the cylinders)
 COARSE_MASK_MARGIN = 0
 #: fewest pixels at the maximum gray value that count as saturation
 SATURATION_MIN_PIXELS = 8
@@ -153,10 +160,6 @@ SATURATION_MIN_PIXELS = 8
 SATURATION_MARGIN = 0
 
 
-MASKED_NORMALISE = "split"
-MASKED_PYRAMID = True
-
-
 def _build_pyramid(image: np.ndarray, levels: int, fluid: list) -> list[np.ndarray]:
     """Image pyramid; with a mask the fluid and the bodies are reduced apart.
 
@@ -164,13 +167,13 @@ def _build_pyramid(image: np.ndarray, levels: int, fluid: list) -> list[np.ndarr
     convolution with the pyramid filter), a body pixel body pixels: the
     static texture of a body does not bleed into the fluid beside it.
     """
-    if fluid[0] is None or not MASKED_PYRAMID:
+    if fluid[0] is None:
         return pyramid.build_pyramid(image, levels)
     out = [np.asarray(image, dtype=np.float64)]
     for lev in range(levels - 1):
         a = out[-1]
         w = fluid[lev].astype(np.float64)
-        fine = np.empty(fluid[lev + 1].shape)
+        coarse = np.empty(fluid[lev + 1].shape)
         for wt, region in ((w, fluid[lev + 1]), (1.0 - w, ~fluid[lev + 1])):
             num = pyramid.reduce(a * wt)
             den = pyramid.reduce(wt)
@@ -178,8 +181,8 @@ def _build_pyramid(image: np.ndarray, levels: int, fluid: list) -> list[np.ndarr
             val = num / np.maximum(den, 1e-12)
             if plain is not None:
                 val = np.where(den > 1e-6, val, plain)
-            fine[region] = val[region]
-        out.append(fine)
+            coarse[region] = val[region]
+        out.append(coarse)
     return out
 
 
@@ -202,8 +205,6 @@ def masked_contrast(image: np.ndarray, fluid: np.ndarray, sigma: float, *,
         g = np.maximum(ndimage.gaussian_filter(w, sigma, mode="mirror"), 1e-12)
         high = a - ndimage.gaussian_filter(a * w, sigma, mode="mirror") / g
         local = ndimage.gaussian_filter(high * high * w, sigma, mode="mirror") / g
-        if MASKED_NORMALISE == "zero" and region is not fluid:
-            continue
         out[region] = (high * (scale / np.sqrt(local + floor2)))[region]
     return out
 
@@ -277,7 +278,9 @@ def coarse_to_fine(
     warp_tol : float
         Stopping tolerance of ``warps="auto"`` in px of the current level.
     mask : (H, W) bool, optional
-        True = fluid.
+        True = fluid.  Bodies (False) carry no data term, are reduced and
+        normalised apart from the fluid, and are handed to the method per
+        level (:attr:`Linearisation.fluid`).
     backwarp : bool
         Move the midpoint field to the frame-1 grid (§4.1.2).  ``False``
         returns the midpoint field (the thesis' "without back-warp" column).
@@ -329,7 +332,8 @@ def coarse_to_fine(
 
     t0 = time.perf_counter()
     mask = as_mask(mask, shape)
-    fluid = _fluid_pyramid(mask, levels)
+    # the fluid per level (an all-fluid mask is no mask)
+    fluid = _fluid_pyramid(None if mask is None or mask.all() else mask, levels)
     pyr1 = _build_pyramid(im1, levels, fluid)
     pyr2 = _build_pyramid(im2, levels, fluid)
     # data support per frame: the fluid mask minus saturated pixels (and the filters' reach)
@@ -347,7 +351,7 @@ def coarse_to_fine(
             pyr1[level + 1] = pyr2[level + 1] = None  # coarser level done (memory)
         if normalise:
             sc = filters.contrast_scale(f1, f2, sigma=normalise)
-            if fluid[level] is None or MASKED_NORMALISE is None:
+            if fluid[level] is None:
                 f1 = filters.local_contrast(f1, normalise, scale=sc)
                 f2 = filters.local_contrast(f2, normalise, scale=sc)
             else:

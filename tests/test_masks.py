@@ -1,0 +1,200 @@
+"""Fluid masks that help: the regulariser cut at the bodies, its multigrid, the driver's masks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from skfem import BilinearForm, asm
+from skfem.helpers import dot, grad
+
+import femflow as ff
+from femflow.estimators import coarse_to_fine as c2f
+from femflow.estimators import horn_schunck as hs
+from femflow.fem import grid, meshes, multigrid, spaces
+from femflow.flows.analytic import AnalyticFlow
+from femflow.imaging import synthetic as syn
+
+
+@BilinearForm
+def _weighted_laplace(u, v, w):
+    """``∫ k ∇u·∇v`` with an element-wise coefficient k (1 = fluid cell, 0 = solid)."""
+    return w["k"] * dot(grad(u), grad(v))
+
+
+def _disc_fluid(shape, center, radius):
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+    return np.hypot(xx - center[0], yy - center[1]) >= radius
+
+
+def _skfem_cut_stiffness(shape, cells):
+    basis = spaces.scalar(meshes.image_grid(shape, kind="quad"))
+    k = cells.ravel().astype(float)[:, None] * np.ones((1, basis.X.shape[1]))
+    return asm(_weighted_laplace, basis, k=k)
+
+
+@pytest.mark.parametrize("shape", [(9, 12), (8, 7)])
+def test_cut_stiffness_equals_skfem_assembly(shape):
+    fluid = _disc_fluid(shape, (0.45 * shape[1], 0.5 * shape[0]), 2.3)
+    cells = hs.fluid_cells(fluid)
+    assert cells is not None and 0 < cells.sum() < cells.size
+    K = multigrid.cell_stiffness(cells)
+    ref = _skfem_cut_stiffness(shape, cells)
+    assert np.abs(K.toarray() - ref.toarray()).max() <= 1e-14
+    # all cells: the uncut grid stiffness
+    full = multigrid.cell_stiffness(np.ones((shape[0] - 1, shape[1] - 1)))
+    assert np.abs(full.toarray() - grid.grid_stiffness(shape).toarray()).max() <= 1e-15
+
+
+def test_masked_multigrid_solve_equals_assembled_skfem_system():
+    """CG + V-cycle on the cut system = the masked system assembled with scikit-fem."""
+    shape, c = (14, 17), 2
+    lam = [5e-3, 5e-3]
+    fluid = _disc_fluid(shape, (7.0, 6.5), 3.4)
+    cells = hs.fluid_cells(fluid)
+    rng = np.random.default_rng(11)
+    n = shape[0] * shape[1]
+    g = rng.normal(size=(n, c))
+    m = grid.lumped_mass(shape) * (rng.random(n) < 0.7) * fluid.ravel()
+    D = (g[:, :, None] * g[:, None, :]) * m[:, None, None]
+    rhs = g * rng.normal(size=(n, 1)) * m[:, None]
+    mg = multigrid.GridMultigrid(shape, lam, cell_weights=cells, max_coarse=4)
+    assert len(mg.hierarchy.K) >= 3
+    mg.update(D)
+    active = mg.hierarchy.active[0]
+    assert (~active).sum() > 0 and not fluid.ravel()[~active].any()
+    x, info = mg.solve(rhs, rtol=1e-12, maxiter=200)
+    assert info.converged
+    # reference: skfem cut stiffness ⊗ diag(λ) + data blocks, restricted to the active nodes
+    K = _skfem_cut_stiffness(shape, cells)
+    A = (sp.kron(K, sp.diags(lam)) + sp.block_diag(list(D))).tocsr()
+    keep = np.repeat(active, c)
+    ref = np.zeros(c * n)
+    ref[keep] = spla.spsolve(A[keep][:, keep].tocsc(), rhs.ravel()[keep])
+    np.testing.assert_allclose(x.ravel()[keep], ref[keep], rtol=1e-8,
+                               atol=1e-8 * np.abs(ref).max())
+    # the decoupled solid nodes return their right-hand side (zero here)
+    assert np.abs(x[~active]).max() <= 1e-12
+
+
+def test_masked_hierarchy_is_galerkin_and_keeps_the_smoother_bound():
+    shape = (13, 10)
+    cells = hs.fluid_cells(_disc_fluid(shape, (4.5, 6.0), 2.6))
+    hier = multigrid.masked_grid_hierarchy(cells, max_coarse=4)
+    for lvl in range(len(hier.K) - 1):
+        P = hier.prolongation(lvl)
+        ref = (P.T @ hier.stiffness(lvl) @ P).toarray()
+        assert np.abs(hier.K[lvl + 1].toarray() - ref).max() <= 1e-13
+        X = np.random.default_rng(lvl).normal(size=(P.shape[0], 2))
+        np.testing.assert_allclose(hier.restrict(lvl, X), P.T @ X, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(hier.prolong(lvl, X[:P.shape[1]]), P @ X[:P.shape[1]])
+        Kc = hier.K[lvl + 1].toarray()
+        assert np.abs(Kc.sum(axis=1)).max() <= 1e-13  # zero row sums: spectrum bound holds
+        assert (Kc - np.diag(np.diag(Kc))).max() <= 1e-15
+
+
+def test_vcycle_with_cut_regulariser_is_spd_and_iterations_stay_bounded():
+    its = []
+    for n in (32, 64, 128):
+        shape = (n, n)
+        fluid = _disc_fluid(shape, (0.4 * n, 0.5 * n), 0.2 * n)
+        mg = multigrid.GridMultigrid(shape, [5e-3, 5e-3], cell_weights=hs.fluid_cells(fluid))
+        rng = np.random.default_rng(5)
+        g = rng.normal(size=(n * n, 2)) * 0.3
+        m = grid.lumped_mass(shape) * (rng.random(n * n) < 0.5) * fluid.ravel()
+        mg.update((g[:, :, None] * g[:, None, :]) * m[:, None, None])
+        x_true = rng.normal(size=(n * n, 2)) * mg.hierarchy.active[0][:, None]
+        x, info = mg.solve(mg.apply(x_true), rtol=1e-8, maxiter=200)
+        assert info.converged
+        its.append(info.iterations)
+        if n == 32:
+            B = np.column_stack([mg.preconditioner.matvec(e) for e in np.eye(2 * n * n)])
+            assert np.abs(B - B.T).max() <= 1e-10 * np.abs(B).max()
+            assert np.linalg.eigvalsh(0.5 * (B + B.T)).min() > 0
+    assert its[-1] <= its[0] + 6, its
+
+
+class _Cylinder(AnalyticFlow):
+    """Potential flow past a static cylinder (slip at its wall), zero inside."""
+
+    def __init__(self, center, radius, speed):
+        self.center, self.radius, self.speed = center, radius, speed
+
+    def velocity(self, x, y):
+        z = (np.asarray(x, float) - self.center[0]) + 1j * (np.asarray(y, float) - self.center[1])
+        inside = np.abs(z) < self.radius
+        w = self.speed * (1.0 - self.radius**2 / np.where(inside, 1.0, z) ** 2)
+        w = np.where(inside, 0.0, w)
+        return w.real, -w.imag
+
+
+def test_a_correct_mask_lowers_the_error_beside_a_static_textured_body():
+    """Ground truth: 96² pair, flow past a static particle-textured cylinder (seed 7).
+
+    Measured (seeds 7 / 8 / 9): mean endpoint error 0.127 / 0.125 / 0.147 px
+    without the mask; with it 0.135 / 0.144 / 0.141 px when the mask only
+    removed the data term (worse), 0.112 / 0.116 / 0.111 px with the cut
+    regulariser and the masked pyramid; within 12 px of the body (seed 7)
+    0.358 px without, 0.387 px data-only, 0.301 px now.
+    """
+    size = 96
+    flow = _Cylinder((0.45 * size, 0.5 * size), 0.15 * size, 3.0)
+    p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, diameter_std=0.5, noise=2.0,
+                      seed=7)
+    fluid = _disc_fluid(p.u.shape, flow.center, flow.radius)
+    sel = fluid.copy()
+    sel[:8], sel[-8:], sel[:, :8], sel[:, -8:] = False, False, False, False
+    f0 = ff.estimate(p.im1, p.im2)
+    fm = ff.estimate(p.im1, p.im2, mask=fluid)
+    e0 = np.hypot(f0.u - p.u, f0.v - p.v)
+    em = np.hypot(fm.u - p.u, fm.v - p.v)
+    assert em[sel].mean() < 0.95 * e0[sel].mean(), (em[sel].mean(), e0[sel].mean())
+    from scipy import ndimage
+    near = sel & (ndimage.distance_transform_edt(fluid) <= 12)
+    assert em[near].mean() < 0.92 * e0[near].mean(), (em[near].mean(), e0[near].mean())
+    # inside the body: no NaN, the nearest fluid values (the result stays plottable/exportable)
+    assert np.all(np.isfinite(fm.u)) and np.all(np.isfinite(fm.v))
+    assert fm.mask is not None and not fm.mask[48, 43]
+
+
+def test_fluid_cells_and_fill():
+    f = np.ones((6, 7), bool)
+    assert hs.fluid_cells(None) is None and hs.fluid_cells(f) is None
+    f[2, 3] = False
+    cells = hs.fluid_cells(f)
+    assert cells.shape == (5, 6) and cells.sum() == 30 - 4
+    assert hs.fluid_cells(np.zeros((6, 7), bool)) is None
+    act = np.zeros((4, 5), bool)
+    act[:, :2] = True
+    idx = hs.nearest_fill_index(act)
+    assert idx.reshape(4, 5)[1, 4] == 1 * 5 + 1 and idx.reshape(4, 5)[2, 0] == 2 * 5
+
+
+def test_masked_pyramid_and_normalisation_keep_the_body_out_of_the_fluid():
+    rng = np.random.default_rng(3)
+    img = rng.random((64, 64))
+    fluid = _disc_fluid(img.shape, (32, 32), 12)
+    levels = 3
+    fl = c2f._fluid_pyramid(fluid, levels)
+    bright = img.copy()
+    bright[~fluid] += 50.0  # a bright, static body
+    a = c2f._build_pyramid(img, levels, fl)
+    b = c2f._build_pyramid(bright, levels, fl)
+    for lev in range(levels):
+        np.testing.assert_allclose(a[lev][fl[lev]], b[lev][fl[lev]], atol=1e-12)
+    na = c2f.masked_contrast(a[1], fl[1], 4.0, scale=0.3)
+    nb = c2f.masked_contrast(b[1], fl[1], 4.0, scale=0.3)
+    np.testing.assert_allclose(na[fl[1]], nb[fl[1]], atol=1e-12)
+    # an all-fluid mask is no mask: bit-identical to the unmasked estimate
+    p = syn.make_pair((48, 48), lambda x, y: (1.0 + 0 * x, 0.5 + 0 * y), ppp=0.05, seed=2)
+    f0 = ff.estimate(p.im1, p.im2)
+    f1 = ff.estimate(p.im1, p.im2, mask=np.ones((48, 48), bool))
+    np.testing.assert_array_equal(f0.u, f1.u)
+
+
+def test_bad_cell_weights():
+    with pytest.raises(ValueError, match="cell_weights"):
+        multigrid.GridMultigrid((8, 8), [1.0], cell_weights=np.ones((8, 8)))
+    with pytest.raises(ValueError, match="non-negative"):
+        multigrid.cell_stiffness(-np.ones((3, 3)))
