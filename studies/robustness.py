@@ -227,6 +227,103 @@ def confidence_checks(*, size=256, seed=1400) -> dict:
     return out
 
 
+def quenot_truth(u1: np.ndarray, v1: np.ndarray, intervals: int, *, steps: int = 16):
+    """Displacement over ``intervals`` frame intervals from the frame-1 pixel centres.
+
+    The Quénot truth ``vitvue.uwo`` is a steady Eulerian field (px per frame
+    interval); trajectories are integrated through it with RK4 (bilinear
+    interpolation, ``steps`` substeps per interval).  For frames k → k+2
+    this differs from ``2 u`` by 0.024 px on average over the fluid.
+    """
+    from scipy import ndimage
+
+    h, w = u1.shape
+    y0, x0 = np.mgrid[0:h, 0:w].astype(float)
+
+    def vel(x, y):
+        c = np.array([y, x])
+        return (ndimage.map_coordinates(u1, c, order=1, mode="nearest"),
+                ndimage.map_coordinates(v1, c, order=1, mode="nearest"))
+
+    x, y = x0.copy(), y0.copy()
+    dt = 1.0 / steps
+    for _ in range(intervals * steps):
+        a = vel(x, y)
+        b = vel(x + 0.5 * dt * a[0], y + 0.5 * dt * a[1])
+        c = vel(x + 0.5 * dt * b[0], y + 0.5 * dt * b[1])
+        d = vel(x + dt * c[0], y + dt * c[1])
+        x = x + dt / 6 * (a[0] + 2 * b[0] + 2 * c[0] + d[0])
+        y = y + dt / 6 * (a[1] + 2 * b[1] + 2 * c[1] + d[1])
+    return x - x0, y - y0
+
+
+#: estimates compared in the masks section (the fluid mask passed or not)
+MASK_METHODS = {
+    "femflow default, no mask": dict(),
+    "femflow default, fluid mask": dict(mask=True),
+    "fluid mask, boundary=\"no-slip\"": dict(mask=True, boundary="no-slip"),
+    "warps=\"auto\", no mask": dict(warps="auto"),
+    "warps=\"auto\", fluid mask": dict(warps="auto", mask=True),
+}
+
+
+def _mask_rows(im1, im2, fluid, ut, vt, sel, *, peers: bool, methods=None) -> dict:
+    methods = MASK_METHODS if methods is None else methods
+    out = {}
+    for name, kw in methods.items():
+        kw = dict(kw)
+        if kw.pop("mask", False):
+            kw["mask"] = fluid
+        f, t = _estimate(im1, im2, **kw)
+        out[name] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t)
+    if peers:
+        o = _openpiv(im1, im2)
+        if o is not None:
+            out["OpenPIV windef"] = dict(epe=_epe(*o, ut, vt, sel))
+    return out
+
+
+def masks_quenot(variants=("perfect", "noise10", "mixed10"), *, peers: bool = True) -> dict:
+    """Quénot two-cylinder pairs at one and two frame intervals, with and without the mask.
+
+    Frames 1 → 2 (Table 4.2's pair, ≈ 13.5 px) and 1 → 3 (twice the motion,
+    up to 27 px, the issue's large-motion case); truth by
+    :func:`quenot_truth` on the frame-1 grid, error over the fluid minus an
+    8-px border.  The coarse-level mask margin was chosen on ``perfect``
+    1 → 3; the other variants are held out.
+    """
+    from femflow import datasets
+
+    rows = {}
+    for var in variants:
+        base = datasets.quenot_cylinders(var, frames=(1, 2))
+        sel = base.mask & interior(base.mask.shape)
+        for k in (1, 2):
+            p = datasets.quenot_cylinders(var, frames=(1, 1 + k))
+            ut, vt = quenot_truth(base.u, base.v, k)
+            rows[f"{var}, frames 1→{1 + k}"] = _mask_rows(p.im1, p.im2, base.mask, ut, vt, sel,
+                                                      peers=peers)
+    return rows
+
+
+def masks_synthetic(*, size=256, speeds=(4.0, 8.0, 12.0), seed=1600, peers: bool = True) -> dict:
+    """Potential flow past a static, particle-textured cylinder (slip at its wall).
+
+    Far-field speed U = ``speeds`` (px/frame; 2U beside the cylinder), radius
+    0.15·size, 2 % noise; seeds ``seed + k`` were never used to choose a default.
+    """
+    rows = {}
+    for k, s in enumerate(speeds):
+        flow = CylinderPotential(center=(0.45 * size, 0.5 * size), radius=0.15 * size, speed=s)
+        p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                          noise=2.0, seed=seed + k)
+        fluid = flow.mask(p.u.shape)
+        sel = fluid & interior(fluid.shape, 8 + int(2 * s))
+        rows[f"U = {s:g} px (max {2 * s:g} px)"] = _mask_rows(p.im1, p.im2, fluid, p.u, p.v, sel,
+                                                              peers=peers)
+    return rows
+
+
 def real_recordings(names=None, *, crop: int = 512) -> dict:
     """Default dense estimate vs femflow's cross-correlation on real pairs (no truth)."""
     from femflow import datasets
@@ -304,8 +401,39 @@ def to_markdown(res: dict) -> str:
     return "\n".join(out)
 
 
+MARK_MASKS = "robustness-masks"
+
+
+def run_masks(*, size: int = 256, peers: bool = True, quenot: bool = True) -> dict:
+    """The masks section alone (``python studies/robustness.py masks``)."""
+    res = {"synthetic": masks_synthetic(size=size, peers=peers)}
+    if quenot:
+        from femflow import datasets
+        if datasets.data_root(required=False) is not None:
+            res["quenot"] = masks_quenot(peers=peers)
+    return res
+
+
+def masks_markdown(res: dict) -> str:
+    out = []
+    for key, title in (("quenot", "Quénot two-cylinder pairs (cyl10), frame-1 grid, fluid minus "
+                                  "an 8-px border"),
+                       ("synthetic", "Flow past a static textured cylinder (potential flow, 256², "
+                                     "seeds 1600+)")):
+        if key not in res:
+            continue
+        out += [f"**{title}** — mean endpoint error (px)", ""]
+        out += _table(res[key], "pair") + [""]
+    return "\n".join(out)
+
+
 if __name__ == "__main__":
-    result = run()
     doc = Path(__file__).resolve().parents[1] / "docs" / "robustness.md"
-    write_section(doc, MARK, to_markdown(result))
-    print(to_markdown(result))
+    if sys.argv[1:] == ["masks"]:
+        result = run_masks()
+        write_section(doc, MARK_MASKS, masks_markdown(result))
+        print(masks_markdown(result))
+    else:
+        result = run()
+        write_section(doc, MARK, to_markdown(result))
+        print(to_markdown(result))

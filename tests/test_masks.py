@@ -198,3 +198,32 @@ def test_bad_cell_weights():
         multigrid.GridMultigrid((8, 8), [1.0], cell_weights=np.ones((8, 8)))
     with pytest.raises(ValueError, match="non-negative"):
         multigrid.cell_stiffness(-np.ones((3, 3)))
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_masks_study_small():
+    """Small version of the robustness study's masks section (docs/robustness.md)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
+    import robustness
+
+    rows = robustness.masks_synthetic(size=96, speeds=(3.0,), seed=9, peers=False)
+    row = rows["U = 3 px (max 6 px)"]
+    assert row["femflow default, fluid mask"]["epe"] < row["femflow default, no mask"]["epe"]
+    assert "Flow past a static" in robustness.masks_markdown({"synthetic": rows})
+
+
+def test_no_slip_holds_the_body_at_rest_and_bad_boundary():
+    size = 64
+    flow = _Cylinder((0.45 * size, 0.5 * size), 0.15 * size, 2.0)
+    p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, seed=4)
+    fluid = _disc_fluid(p.u.shape, flow.center, flow.radius)
+    f = ff.estimate(p.im1, p.im2, mask=fluid, boundary="no-slip")
+    from scipy import ndimage
+    deep = ndimage.binary_erosion(~fluid, iterations=3)
+    assert np.abs(np.hypot(f.u, f.v)[deep]).max() < 0.05
+    assert f.info["options"]["boundary"] == "no-slip"
+    with pytest.raises(ValueError, match="boundary"):
+        ff.estimate(p.im1, p.im2, mask=fluid, boundary="slip")

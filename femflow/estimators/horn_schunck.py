@@ -26,6 +26,12 @@ The cut stiffness has its own Galerkin hierarchy
 pyramid level from that level's reduced mask).  Pixels of no fluid cell
 take the value of the nearest fluid pixel, at every level (what the next
 level's prolongation and warps see) and in the result.
+
+``boundary="no-slip"`` holds the bodies at rest on the finest level instead
+(the regulariser uncut there, the body pixels pulled to u = 0 with weight
+:data:`NO_SLIP_WEIGHT`): a static wall with a resolved viscous boundary
+layer.  The coarse levels stay cut (at rest there, a body drags the fast
+flow beside it, which is what the cut avoids).
 """
 
 from __future__ import annotations
@@ -52,6 +58,11 @@ __all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "fluid_cell
 DEFAULT_SMOOTHNESS = 5e-3
 #: thesis §4.1.4: μ = 10
 DEFAULT_BRIGHTNESS = 10.0
+#: weight per pixel (× lumped mass) of u = 0 on the bodies with ``boundary="no-slip"``
+#: (200 λ: measured on the Quénot pair 1→2, 0.1 gives the same 0.064 px)
+NO_SLIP_WEIGHT = 1.0
+#: conditions at the edge of the fluid mask
+BOUNDARIES = ("natural", "no-slip")
 
 
 def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
@@ -140,6 +151,7 @@ class HornSchunckSolver:
     rtol: float = 1e-3
     maxiter: int = 400
     integration: float | None = None
+    boundary: str = "natural"
 
     @property
     def components(self) -> int:
@@ -148,9 +160,12 @@ class HornSchunckSolver:
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
         c = self.components
+        at_rest = None  # no-slip: the bodies of the finest level are held at u = 0
+        if lin.fluid is not None and self.boundary == "no-slip" and lin.level == 0:
+            at_rest = ~lin.fluid.ravel()
         if "mg" not in cache:
             w = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
-            cells = fluid_cells(lin.fluid)
+            cells = fluid_cells(None if at_rest is not None else lin.fluid)
             cache["mg"] = multigrid.GridMultigrid(shape, w, cell_weights=cells)
             cache["fill"] = None if cells is None else \
                 nearest_fill_index(cache["mg"].hierarchy.active[0].reshape(shape))
@@ -161,6 +176,11 @@ class HornSchunckSolver:
             weight = weight * mg.hierarchy.active[0]
         blocks, rhs = pointwise_data_blocks(lin, weight, c == 3, self.integration)
         del weight
+        if at_rest is not None:
+            pull = NO_SLIP_WEIGHT * fgrid.lumped_mass(shape)[at_rest]
+            blocks[at_rest, 0, 0] += pull
+            blocks[at_rest, 1, 1] += pull
+            rhs[at_rest, :2] = 0.0
         mg.update(blocks)  # only the pointwise blocks change between linearisations
         del blocks
         x0 = np.empty((shape[0] * shape[1], c))
@@ -209,6 +229,7 @@ def estimate(
     initial: dict | None = None,
     normalise: float | None = DEFAULT_NORMALISE,
     integration: float | None = None,
+    boundary: str = "natural",
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -218,7 +239,10 @@ def estimate(
     im1, im2 : (H, W) float
         Frames jointly scaled to [0, 1] (done by :func:`femflow.estimate`).
     mask : (H, W) bool, optional
-        True = fluid; no data term elsewhere (the regulariser fills in).
+        True = fluid.  The bodies (False) carry no data term and the
+        regulariser is cut at them (no smoothing across a body, a natural
+        boundary at its edge); the result there is the nearest fluid value
+        (``flow.mask`` marks it).
     smoothness : float
         λ (thesis 5·10⁻³).
     brightness : float or None
@@ -253,6 +277,12 @@ def estimate(
         σ_ρ (px) of the local integration of the data term (combined
         local–global, :func:`pointwise_data_blocks`); ``None`` = pointwise
         (thesis).
+    boundary : {"natural", "no-slip"}
+        Condition at the edge of ``mask``: ``"natural"`` (default) leaves the
+        fluid free at the body (slip, or a boundary layer thinner than the
+        pixels resolve); ``"no-slip"`` holds static bodies at rest on the
+        finest level (a resolved viscous boundary layer; measured in
+        docs/robustness.md).
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -267,7 +297,9 @@ def estimate(
     check_positive(rtol, "rtol")
     if max_displacement is not None:
         check_positive(max_displacement, "max_displacement")
-    solver = HornSchunckSolver(smoothness=float(smoothness),
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+    solver = HornSchunckSolver(boundary=boundary, smoothness=float(smoothness),
                                brightness=None if brightness is None else float(brightness),
                                rtol=float(rtol), maxiter=int(maxiter),
                                integration=None if not integration else float(integration))
@@ -281,5 +313,6 @@ def estimate(
     options = dict(smoothness=smoothness, brightness=brightness, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
-                   maxiter=maxiter, normalise=normalise, integration=integration)
+                   maxiter=maxiter, normalise=normalise, integration=integration,
+                   boundary=boundary)
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
