@@ -16,7 +16,13 @@ Pyramid × scale space × symmetric warping:
    regulariser acts on the total field, never on the increment.
 4. Pixels whose warped samples leave the image (Ω₀) carry no data term;
    nor do pixels whose samples fall in (or within the derivative filters'
-   reach of) a masked solid body — the regulariser fills in there.
+   reach of) a masked solid body — the regulariser fills in there.  With a
+   fluid mask the fluid and the bodies are kept apart at every level: the
+   pyramid reduces them separately and the contrast normalisation averages
+   over each alone (a static, textured body would otherwise bleed into the
+   fluid beside it on the coarse levels), and each linearisation hands the
+   method that level's fluid pixels (:attr:`Linearisation.fluid`), so the
+   regulariser can be cut at the bodies (Horn–Schunck does).
 5. Finally the midpoint field is moved to the frame-1 grid (back-warp):
    each vector is placed at ``x − u/2`` and interpolated back to the pixel
    centres through a Delaunay triangulation of the moved positions (§4.1.2).
@@ -36,6 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from .._validate import as_mask
 from ..flow import Flow
 from ..imaging import filters, pyramid
 from ..imaging.warp import SplineWarper, warp
@@ -73,6 +80,9 @@ class Linearisation:
         Pyramid level, 0 = finest.
     cutoff : float
         Scale-space cut-off frequency of the pre-filter (π = none).
+    fluid : (h, w) bool or None
+        The user's fluid mask at this level (reduced with the pyramid, > 0.5),
+        ``None`` without a mask: where a method may cut its regulariser.
     """
 
     Ix: np.ndarray
@@ -83,6 +93,7 @@ class Linearisation:
     v0: np.ndarray
     level: int
     cutoff: float
+    fluid: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -134,6 +145,12 @@ SolveLevel = Callable[[Linearisation, dict, dict], tuple[dict, dict]]
 
 #: pixels this close to a masked body lose their data term (derivative filter radius)
 MASK_MARGIN = 2
+#: the same margin on the coarser pyramid levels (px of the level).  Their frames are reduced
+#: and normalised with the fluid and the bodies apart, so no body texture reaches the fluid;
+#: measured on the Quénot two-cylinder pair at twice its motion (frames 1→3, fluid mask):
+#: 0.77 px mean error with 0, 0.82 px with 1, 1.88 px with 2 (a 2-px band of a 1/16 level is
+#: 32 px of the image: it took the data out of the wake between the cylinders)
+COARSE_MASK_MARGIN = 0
 #: fewest pixels at the maximum gray value that count as saturation
 SATURATION_MIN_PIXELS = 8
 #: saturated pixels also take this many neighbouring pixels out of the finest data term
@@ -143,8 +160,57 @@ SATURATION_MIN_PIXELS = 8
 SATURATION_MARGIN = 0
 
 
-def _reduce_mask(mask: np.ndarray | None, levels: int) -> list[np.ndarray | None]:
-    """Data support per level: the mask reduced, minus the filters' reach into the body."""
+def _build_pyramid(image: np.ndarray, levels: int, fluid: list) -> list[np.ndarray]:
+    """Image pyramid; with a mask the fluid and the bodies are reduced apart.
+
+    A coarse fluid pixel averages fine fluid pixels only (normalised
+    convolution with the pyramid filter), a body pixel body pixels: the
+    static texture of a body does not bleed into the fluid beside it.
+    """
+    if fluid[0] is None:
+        return pyramid.build_pyramid(image, levels)
+    out = [np.asarray(image, dtype=np.float64)]
+    for lev in range(levels - 1):
+        a = out[-1]
+        w = fluid[lev].astype(np.float64)
+        coarse = np.empty(fluid[lev + 1].shape)
+        for wt, region in ((w, fluid[lev + 1]), (1.0 - w, ~fluid[lev + 1])):
+            num = pyramid.reduce(a * wt)
+            den = pyramid.reduce(wt)
+            plain = pyramid.reduce(a) if not np.all(den[region] > 1e-6) else None
+            val = num / np.maximum(den, 1e-12)
+            if plain is not None:
+                val = np.where(den > 1e-6, val, plain)
+            coarse[region] = val[region]
+        out.append(coarse)
+    return out
+
+
+def masked_contrast(image: np.ndarray, fluid: np.ndarray, sigma: float, *,
+                    scale: float) -> np.ndarray:
+    """:func:`~femflow.imaging.filters.local_contrast` of the fluid and the bodies apart.
+
+    The local mean and standard deviation of a fluid pixel are Gaussian
+    averages over fluid pixels only (normalised convolution), and those of a
+    body pixel over body pixels only: a bright or strongly textured static
+    body does not dim the particles beside it, nor their contrast its texture.
+    """
+    a = np.asarray(image, dtype=np.float64)
+    out = np.zeros_like(a)
+    floor2 = (filters.CONTRAST_FLOOR * scale) ** 2
+    for region in (fluid, ~fluid):
+        if not region.any():
+            continue
+        w = region.astype(np.float64)
+        g = np.maximum(ndimage.gaussian_filter(w, sigma, mode="mirror"), 1e-12)
+        high = a - ndimage.gaussian_filter(a * w, sigma, mode="mirror") / g
+        local = ndimage.gaussian_filter(high * high * w, sigma, mode="mirror") / g
+        out[region] = (high * (scale / np.sqrt(local + floor2)))[region]
+    return out
+
+
+def _fluid_pyramid(mask: np.ndarray | None, levels: int) -> list[np.ndarray | None]:
+    """The fluid mask per level: reduced with the image pyramid, fluid where > 0.5."""
     if mask is None:
         return [None] * levels
     out = []
@@ -152,8 +218,18 @@ def _reduce_mask(mask: np.ndarray | None, levels: int) -> list[np.ndarray | None
     for lev in range(levels):
         if lev:
             m = pyramid.reduce(m)
-        support = m > 0.5
-        out.append(ndimage.binary_erosion(support, iterations=MASK_MARGIN, border_value=1))
+        out.append(m > 0.5)
+    return out
+
+
+def _reduce_mask(fluid: list, levels: int) -> list[np.ndarray | None]:
+    """Data support per level: the level's fluid mask minus the filters' reach into the body."""
+    if fluid[0] is None:
+        return [None] * levels
+    out = []
+    for lev, f in enumerate(fluid):
+        margin = MASK_MARGIN if lev == 0 else COARSE_MASK_MARGIN
+        out.append(ndimage.binary_erosion(f, iterations=margin, border_value=1) if margin else f)
     return out
 
 
@@ -202,7 +278,9 @@ def coarse_to_fine(
     warp_tol : float
         Stopping tolerance of ``warps="auto"`` in px of the current level.
     mask : (H, W) bool, optional
-        True = fluid.
+        True = fluid.  Bodies (False) carry no data term, are reduced and
+        normalised apart from the fluid, and are handed to the method per
+        level (:attr:`Linearisation.fluid`).
     backwarp : bool
         Move the midpoint field to the frame-1 grid (§4.1.2).  ``False``
         returns the midpoint field (the thesis' "without back-warp" column).
@@ -253,10 +331,13 @@ def coarse_to_fine(
     cutoffs = filters.scale_space_cutoffs(scale_space) if scale_space else np.array([math.pi])
 
     t0 = time.perf_counter()
-    pyr1 = pyramid.build_pyramid(im1, levels)
-    pyr2 = pyramid.build_pyramid(im2, levels)
+    mask = as_mask(mask, shape)
+    # the fluid per level (an all-fluid mask is no mask)
+    fluid = _fluid_pyramid(None if mask is None or mask.all() else mask, levels)
+    pyr1 = _build_pyramid(im1, levels, fluid)
+    pyr2 = _build_pyramid(im2, levels, fluid)
     # data support per frame: the fluid mask minus saturated pixels (and the filters' reach)
-    mpyr = _reduce_mask(mask, levels)
+    mpyr = _reduce_mask(fluid, levels)
     mpyr1 = _with_saturation(mpyr, saturated(im1))
     mpyr2 = _with_saturation(mpyr, saturated(im2))
 
@@ -270,8 +351,12 @@ def coarse_to_fine(
             pyr1[level + 1] = pyr2[level + 1] = None  # coarser level done (memory)
         if normalise:
             sc = filters.contrast_scale(f1, f2, sigma=normalise)
-            f1 = filters.local_contrast(f1, normalise, scale=sc)
-            f2 = filters.local_contrast(f2, normalise, scale=sc)
+            if fluid[level] is None:
+                f1 = filters.local_contrast(f1, normalise, scale=sc)
+                f2 = filters.local_contrast(f2, normalise, scale=sc)
+            else:
+                f1 = masked_contrast(f1, fluid[level], normalise, scale=sc)
+                f2 = masked_contrast(f2, fluid[level], normalise, scale=sc)
         if state["u"].shape != f1.shape:
             state = _prolong_state(state, f1.shape)
         cache: dict = {}
@@ -284,7 +369,7 @@ def coarse_to_fine(
             del g2
             for k in range(max_warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr1[level], mpyr2[level],
-                                 level, cutoff, order)
+                                 level, cutoff, order, fluid[level])
                 if k == max_warps - 1:
                     d1 = d2 = None  # last warp of the step: free the splines before the solve
                 ts = time.perf_counter()
@@ -445,7 +530,8 @@ def _with_saturation(mpyr: list, sat: np.ndarray | None) -> list:
     return out
 
 
-def _linearise(d1, d2, u0, v0, mask1, mask2, level, cutoff, order) -> Linearisation:
+def _linearise(d1, d2, u0, v0, mask1, mask2, level, cutoff, order,
+               fluid=None) -> Linearisation:
     """Warp frames and their derivatives symmetrically and form Ix, Iy, It.
 
     ``mask1``, ``mask2`` are the level's data supports of frame 1 and frame 2
@@ -465,7 +551,7 @@ def _linearise(d1, d2, u0, v0, mask1, mask2, level, cutoff, order) -> Linearisat
     Iy = 0.5 * (y1 + y2)
     It = s2 - s1
     return Linearisation(Ix=Ix, Iy=Iy, It=It, valid=valid, u0=u0, v0=v0, level=level,
-                         cutoff=float(cutoff))
+                         cutoff=float(cutoff), fluid=fluid)
 
 
 _MAX_TRIANGLE_SPAN = 16

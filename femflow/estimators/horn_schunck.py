@@ -15,6 +15,23 @@ built for the pixel grid (:mod:`femflow.fem.multigrid`: 2×2 aggregates,
 exact Galerkin coarse operators, Chebyshev block-Jacobi smoothing with the
 pointwise blocks); its grid part is built once per level shape, and a new
 linearisation only replaces the data blocks.
+
+With a fluid mask Ω_f the energy is restricted to it: no data term outside
+(nor within the derivative filters' reach of a body), and the regulariser
+integrates over the fluid cells only — a cell (the square between four
+pixel centres) belongs to the fluid when its four corners do — so nothing
+is smoothed across a solid body and the mask edge is a natural boundary.
+The cut stiffness has its own Galerkin hierarchy
+(:func:`femflow.fem.multigrid.masked_grid_hierarchy`, built once per
+pyramid level from that level's reduced mask).  Pixels of no fluid cell
+take the value of the nearest fluid pixel, at every level (what the next
+level's prolongation and warps see) and in the result.
+
+``boundary="no-slip"`` holds the bodies at rest on the finest level instead
+(the regulariser uncut there, the body pixels pulled to u = 0 with weight
+:data:`NO_SLIP_WEIGHT`): a static wall with a resolved viscous boundary
+layer.  The coarse levels stay cut (at rest there, a body drags the fast
+flow beside it, which is what the cut avoids).
 """
 
 from __future__ import annotations
@@ -34,13 +51,18 @@ from .coarse_to_fine import DEFAULT_NORMALISE, Linearisation, coarse_to_fine
 
 log = logging.getLogger(__name__)
 
-__all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "DEFAULT_SMOOTHNESS",
-           "DEFAULT_BRIGHTNESS"]
+__all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "fluid_cells",
+           "nearest_fill_index", "DEFAULT_SMOOTHNESS", "DEFAULT_BRIGHTNESS"]
 
 #: thesis §4.1.4: λ = 5·10⁻³ (gray values in [0, 1])
 DEFAULT_SMOOTHNESS = 5e-3
 #: thesis §4.1.4: μ = 10
 DEFAULT_BRIGHTNESS = 10.0
+#: weight per pixel (× lumped mass) of u = 0 on the bodies with ``boundary="no-slip"``
+#: (200 λ: measured on the Quénot pair 1→2, 0.1 gives the same 0.064 px)
+NO_SLIP_WEIGHT = 1.0
+#: conditions at the edge of the fluid mask
+BOUNDARIES = ("natural", "no-slip")
 
 
 def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
@@ -76,6 +98,31 @@ def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
     return blocks, rhs
 
 
+def fluid_cells(fluid: np.ndarray | None) -> np.ndarray | None:
+    """Cell weights ``(h-1, w-1)`` of the cut regulariser: 1 where all four corners are fluid.
+
+    ``None`` (the uncut regulariser) without a mask, when every cell is fluid,
+    or when no cell is (a level too coarse for the mask; logged).
+    """
+    if fluid is None:
+        return None
+    f = np.asarray(fluid, dtype=bool)
+    cells = f[:-1, :-1] & f[1:, :-1] & f[:-1, 1:] & f[1:, 1:]
+    if cells.all():
+        return None
+    if not cells.any():
+        log.info("no fluid cell on a %s level: the regulariser is not cut there", f.shape)
+        return None
+    return cells.astype(np.float64)
+
+
+def nearest_fill_index(active: np.ndarray) -> np.ndarray:
+    """Flat index of the nearest ``active`` pixel of every pixel (itself where active)."""
+    h, w = active.shape
+    r, c = ndimage.distance_transform_edt(~active, return_distances=False, return_indices=True)
+    return (r * w + c).ravel()
+
+
 @dataclass
 class HornSchunckSolver:
     """The per-level solve of H&S (+B) plugged into :func:`coarse_to_fine`.
@@ -104,6 +151,7 @@ class HornSchunckSolver:
     rtol: float = 1e-3
     maxiter: int = 400
     integration: float | None = None
+    boundary: str = "natural"
 
     @property
     def components(self) -> int:
@@ -112,14 +160,27 @@ class HornSchunckSolver:
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
         c = self.components
+        at_rest = None  # no-slip: the bodies of the finest level are held at u = 0
+        if lin.fluid is not None and self.boundary == "no-slip" and lin.level == 0:
+            at_rest = ~lin.fluid.ravel()
         if "mg" not in cache:
             w = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
-            cache["mg"] = multigrid.GridMultigrid(shape, w)
-        mg = cache["mg"]
+            cells = fluid_cells(None if at_rest is not None else lin.fluid)
+            cache["mg"] = multigrid.GridMultigrid(shape, w, cell_weights=cells)
+            cache["fill"] = None if cells is None else \
+                nearest_fill_index(cache["mg"].hierarchy.active[0].reshape(shape))
+        mg, fill = cache["mg"], cache["fill"]
         mg.release()  # the previous linearisation's blocks go before the new ones come
         weight = fgrid.lumped_mass(shape) * lin.valid.ravel()
+        if fill is not None:
+            weight = weight * mg.hierarchy.active[0]
         blocks, rhs = pointwise_data_blocks(lin, weight, c == 3, self.integration)
         del weight
+        if at_rest is not None:
+            pull = NO_SLIP_WEIGHT * fgrid.lumped_mass(shape)[at_rest]
+            blocks[at_rest, 0, 0] += pull
+            blocks[at_rest, 1, 1] += pull
+            rhs[at_rest, :2] = 0.0
         mg.update(blocks)  # only the pointwise blocks change between linearisations
         del blocks
         x0 = np.empty((shape[0] * shape[1], c))
@@ -127,9 +188,15 @@ class HornSchunckSolver:
         x0[:, 1] = state["v"].ravel()
         if c == 3:
             x0[:, 2] = state["b"].ravel() if "b" in state else 0.0
+        if fill is not None:  # decoupled nodes outside the fluid: rhs 0, solution 0
+            off = ~mg.hierarchy.active[0]
+            rhs[off] = 0.0
+            x0[off] = 0.0
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             x, info = mg.solve(rhs, x0=x0, rtol=self.rtol, maxiter=self.maxiter)
+        if fill is not None:
+            x = x[fill]
         out = dict(state)
         out["u"] = x[:, 0].reshape(shape)
         out["v"] = x[:, 1].reshape(shape)
@@ -162,6 +229,7 @@ def estimate(
     initial: dict | None = None,
     normalise: float | None = DEFAULT_NORMALISE,
     integration: float | None = None,
+    boundary: str = "natural",
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -171,7 +239,10 @@ def estimate(
     im1, im2 : (H, W) float
         Frames jointly scaled to [0, 1] (done by :func:`femflow.estimate`).
     mask : (H, W) bool, optional
-        True = fluid; no data term elsewhere (the regulariser fills in).
+        True = fluid.  The bodies (False) carry no data term and the
+        regulariser is cut at them (no smoothing across a body, a natural
+        boundary at its edge); the result there is the nearest fluid value
+        (``flow.mask`` marks it).
     smoothness : float
         λ (thesis 5·10⁻³).
     brightness : float or None
@@ -206,6 +277,12 @@ def estimate(
         σ_ρ (px) of the local integration of the data term (combined
         local–global, :func:`pointwise_data_blocks`); ``None`` = pointwise
         (thesis).
+    boundary : {"natural", "no-slip"}
+        Condition at the edge of ``mask``: ``"natural"`` (default) leaves the
+        fluid free at the body (slip, or a boundary layer thinner than the
+        pixels resolve); ``"no-slip"`` holds static bodies at rest on the
+        finest level (a resolved viscous boundary layer; measured in
+        docs/robustness.md).
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -220,7 +297,9 @@ def estimate(
     check_positive(rtol, "rtol")
     if max_displacement is not None:
         check_positive(max_displacement, "max_displacement")
-    solver = HornSchunckSolver(smoothness=float(smoothness),
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+    solver = HornSchunckSolver(boundary=boundary, smoothness=float(smoothness),
                                brightness=None if brightness is None else float(brightness),
                                rtol=float(rtol), maxiter=int(maxiter),
                                integration=None if not integration else float(integration))
@@ -234,5 +313,6 @@ def estimate(
     options = dict(smoothness=smoothness, brightness=brightness, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
-                   maxiter=maxiter, normalise=normalise, integration=integration)
+                   maxiter=maxiter, normalise=normalise, integration=integration,
+                   boundary=boundary)
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
