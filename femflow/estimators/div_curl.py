@@ -91,13 +91,11 @@ def nodal_div_curl(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return (ops.Bd @ x / m).reshape(shape), (ops.Bc @ x / m).reshape(shape)
 
 
-def _data(lin: Linearisation, ops_m: np.ndarray):
-    """Interleaved data-term block matrix, rhs, and the data-energy function (lumped quadrature)."""
-    shape = lin.shape
-    n = shape[0] * shape[1]
+def _data_blocks(lin: Linearisation, ops_m: np.ndarray):
+    """Data-term blocks ``(N, 2, 2)``, interleaved rhs and data-energy function (lumped)."""
+    n = lin.shape[0] * lin.shape[1]
     weight = ops_m * lin.valid.ravel()
     blocks, rhs = pointwise_data_blocks(lin, weight, False)
-    Dd = sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(2 * n, 2 * n)).tocsr()
     ix, iy = lin.Ix.ravel(), lin.Iy.ravel()
     r0 = (lin.Ix * lin.u0 + lin.Iy * lin.v0 - lin.It).ravel()
 
@@ -105,7 +103,29 @@ def _data(lin: Linearisation, ops_m: np.ndarray):
         x = x.reshape(n, 2)
         return float(np.sum(weight * (ix * x[:, 0] + iy * x[:, 1] - r0) ** 2))
 
-    return Dd, rhs.ravel(), energy
+    return blocks, rhs.ravel(), energy
+
+
+def _data(lin: Linearisation, ops_m: np.ndarray):
+    """Interleaved data-term block matrix, rhs, and the data-energy function (lumped quadrature)."""
+    n = lin.shape[0] * lin.shape[1]
+    blocks, rhs, energy = _data_blocks(lin, ops_m)
+    Dd = sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(2 * n, 2 * n)).tocsr()
+    return Dd, rhs, energy
+
+
+def schur_weight(coupling: float, smoothness: float, data: float) -> float:
+    """Weight w of the second-order preconditioner's ``data + w K ⊗ I`` (see SecondOrderSolver).
+
+    Eliminating ξ, ω from (5.6) leaves, for Fourier modes of wavenumber k far
+    from the border, the u-operator ``d + λμk⁴ / (λ + μk²)`` (d: data term):
+    fourth order where the data term does not dominate.  The second-order
+    ``d + w k²`` meets it where ``μk⁴ ≈ d``, i.e. ``w ≈ √(dμ)``; twice that
+    balances the mismatch over ``k ≤ π`` (CG iterations at 256² within 10 %
+    for w between √(dμ) and 3√(dμ), 1.8× more at w = λ); w never exceeds λ.
+    """
+    w = 2.0 * np.sqrt(max(float(data), 0.0) * smoothness)
+    return float(min(coupling, max(w, 1e-3 * coupling)))
 
 
 def _solve(A, b, x0, cache, key, rtol, maxiter, block_size, rebuild_ratio=2.0):
@@ -217,6 +237,7 @@ class SecondOrderSolver:
     rtol: float = 1e-6
     maxiter: int = 500
     scheme: str = "alternating"
+    preconditioner: str = "grid"
 
     def energy_parts(self, x, xi, om, ops, data_energy) -> dict:
         """Terms of E (5.6) at interleaved ``x`` and nodal ``ξ``, ``ω``."""
@@ -243,15 +264,26 @@ class SecondOrderSolver:
                 R = R + self.stabilisation * ops["Kv"]
             cache["Ru"] = R.tocsr()
             cache["S"] = (lam * ops["M"] + mu * ops["K"]).tocsr()
-        Dd, rhs_data, data_energy = _data(lin, ops["m"])
-        A = (cache["Ru"] + Dd).tocsr()
         S = cache["S"]
         x = np.stack([state["u"].ravel(), state["v"].ravel()], axis=1).ravel()
         xi = state.get("divergence", np.zeros(shape)).ravel().copy()
         om = state.get("vorticity", np.zeros(shape)).ravel().copy()
+        grid = self.scheme == "coupled" and self.preconditioner == "grid"
+        if grid:  # the data term stays a block diagonal: no assembled (u, v) matrix
+            if "gmg_u" in cache:
+                cache["gmg_u"].release()  # the previous blocks go before the new ones come
+            blocks, rhs_data, data_energy = _data_blocks(lin, ops["m"])
+        else:
+            Dd, rhs_data, data_energy = _data(lin, ops["m"])
+            A = (cache["Ru"] + Dd).tocsr()
         energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
         iters, converged, resid = 0, True, 0.0
-        if self.scheme == "coupled":
+        if grid:
+            x, xi, om, info = self._coupled_grid(blocks, rhs_data, x, xi, om, ops, cache)
+            del blocks
+            energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
+            iters, converged, resid = info.iterations, info.converged, info.residual
+        elif self.scheme == "coupled":
             x, xi, om, info = self._coupled(A, S, rhs_data, x, xi, om, ops, cache)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             iters, converged, resid = info.iterations, info.converged, info.residual
@@ -295,6 +327,66 @@ class SecondOrderSolver:
             converged &= i1.converged and i2.converged and i3.converged
             resid = max(resid, i1.residual, i2.residual, i3.residual)
         return x, xi, om, iters, converged, resid
+
+    def _coupled_grid(self, blocks, rhs_data, x, xi, om, ops, cache):
+        """CG on the joint (u, ξ, ω) system with the block-factorised grid preconditioner.
+
+        The joint Hessian is ``H = [[A, Bᵀ], [B, S ⊗ I]]`` with ``A = data + λ(D + C)
+        [+ εK ⊗ I]``, ``B = −λ[Bd; Bc]``, ``S = λM + μK``.  Its exact inverse is
+        ``Uᵀ diag(Σ⁻¹, S⁻¹) U`` with ``U = [[I, −Bᵀ S⁻¹], [0, I]]`` and the Schur
+        complement ``Σ = A − Bᵀ S⁻¹ B``.  The preconditioner keeps that
+        factorisation with two replacements: ``S⁻¹`` by its Jacobi inverse (S is
+        spectrally close to its diagonal, the scaled spectrum lies in ≈ [0.53, 1.41]
+        for λ/μ = 10) and ``Σ⁻¹`` by one V-cycle of the pixel-grid multigrid for
+        ``data + (w + ε) K ⊗ I`` (:func:`schur_weight`).  It is a congruence of an SPD
+        block diagonal, hence SPD; CG runs on the exact operator.
+        """
+        import scipy.sparse.linalg as spla
+
+        lam, n = self.coupling, ops["n"]
+        if "grid_B" not in cache:
+            B = (-lam * sp.vstack([ops["Bd"], ops["Bc"]])).tocsr()
+            cache["grid_B"], cache["grid_BT"] = B, B.T.tocsr()
+            cache["grid_sinv"] = np.tile(1.0 / cache["S"].diagonal(), 2)
+        B, BT, sinv = cache["grid_B"], cache["grid_BT"], cache["grid_sinv"]
+        Ru, S = cache["Ru"], cache["S"]
+        if "gmg_u" not in cache:  # w from the first linearisation of the level
+            m = ops["m"]
+            d = float(np.sum(blocks[:, 0, 0] + blocks[:, 1, 1]) / np.sum(m))
+            w = schur_weight(lam, self.smoothness, d) + self.stabilisation
+            cache["gmg_u"] = multigrid.GridMultigrid(ops["shape"], [w, w])
+            cache["schur_weight"] = w
+        g = cache["gmg_u"]
+        g.update(blocks)
+        idx = np.arange(n + 1)
+        Dm = sp.bsr_matrix((blocks, idx[:-1], idx), shape=(2 * n, 2 * n))
+
+        def matvec(z):
+            z = np.asarray(z).ravel()
+            xu, s = z[:2 * n], z[2 * n:]
+            out = np.empty_like(z)
+            out[:2 * n] = Ru @ xu
+            out[:2 * n] += Dm @ xu
+            out[:2 * n] += BT @ s
+            out[2 * n:] = B @ xu
+            out[2 * n:3 * n] += S @ s[:n]
+            out[3 * n:] += S @ s[n:]
+            return out
+
+        def prec(r):
+            r = np.asarray(r).ravel()
+            s2 = r[2 * n:] * sinv
+            y1 = g.vcycle((r[:2 * n] - BT @ s2).reshape(n, 2)).ravel()
+            return np.concatenate([y1, s2 - sinv * (B @ y1)])
+
+        H = spla.LinearOperator((4 * n, 4 * n), matvec=matvec, dtype=np.float64)
+        M = spla.LinearOperator((4 * n, 4 * n), matvec=prec, dtype=np.float64)
+        b = np.concatenate([rhs_data, np.zeros(2 * n)])
+        z0 = np.concatenate([x, xi, om])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            z, info = solvers.solve_spd(H, b, x0=z0, M=M, rtol=self.rtol, maxiter=self.maxiter)
+        return z[:2 * n], z[2 * n:3 * n], z[3 * n:], info
 
     def _coupled(self, A, S, rhs_data, x, xi, om, ops, cache):
         import scipy.sparse.linalg as spla
@@ -415,6 +507,7 @@ def estimate_second_order(
     smoothness: float = DEFAULT_SMOOTHNESS_2ND,
     alternations: int = 3,
     scheme: str = "coupled",
+    preconditioner: str = "grid",
     stabilisation: float = 0.0,
     levels: int | None = None,
     scale_space: int = 5,
@@ -469,9 +562,12 @@ def estimate_second_order(
         raise ValueError(f"alternations must be a positive integer, got {alternations!r}")
     if scheme not in ("alternating", "coupled"):
         raise ValueError(f"scheme must be 'alternating' or 'coupled', got {scheme!r}")
+    if preconditioner not in ("grid", "amg"):
+        raise ValueError(f"preconditioner must be 'grid' or 'amg', got {preconditioner!r}")
     _common_checks(levels, max_displacement, rtol)
     solver = SecondOrderSolver(coupling=float(coupling), smoothness=float(smoothness),
                                alternations=int(alternations), scheme=scheme,
+                               preconditioner=preconditioner,
                                stabilisation=float(stabilisation), rtol=float(rtol),
                                maxiter=int(maxiter))
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
@@ -483,7 +579,7 @@ def estimate_second_order(
     else:
         om, xi = res.state["vorticity"].copy(), res.state["divergence"].copy()
     options = dict(coupling=coupling, smoothness=smoothness, alternations=alternations,
-                   scheme=scheme,
+                   scheme=scheme, preconditioner=preconditioner,
                    stabilisation=stabilisation, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, rtol=rtol, maxiter=maxiter)
