@@ -162,6 +162,48 @@ def _level_ops(shape, cache):
     return cache["ops"]
 
 
+def _second_order_ops(shape, cache, lam: float, mu: float, eps: float) -> dict:
+    """Per-level matrices of the second-order system (5.6), built straight in interleaved order.
+
+    ``DC = D + C = K ⊗ I₂ + E`` (E: the u–v coupling of ``2∫det ∇u``, a border-only
+    term, ``E_uv = G_y ⊗ G_xᵀ − G_yᵀ ⊗ G_x``), ``B = −λ [Bd; Bc]`` with
+    ``Bd = [M_y ⊗ G_x, G_y ⊗ M_x]``, ``Bc = [−G_y ⊗ M_x, M_y ⊗ G_x]`` — the same
+    Kronecker factors as :func:`femflow.fem.forms.divcurl.grid_divcurl_operators`
+    (equal to it, tested), without its component-blocked copies.
+    """
+    if "so_ops" in cache:
+        return cache["so_ops"]
+    from ..fem.forms.divcurl import line_gradient
+
+    H, W = shape
+    n = H * W
+    g = fgrid.grid_operators(shape)
+    Ky, My = fgrid.line_operators(H)
+    Kx, Mx = fgrid.line_operators(W)
+    Gy, Gx = line_gradient(H), line_gradient(W)
+    kron = lambda a, b: sp.kron(a, b, format="csr")  # noqa: E731
+    E = kron(Gy, Gx.T) - kron(Gy.T, Gx)
+    E.eliminate_zeros()
+    up, lo = sp.csr_matrix(([1.0], ([0], [1])), (2, 2)), sp.csr_matrix(([1.0], ([1], [0])), (2, 2))
+    DC = (kron(g.K, sp.eye(2)) + kron(E, up) + kron(E.T, lo)).tocsr()
+    gx, gy = kron(My, Gx), kron(Gy, Mx)
+    cu, cv = sp.csr_matrix(np.array([[1.0, 0.0]])), sp.csr_matrix(np.array([[0.0, 1.0]]))
+    Bd = kron(gx, cu) + kron(gy, cv)
+    Bc = kron(-gy, cu) + kron(gx, cv)
+    B = (-lam * sp.vstack([Bd, Bc])).tocsr()
+    B.eliminate_zeros()
+    Ru = lam * DC
+    Kv = None
+    if eps > 0:
+        Kv = kron(g.K, sp.eye(2))
+        Ru = Ru + eps * Kv
+    S = (lam * g.M + mu * g.K).tocsr()
+    ops = dict(n=n, shape=tuple(shape), m=g.m_lumped, M=g.M, K=g.K, DC=DC, Kv=Kv, B=B,
+               BT=B.T.tocsr(), Ru=Ru.tocsr(), S=S, sinv=np.tile(1.0 / S.diagonal(), 2))
+    cache["so_ops"] = ops
+    return ops
+
+
 @dataclass
 class DivCurlSolver:
     """Per-level solve of first-order div-curl (5.4), plugged into :func:`coarse_to_fine`.
@@ -242,12 +284,13 @@ class SecondOrderSolver:
     def energy_parts(self, x, xi, om, ops, data_energy) -> dict:
         """Terms of E (5.6) at interleaved ``x`` and nodal ``ξ``, ``ω``."""
         lam, mu = self.coupling, self.smoothness
-        du, cu = ops["Bd"] @ x, ops["Bc"] @ x
-        # ∫(div u − ξ)² = xᵀDx − 2 ξᵀBd x + ξᵀMξ  (exact Q1 integrals)
-        cpl = (x @ (ops["D"] @ x) - 2 * xi @ du + xi @ (ops["M"] @ xi)
-               + x @ (ops["C"] @ x) - 2 * om @ cu + om @ (ops["M"] @ om))
+        s = np.concatenate([xi, om])
+        # λ∫(div u − ξ)² + (curl u − ω)² = λ xᵀ(D + C)x + 2 sᵀ B x + λ(ξᵀMξ + ωᵀMω)
+        # with B = −λ[Bd; Bc] (exact Q1 integrals)
+        cpl = (lam * (x @ (ops["DC"] @ x)) + 2 * (s @ (ops["B"] @ x))
+               + lam * (xi @ (ops["M"] @ xi) + om @ (ops["M"] @ om)))
         smo = xi @ (ops["K"] @ xi) + om @ (ops["K"] @ om)
-        parts = {"data": data_energy(x), "coupling": lam * float(cpl),
+        parts = {"data": data_energy(x), "coupling": float(cpl),
                  "smoothness": mu * float(smo)}
         if self.stabilisation > 0:
             parts["stabilisation"] = self.stabilisation * float(x @ (ops["Kv"] @ x))
@@ -257,14 +300,8 @@ class SecondOrderSolver:
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
         lam, mu = self.coupling, self.smoothness
-        ops = _level_ops(shape, cache)
-        if "Ru" not in cache:
-            R = lam * (ops["D"] + ops["C"])
-            if self.stabilisation > 0:
-                R = R + self.stabilisation * ops["Kv"]
-            cache["Ru"] = R.tocsr()
-            cache["S"] = (lam * ops["M"] + mu * ops["K"]).tocsr()
-        S = cache["S"]
+        ops = _second_order_ops(shape, cache, lam, mu, self.stabilisation)
+        S = ops["S"]
         x = np.stack([state["u"].ravel(), state["v"].ravel()], axis=1).ravel()
         xi = state.get("divergence", np.zeros(shape)).ravel().copy()
         om = state.get("vorticity", np.zeros(shape)).ravel().copy()
@@ -275,7 +312,7 @@ class SecondOrderSolver:
             blocks, rhs_data, data_energy = _data_blocks(lin, ops["m"])
         else:
             Dd, rhs_data, data_energy = _data(lin, ops["m"])
-            A = (cache["Ru"] + Dd).tocsr()
+            A = (ops["Ru"] + Dd).tocsr()
         energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
         iters, converged, resid = 0, True, 0.0
         if grid:
@@ -310,17 +347,16 @@ class SecondOrderSolver:
         return out, rec
 
     def _alternate(self, A, S, rhs_data, x, xi, om, ops, cache, data_energy, energies):
-        lam = self.coupling
+        n = ops["n"]
         iters, converged, resid = 0, True, 0.0
         for _ in range(int(self.alternations)):
             # (b) ξ- and ω-steps: (λM + μK) ξ = λ Bd u, (λM + μK) ω = λ Bc u
-            xi, i1 = _solve(S, lam * (ops["Bd"] @ x), xi, cache, "amg_s", self.rtol,
-                            self.maxiter, None)
-            om, i2 = _solve(S, lam * (ops["Bc"] @ x), om, cache, "amg_s", self.rtol,
-                            self.maxiter, None)
+            bs = -(ops["B"] @ x)  # λ Bd u, λ Bc u
+            xi, i1 = _solve(S, bs[:n], xi, cache, "amg_s", self.rtol, self.maxiter, None)
+            om, i2 = _solve(S, bs[n:], om, cache, "amg_s", self.rtol, self.maxiter, None)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             # (a) u-step: (data + λ(D + C)) u = data rhs + λ(Bdᵀ ξ + Bcᵀ ω)
-            b = rhs_data + lam * (ops["Bd"].T @ xi + ops["Bc"].T @ om)
+            b = rhs_data - ops["BT"] @ np.concatenate([xi, om])
             x, i3 = _solve(A, b, x, cache, "amg_u", self.rtol, self.maxiter, 2)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             iters += i1.iterations + i2.iterations + i3.iterations
@@ -344,12 +380,7 @@ class SecondOrderSolver:
         import scipy.sparse.linalg as spla
 
         lam, n = self.coupling, ops["n"]
-        if "grid_B" not in cache:
-            B = (-lam * sp.vstack([ops["Bd"], ops["Bc"]])).tocsr()
-            cache["grid_B"], cache["grid_BT"] = B, B.T.tocsr()
-            cache["grid_sinv"] = np.tile(1.0 / cache["S"].diagonal(), 2)
-        B, BT, sinv = cache["grid_B"], cache["grid_BT"], cache["grid_sinv"]
-        Ru, S = cache["Ru"], cache["S"]
+        B, BT, sinv, Ru, S = ops["B"], ops["BT"], ops["sinv"], ops["Ru"], ops["S"]
         if "gmg_u" not in cache:  # w from the first linearisation of the level
             m = ops["m"]
             d = float(np.sum(blocks[:, 0, 0] + blocks[:, 1, 1]) / np.sum(m))
@@ -393,9 +424,7 @@ class SecondOrderSolver:
 
         lam = self.coupling
         n = ops["n"]
-        full = sp.bmat([[A, -lam * ops["Bd"].T, -lam * ops["Bc"].T],
-                        [-lam * ops["Bd"], S, None], [-lam * ops["Bc"], None, S]],
-                       format="csr")
+        full = sp.bmat([[A, ops["BT"]], [ops["B"], sp.block_diag([S, S])]], format="csr")
         # block-diagonal preconditioner: AMG on the u-block (the Q1 div² + curl² operator has
         # no K ⊗ I structure: replacing it by λK ⊗ I in a grid multigrid cost 30× more CG
         # iterations) and the pixel-grid multigrid (fem.multigrid) on the (ξ, ω) block
