@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import logging
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -58,6 +58,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["estimate_div_curl", "estimate_second_order", "DivCurlSolver", "SecondOrderSolver",
            "DEFAULT_ALPHA", "DEFAULT_BETA", "DEFAULT_COUPLING", "DEFAULT_SMOOTHNESS_2ND",
+           "DEFAULT_RTOL_2ND", "DEFAULT_COARSE_RTOL_2ND", "schur_weight",
            "interleave", "nodal_div_curl"]
 
 #: first-order defaults: α ≫ β (2-D projections of incompressible flows have small div)
@@ -66,6 +67,9 @@ DEFAULT_BETA = 2e-3
 #: second-order defaults (λ, μ of eq. 5.6), ratio λ/μ = 10 as the thesis' λ₁/λ₂
 DEFAULT_COUPLING = 0.1
 DEFAULT_SMOOTHNESS_2ND = 1e-2
+#: second-order CG tolerances: finest level, coarser levels (docs/turbulence.md, "Cost")
+DEFAULT_RTOL_2ND = 3e-3
+DEFAULT_COARSE_RTOL_2ND = 3e-2
 
 
 def interleave(A: sp.spmatrix, n: int) -> sp.csr_matrix:
@@ -263,23 +267,32 @@ class SecondOrderSolver:
     stabilisation : float
         ε of an optional ``ε ∫|∇u|²`` term (0 = pure eq. 5.6).
     rtol, maxiter : float, int
-        CG tolerance and iteration cap of each sub-solve.
+        CG tolerance and iteration cap of each sub-solve (finest pyramid level).
+    coarse_rtol : float or None
+        CG tolerance on the coarser pyramid levels (None = ``rtol``).
     scheme : {"alternating", "coupled"}
         ``"alternating"``: the thesis' block minimisation (ξ, ω)-step / u-step.
         ``"coupled"``: CG on the joint SPD system in (u, ξ, ω) (E is jointly
         quadratic at a linearisation), preconditioned by the block-diagonal AMG
         cycles of the alternating scheme's blocks; same minimiser, and CG also
         decreases E monotonically.
+    preconditioner : {"grid", "amg"}
+        Of the coupled scheme.  ``"grid"``: the block factorisation of
+        :meth:`_coupled_grid` with the pixel-grid multigrid
+        (:mod:`femflow.fem.multigrid`); ``"amg"``: the earlier block-diagonal
+        preconditioner (smoothed-aggregation AMG on the assembled u-block, grid
+        multigrid on the (ξ, ω) block) — same system, 3–6× slower.
     """
 
     coupling: float = DEFAULT_COUPLING
     smoothness: float = DEFAULT_SMOOTHNESS_2ND
     alternations: int = 3
     stabilisation: float = 0.0
-    rtol: float = 1e-6
+    rtol: float = DEFAULT_RTOL_2ND
     maxiter: int = 500
     scheme: str = "alternating"
     preconditioner: str = "grid"
+    coarse_rtol: float | None = None
 
     def energy_parts(self, x, xi, om, ops, data_energy) -> dict:
         """Terms of E (5.6) at interleaved ``x`` and nodal ``ξ``, ``ω``."""
@@ -298,6 +311,11 @@ class SecondOrderSolver:
         return parts
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
+        if lin.level > 0 and self.coarse_rtol is not None and self.coarse_rtol != self.rtol:
+            return replace(self, rtol=self.coarse_rtol)._step(lin, state, cache)
+        return self._step(lin, state, cache)
+
+    def _step(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
         lam, mu = self.coupling, self.smoothness
         ops = _second_order_ops(shape, cache, lam, mu, self.stabilisation)
@@ -543,7 +561,8 @@ def estimate_second_order(
     max_displacement: float | None = None,
     warps: int = 1,
     backwarp: bool = True,
-    rtol: float = 1e-6,
+    rtol: float = DEFAULT_RTOL_2ND,
+    coarse_rtol: float | None = DEFAULT_COARSE_RTOL_2ND,
     maxiter: int = 500,
     initial: dict | None = None,
     progress=None,
@@ -574,7 +593,15 @@ def estimate_second_order(
     levels, scale_space, max_displacement, warps, backwarp, initial, progress
         As for :func:`femflow.estimators.horn_schunck.estimate`.
     rtol, maxiter : float, int
-        CG tolerance and iteration cap of each sub-solve.
+        CG tolerance and iteration cap of each sub-solve on the finest level.
+        Each solve is one linearisation of the warping fixed point: 3·10⁻³ gave
+        the endpoint error of 10⁻⁶ within 0.3 % on the Cemagref-like pairs at
+        about a quarter of the CG iterations (docs/turbulence.md, "Cost").
+    coarse_rtol : float or None
+        CG tolerance on the coarser pyramid levels, whose field only starts the
+        next level (None = ``rtol``).
+    preconditioner : {"grid", "amg"}
+        Preconditioner of the coupled scheme (:class:`SecondOrderSolver`).
 
     Returns
     -------
@@ -594,10 +621,13 @@ def estimate_second_order(
     if preconditioner not in ("grid", "amg"):
         raise ValueError(f"preconditioner must be 'grid' or 'amg', got {preconditioner!r}")
     _common_checks(levels, max_displacement, rtol)
+    if coarse_rtol is not None:
+        check_positive(coarse_rtol, "coarse_rtol")
     solver = SecondOrderSolver(coupling=float(coupling), smoothness=float(smoothness),
                                alternations=int(alternations), scheme=scheme,
                                preconditioner=preconditioner,
                                stabilisation=float(stabilisation), rtol=float(rtol),
+                               coarse_rtol=None if coarse_rtol is None else float(coarse_rtol),
                                maxiter=int(maxiter))
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
@@ -611,6 +641,6 @@ def estimate_second_order(
                    scheme=scheme, preconditioner=preconditioner,
                    stabilisation=stabilisation, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
-                   backwarp=backwarp, rtol=rtol, maxiter=maxiter)
+                   backwarp=backwarp, rtol=rtol, coarse_rtol=coarse_rtol, maxiter=maxiter)
     return res.to_flow("second-order", options, mask=mask,
                        fields={"vorticity": om, "divergence": xi})
