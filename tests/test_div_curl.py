@@ -190,6 +190,10 @@ def test_bad_options():
         ff.estimate(im, im, method="second-order", scheme="joint")
     with pytest.raises(ValueError, match="coupling"):
         ff.estimate(im, im, method="second-order", coupling=0.0)
+    with pytest.raises(ValueError, match="preconditioner"):
+        ff.estimate(im, im, method="second-order", preconditioner="ilu")
+    with pytest.raises(ValueError, match="coarse_rtol"):
+        ff.estimate(im, im, method="second-order", coarse_rtol=-1.0)
 
 
 def test_interleave_roundtrip():
@@ -201,3 +205,93 @@ def test_interleave_roundtrip():
     for k in range(n):
         for c in range(2):
             assert np.allclose(Ai[2 * k + c, 1::2][:n], Ab[c * n + k, n:])
+
+
+# --------------------------------------------------------------------------------------------
+# second order: the grid-preconditioned coupled solver
+# --------------------------------------------------------------------------------------------
+def _linearisation(shape, seed):
+    from scipy import ndimage
+
+    from femflow.estimators.coarse_to_fine import Linearisation
+    rng = np.random.default_rng(seed)
+    smooth = lambda a: ndimage.gaussian_filter(a, 1.0)  # noqa: E731
+    Ix, Iy, It = (0.3 * smooth(rng.standard_normal(shape)) for _ in range(3))
+    valid = np.ones(shape, bool)
+    valid[:3, :5] = False  # a patch without data term
+    u0, v0 = rng.normal(0, 0.5, shape), rng.normal(0, 0.5, shape)
+    return Linearisation(Ix, Iy, It, valid, u0, v0, 0, np.pi)
+
+
+def test_second_order_matrices_equal_the_divcurl_forms():
+    import scipy.sparse as sp
+    for shape in ((5, 7), (6, 4)):
+        old = dcest._level_ops(shape, {})
+        new = dcest._second_order_ops(shape, {}, 0.3, 0.02, 0.0)
+        assert abs(new["DC"] - (old["D"] + old["C"])).max() == 0
+        assert abs(new["B"] + 0.3 * sp.vstack([old["Bd"], old["Bc"]])).max() == 0
+
+
+@pytest.mark.parametrize("stabilisation", [0.0, 1e-3])
+def test_grid_preconditioned_coupled_solve_is_the_assembled_minimiser(stabilisation):
+    # one linearisation: the grid-preconditioned CG, the AMG-preconditioned CG and a direct
+    # solve of the joint system assembled from the scikit-fem-verified div/curl matrices agree
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from femflow.fem import grid as fgrid
+    from femflow.fem.forms.divcurl import grid_divcurl_operators
+    shape, lam, mu = (23, 30), 0.1, 1e-2
+    lin = _linearisation(shape, 3)
+    n = shape[0] * shape[1]
+    state = {"u": np.zeros(shape), "v": np.zeros(shape)}
+    ops = grid_divcurl_operators(shape)
+    g = fgrid.grid_operators(shape)
+    perm = np.arange(2 * n).reshape(2, n).T.ravel()  # interleaved <- blocked
+    Dd, rhs, _ = dcest._data(lin, g.m_lumped)
+    Dd = Dd.toarray()[np.ix_(np.argsort(perm), np.argsort(perm))]  # back to blocked order
+    S = lam * g.M + mu * g.K
+    A = Dd + lam * (ops.D + ops.C) + stabilisation * sp.block_diag([g.K, g.K])
+    full = sp.bmat([[A, -lam * ops.Bd.T, -lam * ops.Bc.T], [-lam * ops.Bd, S, None],
+                    [-lam * ops.Bc, None, S]], format="csc")
+    b = np.concatenate([rhs[perm.argsort()], np.zeros(2 * n)])
+    z = spla.spsolve(full, b)
+    u_ref, v_ref = z[:n].reshape(shape), z[n:2 * n].reshape(shape)
+    xi_ref = z[2 * n:3 * n].reshape(shape)
+    scale = np.abs(z[:2 * n]).max()
+    for pc in ("grid", "amg"):
+        solver = dcest.SecondOrderSolver(coupling=lam, smoothness=mu, scheme="coupled",
+                                         preconditioner=pc, rtol=1e-11, maxiter=2000,
+                                         stabilisation=stabilisation)
+        out, rec = solver(lin, state, {})
+        assert rec["converged"], rec
+        assert np.abs(out["u"] - u_ref).max() < 1e-7 * scale
+        assert np.abs(out["v"] - v_ref).max() < 1e-7 * scale
+        assert np.abs(out["divergence"] - xi_ref).max() < 1e-7 * scale
+        assert rec["energy"][-1] < rec["energy"][0]
+
+
+def test_schur_weight():
+    assert dcest.schur_weight(0.1, 1e-2, 1e-2) == pytest.approx(2e-2)
+    assert dcest.schur_weight(0.1, 1e-2, 10.0) == 0.1  # never above λ
+    assert dcest.schur_weight(0.1, 1e-2, 0.0) == pytest.approx(1e-4)  # no data: floor
+
+
+def test_second_order_default_tolerances_keep_the_accuracy():
+    # ground truth: two vortices; the default (loose, coarse-level looser) CG tolerances give
+    # the endpoint error of a tight solve, and both are accurate
+    shape = (64, 64)
+    disp = _vortex_pair(shape, gamma=40.0, sep=16.0)
+    pair = make_pair(shape, disp, ppp=0.08, diameter=3.0, seed=21)
+    yy, xx = np.mgrid[0:64, 0:64].astype(float)
+    ut, vt = disp(xx, yy)
+    kw = dict(levels=2, scale_space=2, max_displacement=4)
+    sel = (slice(6, -6), slice(6, -6))
+    errs = {}
+    for name, opts in (("default", {}), ("tight", dict(rtol=1e-9, coarse_rtol=None,
+                                                       maxiter=3000))):
+        f = ff.estimate(pair.im1, pair.im2, method="second-order", **kw, **opts)
+        errs[name] = np.hypot(f.u - ut, f.v - vt)[sel].mean()
+        assert f.info["converged"]
+    assert errs["tight"] < 0.05, errs  # measured 0.038 px (H&S 0.052) at a mean speed 0.34 px
+    assert errs["default"] < 1.03 * errs["tight"], errs
