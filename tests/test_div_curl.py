@@ -227,9 +227,14 @@ def test_second_order_matrices_equal_the_divcurl_forms():
     import scipy.sparse as sp
     for shape in ((5, 7), (6, 4)):
         old = dcest._level_ops(shape, {})
-        new = dcest._second_order_ops(shape, {}, 0.3, 0.02, 0.0)
-        assert abs(new["DC"] - (old["D"] + old["C"])).max() == 0
-        assert abs(new["B"] + 0.3 * sp.vstack([old["Bd"], old["Bc"]])).max() == 0
+        for eps in (0.0, 0.05):
+            new = dcest._second_order_ops(shape, {}, 0.3, 0.02, eps)
+            Ru = 0.3 * (old["D"] + old["C"]) + eps * old["Kv"]
+            B = -0.3 * sp.vstack([old["Bd"], old["Bc"]])
+            assert abs(new["Ru"] - Ru).max() < 1e-15
+            assert abs(new["B"] - B).max() < 1e-15
+            assert abs(new["BT"] - B.T).max() < 1e-15
+            assert new["B"].has_sorted_indices and new["BT"].has_sorted_indices
 
 
 @pytest.mark.parametrize("stabilisation", [0.0, 1e-3])
