@@ -166,42 +166,14 @@ def _level_ops(shape, cache):
     return cache["ops"]
 
 
-def _line_diagonals(A: sp.spmatrix) -> np.ndarray:
-    """``(3, n)`` diagonals of a tridiagonal 1-D matrix: ``d[o + 1, i] = A[i, i + o]``."""
-    n = A.shape[0]
-    d = np.zeros((3, n))
-    d[0, 1:], d[1], d[2, :-1] = A.diagonal(-1), A.diagonal(0), A.diagonal(1)
-    return d
-
-
-def _kron_values(pattern, terms, transpose: bool = False) -> np.ndarray:
-    """Values of ``Σ A_y ⊗ B_x`` (tridiagonal 1-D factors) on the 9-point pattern.
-
-    ``pattern = (r, c, dr, dc)`` per stored entry (node (r, c) to (r + dr, c + dc));
-    ``transpose`` gives the values of the transposed matrix on the same pattern.
-    """
-    r, c, dr, dc = pattern
-    if transpose:
-        r, c, dr, dc = r + dr, c + dc, -dr, -dc
-    out = np.zeros(r.shape)
-    for ay, bx in terms:
-        out += _line_diagonals(ay)[dr + 1, r] * _line_diagonals(bx)[dc + 1, c]
-    return out
-
-
 def _second_order_ops(shape, cache, lam: float, mu: float, eps: float) -> dict:
     """Per-level matrices of the second-order system (5.6), built straight in interleaved order.
 
-    ``D + C = K ⊗ I₂ + E`` (E: the u–v coupling of ``2∫det ∇u``, a border-only term,
-    ``E_uv = G_y ⊗ G_xᵀ − G_yᵀ ⊗ G_x``) and ``B = −λ [Bd; Bc]`` with
-    ``Bd = [M_y ⊗ G_x, G_y ⊗ M_x]``, ``Bc = [−G_y ⊗ M_x, M_y ⊗ G_x]``: the Kronecker
-    factors of :func:`femflow.fem.forms.divcurl.grid_divcurl_operators` (equal to it,
-    tested), evaluated on the 9-point pattern of K and written as block matrices —
-    no sparse products, sums or transposes of full-size matrices.
-
-    Returns ``Ru = λ(D + C) + εK ⊗ I₂`` (interleaved u), ``B`` (rows ξ then ω, columns
-    interleaved u), ``BT = Bᵀ``, ``S = λM + μK``, the Jacobi inverse of ``S ⊗ I₂`` and
-    the grid's K, M and lumped mass.
+    ``DC = D + C = K ⊗ I₂ + E`` (E: the u–v coupling of ``2∫det ∇u``, a border-only
+    term, ``E_uv = G_y ⊗ G_xᵀ − G_yᵀ ⊗ G_x``), ``B = −λ [Bd; Bc]`` with
+    ``Bd = [M_y ⊗ G_x, G_y ⊗ M_x]``, ``Bc = [−G_y ⊗ M_x, M_y ⊗ G_x]`` — the same
+    Kronecker factors as :func:`femflow.fem.forms.divcurl.grid_divcurl_operators`
+    (equal to it, tested), without its component-blocked copies.
     """
     if "so_ops" in cache:
         return cache["so_ops"]
@@ -210,46 +182,28 @@ def _second_order_ops(shape, cache, lam: float, mu: float, eps: float) -> dict:
     H, W = shape
     n = H * W
     g = fgrid.grid_operators(shape)
-    K = g.K
     Ky, My = fgrid.line_operators(H)
     Kx, Mx = fgrid.line_operators(W)
     Gy, Gx = line_gradient(H), line_gradient(W)
-    indptr, cols = K.indptr, K.indices
-    counts = np.diff(indptr)
-    rows = np.repeat(np.arange(n), counts)
-    r, c = np.divmod(rows, W)
-    pattern = (r, c, cols // W - r, cols % W - c)
-    E = _kron_values(pattern, [(Gy, Gx.T), (-Gy.T, Gx)])
-    ET = _kron_values(pattern, [(Gy, Gx.T), (-Gy.T, Gx)], transpose=True)
-    gx, gy = _kron_values(pattern, [(My, Gx)]), _kron_values(pattern, [(Gy, Mx)])
-    gxT = _kron_values(pattern, [(My, Gx)], transpose=True)
-    gyT = _kron_values(pattern, [(Gy, Mx)], transpose=True)
-    kd = (lam + eps) * K.data
-    blocks = np.empty((K.nnz, 2, 2))
-    blocks[:, 0, 0], blocks[:, 0, 1], blocks[:, 1, 0], blocks[:, 1, 1] = kd, lam * E, lam * ET, kd
-    Ru = sp.bsr_matrix((blocks, cols, indptr), shape=(2 * n, 2 * n)).tocsr()
-    # B: block rows ξ_k then ω_k, 1×2 blocks over (u_j, v_j)
-    bb = np.empty((2 * K.nnz, 1, 2))
-    bb[:K.nnz, 0, 0], bb[:K.nnz, 0, 1] = -lam * gx, -lam * gy
-    bb[K.nnz:, 0, 0], bb[K.nnz:, 0, 1] = lam * gy, -lam * gx
-    B = sp.bsr_matrix((bb, np.concatenate([cols, cols]),
-                       np.concatenate([indptr, indptr[1:] + K.nnz])), shape=(2 * n, 2 * n))
-    # Bᵀ: 2×1 blocks over (u_j, v_j) in block row j, columns ξ_k (k) then ω_k (n + k)
-    off = np.arange(K.nnz) - indptr[rows]
-    pos_xi = 2 * indptr[rows] + off
-    pos_om = pos_xi + counts[rows]
-    tb = np.empty((2 * K.nnz, 2, 1))
-    tb[pos_xi, 0, 0], tb[pos_xi, 1, 0] = -lam * gxT, -lam * gyT
-    tb[pos_om, 0, 0], tb[pos_om, 1, 0] = lam * gyT, -lam * gxT
-    tcols = np.empty(2 * K.nnz, dtype=cols.dtype)
-    tcols[pos_xi], tcols[pos_om] = cols, cols + n
-    BT = sp.bsr_matrix((tb, tcols, 2 * indptr), shape=(2 * n, 2 * n))
-    B, BT = B.tocsr(), BT.tocsr()
-    for A in (Ru, B, BT):
-        A.eliminate_zeros()
+    kron = lambda a, b: sp.kron(a, b, format="csr")  # noqa: E731
+    E = kron(Gy, Gx.T) - kron(Gy.T, Gx)
+    E.eliminate_zeros()
+    up, lo = sp.csr_matrix(([1.0], ([0], [1])), (2, 2)), sp.csr_matrix(([1.0], ([1], [0])), (2, 2))
+    DC = (kron(g.K, sp.eye(2)) + kron(E, up) + kron(E.T, lo)).tocsr()
+    gx, gy = kron(My, Gx), kron(Gy, Mx)
+    cu, cv = sp.csr_matrix(np.array([[1.0, 0.0]])), sp.csr_matrix(np.array([[0.0, 1.0]]))
+    Bd = kron(gx, cu) + kron(gy, cv)
+    Bc = kron(-gy, cu) + kron(gx, cv)
+    B = (-lam * sp.vstack([Bd, Bc])).tocsr()
+    B.eliminate_zeros()
+    Ru = lam * DC
+    Kv = None
+    if eps > 0:
+        Kv = kron(g.K, sp.eye(2))
+        Ru = Ru + eps * Kv
     S = (lam * g.M + mu * g.K).tocsr()
-    ops = dict(n=n, shape=tuple(shape), m=g.m_lumped, M=g.M, K=K, B=B, BT=BT, Ru=Ru, S=S,
-               sinv=np.tile(1.0 / S.diagonal(), 2))
+    ops = dict(n=n, shape=tuple(shape), m=g.m_lumped, M=g.M, K=g.K, DC=DC, Kv=Kv, B=B,
+               BT=B.T.tocsr(), Ru=Ru.tocsr(), S=S, sinv=np.tile(1.0 / S.diagonal(), 2))
     cache["so_ops"] = ops
     return ops
 
@@ -345,16 +299,14 @@ class SecondOrderSolver:
         lam, mu = self.coupling, self.smoothness
         s = np.concatenate([xi, om])
         # λ∫(div u − ξ)² + (curl u − ω)² = λ xᵀ(D + C)x + 2 sᵀ B x + λ(ξᵀMξ + ωᵀMω)
-        # with B = −λ[Bd; Bc] (exact Q1 integrals); Ru = λ(D + C) + εK ⊗ I
-        X = x.reshape(-1, 2)
-        stab = float(np.sum(X * (ops["K"] @ X))) if self.stabilisation > 0 else 0.0
-        cpl = (x @ (ops["Ru"] @ x) - self.stabilisation * stab + 2 * (s @ (ops["B"] @ x))
+        # with B = −λ[Bd; Bc] (exact Q1 integrals)
+        cpl = (lam * (x @ (ops["DC"] @ x)) + 2 * (s @ (ops["B"] @ x))
                + lam * (xi @ (ops["M"] @ xi) + om @ (ops["M"] @ om)))
         smo = xi @ (ops["K"] @ xi) + om @ (ops["K"] @ om)
         parts = {"data": data_energy(x), "coupling": float(cpl),
                  "smoothness": mu * float(smo)}
         if self.stabilisation > 0:
-            parts["stabilisation"] = self.stabilisation * stab
+            parts["stabilisation"] = self.stabilisation * float(x @ (ops["Kv"] @ x))
         parts["total"] = sum(parts.values())
         return parts
 
