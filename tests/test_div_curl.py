@@ -274,6 +274,13 @@ def test_grid_preconditioned_coupled_solve_is_the_assembled_minimiser(stabilisat
         assert np.abs(out["v"] - v_ref).max() < 1e-7 * scale
         assert np.abs(out["divergence"] - xi_ref).max() < 1e-7 * scale
         assert rec["energy"][-1] < rec["energy"][0]
+        # the grid path's energies come from the CG residual: equal to the terms of E
+        ops = dcest._second_order_ops(shape, {}, lam, mu, stabilisation)
+        _, _, data_energy = dcest._data_blocks(lin, ops["m"])
+        x = np.stack([out["u"].ravel(), out["v"].ravel()], axis=1).ravel()
+        e = solver.energy_parts(x, out["divergence"].ravel(), out["vorticity"].ravel(), ops,
+                                data_energy)["total"]
+        assert abs(rec["energy"][-1] - e) < 1e-9 * abs(e)
 
 
 def test_schur_weight():

@@ -331,18 +331,20 @@ class SecondOrderSolver:
         else:
             Dd, rhs_data, data_energy = _data(lin, ops["m"])
             A = (ops["Ru"] + Dd).tocsr()
-        energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
         iters, converged, resid = 0, True, 0.0
         if grid:
-            x, xi, om, info = self._coupled_grid(blocks, rhs_data, x, xi, om, ops, cache)
+            x, xi, om, info, energies = self._coupled_grid(
+                blocks, rhs_data, x, xi, om, ops, cache, data_energy(np.zeros_like(x)))
             del blocks
-            energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             iters, converged, resid = info.iterations, info.converged, info.residual
+            energies = list(energies)
         elif self.scheme == "coupled":
+            energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
             x, xi, om, info = self._coupled(A, S, rhs_data, x, xi, om, ops, cache)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             iters, converged, resid = info.iterations, info.converged, info.residual
         else:
+            energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
             x, xi, om, iters, converged, resid = self._alternate(A, S, rhs_data, x, xi, om, ops,
                                                                  cache, data_energy, energies)
         x = x.reshape(-1, 2)
@@ -382,26 +384,34 @@ class SecondOrderSolver:
             resid = max(resid, i1.residual, i2.residual, i3.residual)
         return x, xi, om, iters, converged, resid
 
-    def _coupled_grid(self, blocks, rhs_data, x, xi, om, ops, cache):
-        """CG on the joint (u, ξ, ω) system with the block-factorised grid preconditioner.
+    def _coupled_grid(self, blocks, rhs_data, x, xi, om, ops, cache, c0):
+        """PCG on the joint (u, ξ, ω) system with the block-factorised grid preconditioner.
 
         The joint Hessian is ``H = [[A, Bᵀ], [B, S ⊗ I]]`` with ``A = data + λ(D + C)
         [+ εK ⊗ I]``, ``B = −λ[Bd; Bc]``, ``S = λM + μK``.  Its exact inverse is
         ``Uᵀ diag(Σ⁻¹, S⁻¹) U`` with ``U = [[I, −Bᵀ S⁻¹], [0, I]]`` and the Schur
         complement ``Σ = A − Bᵀ S⁻¹ B``.  The preconditioner keeps that
-        factorisation with two replacements: ``S⁻¹`` by its Jacobi inverse (S is
-        spectrally close to its diagonal, the scaled spectrum lies in ≈ [0.53, 1.41]
-        for λ/μ = 10) and ``Σ⁻¹`` by one V-cycle of the pixel-grid multigrid for
+        factorisation with two replacements: ``S⁻¹`` by its Jacobi inverse J (S is
+        spectrally close to its diagonal: the scaled spectrum lies in [0.53, 1.41]
+        at λ/μ = 10) and ``Σ⁻¹`` by one V-cycle of the pixel-grid multigrid for
         ``data + (w + ε) K ⊗ I`` (:func:`schur_weight`).  It is a congruence of an SPD
-        block diagonal, hence SPD; CG runs on the exact operator.
+        block diagonal, hence SPD.
+
+        CG runs on the exact operator.  Its product ``H y`` with a preconditioned
+        residual ``y = (y₁, J(r₂ − B y₁))`` reuses the ``B y₁`` of the preconditioner,
+        and ``H p`` follows from ``p = y + βp`` by the same recursion (one product with
+        B fewer per iteration).  The energy (5.6) at an iterate z with residual r is
+        ``E = c₀ − bᵀz − rᵀz`` (E is ``zᵀHz − 2bᵀz + c₀``, c₀ the data energy at u = 0):
+        start and end energies cost no extra product.
+
+        Returns ``x, ξ, ω, info, (E_start, E_end)``.
         """
-        import scipy.sparse.linalg as spla
+        import time
 
         lam, n = self.coupling, ops["n"]
         B, BT, sinv, Ru, S = ops["B"], ops["BT"], ops["sinv"], ops["Ru"], ops["S"]
         if "gmg_u" not in cache:  # w from the first linearisation of the level
-            m = ops["m"]
-            d = float(np.sum(blocks[:, 0, 0] + blocks[:, 1, 1]) / np.sum(m))
+            d = float(np.sum(blocks[:, 0, 0] + blocks[:, 1, 1]) / np.sum(ops["m"]))
             w = schur_weight(lam, self.smoothness, d) + self.stabilisation
             cache["gmg_u"] = multigrid.GridMultigrid(ops["shape"], [w, w])
             cache["schur_weight"] = w
@@ -410,32 +420,56 @@ class SecondOrderSolver:
         idx = np.arange(n + 1)
         Dm = sp.bsr_matrix((blocks, idx[:-1], idx), shape=(2 * n, 2 * n))
 
-        def matvec(z):
-            z = np.asarray(z).ravel()
-            xu, s = z[:2 * n], z[2 * n:]
-            out = np.empty_like(z)
-            out[:2 * n] = Ru @ xu
-            out[:2 * n] += Dm @ xu
-            out[:2 * n] += BT @ s
-            out[2 * n:] = B @ xu
-            out[2 * n:3 * n] += S @ s[:n]
-            out[3 * n:] += S @ s[n:]
+        def apply_s(v):  # (S ⊗ I) on the blocked (ξ, ω)
+            return np.concatenate([S @ v[:n], S @ v[n:]])
+
+        def top(y1, y2):  # A y₁ + Bᵀ y₂
+            out = Ru @ y1
+            out += Dm @ y1
+            out += BT @ y2
             return out
 
-        def prec(r):
-            r = np.asarray(r).ravel()
+        def prec(r):  # preconditioned residual y and the products H y
             s2 = r[2 * n:] * sinv
             y1 = g.vcycle((r[:2 * n] - BT @ s2).reshape(n, 2)).ravel()
-            return np.concatenate([y1, s2 - sinv * (B @ y1)])
+            by1 = B @ y1
+            y2 = s2 - sinv * by1
+            hy2 = by1 + apply_s(y2)
+            return np.concatenate([y1, y2]), np.concatenate([top(y1, y2), hy2])
 
-        H = spla.LinearOperator((4 * n, 4 * n), matvec=matvec, dtype=np.float64)
-        M = spla.LinearOperator((4 * n, 4 * n), matvec=prec, dtype=np.float64)
+        t0 = time.perf_counter()
         b = np.concatenate([rhs_data, np.zeros(2 * n)])
-        z0 = np.concatenate([x, xi, om])
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            z, info = solvers.solve_spd(H, b, x0=z0, M=M, rtol=self.rtol, maxiter=self.maxiter)
-        return z[:2 * n], z[2 * n:3 * n], z[3 * n:], info
+        z = np.concatenate([x, xi, om])
+        with solvers._single_threaded_blas():
+            hz = np.concatenate([top(z[:2 * n], z[2 * n:]), B @ z[:2 * n] + apply_s(z[2 * n:])])
+            r = b - hz
+            e_start = c0 - float(b @ z) - float(r @ z)
+            bnorm = float(np.linalg.norm(b)) or 1.0
+            tol = self.rtol * bnorm
+            rn, it = float(np.linalg.norm(r)), 0
+            if rn > tol:
+                y, q = prec(r)
+                p = y
+                rho = float(r @ y)
+                while True:
+                    alpha = rho / float(p @ q)
+                    z += alpha * p
+                    r -= alpha * q
+                    it += 1
+                    rn = float(np.linalg.norm(r))
+                    if rn <= tol or it >= self.maxiter:
+                        break
+                    y, hy = prec(r)
+                    rho_new = float(r @ y)
+                    beta = rho_new / rho
+                    rho = rho_new
+                    p = y + beta * p
+                    q = hy + beta * q
+            e_end = c0 - float(b @ z) - float(r @ z)
+        res = rn / bnorm
+        info = solvers.SolveInfo(it, res, res <= self.rtol * (1 + 1e-9), "cg+grid",
+                                 time.perf_counter() - t0)
+        return z[:2 * n], z[2 * n:3 * n], z[3 * n:], info, (e_start, e_end)
 
     def _coupled(self, A, S, rhs_data, x, xi, om, ops, cache):
         import scipy.sparse.linalg as spla
