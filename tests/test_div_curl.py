@@ -231,7 +231,9 @@ def test_second_order_matrices_equal_the_divcurl_forms():
             new = dcest._second_order_ops(shape, {}, 0.3, 0.02, eps)
             Ru = 0.3 * (old["D"] + old["C"]) + eps * old["Kv"]
             B = -0.3 * sp.vstack([old["Bd"], old["Bc"]])
-            assert abs(new["Ru"] - Ru).max() < 1e-15
+            assert abs(dcest._ru_matrix(new) - Ru).max() < 1e-15
+            x = np.random.default_rng(1).standard_normal(Ru.shape[0])
+            assert np.abs(dcest._ru_apply(new, x) - Ru @ x).max() < 1e-13
             assert abs(new["B"] - B).max() < 1e-15
             assert abs(new["BT"] - B.T).max() < 1e-15
             assert new["B"].has_sorted_indices and new["BT"].has_sorted_indices

@@ -169,8 +169,9 @@ def _level_ops(shape, cache):
 def _second_order_ops(shape, cache, lam: float, mu: float, eps: float) -> dict:
     """Per-level matrices of the second-order system (5.6), built straight in interleaved order.
 
-    ``DC = D + C = K ⊗ I₂ + E`` (E: the u–v coupling of ``2∫det ∇u``, a border-only
-    term, ``E_uv = G_y ⊗ G_xᵀ − G_yᵀ ⊗ G_x``), ``B = −λ [Bd; Bc]`` with
+    ``D + C = K ⊗ I₂ + E`` (E: the u–v coupling of ``2∫det ∇u``, a border-only term,
+    ``E_uv = G_y ⊗ G_xᵀ − G_yᵀ ⊗ G_x``; applied as the scalar K on the ``(N, 2)``
+    field plus E, :func:`_dc_apply`), ``B = −λ [Bd; Bc]`` with
     ``Bd = [M_y ⊗ G_x, G_y ⊗ M_x]``, ``Bc = [−G_y ⊗ M_x, M_y ⊗ G_x]`` — the same
     Kronecker factors as :func:`femflow.fem.forms.divcurl.grid_divcurl_operators`
     (equal to it, tested), without its component-blocked copies.
@@ -188,24 +189,40 @@ def _second_order_ops(shape, cache, lam: float, mu: float, eps: float) -> dict:
     kron = lambda a, b: sp.kron(a, b, format="csr")  # noqa: E731
     E = kron(Gy, Gx.T) - kron(Gy.T, Gx)
     E.eliminate_zeros()
-    up, lo = sp.csr_matrix(([1.0], ([0], [1])), (2, 2)), sp.csr_matrix(([1.0], ([1], [0])), (2, 2))
-    DC = (kron(g.K, sp.eye(2)) + kron(E, up) + kron(E.T, lo)).tocsr()
     gx, gy = kron(My, Gx), kron(Gy, Mx)
     cu, cv = sp.csr_matrix(np.array([[1.0, 0.0]])), sp.csr_matrix(np.array([[0.0, 1.0]]))
     Bd = kron(gx, cu) + kron(gy, cv)
     Bc = kron(-gy, cu) + kron(gx, cv)
     B = (-lam * sp.vstack([Bd, Bc])).tocsr()
     B.eliminate_zeros()
-    Ru = lam * DC
-    Kv = None
-    if eps > 0:
-        Kv = kron(g.K, sp.eye(2))
-        Ru = Ru + eps * Kv
     S = (lam * g.M + mu * g.K).tocsr()
-    ops = dict(n=n, shape=tuple(shape), m=g.m_lumped, M=g.M, K=g.K, DC=DC, Kv=Kv, B=B,
-               BT=B.T.tocsr(), Ru=Ru.tocsr(), S=S, sinv=np.tile(1.0 / S.diagonal(), 2))
+    ops = dict(n=n, shape=tuple(shape), m=g.m_lumped, M=g.M, K=g.K, E=E, ET=E.T.tocsr(),
+               lam=lam, eps=eps, B=B, BT=B.T.tocsr(), S=S,
+               sinv=np.tile(1.0 / S.diagonal(), 2))
     cache["so_ops"] = ops
     return ops
+
+
+def _ru_apply(ops: dict, x: np.ndarray, stab: bool = True) -> np.ndarray:
+    """``(λ(D + C) + εK ⊗ I₂) x`` for interleaved x (``stab=False``: without the ε term)."""
+    X = x.reshape(-1, 2)
+    out = ops["K"] @ X
+    out *= ops["lam"] + (ops["eps"] if stab else 0.0)
+    if ops["E"].nnz:
+        out[:, 0] += ops["lam"] * (ops["E"] @ X[:, 1])
+        out[:, 1] += ops["lam"] * (ops["ET"] @ X[:, 0])
+    return out.ravel()
+
+
+def _ru_matrix(ops: dict) -> sp.csr_matrix:
+    """``λ(D + C) + εK ⊗ I₂`` assembled (interleaved; for the AMG and alternating paths)."""
+    if "Ru" not in ops:
+        up = sp.csr_matrix(([1.0], ([0], [1])), (2, 2))
+        lo = sp.csr_matrix(([1.0], ([1], [0])), (2, 2))
+        lam, eps = ops["lam"], ops["eps"]
+        ops["Ru"] = (sp.kron((lam + eps) * ops["K"], sp.eye(2)) + sp.kron(lam * ops["E"], up)
+                     + sp.kron(lam * ops["ET"], lo)).tocsr()
+    return ops["Ru"]
 
 
 @dataclass
@@ -300,13 +317,14 @@ class SecondOrderSolver:
         s = np.concatenate([xi, om])
         # λ∫(div u − ξ)² + (curl u − ω)² = λ xᵀ(D + C)x + 2 sᵀ B x + λ(ξᵀMξ + ωᵀMω)
         # with B = −λ[Bd; Bc] (exact Q1 integrals)
-        cpl = (lam * (x @ (ops["DC"] @ x)) + 2 * (s @ (ops["B"] @ x))
+        cpl = (x @ _ru_apply(ops, x, stab=False) + 2 * (s @ (ops["B"] @ x))
                + lam * (xi @ (ops["M"] @ xi) + om @ (ops["M"] @ om)))
         smo = xi @ (ops["K"] @ xi) + om @ (ops["K"] @ om)
         parts = {"data": data_energy(x), "coupling": float(cpl),
                  "smoothness": mu * float(smo)}
         if self.stabilisation > 0:
-            parts["stabilisation"] = self.stabilisation * float(x @ (ops["Kv"] @ x))
+            X = x.reshape(-1, 2)
+            parts["stabilisation"] = self.stabilisation * float(np.sum(X * (ops["K"] @ X)))
         parts["total"] = sum(parts.values())
         return parts
 
@@ -330,7 +348,7 @@ class SecondOrderSolver:
             blocks, rhs_data, data_energy = _data_blocks(lin, ops["m"])
         else:
             Dd, rhs_data, data_energy = _data(lin, ops["m"])
-            A = (ops["Ru"] + Dd).tocsr()
+            A = (_ru_matrix(ops) + Dd).tocsr()
         iters, converged, resid = 0, True, 0.0
         if grid:
             x, xi, om, info, energies = self._coupled_grid(
@@ -409,7 +427,7 @@ class SecondOrderSolver:
         import time
 
         lam, n = self.coupling, ops["n"]
-        B, BT, sinv, Ru, S = ops["B"], ops["BT"], ops["sinv"], ops["Ru"], ops["S"]
+        B, BT, sinv, S = ops["B"], ops["BT"], ops["sinv"], ops["S"]
         if "gmg_u" not in cache:  # w from the first linearisation of the level
             d = float(np.sum(blocks[:, 0, 0] + blocks[:, 1, 1]) / np.sum(ops["m"]))
             w = schur_weight(lam, self.smoothness, d) + self.stabilisation
@@ -424,7 +442,7 @@ class SecondOrderSolver:
             return np.concatenate([S @ v[:n], S @ v[n:]])
 
         def top(y1, y2):  # A y₁ + Bᵀ y₂
-            out = Ru @ y1
+            out = _ru_apply(ops, y1)
             out += Dm @ y1
             out += BT @ y2
             return out
