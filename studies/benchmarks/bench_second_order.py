@@ -36,7 +36,7 @@ def _measure(im1, im2, method, opts):
     return dict(time=wall, cpu=cpu, peak_mb=peak / 2**20, iterations=int(flow.info["iterations"]))
 
 
-def run(*, sizes=(256, 512), scale_space: int = 5, repeat: int = 2, seed: int = 2006,
+def run(*, sizes=(256, 512), scale_space: int = 5, repeat: int = 1, seed: int = 2006,
         methods=tuple(METHODS)) -> dict:
     """Wall/CPU time and peak memory of H&S, second order and div-curl per image size.
 
@@ -91,7 +91,7 @@ if __name__ == "__main__":
     sys.path.insert(0, str(root / "studies"))
     from turbulence_dns import write_section
 
-    result = run()
+    result = run(repeat=2)
     text = to_markdown(result)
     write_section(root / "docs" / "turbulence.md", "bench_second_order", text)
     print(text)
