@@ -23,8 +23,11 @@ per alternation is recorded in ``info`` and a rise is reported as a warning.
 
 Discretisation: Q1 on the pixel grid, exact div/curl matrices of
 :mod:`femflow.fem.forms.divcurl`, data term with nodal (lumped) quadrature
-as in Horn–Schunck; unknowns interleaved per node for the AMG
-preconditioner, whose hierarchy is built once per pyramid level.  The
+as in Horn–Schunck; unknowns interleaved per node.  First order and the
+alternating scheme use AMG-preconditioned CG (hierarchy built once per
+pyramid level); the coupled second-order scheme uses CG with a block
+factorisation whose velocity part is one V-cycle of the pixel-grid
+multigrid of Horn–Schunck (:meth:`SecondOrderSolver._coupled_grid`).  The
 optional ε term (default 0) is a small first-order stabiliser for regions
 without texture: D + C alone controls a Q1 field only up to a 4-dimensional
 kernel (translations, the linear field (x, −y) and the shear (y, x)).
@@ -495,10 +498,9 @@ class SecondOrderSolver:
         lam = self.coupling
         n = ops["n"]
         full = sp.bmat([[A, ops["BT"]], [ops["B"], sp.block_diag([S, S])]], format="csr")
-        # block-diagonal preconditioner: AMG on the u-block (the Q1 div² + curl² operator has
-        # no K ⊗ I structure: replacing it by λK ⊗ I in a grid multigrid cost 30× more CG
-        # iterations) and the pixel-grid multigrid (fem.multigrid) on the (ξ, ω) block
-        # λM + μK, with λM replaced by the spectrally equivalent lumped λM_L
+        # block-diagonal preconditioner (preconditioner="amg"): AMG on the u-block and the
+        # pixel-grid multigrid (fem.multigrid) on the (ξ, ω) block λM + μK, with λM replaced
+        # by the spectrally equivalent lumped λM_L; the default "grid" path is _coupled_grid
         if "amg_u" not in cache:
             cache["amg_u"] = solvers.amg(A, block_size=2)
         if "gmg_s" not in cache:
