@@ -127,9 +127,11 @@ def schur_weight(coupling: float, smoothness: float, data: float) -> float:
     Eliminating ξ, ω from (5.6) leaves, for Fourier modes of wavenumber k far
     from the border, the u-operator ``d + λμk⁴ / (λ + μk²)`` (d: data term):
     fourth order where the data term does not dominate.  The second-order
-    ``d + w k²`` meets it where ``μk⁴ ≈ d``, i.e. ``w ≈ √(dμ)``; twice that
-    balances the mismatch over ``k ≤ π`` (CG iterations at 256² within 10 %
-    for w between √(dμ) and 3√(dμ), 1.8× more at w = λ); w never exceeds λ.
+    ``d + w k²`` meets it where ``μk⁴ ≈ d``, i.e. ``w ≈ √(dμ)``.  Measured on a
+    256² turbulent pair (docs/turbulence.md): ``w = c√(dμ)`` with c = 1 / 2 / 3 / 4
+    took 178 / 141 / 136 / 132 CG iterations over the whole estimate, w = λ
+    1.6–1.7× more per fine-level linearisation than λ/3; c = 2 is used, and w
+    never exceeds λ.
     """
     w = 2.0 * np.sqrt(max(float(data), 0.0) * smoothness)
     return float(min(coupling, max(w, 1e-3 * coupling)))
