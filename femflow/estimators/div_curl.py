@@ -452,13 +452,22 @@ class SecondOrderSolver:
             out += BT @ y2
             return out
 
-        def prec(r):  # preconditioned residual y and the products H y
+        Y, HY, tmp = np.empty(4 * n), np.empty(4 * n), np.empty(4 * n)
+
+        def prec(r):  # preconditioned residual Y and the products HY = H Y (in place)
             s2 = r[2 * n:] * sinv
-            y1 = g.vcycle((r[:2 * n] - BT @ s2).reshape(n, 2)).ravel()
+            t = BT @ s2
+            np.subtract(r[:2 * n], t, out=t)
+            y1 = g.vcycle(t.reshape(n, 2)).ravel()
             by1 = B @ y1
-            y2 = s2 - sinv * by1
-            hy2 = by1 + apply_s(y2)
-            return np.concatenate([y1, y2]), np.concatenate([top(y1, y2), hy2])
+            Y[:2 * n] = y1
+            y2 = Y[2 * n:]
+            np.multiply(sinv, by1, out=y2)
+            np.subtract(s2, y2, out=y2)
+            HY[:2 * n] = top(y1, y2)
+            HY[2 * n:3 * n] = S @ y2[:n]
+            HY[3 * n:] = S @ y2[n:]
+            HY[2 * n:] += by1
 
         t0 = time.perf_counter()
         b = np.concatenate([rhs_data, np.zeros(2 * n)])
@@ -471,23 +480,27 @@ class SecondOrderSolver:
             tol = self.rtol * bnorm
             rn, it = float(np.linalg.norm(r)), 0
             if rn > tol:
-                y, q = prec(r)
-                p = y
-                rho = float(r @ y)
+                prec(r)
+                p, q = Y.copy(), HY.copy()
+                rho = float(r @ Y)
                 while True:
                     alpha = rho / float(p @ q)
-                    z += alpha * p
-                    r -= alpha * q
+                    np.multiply(p, alpha, out=tmp)
+                    z += tmp
+                    np.multiply(q, alpha, out=tmp)
+                    r -= tmp
                     it += 1
                     rn = float(np.linalg.norm(r))
                     if rn <= tol or it >= self.maxiter:
                         break
-                    y, hy = prec(r)
-                    rho_new = float(r @ y)
+                    prec(r)
+                    rho_new = float(r @ Y)
                     beta = rho_new / rho
                     rho = rho_new
-                    p = y + beta * p
-                    q = hy + beta * q
+                    p *= beta
+                    p += Y
+                    q *= beta
+                    q += HY
             e_end = c0 - float(b @ z) - float(r @ z)
         res = rn / bnorm
         info = solvers.SolveInfo(it, res, res <= self.rtol * (1 + 1e-9), "cg+grid",
