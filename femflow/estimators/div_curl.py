@@ -295,9 +295,8 @@ class SecondOrderSolver:
     scheme : {"alternating", "coupled"}
         ``"alternating"``: the thesis' block minimisation (ξ, ω)-step / u-step.
         ``"coupled"``: CG on the joint SPD system in (u, ξ, ω) (E is jointly
-        quadratic at a linearisation), preconditioned by the block-diagonal AMG
-        cycles of the alternating scheme's blocks; same minimiser, and CG also
-        decreases E monotonically.
+        quadratic at a linearisation); same minimiser, and CG also decreases E
+        monotonically.
     preconditioner : {"grid", "amg"}
         Of the coupled scheme.  ``"grid"``: the block factorisation of
         :meth:`_coupled_grid` with the pixel-grid multigrid
@@ -427,7 +426,8 @@ class SecondOrderSolver:
         ``E = c₀ − bᵀz − rᵀz`` (E is ``zᵀHz − 2bᵀz + c₀``, c₀ the data energy at u = 0):
         start and end energies cost no extra product.
 
-        Returns ``x, ξ, ω, info, (E_start, E_end)``.
+        Returns ``x, ξ, ω, info, (E_start, E_end)``; ``info.residual`` is the relative
+        norm of the recursively updated CG residual.
         """
         import time
 
@@ -484,7 +484,10 @@ class SecondOrderSolver:
                 p, q = Y.copy(), HY.copy()
                 rho = float(r @ Y)
                 while True:
-                    alpha = rho / float(p @ q)
+                    pq = float(p @ q)
+                    if not pq > 0:  # breakdown (singular system without any data term)
+                        break
+                    alpha = rho / pq
                     np.multiply(p, alpha, out=tmp)
                     z += tmp
                     np.multiply(q, alpha, out=tmp)
