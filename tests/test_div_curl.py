@@ -239,8 +239,9 @@ def test_second_order_matrices_equal_the_divcurl_forms():
             assert new["B"].has_sorted_indices and new["BT"].has_sorted_indices
 
 
-@pytest.mark.parametrize("stabilisation", [0.0, 1e-3])
-def test_grid_preconditioned_coupled_solve_is_the_assembled_minimiser(stabilisation):
+@pytest.mark.parametrize("stabilisation, lam, mu", [(0.0, 0.1, 1e-2), (1e-3, 0.1, 1e-2),
+                                                   (0.0, 0.5, 5e-3)])  # last: Chebyshev S⁻¹
+def test_grid_preconditioned_coupled_solve_is_the_assembled_minimiser(stabilisation, lam, mu):
     # one linearisation: the grid-preconditioned CG, the AMG-preconditioned CG and a direct
     # solve of the joint system assembled from the scikit-fem-verified div/curl matrices agree
     import scipy.sparse as sp
@@ -248,7 +249,7 @@ def test_grid_preconditioned_coupled_solve_is_the_assembled_minimiser(stabilisat
 
     from femflow.fem import grid as fgrid
     from femflow.fem.forms.divcurl import grid_divcurl_operators
-    shape, lam, mu = (23, 30), 0.1, 1e-2
+    shape = (23, 30)
     lin = _linearisation(shape, 3)
     n = shape[0] * shape[1]
     state = {"u": np.zeros(shape), "v": np.zeros(shape)}
@@ -283,6 +284,19 @@ def test_grid_preconditioned_coupled_solve_is_the_assembled_minimiser(stabilisat
         e = solver.energy_parts(x, out["divergence"].ravel(), out["vorticity"].ravel(), ops,
                                 data_energy)["total"]
         assert abs(rec["energy"][-1] - e) < 1e-9 * abs(e)
+
+
+def test_helmholtz_jacobi_interval_contains_the_spectrum():
+    import scipy.linalg as sla
+
+    from femflow.fem import grid as fgrid
+    g = fgrid.grid_operators((12, 9))
+    for lam, mu in ((0.1, 1e-2), (0.5, 5e-3), (0.1, 1.0)):
+        S = (lam * g.M + mu * g.K).toarray()
+        d = 1 / np.sqrt(np.diag(S))
+        ev = sla.eigvalsh(d[:, None] * S * d[None, :])
+        a, b = dcest._helmholtz_jacobi_interval(lam, mu)
+        assert a <= ev.min() and ev.max() <= b * 1.0001, (lam, mu, a, b, ev.min(), ev.max())
 
 
 def test_schur_weight():

@@ -208,6 +208,28 @@ def _second_order_ops(shape, cache, lam: float, mu: float, eps: float) -> dict:
     return ops
 
 
+#: above λ/μ = this ratio the preconditioner replaces S⁻¹ by Chebyshev-accelerated Jacobi
+#: steps instead of one Jacobi step (128² turbulent pair: λ/μ = 100 took 1161 → 196 and
+#: 194 → 65 CG iterations with 3 steps, 3.9× / 2× less time; at λ/μ = 10 fewer
+#: iterations, 141 → 101 at 256², but no less time)
+_CHEBYSHEV_RATIO = 30.0
+_CHEBYSHEV_STEPS = 3
+
+
+def _helmholtz_jacobi_interval(lam: float, mu: float) -> tuple[float, float]:
+    """Spectral interval of the Jacobi-scaled ``S = λM + μK`` on the pixel grid (5 % margin).
+
+    From the Fourier symbol of the interior rows: ``m(θ) = (2 + cos θ)/3`` and
+    ``k(θ) = 2(1 − cos θ)`` per axis, ``M = m m``, ``K = k m + m k``, diagonal
+    ``λ 4/9 + μ 8/3`` (unit spacing).
+    """
+    th = np.linspace(0.0, np.pi, 201)
+    m1, k1 = (2.0 + np.cos(th)) / 3.0, 2.0 * (1.0 - np.cos(th))
+    sym = (lam * np.outer(m1, m1) + mu * (np.outer(k1, m1) + np.outer(m1, k1)))
+    sym /= lam * 4.0 / 9.0 + mu * 8.0 / 3.0
+    return 0.95 * float(sym.min()), 1.05 * float(sym.max())
+
+
 def _ru_apply(ops: dict, x: np.ndarray, stab: bool = True) -> np.ndarray:
     """``(λ(D + C) + εK ⊗ I₂) x`` for interleaved x (``stab=False``: without the ε term)."""
     X = x.reshape(-1, 2)
@@ -415,9 +437,10 @@ class SecondOrderSolver:
         complement ``Σ = A − Bᵀ S⁻¹ B``.  The preconditioner keeps that
         factorisation with two replacements: ``S⁻¹`` by its Jacobi inverse J (S is
         spectrally close to its diagonal: the scaled spectrum lies in [0.53, 1.41]
-        at λ/μ = 10) and ``Σ⁻¹`` by one V-cycle of the pixel-grid multigrid for
-        ``data + (w + ε) K ⊗ I`` (:func:`schur_weight`).  It is a congruence of an SPD
-        block diagonal, hence SPD.
+        at λ/μ = 10; above λ/μ = 30 three Chebyshev-accelerated Jacobi steps, since
+        the Schur complement is then a small difference of large terms) and ``Σ⁻¹``
+        by one V-cycle of the pixel-grid multigrid for ``data + (w + ε) K ⊗ I``
+        (:func:`schur_weight`).  It is a congruence of an SPD block diagonal, hence SPD.
 
         CG runs on the exact operator.  Its product ``H y`` with a preconditioned
         residual ``y = (y₁, J(r₂ − B y₁))`` reuses the ``B y₁`` of the preconditioner,
@@ -453,16 +476,37 @@ class SecondOrderSolver:
             return out
 
         Y, HY, tmp = np.empty(4 * n), np.empty(4 * n), np.empty(4 * n)
+        steps = 1 if lam <= _CHEBYSHEV_RATIO * self.smoothness else _CHEBYSHEV_STEPS
+        a, c = _helmholtz_jacobi_interval(lam, self.smoothness)
+        theta, delta = 0.5 * (a + c), 0.5 * (c - a)
+
+        def jinv(v):  # J v: Jacobi, or Chebyshev-accelerated Jacobi steps, for S ⊗ I
+            out = v * sinv
+            if steps == 1:
+                return out
+            d = out / theta
+            out = d.copy()
+            res = v.copy()
+            sigma = theta / delta
+            rho = 1.0 / sigma
+            for _ in range(steps - 1):
+                res -= apply_s(d)
+                rho_new = 1.0 / (2.0 * sigma - rho)
+                d *= rho_new * rho
+                d += (2.0 * rho_new / delta) * (res * sinv)
+                rho = rho_new
+                out += d
+            return out
 
         def prec(r):  # preconditioned residual Y and the products HY = H Y (in place)
-            s2 = r[2 * n:] * sinv
+            s2 = jinv(r[2 * n:])
             t = BT @ s2
             np.subtract(r[:2 * n], t, out=t)
             y1 = g.vcycle(t.reshape(n, 2)).ravel()
             by1 = B @ y1
             Y[:2 * n] = y1
             y2 = Y[2 * n:]
-            np.multiply(sinv, by1, out=y2)
+            y2[:] = jinv(by1)
             np.subtract(s2, y2, out=y2)
             HY[:2 * n] = top(y1, y2)
             HY[2 * n:3 * n] = S @ y2[:n]
