@@ -23,8 +23,11 @@ per alternation is recorded in ``info`` and a rise is reported as a warning.
 
 Discretisation: Q1 on the pixel grid, exact div/curl matrices of
 :mod:`femflow.fem.forms.divcurl`, data term with nodal (lumped) quadrature
-as in Horn–Schunck; unknowns interleaved per node for the AMG
-preconditioner, whose hierarchy is built once per pyramid level.  The
+as in Horn–Schunck; unknowns interleaved per node.  First order and the
+alternating scheme use AMG-preconditioned CG (hierarchy built once per
+pyramid level); the coupled second-order scheme uses CG with a block
+factorisation whose velocity part is one V-cycle of the pixel-grid
+multigrid of Horn–Schunck (:meth:`SecondOrderSolver._coupled_grid`).  The
 optional ε term (default 0) is a small first-order stabiliser for regions
 without texture: D + C alone controls a Q1 field only up to a 4-dimensional
 kernel (translations, the linear field (x, −y) and the shear (y, x)).
@@ -40,7 +43,7 @@ from __future__ import annotations
 
 import logging
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -58,6 +61,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["estimate_div_curl", "estimate_second_order", "DivCurlSolver", "SecondOrderSolver",
            "DEFAULT_ALPHA", "DEFAULT_BETA", "DEFAULT_COUPLING", "DEFAULT_SMOOTHNESS_2ND",
+           "DEFAULT_RTOL_2ND", "DEFAULT_COARSE_RTOL_2ND", "schur_weight",
            "interleave", "nodal_div_curl"]
 
 #: first-order defaults: α ≫ β (2-D projections of incompressible flows have small div)
@@ -66,6 +70,9 @@ DEFAULT_BETA = 2e-3
 #: second-order defaults (λ, μ of eq. 5.6), ratio λ/μ = 10 as the thesis' λ₁/λ₂
 DEFAULT_COUPLING = 0.1
 DEFAULT_SMOOTHNESS_2ND = 1e-2
+#: second-order CG tolerances: finest level, coarser levels (docs/turbulence.md, "Cost")
+DEFAULT_RTOL_2ND = 3e-3
+DEFAULT_COARSE_RTOL_2ND = 3e-2
 
 
 def interleave(A: sp.spmatrix, n: int) -> sp.csr_matrix:
@@ -91,13 +98,11 @@ def nodal_div_curl(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return (ops.Bd @ x / m).reshape(shape), (ops.Bc @ x / m).reshape(shape)
 
 
-def _data(lin: Linearisation, ops_m: np.ndarray):
-    """Interleaved data-term block matrix, rhs, and the data-energy function (lumped quadrature)."""
-    shape = lin.shape
-    n = shape[0] * shape[1]
+def _data_blocks(lin: Linearisation, ops_m: np.ndarray):
+    """Data-term blocks ``(N, 2, 2)``, interleaved rhs and data-energy function (lumped)."""
+    n = lin.shape[0] * lin.shape[1]
     weight = ops_m * lin.valid.ravel()
     blocks, rhs = pointwise_data_blocks(lin, weight, False)
-    Dd = sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(2 * n, 2 * n)).tocsr()
     ix, iy = lin.Ix.ravel(), lin.Iy.ravel()
     r0 = (lin.Ix * lin.u0 + lin.Iy * lin.v0 - lin.It).ravel()
 
@@ -105,7 +110,31 @@ def _data(lin: Linearisation, ops_m: np.ndarray):
         x = x.reshape(n, 2)
         return float(np.sum(weight * (ix * x[:, 0] + iy * x[:, 1] - r0) ** 2))
 
-    return Dd, rhs.ravel(), energy
+    return blocks, rhs.ravel(), energy
+
+
+def _data(lin: Linearisation, ops_m: np.ndarray):
+    """Interleaved data-term block matrix, rhs, and the data-energy function (lumped quadrature)."""
+    n = lin.shape[0] * lin.shape[1]
+    blocks, rhs, energy = _data_blocks(lin, ops_m)
+    Dd = sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(2 * n, 2 * n)).tocsr()
+    return Dd, rhs, energy
+
+
+def schur_weight(coupling: float, smoothness: float, data: float) -> float:
+    """Weight w of the second-order preconditioner's ``data + w K ⊗ I`` (see SecondOrderSolver).
+
+    Eliminating ξ, ω from (5.6) leaves, for Fourier modes of wavenumber k far
+    from the border, the u-operator ``d + λμk⁴ / (λ + μk²)`` (d: data term):
+    fourth order where the data term does not dominate.  The second-order
+    ``d + w k²`` meets it where ``μk⁴ ≈ d``, i.e. ``w ≈ √(dμ)``.  Measured on a
+    256² turbulent pair (docs/turbulence.md): ``w = c√(dμ)`` with c = 1 / 2 / 3 / 4
+    took 178 / 141 / 136 / 132 CG iterations over the whole estimate, w = λ
+    1.6–1.7× more per fine-level linearisation than λ/3; c = 2 is used, and w
+    never exceeds λ.
+    """
+    w = 2.0 * np.sqrt(max(float(data), 0.0) * smoothness)
+    return float(min(coupling, max(w, 1e-3 * coupling)))
 
 
 def _solve(A, b, x0, cache, key, rtol, maxiter, block_size, rebuild_ratio=2.0):
@@ -140,6 +169,87 @@ def _level_ops(shape, cache):
             Kv=sp.kron(g.K, sp.eye(2), format="csr"), K=g.K, M=g.M, m=g.m_lumped,
             shape=tuple(shape))
     return cache["ops"]
+
+
+def _second_order_ops(shape, cache, lam: float, mu: float, eps: float) -> dict:
+    """Per-level matrices of the second-order system (5.6), built straight in interleaved order.
+
+    ``D + C = K ⊗ I₂ + E`` (E: the u–v coupling of ``2∫det ∇u``, a border-only term,
+    ``E_uv = G_y ⊗ G_xᵀ − G_yᵀ ⊗ G_x``; applied as the scalar K on the ``(N, 2)``
+    field plus E, :func:`_dc_apply`), ``B = −λ [Bd; Bc]`` with
+    ``Bd = [M_y ⊗ G_x, G_y ⊗ M_x]``, ``Bc = [−G_y ⊗ M_x, M_y ⊗ G_x]`` — the same
+    Kronecker factors as :func:`femflow.fem.forms.divcurl.grid_divcurl_operators`
+    (equal to it, tested), without its component-blocked copies.
+    """
+    if "so_ops" in cache:
+        return cache["so_ops"]
+    from ..fem.forms.divcurl import line_gradient
+
+    H, W = shape
+    n = H * W
+    g = fgrid.grid_operators(shape)
+    Ky, My = fgrid.line_operators(H)
+    Kx, Mx = fgrid.line_operators(W)
+    Gy, Gx = line_gradient(H), line_gradient(W)
+    kron = lambda a, b: sp.kron(a, b, format="csr")  # noqa: E731
+    E = kron(Gy, Gx.T) - kron(Gy.T, Gx)
+    E.eliminate_zeros()
+    gx, gy = kron(My, Gx), kron(Gy, Mx)
+    cu, cv = sp.csr_matrix(np.array([[1.0, 0.0]])), sp.csr_matrix(np.array([[0.0, 1.0]]))
+    Bd = kron(gx, cu) + kron(gy, cv)
+    Bc = kron(-gy, cu) + kron(gx, cv)
+    B = (-lam * sp.vstack([Bd, Bc])).tocsr()
+    B.eliminate_zeros()
+    S = (lam * g.M + mu * g.K).tocsr()
+    ops = dict(n=n, shape=tuple(shape), m=g.m_lumped, M=g.M, K=g.K, E=E, ET=E.T.tocsr(),
+               lam=lam, eps=eps, B=B, BT=B.T.tocsr(), S=S,
+               sinv=np.tile(1.0 / S.diagonal(), 2))
+    cache["so_ops"] = ops
+    return ops
+
+
+#: above λ/μ = this ratio the preconditioner replaces S⁻¹ by Chebyshev-accelerated Jacobi
+#: steps instead of one Jacobi step (128² turbulent pair: λ/μ = 100 took 1161 → 196 and
+#: 194 → 65 CG iterations with 3 steps, 3.9× / 2× less time; at λ/μ = 10 fewer
+#: iterations, 141 → 101 at 256², but no less time)
+_CHEBYSHEV_RATIO = 30.0
+_CHEBYSHEV_STEPS = 3
+
+
+def _helmholtz_jacobi_interval(lam: float, mu: float) -> tuple[float, float]:
+    """Spectral interval of the Jacobi-scaled ``S = λM + μK`` on the pixel grid (5 % margin).
+
+    From the Fourier symbol of the interior rows: ``m(θ) = (2 + cos θ)/3`` and
+    ``k(θ) = 2(1 − cos θ)`` per axis, ``M = m m``, ``K = k m + m k``, diagonal
+    ``λ 4/9 + μ 8/3`` (unit spacing).
+    """
+    th = np.linspace(0.0, np.pi, 201)
+    m1, k1 = (2.0 + np.cos(th)) / 3.0, 2.0 * (1.0 - np.cos(th))
+    sym = (lam * np.outer(m1, m1) + mu * (np.outer(k1, m1) + np.outer(m1, k1)))
+    sym /= lam * 4.0 / 9.0 + mu * 8.0 / 3.0
+    return 0.95 * float(sym.min()), 1.05 * float(sym.max())
+
+
+def _ru_apply(ops: dict, x: np.ndarray, stab: bool = True) -> np.ndarray:
+    """``(λ(D + C) + εK ⊗ I₂) x`` for interleaved x (``stab=False``: without the ε term)."""
+    X = x.reshape(-1, 2)
+    out = ops["K"] @ X
+    out *= ops["lam"] + (ops["eps"] if stab else 0.0)
+    if ops["E"].nnz:
+        out[:, 0] += ops["lam"] * (ops["E"] @ X[:, 1])
+        out[:, 1] += ops["lam"] * (ops["ET"] @ X[:, 0])
+    return out.ravel()
+
+
+def _ru_matrix(ops: dict) -> sp.csr_matrix:
+    """``λ(D + C) + εK ⊗ I₂`` assembled (interleaved; for the AMG and alternating paths)."""
+    if "Ru" not in ops:
+        up = sp.csr_matrix(([1.0], ([0], [1])), (2, 2))
+        lo = sp.csr_matrix(([1.0], ([1], [0])), (2, 2))
+        lam, eps = ops["lam"], ops["eps"]
+        ops["Ru"] = (sp.kron((lam + eps) * ops["K"], sp.eye(2)) + sp.kron(lam * ops["E"], up)
+                     + sp.kron(lam * ops["ET"], lo)).tocsr()
+    return ops["Ru"]
 
 
 @dataclass
@@ -201,61 +311,84 @@ class SecondOrderSolver:
     stabilisation : float
         ε of an optional ``ε ∫|∇u|²`` term (0 = pure eq. 5.6).
     rtol, maxiter : float, int
-        CG tolerance and iteration cap of each sub-solve.
+        CG tolerance and iteration cap of each sub-solve (finest pyramid level).
+    coarse_rtol : float or None
+        CG tolerance on the coarser pyramid levels (None = ``rtol``).
     scheme : {"alternating", "coupled"}
         ``"alternating"``: the thesis' block minimisation (ξ, ω)-step / u-step.
         ``"coupled"``: CG on the joint SPD system in (u, ξ, ω) (E is jointly
-        quadratic at a linearisation), preconditioned by the block-diagonal AMG
-        cycles of the alternating scheme's blocks; same minimiser, and CG also
-        decreases E monotonically.
+        quadratic at a linearisation); same minimiser, and CG also decreases E
+        monotonically.
+    preconditioner : {"grid", "amg"}
+        Of the coupled scheme.  ``"grid"``: the block factorisation of
+        :meth:`_coupled_grid` with the pixel-grid multigrid
+        (:mod:`femflow.fem.multigrid`); ``"amg"``: the earlier block-diagonal
+        preconditioner (smoothed-aggregation AMG on the assembled u-block, grid
+        multigrid on the (ξ, ω) block) — same system, 3–6× slower.
     """
 
     coupling: float = DEFAULT_COUPLING
     smoothness: float = DEFAULT_SMOOTHNESS_2ND
     alternations: int = 3
     stabilisation: float = 0.0
-    rtol: float = 1e-6
+    rtol: float = DEFAULT_RTOL_2ND
     maxiter: int = 500
     scheme: str = "alternating"
+    preconditioner: str = "grid"
+    coarse_rtol: float | None = None
 
     def energy_parts(self, x, xi, om, ops, data_energy) -> dict:
         """Terms of E (5.6) at interleaved ``x`` and nodal ``ξ``, ``ω``."""
         lam, mu = self.coupling, self.smoothness
-        du, cu = ops["Bd"] @ x, ops["Bc"] @ x
-        # ∫(div u − ξ)² = xᵀDx − 2 ξᵀBd x + ξᵀMξ  (exact Q1 integrals)
-        cpl = (x @ (ops["D"] @ x) - 2 * xi @ du + xi @ (ops["M"] @ xi)
-               + x @ (ops["C"] @ x) - 2 * om @ cu + om @ (ops["M"] @ om))
+        s = np.concatenate([xi, om])
+        # λ∫(div u − ξ)² + (curl u − ω)² = λ xᵀ(D + C)x + 2 sᵀ B x + λ(ξᵀMξ + ωᵀMω)
+        # with B = −λ[Bd; Bc] (exact Q1 integrals)
+        cpl = (x @ _ru_apply(ops, x, stab=False) + 2 * (s @ (ops["B"] @ x))
+               + lam * (xi @ (ops["M"] @ xi) + om @ (ops["M"] @ om)))
         smo = xi @ (ops["K"] @ xi) + om @ (ops["K"] @ om)
-        parts = {"data": data_energy(x), "coupling": lam * float(cpl),
+        parts = {"data": data_energy(x), "coupling": float(cpl),
                  "smoothness": mu * float(smo)}
         if self.stabilisation > 0:
-            parts["stabilisation"] = self.stabilisation * float(x @ (ops["Kv"] @ x))
+            X = x.reshape(-1, 2)
+            parts["stabilisation"] = self.stabilisation * float(np.sum(X * (ops["K"] @ X)))
         parts["total"] = sum(parts.values())
         return parts
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
+        if lin.level > 0 and self.coarse_rtol is not None and self.coarse_rtol != self.rtol:
+            return replace(self, rtol=self.coarse_rtol)._step(lin, state, cache)
+        return self._step(lin, state, cache)
+
+    def _step(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
         lam, mu = self.coupling, self.smoothness
-        ops = _level_ops(shape, cache)
-        if "Ru" not in cache:
-            R = lam * (ops["D"] + ops["C"])
-            if self.stabilisation > 0:
-                R = R + self.stabilisation * ops["Kv"]
-            cache["Ru"] = R.tocsr()
-            cache["S"] = (lam * ops["M"] + mu * ops["K"]).tocsr()
-        Dd, rhs_data, data_energy = _data(lin, ops["m"])
-        A = (cache["Ru"] + Dd).tocsr()
-        S = cache["S"]
+        ops = _second_order_ops(shape, cache, lam, mu, self.stabilisation)
+        S = ops["S"]
         x = np.stack([state["u"].ravel(), state["v"].ravel()], axis=1).ravel()
         xi = state.get("divergence", np.zeros(shape)).ravel().copy()
         om = state.get("vorticity", np.zeros(shape)).ravel().copy()
-        energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
+        grid = self.scheme == "coupled" and self.preconditioner == "grid"
+        if grid:  # the data term stays a block diagonal: no assembled (u, v) matrix
+            if "gmg_u" in cache:
+                cache["gmg_u"].release()  # the previous blocks go before the new ones come
+            blocks, rhs_data, data_energy = _data_blocks(lin, ops["m"])
+        else:
+            Dd, rhs_data, data_energy = _data(lin, ops["m"])
+            A = (_ru_matrix(ops) + Dd).tocsr()
         iters, converged, resid = 0, True, 0.0
-        if self.scheme == "coupled":
+        if grid:
+            x, xi, om, info, energies = self._coupled_grid(
+                blocks, rhs_data, x, xi, om, ops, cache, data_energy(np.zeros_like(x)))
+            del blocks
+            iters, converged, resid = info.iterations, info.converged, info.residual
+            energies = list(energies)
+        elif self.scheme == "coupled":
+            energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
             x, xi, om, info = self._coupled(A, S, rhs_data, x, xi, om, ops, cache)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             iters, converged, resid = info.iterations, info.converged, info.residual
         else:
+            energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
             x, xi, om, iters, converged, resid = self._alternate(A, S, rhs_data, x, xi, om, ops,
                                                                  cache, data_energy, energies)
         x = x.reshape(-1, 2)
@@ -278,17 +411,16 @@ class SecondOrderSolver:
         return out, rec
 
     def _alternate(self, A, S, rhs_data, x, xi, om, ops, cache, data_energy, energies):
-        lam = self.coupling
+        n = ops["n"]
         iters, converged, resid = 0, True, 0.0
         for _ in range(int(self.alternations)):
             # (b) ξ- and ω-steps: (λM + μK) ξ = λ Bd u, (λM + μK) ω = λ Bc u
-            xi, i1 = _solve(S, lam * (ops["Bd"] @ x), xi, cache, "amg_s", self.rtol,
-                            self.maxiter, None)
-            om, i2 = _solve(S, lam * (ops["Bc"] @ x), om, cache, "amg_s", self.rtol,
-                            self.maxiter, None)
+            bs = -(ops["B"] @ x)  # λ Bd u, λ Bc u
+            xi, i1 = _solve(S, bs[:n], xi, cache, "amg_s", self.rtol, self.maxiter, None)
+            om, i2 = _solve(S, bs[n:], om, cache, "amg_s", self.rtol, self.maxiter, None)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             # (a) u-step: (data + λ(D + C)) u = data rhs + λ(Bdᵀ ξ + Bcᵀ ω)
-            b = rhs_data + lam * (ops["Bd"].T @ xi + ops["Bc"].T @ om)
+            b = rhs_data - ops["BT"] @ np.concatenate([xi, om])
             x, i3 = _solve(A, b, x, cache, "amg_u", self.rtol, self.maxiter, 2)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             iters += i1.iterations + i2.iterations + i3.iterations
@@ -296,18 +428,141 @@ class SecondOrderSolver:
             resid = max(resid, i1.residual, i2.residual, i3.residual)
         return x, xi, om, iters, converged, resid
 
+    def _coupled_grid(self, blocks, rhs_data, x, xi, om, ops, cache, c0):
+        """PCG on the joint (u, ξ, ω) system with the block-factorised grid preconditioner.
+
+        The joint Hessian is ``H = [[A, Bᵀ], [B, S ⊗ I]]`` with ``A = data + λ(D + C)
+        [+ εK ⊗ I]``, ``B = −λ[Bd; Bc]``, ``S = λM + μK``.  Its exact inverse is
+        ``Uᵀ diag(Σ⁻¹, S⁻¹) U`` with ``U = [[I, −Bᵀ S⁻¹], [0, I]]`` and the Schur
+        complement ``Σ = A − Bᵀ S⁻¹ B``.  The preconditioner keeps that
+        factorisation with two replacements: ``S⁻¹`` by its Jacobi inverse J (S is
+        spectrally close to its diagonal: the scaled spectrum lies in [0.53, 1.41]
+        at λ/μ = 10; above λ/μ = 30 three Chebyshev-accelerated Jacobi steps, since
+        the Schur complement is then a small difference of large terms) and ``Σ⁻¹``
+        by one V-cycle of the pixel-grid multigrid for ``data + (w + ε) K ⊗ I``
+        (:func:`schur_weight`).  It is a congruence of an SPD block diagonal, hence SPD.
+
+        CG runs on the exact operator.  Its product ``H y`` with a preconditioned
+        residual ``y = (y₁, J(r₂ − B y₁))`` reuses the ``B y₁`` of the preconditioner,
+        and ``H p`` follows from ``p = y + βp`` by the same recursion (one product with
+        B fewer per iteration).  The energy (5.6) at an iterate z with residual r is
+        ``E = c₀ − bᵀz − rᵀz`` (E is ``zᵀHz − 2bᵀz + c₀``, c₀ the data energy at u = 0):
+        start and end energies cost no extra product.
+
+        Returns ``x, ξ, ω, info, (E_start, E_end)``; ``info.residual`` is the relative
+        norm of the recursively updated CG residual.
+        """
+        import time
+
+        lam, n = self.coupling, ops["n"]
+        B, BT, sinv, S = ops["B"], ops["BT"], ops["sinv"], ops["S"]
+        if "gmg_u" not in cache:  # w from the first linearisation of the level
+            d = float(np.sum(blocks[:, 0, 0] + blocks[:, 1, 1]) / np.sum(ops["m"]))
+            w = schur_weight(lam, self.smoothness, d) + self.stabilisation
+            cache["gmg_u"] = multigrid.GridMultigrid(ops["shape"], [w, w])
+            cache["schur_weight"] = w
+        g = cache["gmg_u"]
+        g.update(blocks)
+        idx = np.arange(n + 1)
+        Dm = sp.bsr_matrix((blocks, idx[:-1], idx), shape=(2 * n, 2 * n))
+
+        def apply_s(v):  # (S ⊗ I) on the blocked (ξ, ω)
+            return np.concatenate([S @ v[:n], S @ v[n:]])
+
+        def top(y1, y2):  # A y₁ + Bᵀ y₂
+            out = _ru_apply(ops, y1)
+            out += Dm @ y1
+            out += BT @ y2
+            return out
+
+        Y, HY, tmp = np.empty(4 * n), np.empty(4 * n), np.empty(4 * n)
+        steps = 1 if lam <= _CHEBYSHEV_RATIO * self.smoothness else _CHEBYSHEV_STEPS
+        a, c = _helmholtz_jacobi_interval(lam, self.smoothness)
+        theta, delta = 0.5 * (a + c), 0.5 * (c - a)
+
+        def jinv(v):  # J v: Jacobi, or Chebyshev-accelerated Jacobi steps, for S ⊗ I
+            out = v * sinv
+            if steps == 1:
+                return out
+            d = out / theta
+            out = d.copy()
+            res = v.copy()
+            sigma = theta / delta
+            rho = 1.0 / sigma
+            for _ in range(steps - 1):
+                res -= apply_s(d)
+                rho_new = 1.0 / (2.0 * sigma - rho)
+                d *= rho_new * rho
+                d += (2.0 * rho_new / delta) * (res * sinv)
+                rho = rho_new
+                out += d
+            return out
+
+        def prec(r):  # preconditioned residual Y and the products HY = H Y (in place)
+            s2 = jinv(r[2 * n:])
+            t = BT @ s2
+            np.subtract(r[:2 * n], t, out=t)
+            y1 = g.vcycle(t.reshape(n, 2)).ravel()
+            by1 = B @ y1
+            Y[:2 * n] = y1
+            y2 = Y[2 * n:]
+            y2[:] = jinv(by1)
+            np.subtract(s2, y2, out=y2)
+            HY[:2 * n] = top(y1, y2)
+            HY[2 * n:3 * n] = S @ y2[:n]
+            HY[3 * n:] = S @ y2[n:]
+            HY[2 * n:] += by1
+
+        t0 = time.perf_counter()
+        b = np.concatenate([rhs_data, np.zeros(2 * n)])
+        z = np.concatenate([x, xi, om])
+        with solvers._single_threaded_blas():
+            hz = np.concatenate([top(z[:2 * n], z[2 * n:]), B @ z[:2 * n] + apply_s(z[2 * n:])])
+            r = b - hz
+            e_start = c0 - float(b @ z) - float(r @ z)
+            bnorm = float(np.linalg.norm(b)) or 1.0
+            tol = self.rtol * bnorm
+            rn, it = float(np.linalg.norm(r)), 0
+            if rn > tol:
+                prec(r)
+                p, q = Y.copy(), HY.copy()
+                rho = float(r @ Y)
+                while True:
+                    pq = float(p @ q)
+                    if not pq > 0:  # breakdown (singular system without any data term)
+                        break
+                    alpha = rho / pq
+                    np.multiply(p, alpha, out=tmp)
+                    z += tmp
+                    np.multiply(q, alpha, out=tmp)
+                    r -= tmp
+                    it += 1
+                    rn = float(np.linalg.norm(r))
+                    if rn <= tol or it >= self.maxiter:
+                        break
+                    prec(r)
+                    rho_new = float(r @ Y)
+                    beta = rho_new / rho
+                    rho = rho_new
+                    p *= beta
+                    p += Y
+                    q *= beta
+                    q += HY
+            e_end = c0 - float(b @ z) - float(r @ z)
+        res = rn / bnorm
+        info = solvers.SolveInfo(it, res, res <= self.rtol * (1 + 1e-9), "cg+grid",
+                                 time.perf_counter() - t0)
+        return z[:2 * n], z[2 * n:3 * n], z[3 * n:], info, (e_start, e_end)
+
     def _coupled(self, A, S, rhs_data, x, xi, om, ops, cache):
         import scipy.sparse.linalg as spla
 
         lam = self.coupling
         n = ops["n"]
-        full = sp.bmat([[A, -lam * ops["Bd"].T, -lam * ops["Bc"].T],
-                        [-lam * ops["Bd"], S, None], [-lam * ops["Bc"], None, S]],
-                       format="csr")
-        # block-diagonal preconditioner: AMG on the u-block (the Q1 div² + curl² operator has
-        # no K ⊗ I structure: replacing it by λK ⊗ I in a grid multigrid cost 30× more CG
-        # iterations) and the pixel-grid multigrid (fem.multigrid) on the (ξ, ω) block
-        # λM + μK, with λM replaced by the spectrally equivalent lumped λM_L
+        full = sp.bmat([[A, ops["BT"]], [ops["B"], sp.block_diag([S, S])]], format="csr")
+        # block-diagonal preconditioner (preconditioner="amg"): AMG on the u-block and the
+        # pixel-grid multigrid (fem.multigrid) on the (ξ, ω) block λM + μK, with λM replaced
+        # by the spectrally equivalent lumped λM_L; the default "grid" path is _coupled_grid
         if "amg_u" not in cache:
             cache["amg_u"] = solvers.amg(A, block_size=2)
         if "gmg_s" not in cache:
@@ -415,13 +670,15 @@ def estimate_second_order(
     smoothness: float = DEFAULT_SMOOTHNESS_2ND,
     alternations: int = 3,
     scheme: str = "coupled",
+    preconditioner: str = "grid",
     stabilisation: float = 0.0,
     levels: int | None = None,
     scale_space: int = 5,
     max_displacement: float | None = None,
     warps: int = 1,
     backwarp: bool = True,
-    rtol: float = 1e-6,
+    rtol: float = DEFAULT_RTOL_2ND,
+    coarse_rtol: float | None = DEFAULT_COARSE_RTOL_2ND,
     maxiter: int = 500,
     initial: dict | None = None,
     progress=None,
@@ -452,7 +709,15 @@ def estimate_second_order(
     levels, scale_space, max_displacement, warps, backwarp, initial, progress
         As for :func:`femflow.estimators.horn_schunck.estimate`.
     rtol, maxiter : float, int
-        CG tolerance and iteration cap of each sub-solve.
+        CG tolerance and iteration cap of each sub-solve on the finest level.
+        Each solve is one linearisation of the warping fixed point: 3·10⁻³ gave
+        the endpoint error of 10⁻⁶ within 0.3 % on the Cemagref-like pairs at
+        about a quarter of the CG iterations (docs/turbulence.md, "Cost").
+    coarse_rtol : float or None
+        CG tolerance on the coarser pyramid levels, whose field only starts the
+        next level (None = ``rtol``).
+    preconditioner : {"grid", "amg"}
+        Preconditioner of the coupled scheme (:class:`SecondOrderSolver`).
 
     Returns
     -------
@@ -469,10 +734,16 @@ def estimate_second_order(
         raise ValueError(f"alternations must be a positive integer, got {alternations!r}")
     if scheme not in ("alternating", "coupled"):
         raise ValueError(f"scheme must be 'alternating' or 'coupled', got {scheme!r}")
+    if preconditioner not in ("grid", "amg"):
+        raise ValueError(f"preconditioner must be 'grid' or 'amg', got {preconditioner!r}")
     _common_checks(levels, max_displacement, rtol)
+    if coarse_rtol is not None:
+        check_positive(coarse_rtol, "coarse_rtol")
     solver = SecondOrderSolver(coupling=float(coupling), smoothness=float(smoothness),
                                alternations=int(alternations), scheme=scheme,
+                               preconditioner=preconditioner,
                                stabilisation=float(stabilisation), rtol=float(rtol),
+                               coarse_rtol=None if coarse_rtol is None else float(coarse_rtol),
                                maxiter=int(maxiter))
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
@@ -483,9 +754,9 @@ def estimate_second_order(
     else:
         om, xi = res.state["vorticity"].copy(), res.state["divergence"].copy()
     options = dict(coupling=coupling, smoothness=smoothness, alternations=alternations,
-                   scheme=scheme,
+                   scheme=scheme, preconditioner=preconditioner,
                    stabilisation=stabilisation, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
-                   backwarp=backwarp, rtol=rtol, maxiter=maxiter)
+                   backwarp=backwarp, rtol=rtol, coarse_rtol=coarse_rtol, maxiter=maxiter)
     return res.to_flow("second-order", options, mask=mask,
                        fields={"vorticity": om, "divergence": xi})
