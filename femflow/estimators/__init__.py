@@ -34,7 +34,9 @@ PEAK_BYTES_PER_PIXEL: dict[str, float] = {
     "horn-schunck": 2300.0,
     "cross-correlation": 450.0,
     "div-curl": 5500.0,
-    "second-order": 8300.0,
+    "second-order": 3000.0,   # grid-preconditioned solver: 454 MB heap at 512²
+    # direct optimiser (default up to 320²): 3.2 GB peak at 256², the factor grows N log N
+    "stokes": 50000.0,
 }
 
 
