@@ -15,11 +15,12 @@ from femflow.estimators.stokes import (
 )
 
 
-def _level(shape, beta=None, *, alpha=1e-3, gamma=2e-3, rtol=1e-13):
+def _level(shape, beta=None, *, alpha=1e-3, gamma=2e-3, rtol=1e-13, kappa=None):
     npm = np.zeros(shape, dtype=bool)
     npm[:2] = True  # a band without force penalty (Ω₀)
     return StokesLevel(shape, viscosity=1.3, force_penalty=alpha, boundary_smoothness=gamma,
-                       divergence_penalty=beta, no_penalty=npm, rtol=rtol, maxiter=5000)
+                       divergence_penalty=beta, no_penalty=npm, rtol=rtol, maxiter=5000,
+                       no_penalty_smoothness=kappa)
 
 
 def _random_lin(shape, rng, *, valid_fraction=0.9):
@@ -38,12 +39,15 @@ def _random_controls(lev, rng):
     return x
 
 
-@pytest.mark.parametrize("shape, beta", [((13, 17), None), ((12, 16), 0.05)])
-def test_taylor_reduced_gradient(shape, beta):
+@pytest.mark.parametrize("shape, beta, kappa", [((13, 17), None, None), ((12, 16), 0.05, None),
+                                                ((13, 17), None, 2.0)])
+def test_taylor_reduced_gradient(shape, beta, kappa):
     """Taylor test of the reduced gradient in f, g (flux projection, tangential smoothness)
-    and d, perturbed separately; odd and (padded) even image sizes."""
+    and d, perturbed separately; odd and (padded) even image sizes; with the force's
+    smoothness κ in Ω₀."""
     rng = np.random.default_rng(3)
-    lev = _level(shape, beta)
+    lev = _level(shape, beta, kappa=kappa)
+    assert (lev.band.size > 0) == bool(kappa)
     lin = _random_lin(shape, rng)
     x = _random_controls(lev, rng)
     J0 = reduced_functional(lev, lin, x)
@@ -315,19 +319,24 @@ def test_relaxed_model_outputs_divergence_control():
 # ---------------------------------------------------------------- the exact minimiser
 
 
-@pytest.mark.parametrize("shape, beta, omega0", [((13, 17), None, False), ((12, 16), None, True),
-                                                 ((13, 16), 0.05, True)])
-def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0):
+@pytest.mark.parametrize("shape, beta, omega0, kappa",
+                         [((13, 17), None, False, None), ((12, 16), None, True, 0.0),
+                          ((13, 16), 0.05, True, 0.0), ((13, 17), None, True, 4.0),
+                          ((12, 16), 0.05, True, 4.0)])
+def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0, kappa):
     """The optimality system solved at once (``optimizer="direct"``): its controls reproduce
     its velocity through a state solve, the adjoint-based reduced gradient vanishes there,
-    and every perturbation of the controls raises J (odd and padded sizes, Ω₀, β)."""
+    and every perturbation of the controls raises J (odd and padded sizes, Ω₀, β, the
+    force's smoothness κ in Ω₀ with the band forces as extra unknowns)."""
     rng = np.random.default_rng(31)
     npm = None
     if omega0:
         npm = np.zeros(shape, dtype=bool)
         npm[:2] = True
+        npm[:, -3:] = True
     lev = StokesLevel(shape, viscosity=1.3, force_penalty=0.02, boundary_smoothness=0.04,
-                      divergence_penalty=beta, no_penalty=npm, rtol=1e-13, maxiter=5000)
+                      divergence_penalty=beta, no_penalty=npm, rtol=1e-13, maxiter=5000,
+                      no_penalty_smoothness=kappa)
     lin = _random_lin(shape, rng)
     from femflow.estimators.stokes import _Data
 

@@ -68,6 +68,7 @@ from scipy import ndimage
 from .._validate import as_mask, check_positive
 from ..fem import forms, meshes, solvers
 from ..fem import grid as fgrid
+from ..fem.forms.stokes import force_smoothness, force_tangential_smoothness
 from ..flow import Flow
 from ..imaging import pyramid
 from .coarse_to_fine import Linearisation, coarse_to_fine
@@ -96,6 +97,12 @@ _OPTIMIZERS = ("auto", "direct", "lbfgs", "gradient")
 #: force penalty inside Ω₀ relative to α: an exactly unpenalised force leaves the velocity
 #: in Ω₀ undetermined wherever the image has no texture (the exact minimiser is singular)
 NO_PENALTY_FACTOR = 1e-3
+#: smoothness of the force inside Ω₀: ``κ/2 ∫_{Ω₀} |∇f|²`` with κ = NO_PENALTY_SMOOTHNESS·α
+#: (a length², px² of the level's grid); 0 = a pointwise force (the model before)
+NO_PENALTY_SMOOTHNESS = 0.0
+#: which derivative of f the smoothness in Ω₀ penalises: "gradient" (|∇f|²) or
+#: "tangential" (|∂_t f|², t the bands' direction from the mask's structure tensor)
+NO_PENALTY_DERIVATIVE = "gradient"
 #: largest padded finest level (pixels) solved by the direct optimiser under "auto"
 DIRECT_MAX_PIXELS = 320 * 320
 
@@ -154,7 +161,8 @@ class StokesLevel:
     def __init__(self, shape, *, viscosity: float, force_penalty: float,
                  boundary_smoothness: float, divergence_penalty: float | None,
                  no_penalty: np.ndarray | None, rtol: float = 1e-6, maxiter: int = 500,
-                 lumped: bool = True) -> None:
+                 lumped: bool = True, no_penalty_factor: float | None = None,
+                 no_penalty_smoothness: float | None = None) -> None:
         from skfem import FacetBasis, asm
 
         h, w = (int(s) for s in shape)
@@ -181,8 +189,12 @@ class StokesLevel:
             chi = ~self.pad(no_penalty.astype(bool))
         self.no_penalty = ~chi
         self.lumped = bool(lumped)
-        # force-penalty weight per pixel: 1 outside Ω₀, NO_PENALTY_FACTOR inside
-        pen = np.where(chi, 1.0, NO_PENALTY_FACTOR).ravel()
+        factor = NO_PENALTY_FACTOR if no_penalty_factor is None else float(no_penalty_factor)
+        kappa = (NO_PENALTY_SMOOTHNESS if no_penalty_smoothness is None
+                 else float(no_penalty_smoothness))
+        self.no_penalty_factor, self.no_penalty_smoothness = factor, kappa
+        # force-penalty weight per pixel: 1 outside Ω₀, no_penalty_factor inside
+        pen = np.where(chi, 1.0, factor).ravel()
         self.pen_u = np.empty(self.nu)
         self.pen_u[self.dof_x] = pen
         self.pen_u[self.dof_y] = pen
@@ -196,13 +208,32 @@ class StokesLevel:
             rq = np.clip(np.rint(xq[1]).astype(np.int64), 0, hp - 1)
             cq = np.clip(np.rint(xq[0]).astype(np.int64), 0, wp - 1)
             self.Malpha = asm(forms.force_penalty_mass, bu,
-                              chi=np.where(chi, 1.0, NO_PENALTY_FACTOR)[rq, cq]).tocsr()
+                              chi=np.where(chi, 1.0, factor)[rq, cq]).tocsr()
         # boundary Γ: all boundary velocity dofs are controls
         D = self.solver.dirichlet_dofs
         self.D = D
         keep = np.ones(self.nu)
         keep[D] = 0.0
         self.keep = keep
+        # the force's smoothness in Ω₀ (quadrature points in Ω₀; interior dofs only, the
+        # force on Γ does not enter the state): Mf = α (M_χ + κ K_Ω₀) is the whole f-penalty
+        self.Mf = self.alpha * self.Malpha
+        self.band = np.zeros(0, dtype=np.int64)
+        if kappa > 0.0 and self.no_penalty.any():
+            xq = np.asarray(bu.global_coordinates())
+            rq = np.clip(np.rint(xq[1]).astype(np.int64), 0, hp - 1)
+            cq = np.clip(np.rint(xq[0]).astype(np.int64), 0, wp - 1)
+            chi0 = self.no_penalty[rq, cq].astype(np.float64)
+            if NO_PENALTY_DERIVATIVE == "tangential":
+                t = _band_tangent(self.no_penalty)
+                K0 = asm(force_tangential_smoothness, bu, chi=chi0,
+                         t=np.stack([t[0][rq, cq], t[1][rq, cq]]))
+            else:
+                K0 = asm(force_smoothness, bu, chi=chi0)
+            K0 = (sp.diags(keep) @ K0 @ sp.diags(keep)).tocsr()
+            K0.eliminate_zeros()
+            self.band = np.flatnonzero(np.diff(K0.indptr) > 0)  # dofs the smoothness couples
+            self.Mf = (self.Mf + (self.alpha * kappa) * K0).tocsr()
         fb = FacetBasis(mesh, bu.elem, intorder=4)
         self.L = asm(forms.tangential_stiffness, fb).tocsr()[D][:, D].tocsr()
         self.m_g = np.asarray(asm(forms.vector_mass, fb).sum(axis=1)).ravel()[D]
@@ -314,7 +345,7 @@ class StokesLevel:
     def gradient(self, x: Controls, lu: np.ndarray, lp: np.ndarray) -> Controls:
         """Dual gradient of the reduced J (eq. 5.23 discretised) at controls ``x`` given λ."""
         lu_in = self.keep * lu
-        gf = self.Mc @ lu_in + self.alpha * (self.Malpha @ x.f)
+        gf = self.Mc @ lu_in + self.Mf @ x.f
         D = self.D
         gg = (-(self.A @ lu_in) + self.s * (1.0 - self.keep) * lu - self.B.T @ lp)[D]
         gg = gg + self.gamma * (self.L @ x.g)
@@ -383,19 +414,29 @@ class StokesLevel:
         weight = self.alpha * self.pen_u[rows_m]
         Zc = (-(1e-10 / self.alpha) * self.m_p if self.beta is None
               else -self.m_p / self.beta)
-        blocks = [[sp.block_diag([Huu, Hpp]), G.T, C.T],
-                  [G, sp.diags(-self.m_u[rows_m] / weight), None],
-                  [C, None, sp.diags(Zc)]]
+        band = self.band  # forces coupled by the smoothness in Ω₀: explicit unknowns f_b
+        nb = band.size
+        jb = np.searchsorted(rows_m, band)
+        Zl = -self.m_u[rows_m] / weight
+        Zl[jb] = -(1e-10 / self.alpha) * self.m_u[band]  # M_b f_b = (G z)_b to 10⁻¹⁰
+        Sb = sp.csr_matrix((self.m_u[band], (jb, np.arange(nb))), shape=(rows_m.size, nb))
+        Wb = self.Mf[band][:, band]
+        blocks = [[sp.block_diag([Huu, Hpp]), None, G.T, C.T],
+                  [None, Wb, -Sb.T, None],
+                  [G, -Sb, sp.diags(Zl), None],
+                  [C, None, None, sp.diags(Zc)]]
+        if nb == 0:
+            blocks = [[r[0]] + r[2:] for r in (blocks[0], blocks[2], blocks[3])]
         if self.beta is not None:
             # ∫_Γ g·n = 0 (so that d is mean-free, as the projections of the controls ask)
             fl = np.zeros(nu + n_p)
             fl[D] = self.flux
             E = sp.csr_matrix(fl[None])
             blocks[0].append(E.T)
-            blocks[1].append(None)
-            blocks[2].append(None)
-            blocks.append([E, None, None, sp.csr_matrix(([-1e-10 / self.alpha], ([0], [0])),
-                                                        shape=(1, 1))])
+            for r in blocks[1:]:
+                r.append(None)
+            blocks.append([E] + [None] * (len(blocks[0]) - 2)
+                          + [sp.csr_matrix(([-1e-10 / self.alpha], ([0], [0])), shape=(1, 1))])
         K = sp.bmat(blocks, format="csr")
         b = np.zeros(K.shape[0])
         b[:nu] = -data.load(self, data.r0)  # −∂ data/∂u at u = 0
@@ -405,8 +446,8 @@ class StokesLevel:
             ux, uy = np.empty(nu), np.empty(nu)
             ux[dx], ux[dy], uy[dx], uy[dy] = pc, pc, pr, pr
             px, py = self.solver.basis_p.doflocs[:2]
-            X = np.concatenate([ux, px, ux[rows_m], px])
-            Y = np.concatenate([uy, py, uy[rows_m], py])
+            X = np.concatenate([ux, px, ux[band], ux[rows_m], px])
+            Y = np.concatenate([uy, py, uy[band], uy[rows_m], py])
             # no Taylor–Hood entry couples across an element edge (even pixel lines)
             self._perm = fgrid.nested_dissection(X, Y, np.arange(0, wp, 2),
                                                  np.arange(0, hp, 2))
@@ -421,21 +462,37 @@ class StokesLevel:
         st["direct_residual"] = lu.residual
         u, p = z[:nu], z[nu:nu + n_p]
         p = p - (self.m_p @ p) / self.m_p.sum()
-        lam = z[nu + n_p:nu + n_p + rows_m.size]
+        o = nu + n_p + nb
+        lam = z[o:o + rows_m.size]
         f = np.zeros(nu)
         f[rows_m] = lam / weight
+        f[band] = z[nu + n_p:o]
         d = None
         if self.beta is not None:
-            d = self.project_d(z[nu + n_p + rows_m.size:nu + 2 * n_p + rows_m.size] / self.beta)
+            o += rows_m.size
+            d = self.project_d(z[o:o + n_p] / self.beta)
         return Controls(f, u[D].copy(), d), u, p
 
     def penalty(self, x: Controls) -> float:
         """``α/2 ∫_{Ω∖Ω₀}|f|² + γ/2 ∫_Γ |∂_t g|² + β/2 ∫ d²``."""
-        out = 0.5 * self.alpha * float(x.f @ (self.Malpha @ x.f))
+        out = 0.5 * float(x.f @ (self.Mf @ x.f))
         out += 0.5 * self.gamma * float(x.g @ (self.L @ x.g))
         if x.d is not None:
             out += 0.5 * self.beta * float(np.sum(self.m_p * x.d * x.d))
         return out
+
+
+def _band_tangent(band: np.ndarray, sigma: float = 1.0, rho: float = 4.0) -> np.ndarray:
+    """Unit tangent (x, y components, (2, h, w)) of thin bands: the normal is the principal
+    eigenvector of the structure tensor of the smoothed indicator (both edges of a band
+    give the same normal axis, so it is defined on the band's centre line too)."""
+    c = ndimage.gaussian_filter(band.astype(np.float64), sigma)
+    gy, gx = np.gradient(c)
+    jxx, jxy, jyy = (ndimage.gaussian_filter(a, rho) for a in (gx * gx, gx * gy, gy * gy))
+    # principal direction angle of [[jxx, jxy], [jxy, jyy]]
+    theta = 0.5 * np.arctan2(2.0 * jxy, jxx - jyy)
+    nx, ny = np.cos(theta), np.sin(theta)
+    return np.stack([-ny, nx])
 
 
 @dataclass

@@ -6,7 +6,8 @@ from skfem import BilinearForm, LinearForm
 from skfem.helpers import ddot, div, dot, grad, mul, sym_grad
 
 __all__ = ["vector_laplace", "vector_mass", "divergence", "vector_source", "viscous", "convection",
-           "tangential_stiffness", "force_penalty_mass"]
+           "tangential_stiffness", "force_penalty_mass", "force_smoothness",
+           "force_tangential_smoothness"]
 
 
 @BilinearForm
@@ -66,3 +67,21 @@ def force_penalty_mass(u, v, w):
     """Weighted vector mass ``∫_Ω χ f · g dx`` with the indicator (or weight) ``w['chi']``
     of Ω ∖ Ω₀: the body-force penalty ``α/2 ∫_{Ω∖Ω₀} |f|² dx`` of eq. 5.15 for α = 1."""
     return w["chi"] * dot(u, v)
+
+
+@BilinearForm
+def force_smoothness(u, v, w):
+    """Weighted vector stiffness ``∫_Ω χ₀ ∇f : ∇g dx`` with the indicator (or weight)
+    ``w['chi']`` of Ω₀: the smoothness penalty ``κ/2 ∫_{Ω₀} |∇f|² dx`` of the force in
+    the no-penalty region for κ = 1 (a force distributed along the wall, like a wall
+    shear stress, instead of a free pointwise one)."""
+    return w["chi"] * ddot(grad(u), grad(v))
+
+
+@BilinearForm
+def force_tangential_smoothness(u, v, w):
+    """Weighted tangential stiffness ``∫_Ω χ₀ ∂_t f · ∂_t g dx`` with the indicator
+    ``w['chi']`` of Ω₀ and the unit tangent ``w['t']`` of its bands (quadrature values
+    ``(2, nelems, nqp)``): only the force's variation *along* the wall is penalised."""
+    t = w["t"]
+    return w["chi"] * dot(mul(grad(u), t), mul(grad(v), t))
