@@ -39,8 +39,8 @@ def _random_controls(lev, rng):
     return x
 
 
-@pytest.mark.parametrize("shape, beta, kappa", [((13, 17), None, None), ((12, 16), 0.05, None),
-                                                ((13, 17), None, 2.0)])
+@pytest.mark.parametrize("shape, beta, kappa", [((13, 17), None, 0.0), ((12, 16), 0.05, 0.0),
+                                                ((13, 17), None, 2.0), ((12, 16), 0.05, 2.0)])
 def test_taylor_reduced_gradient(shape, beta, kappa):
     """Taylor test of the reduced gradient in f, g (flux projection, tangential smoothness)
     and d, perturbed separately; odd and (padded) even image sizes; with the force's
@@ -322,7 +322,7 @@ def test_relaxed_model_outputs_divergence_control():
 @pytest.mark.parametrize("shape, beta, omega0, kappa",
                          [((13, 17), None, False, None), ((12, 16), None, True, 0.0),
                           ((13, 16), 0.05, True, 0.0), ((13, 17), None, True, 4.0),
-                          ((12, 16), 0.05, True, 4.0)])
+                          ((12, 16), 0.05, True, 4.0), ((13, 17), None, True, "tangential")])
 def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0, kappa):
     """The optimality system solved at once (``optimizer="direct"``): its controls reproduce
     its velocity through a state solve, the adjoint-based reduced gradient vanishes there,
@@ -334,9 +334,12 @@ def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0, kappa):
         npm = np.zeros(shape, dtype=bool)
         npm[:2] = True
         npm[:, -3:] = True
+    deriv = "tangential" if kappa == "tangential" else "gradient"
+    kappa = 4.0 if kappa == "tangential" else kappa
     lev = StokesLevel(shape, viscosity=1.3, force_penalty=0.02, boundary_smoothness=0.04,
                       divergence_penalty=beta, no_penalty=npm, rtol=1e-13, maxiter=5000,
-                      no_penalty_smoothness=kappa)
+                      no_penalty_smoothness=kappa, no_penalty_derivative=deriv)
+    assert (lev.band.size > 0) == bool(omega0 and kappa)
     lin = _random_lin(shape, rng)
     from femflow.estimators.stokes import _Data
 
@@ -392,8 +395,9 @@ def test_nested_dissection_separates_the_grid():
 
 
 def test_quasidefinite_lu_solves_in_the_given_order():
-    from femflow.fem.solvers import QuasiDefiniteLU
     import scipy.sparse as sp
+
+    from femflow.fem.solvers import QuasiDefiniteLU
 
     rng = np.random.default_rng(2)
     n, m = 40, 15
@@ -409,3 +413,32 @@ def test_quasidefinite_lu_solves_in_the_given_order():
     assert lu.residual < 1e-10
     with pytest.raises(ValueError, match="permutation"):
         QuasiDefiniteLU(K, perm=np.zeros(n + m, dtype=int))
+
+
+def test_smooth_force_in_omega0_helps_in_the_annular_gap(monkeypatch):
+    """Ground truth (annular gap between rotating cylinders, 89², seed 21): with the force
+    in Ω₀ penalised for its roughness (κ|∇f|², the default) the Ω₀ bands at the walls lower
+    the error below that of a force penalised everywhere, while the earlier pointwise,
+    nearly free force in Ω₀ (κ = 0) makes it much worse."""
+    import femflow.estimators.stokes as stokes
+
+    r1, r2 = 20.0, 44.0
+    n = int(2 * r2) + 1
+    c = (n - 1) / 2.0
+    flow = ff.flows.AnnularGap(center=(c, c), r_inner=r1, r_outer=r2, omega=10.0 / r1)
+    pair = ff.imaging.synthetic.make_pair((n, n), flow, n_particles=int(10000 * (n / 257) ** 2),
+                                          diameter=3.0, diameter_std=1.0, seed=21)
+    yy, xx = np.mgrid[0:n, 0:n]
+    r = np.hypot(xx - c, yy - c)
+    omega0 = (np.abs(r - r1) <= 1.5) | (np.abs(r - r2) <= 1.5)
+    gap = (r >= r1) & (r <= r2)
+
+    def rms(mask):
+        est = ff.estimate(pair.im1, pair.im2, method="stokes", no_penalty_mask=mask)
+        return float(np.sqrt(np.mean(((est.u - pair.u) ** 2 + (est.v - pair.v) ** 2)[gap])))
+
+    penalised, smooth = rms(None), rms(omega0)
+    monkeypatch.setattr(stokes, "NO_PENALTY_SMOOTHNESS", 0.0)
+    pointwise = rms(omega0)
+    assert smooth < 0.97 * penalised, (smooth, penalised)  # measured 0.243 vs 0.261
+    assert smooth < 0.6 * pointwise, (smooth, pointwise)   # measured 0.482

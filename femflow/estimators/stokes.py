@@ -6,7 +6,11 @@ body force f, boundary velocity g (and, relaxed, the divergence d) minimise
 (eq. 5.15, with the β-term of §5.3.1)::
 
     J(f, g, d) = ½ ∫_Ω (Ix (u − u0) + Iy (v − v0) + It)² dx
-                 + α/2 ∫_{Ω∖Ω₀} |f|² dx + γ/2 ∫_Γ |∂_t g|² dΓ + β/2 ∫_Ω d² dx
+                 + α/2 ∫_{Ω∖Ω₀} |f|² dx + α/2 ∫_{Ω₀} (ε|f|² + κ|∇f|²) dx
+                 + γ/2 ∫_Γ |∂_t g|² dΓ + β/2 ∫_Ω d² dx
+
+(in the no-penalty region Ω₀ the force is smooth rather than small: ε = 10⁻³,
+κ = 100 px²; :data:`NO_PENALTY_SMOOTHNESS`)
 
 subject to the state equation (5.14 / 5.24)::
 
@@ -29,6 +33,7 @@ Discretisation
   load are pointwise; everything else is assembled from the forms in
   :mod:`femflow.fem.forms.stokes` (consistent vector mass for the force load,
   :func:`~femflow.fem.forms.force_penalty_mass` for α,
+  :func:`~femflow.fem.forms.stokes.force_smoothness` for κ in Ω₀,
   :func:`~femflow.fem.forms.tangential_stiffness` on a facet basis for γ,
   the Q1 mass for d).
 * Controls: f at the velocity nodes, g at the boundary velocity nodes, d at
@@ -98,11 +103,16 @@ _OPTIMIZERS = ("auto", "direct", "lbfgs", "gradient")
 #: in Ω₀ undetermined wherever the image has no texture (the exact minimiser is singular)
 NO_PENALTY_FACTOR = 1e-3
 #: smoothness of the force inside Ω₀: ``κ/2 ∫_{Ω₀} |∇f|²`` with κ = NO_PENALTY_SMOOTHNESS·α
-#: (a length², px² of the level's grid); 0 = a pointwise force (the model before)
-NO_PENALTY_SMOOTHNESS = 0.0
-#: which derivative of f the smoothness in Ω₀ penalises: "gradient" (|∇f|²) or
-#: "tangential" (|∂_t f|², t the bands' direction from the mask's structure tensor)
+#: (a length², px² of the level's grid; ℓ = 10 px).  0 = a pointwise force, which never
+#: helped with the exact minimiser (large noisy forces in the bands, docs/stokes.md).
+#: Chosen on the annular gap and Poiseuille pairs of seed 3 (133², 129²; flat from 30 to
+#: 300) and checked on seed 17 and the thesis-size pairs of seed 101.
+NO_PENALTY_SMOOTHNESS = 100.0
+#: which derivative of f the smoothness in Ω₀ penalises: "gradient" (|∇f|², default) or
+#: "tangential" (|∂_t f|² only, t the bands' direction from the mask's structure tensor;
+#: 1–4 % lower RMS on the annular gap but 1.5–2.2× the pressure spread)
 NO_PENALTY_DERIVATIVE = "gradient"
+_DERIVATIVES = ("gradient", "tangential")
 #: largest padded finest level (pixels) solved by the direct optimiser under "auto"
 DIRECT_MAX_PIXELS = 320 * 320
 
@@ -146,9 +156,14 @@ class StokesLevel:
     divergence_penalty : float or None
         β; ``None`` = incompressible (no d control).
     no_penalty : (h, w) bool or None
-        Ω₀ (True = no force penalty).
+        Ω₀ (True = no pointwise force penalty).
     rtol : float
         Relative MINRES tolerance of the state and adjoint solves.
+    no_penalty_factor, no_penalty_smoothness, no_penalty_derivative
+        The force penalty in Ω₀: ``α/2 ∫_{Ω₀} (factor |f|² + κ|∇f|²)`` (or ``κ|∂_t f|²``
+        with ``"tangential"``) with κ = smoothness·α; defaults
+        :data:`NO_PENALTY_FACTOR`, :data:`NO_PENALTY_SMOOTHNESS`,
+        :data:`NO_PENALTY_DERIVATIVE`.
 
     Attributes
     ----------
@@ -156,13 +171,19 @@ class StokesLevel:
         The one operator/preconditioner of the level (state and adjoint).
     dof_x, dof_y : (hp·wp,) int
         Velocity dof of each (padded) pixel, per component.
+    Mf : (Nu, Nu) sparse
+        The whole force penalty ``½ fᵀ Mf f`` (α M_χ + ακ K_Ω₀).
+    band : int array
+        Interior velocity dofs coupled by the smoothness in Ω₀ (explicit unknowns f_b of
+        the direct optimality system).
     """
 
     def __init__(self, shape, *, viscosity: float, force_penalty: float,
                  boundary_smoothness: float, divergence_penalty: float | None,
                  no_penalty: np.ndarray | None, rtol: float = 1e-6, maxiter: int = 500,
                  lumped: bool = True, no_penalty_factor: float | None = None,
-                 no_penalty_smoothness: float | None = None) -> None:
+                 no_penalty_smoothness: float | None = None,
+                 no_penalty_derivative: str | None = None) -> None:
         from skfem import FacetBasis, asm
 
         h, w = (int(s) for s in shape)
@@ -192,7 +213,14 @@ class StokesLevel:
         factor = NO_PENALTY_FACTOR if no_penalty_factor is None else float(no_penalty_factor)
         kappa = (NO_PENALTY_SMOOTHNESS if no_penalty_smoothness is None
                  else float(no_penalty_smoothness))
+        deriv = NO_PENALTY_DERIVATIVE if no_penalty_derivative is None else no_penalty_derivative
+        if deriv not in _DERIVATIVES:
+            raise ValueError(f"no_penalty_derivative must be one of {_DERIVATIVES}, got {deriv!r}")
+        if factor <= 0.0 or kappa < 0.0:
+            raise ValueError("no_penalty_factor must be > 0 and no_penalty_smoothness >= 0 "
+                             f"(got {factor}, {kappa}): the force in Ω₀ needs some penalty")
         self.no_penalty_factor, self.no_penalty_smoothness = factor, kappa
+        self.no_penalty_derivative = deriv
         # force-penalty weight per pixel: 1 outside Ω₀, no_penalty_factor inside
         pen = np.where(chi, 1.0, factor).ravel()
         self.pen_u = np.empty(self.nu)
@@ -224,7 +252,7 @@ class StokesLevel:
             rq = np.clip(np.rint(xq[1]).astype(np.int64), 0, hp - 1)
             cq = np.clip(np.rint(xq[0]).astype(np.int64), 0, wp - 1)
             chi0 = self.no_penalty[rq, cq].astype(np.float64)
-            if NO_PENALTY_DERIVATIVE == "tangential":
+            if deriv == "tangential":
                 t = _band_tangent(self.no_penalty)
                 K0 = asm(force_tangential_smoothness, bu, chi=chi0,
                          t=np.stack([t[0][rq, cq], t[1][rq, cq]]))
@@ -384,8 +412,16 @@ class StokesLevel:
 
         (β = None: ``−δ M_p`` with δ = 10⁻¹⁰/α, i.e. ∇·u = 0 to that relative accuracy;
         ε = 10⁻¹⁰ and ε' = 10⁻⁸α only remove the constant pressure and the undetermined
-        parts of u and p; the pressure's mean is removed afterwards).  It is factorised
-        without pivoting in a geometric nested-dissection order
+        parts of u and p; the pressure's mean is removed afterwards).
+
+        With the force's smoothness in Ω₀ (κ > 0) the penalty ``½ fᵀ Mf f`` is no longer
+        diagonal on the band dofs b that κ couples, so their forces stay unknowns: a row
+        ``Mf_bb f_b − M_b λ_b = 0`` joins the positive block (Mf_bb is SPD), and the band's
+        momentum rows become ``G_b z − M_b f_b − δ' λ_b = 0`` (δ' = 10⁻¹⁰ m/α, the state
+        equation to that accuracy) instead of ``−M_b/(αχ)``.  The system stays
+        quasi-definite; ``Mf_bb`` is a Q2 stiffness, which couples within elements only, so
+        the f_b unknowns sit at their nodes in the same nested-dissection order.
+        It is factorised without pivoting in a geometric nested-dissection order
         (:class:`femflow.fem.solvers.QuasiDefiniteLU`), one refinement step.
         Returns ``(controls, u, p)``; the controls reproduce ``u`` through :meth:`state`.
         """
@@ -853,9 +889,14 @@ def estimate(
     boundary_smoothness : float
         γ of ``γ/2 ∫_Γ |∂_t g|²`` (default 6·10⁻², = 2α as in the thesis).
     no_penalty_mask : (H, W) bool, optional
-        Ω₀: where forces are expected (thin bands along solid–fluid interfaces),
-        the force penalty is reduced to ``NO_PENALTY_FACTOR`` α (10⁻³ α; exactly zero
-        would leave the velocity there undetermined where the image has no texture).
+        Ω₀: where forces are expected (thin bands along solid–fluid interfaces).
+        There the force is not penalised pointwise but as a force distributed along
+        the wall, like a wall shear stress: ``α/2 ∫_{Ω₀} (ε|f|² + κ|∇f|²)`` with
+        ε = ``NO_PENALTY_FACTOR`` (10⁻³; exactly zero would leave the velocity there
+        undetermined where the image has no texture) and κ = ``NO_PENALTY_SMOOTHNESS``
+        (100 px²).  The pointwise model (κ = 0) put large noisy forces into the bands
+        and never helped; with κ the bands lower the annular gap's RMS by 4–9 % and
+        leave Poiseuille unchanged (docs/stokes.md, "The force in Ω₀").
         Must not cover the whole image.
     divergence_penalty : float, optional
         β of the relaxed model ``∇·u = −d`` with ``β/2 ∫ d²`` (§5.3.1) for
