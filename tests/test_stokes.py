@@ -359,13 +359,21 @@ def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0, kappa):
         assert reduced_functional(lev, lin, x.axpy(1e-3, dx)) > J
 
 
-def test_direct_and_lbfgs_reach_the_same_minimum():
-    """L-BFGS run to convergence and the direct solve find the same minimiser."""
+@pytest.mark.parametrize("omega0", [False, True])
+def test_direct_and_lbfgs_reach_the_same_minimum(omega0):
+    """L-BFGS run to convergence and the direct solve find the same minimiser (also with
+    Ω₀ and the force's smoothness there: both minimise the same discrete J)."""
     rng = np.random.default_rng(12)
     shape = (9, 11)
     lin = _random_lin(shape, rng)
+    npm = None
+    if omega0:
+        npm = np.zeros(shape, dtype=bool)
+        npm[:3] = True
     lev = StokesLevel(shape, viscosity=30.0, force_penalty=0.3, boundary_smoothness=0.3,
-                      divergence_penalty=None, no_penalty=None, rtol=1e-11)
+                      divergence_penalty=None, no_penalty=npm, rtol=1e-11,
+                      no_penalty_smoothness=4.0)
+    assert (lev.band.size > 0) == omega0
     out_l, rec_l, _ = _optimise(lev, lin, "lbfgs", 400, 1e-14)
     out_d, rec_d, _ = _optimise(lev, lin, "direct", 1, 1e-4)
     assert rec_d["optimizer"] == "direct" and rec_l["optimizer"] == "lbfgs"
