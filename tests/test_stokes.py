@@ -15,11 +15,12 @@ from femflow.estimators.stokes import (
 )
 
 
-def _level(shape, beta=None, *, alpha=1e-3, gamma=2e-3, rtol=1e-13):
+def _level(shape, beta=None, *, alpha=1e-3, gamma=2e-3, rtol=1e-13, kappa=None):
     npm = np.zeros(shape, dtype=bool)
     npm[:2] = True  # a band without force penalty (Ω₀)
     return StokesLevel(shape, viscosity=1.3, force_penalty=alpha, boundary_smoothness=gamma,
-                       divergence_penalty=beta, no_penalty=npm, rtol=rtol, maxiter=5000)
+                       divergence_penalty=beta, no_penalty=npm, rtol=rtol, maxiter=5000,
+                       no_penalty_smoothness=kappa)
 
 
 def _random_lin(shape, rng, *, valid_fraction=0.9):
@@ -38,12 +39,15 @@ def _random_controls(lev, rng):
     return x
 
 
-@pytest.mark.parametrize("shape, beta", [((13, 17), None), ((12, 16), 0.05)])
-def test_taylor_reduced_gradient(shape, beta):
+@pytest.mark.parametrize("shape, beta, kappa", [((13, 17), None, 0.0), ((12, 16), 0.05, 0.0),
+                                                ((13, 17), None, 2.0), ((12, 16), 0.05, 2.0)])
+def test_taylor_reduced_gradient(shape, beta, kappa):
     """Taylor test of the reduced gradient in f, g (flux projection, tangential smoothness)
-    and d, perturbed separately; odd and (padded) even image sizes."""
+    and d, perturbed separately; odd and (padded) even image sizes; with the force's
+    smoothness κ in Ω₀."""
     rng = np.random.default_rng(3)
-    lev = _level(shape, beta)
+    lev = _level(shape, beta, kappa=kappa)
+    assert (lev.band.size > 0) == bool(kappa)
     lin = _random_lin(shape, rng)
     x = _random_controls(lev, rng)
     J0 = reduced_functional(lev, lin, x)
@@ -315,19 +319,27 @@ def test_relaxed_model_outputs_divergence_control():
 # ---------------------------------------------------------------- the exact minimiser
 
 
-@pytest.mark.parametrize("shape, beta, omega0", [((13, 17), None, False), ((12, 16), None, True),
-                                                 ((13, 16), 0.05, True)])
-def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0):
+@pytest.mark.parametrize("shape, beta, omega0, kappa",
+                         [((13, 17), None, False, None), ((12, 16), None, True, 0.0),
+                          ((13, 16), 0.05, True, 0.0), ((13, 17), None, True, 4.0),
+                          ((12, 16), 0.05, True, 4.0), ((13, 17), None, True, "tangential")])
+def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0, kappa):
     """The optimality system solved at once (``optimizer="direct"``): its controls reproduce
     its velocity through a state solve, the adjoint-based reduced gradient vanishes there,
-    and every perturbation of the controls raises J (odd and padded sizes, Ω₀, β)."""
+    and every perturbation of the controls raises J (odd and padded sizes, Ω₀, β, the
+    force's smoothness κ in Ω₀ with the band forces as extra unknowns)."""
     rng = np.random.default_rng(31)
     npm = None
     if omega0:
         npm = np.zeros(shape, dtype=bool)
         npm[:2] = True
+        npm[:, -3:] = True
+    deriv = "tangential" if kappa == "tangential" else "gradient"
+    kappa = 4.0 if kappa == "tangential" else kappa
     lev = StokesLevel(shape, viscosity=1.3, force_penalty=0.02, boundary_smoothness=0.04,
-                      divergence_penalty=beta, no_penalty=npm, rtol=1e-13, maxiter=5000)
+                      divergence_penalty=beta, no_penalty=npm, rtol=1e-13, maxiter=5000,
+                      no_penalty_smoothness=kappa, no_penalty_derivative=deriv)
+    assert (lev.band.size > 0) == bool(omega0 and kappa)
     lin = _random_lin(shape, rng)
     from femflow.estimators.stokes import _Data
 
@@ -347,13 +359,21 @@ def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0):
         assert reduced_functional(lev, lin, x.axpy(1e-3, dx)) > J
 
 
-def test_direct_and_lbfgs_reach_the_same_minimum():
-    """L-BFGS run to convergence and the direct solve find the same minimiser."""
+@pytest.mark.parametrize("omega0", [False, True])
+def test_direct_and_lbfgs_reach_the_same_minimum(omega0):
+    """L-BFGS run to convergence and the direct solve find the same minimiser (also with
+    Ω₀ and the force's smoothness there: both minimise the same discrete J)."""
     rng = np.random.default_rng(12)
     shape = (9, 11)
     lin = _random_lin(shape, rng)
+    npm = None
+    if omega0:
+        npm = np.zeros(shape, dtype=bool)
+        npm[:3] = True
     lev = StokesLevel(shape, viscosity=30.0, force_penalty=0.3, boundary_smoothness=0.3,
-                      divergence_penalty=None, no_penalty=None, rtol=1e-11)
+                      divergence_penalty=None, no_penalty=npm, rtol=1e-11,
+                      no_penalty_smoothness=4.0)
+    assert (lev.band.size > 0) == omega0
     out_l, rec_l, _ = _optimise(lev, lin, "lbfgs", 400, 1e-14)
     out_d, rec_d, _ = _optimise(lev, lin, "direct", 1, 1e-4)
     assert rec_d["optimizer"] == "direct" and rec_l["optimizer"] == "lbfgs"
@@ -383,8 +403,9 @@ def test_nested_dissection_separates_the_grid():
 
 
 def test_quasidefinite_lu_solves_in_the_given_order():
-    from femflow.fem.solvers import QuasiDefiniteLU
     import scipy.sparse as sp
+
+    from femflow.fem.solvers import QuasiDefiniteLU
 
     rng = np.random.default_rng(2)
     n, m = 40, 15
@@ -400,3 +421,32 @@ def test_quasidefinite_lu_solves_in_the_given_order():
     assert lu.residual < 1e-10
     with pytest.raises(ValueError, match="permutation"):
         QuasiDefiniteLU(K, perm=np.zeros(n + m, dtype=int))
+
+
+def test_smooth_force_in_omega0_helps_in_the_annular_gap(monkeypatch):
+    """Ground truth (annular gap between rotating cylinders, 89², seed 21): with the force
+    in Ω₀ penalised for its roughness (κ|∇f|², the default) the Ω₀ bands at the walls lower
+    the error below that of a force penalised everywhere, while the earlier pointwise,
+    nearly free force in Ω₀ (κ = 0) makes it much worse."""
+    import femflow.estimators.stokes as stokes
+
+    r1, r2 = 20.0, 44.0
+    n = int(2 * r2) + 1
+    c = (n - 1) / 2.0
+    flow = ff.flows.AnnularGap(center=(c, c), r_inner=r1, r_outer=r2, omega=10.0 / r1)
+    pair = ff.imaging.synthetic.make_pair((n, n), flow, n_particles=int(10000 * (n / 257) ** 2),
+                                          diameter=3.0, diameter_std=1.0, seed=21)
+    yy, xx = np.mgrid[0:n, 0:n]
+    r = np.hypot(xx - c, yy - c)
+    omega0 = (np.abs(r - r1) <= 1.5) | (np.abs(r - r2) <= 1.5)
+    gap = (r >= r1) & (r <= r2)
+
+    def rms(mask):
+        est = ff.estimate(pair.im1, pair.im2, method="stokes", no_penalty_mask=mask)
+        return float(np.sqrt(np.mean(((est.u - pair.u) ** 2 + (est.v - pair.v) ** 2)[gap])))
+
+    penalised, smooth = rms(None), rms(omega0)
+    monkeypatch.setattr(stokes, "NO_PENALTY_SMOOTHNESS", 0.0)
+    pointwise = rms(omega0)
+    assert smooth < 0.97 * penalised, (smooth, penalised)  # measured 0.243 vs 0.261
+    assert smooth < 0.6 * pointwise, (smooth, pointwise)   # measured 0.482

@@ -6,7 +6,11 @@ body force f, boundary velocity g (and, relaxed, the divergence d) minimise
 (eq. 5.15, with the β-term of §5.3.1)::
 
     J(f, g, d) = ½ ∫_Ω (Ix (u − u0) + Iy (v − v0) + It)² dx
-                 + α/2 ∫_{Ω∖Ω₀} |f|² dx + γ/2 ∫_Γ |∂_t g|² dΓ + β/2 ∫_Ω d² dx
+                 + α/2 ∫_{Ω∖Ω₀} |f|² dx + α/2 ∫_{Ω₀} (ε|f|² + κ|∇f|²) dx
+                 + γ/2 ∫_Γ |∂_t g|² dΓ + β/2 ∫_Ω d² dx
+
+(in the no-penalty region Ω₀ the force is smooth rather than small: ε = 10⁻³,
+κ = 100 px²; :data:`NO_PENALTY_SMOOTHNESS`)
 
 subject to the state equation (5.14 / 5.24)::
 
@@ -29,6 +33,7 @@ Discretisation
   load are pointwise; everything else is assembled from the forms in
   :mod:`femflow.fem.forms.stokes` (consistent vector mass for the force load,
   :func:`~femflow.fem.forms.force_penalty_mass` for α,
+  :func:`~femflow.fem.forms.stokes.force_smoothness` for κ in Ω₀,
   :func:`~femflow.fem.forms.tangential_stiffness` on a facet basis for γ,
   the Q1 mass for d).
 * Controls: f at the velocity nodes, g at the boundary velocity nodes, d at
@@ -68,6 +73,7 @@ from scipy import ndimage
 from .._validate import as_mask, check_positive
 from ..fem import forms, meshes, solvers
 from ..fem import grid as fgrid
+from ..fem.forms.stokes import force_smoothness, force_tangential_smoothness
 from ..flow import Flow
 from ..imaging import pyramid
 from .coarse_to_fine import Linearisation, coarse_to_fine
@@ -96,6 +102,17 @@ _OPTIMIZERS = ("auto", "direct", "lbfgs", "gradient")
 #: force penalty inside Ω₀ relative to α: an exactly unpenalised force leaves the velocity
 #: in Ω₀ undetermined wherever the image has no texture (the exact minimiser is singular)
 NO_PENALTY_FACTOR = 1e-3
+#: smoothness of the force inside Ω₀: ``κ/2 ∫_{Ω₀} |∇f|²`` with κ = NO_PENALTY_SMOOTHNESS·α
+#: (a length², px² of the level's grid; ℓ = 10 px).  0 = a pointwise force, which never
+#: helped with the exact minimiser (large noisy forces in the bands, docs/stokes.md).
+#: Chosen on the annular gap and Poiseuille pairs of seed 3 (133², 129²; flat from 30 to
+#: 300) and checked on seed 17 and the thesis-size pairs of seed 101.
+NO_PENALTY_SMOOTHNESS = 100.0
+#: which derivative of f the smoothness in Ω₀ penalises: "gradient" (|∇f|², default) or
+#: "tangential" (|∂_t f|² only, t the bands' direction from the mask's structure tensor;
+#: 1–4 % lower RMS on the annular gap but 1.5–2.2× the pressure spread)
+NO_PENALTY_DERIVATIVE = "gradient"
+_DERIVATIVES = ("gradient", "tangential")
 #: largest padded finest level (pixels) solved by the direct optimiser under "auto"
 DIRECT_MAX_PIXELS = 320 * 320
 
@@ -139,9 +156,14 @@ class StokesLevel:
     divergence_penalty : float or None
         β; ``None`` = incompressible (no d control).
     no_penalty : (h, w) bool or None
-        Ω₀ (True = no force penalty).
+        Ω₀ (True = no pointwise force penalty).
     rtol : float
         Relative MINRES tolerance of the state and adjoint solves.
+    no_penalty_factor, no_penalty_smoothness, no_penalty_derivative
+        The force penalty in Ω₀: ``α/2 ∫_{Ω₀} (factor |f|² + κ|∇f|²)`` (or ``κ|∂_t f|²``
+        with ``"tangential"``) with κ = smoothness·α; defaults
+        :data:`NO_PENALTY_FACTOR`, :data:`NO_PENALTY_SMOOTHNESS`,
+        :data:`NO_PENALTY_DERIVATIVE`.
 
     Attributes
     ----------
@@ -149,12 +171,19 @@ class StokesLevel:
         The one operator/preconditioner of the level (state and adjoint).
     dof_x, dof_y : (hp·wp,) int
         Velocity dof of each (padded) pixel, per component.
+    Mf : (Nu, Nu) sparse
+        The whole force penalty ``½ fᵀ Mf f`` (α M_χ + ακ K_Ω₀).
+    band : int array
+        Interior velocity dofs coupled by the smoothness in Ω₀ (explicit unknowns f_b of
+        the direct optimality system).
     """
 
     def __init__(self, shape, *, viscosity: float, force_penalty: float,
                  boundary_smoothness: float, divergence_penalty: float | None,
                  no_penalty: np.ndarray | None, rtol: float = 1e-6, maxiter: int = 500,
-                 lumped: bool = True) -> None:
+                 lumped: bool = True, no_penalty_factor: float | None = None,
+                 no_penalty_smoothness: float | None = None,
+                 no_penalty_derivative: str | None = None) -> None:
         from skfem import FacetBasis, asm
 
         h, w = (int(s) for s in shape)
@@ -181,8 +210,19 @@ class StokesLevel:
             chi = ~self.pad(no_penalty.astype(bool))
         self.no_penalty = ~chi
         self.lumped = bool(lumped)
-        # force-penalty weight per pixel: 1 outside Ω₀, NO_PENALTY_FACTOR inside
-        pen = np.where(chi, 1.0, NO_PENALTY_FACTOR).ravel()
+        factor = NO_PENALTY_FACTOR if no_penalty_factor is None else float(no_penalty_factor)
+        kappa = (NO_PENALTY_SMOOTHNESS if no_penalty_smoothness is None
+                 else float(no_penalty_smoothness))
+        deriv = NO_PENALTY_DERIVATIVE if no_penalty_derivative is None else no_penalty_derivative
+        if deriv not in _DERIVATIVES:
+            raise ValueError(f"no_penalty_derivative must be one of {_DERIVATIVES}, got {deriv!r}")
+        if factor <= 0.0 or kappa < 0.0:
+            raise ValueError("no_penalty_factor must be > 0 and no_penalty_smoothness >= 0 "
+                             f"(got {factor}, {kappa}): the force in Ω₀ needs some penalty")
+        self.no_penalty_factor, self.no_penalty_smoothness = factor, kappa
+        self.no_penalty_derivative = deriv
+        # force-penalty weight per pixel: 1 outside Ω₀, no_penalty_factor inside
+        pen = np.where(chi, 1.0, factor).ravel()
         self.pen_u = np.empty(self.nu)
         self.pen_u[self.dof_x] = pen
         self.pen_u[self.dof_y] = pen
@@ -196,13 +236,32 @@ class StokesLevel:
             rq = np.clip(np.rint(xq[1]).astype(np.int64), 0, hp - 1)
             cq = np.clip(np.rint(xq[0]).astype(np.int64), 0, wp - 1)
             self.Malpha = asm(forms.force_penalty_mass, bu,
-                              chi=np.where(chi, 1.0, NO_PENALTY_FACTOR)[rq, cq]).tocsr()
+                              chi=np.where(chi, 1.0, factor)[rq, cq]).tocsr()
         # boundary Γ: all boundary velocity dofs are controls
         D = self.solver.dirichlet_dofs
         self.D = D
         keep = np.ones(self.nu)
         keep[D] = 0.0
         self.keep = keep
+        # the force's smoothness in Ω₀ (quadrature points in Ω₀; interior dofs only, the
+        # force on Γ does not enter the state): Mf = α (M_χ + κ K_Ω₀) is the whole f-penalty
+        self.Mf = self.alpha * self.Malpha
+        self.band = np.zeros(0, dtype=np.int64)
+        if kappa > 0.0 and self.no_penalty.any():
+            xq = np.asarray(bu.global_coordinates())
+            rq = np.clip(np.rint(xq[1]).astype(np.int64), 0, hp - 1)
+            cq = np.clip(np.rint(xq[0]).astype(np.int64), 0, wp - 1)
+            chi0 = self.no_penalty[rq, cq].astype(np.float64)
+            if deriv == "tangential":
+                t = _band_tangent(self.no_penalty)
+                K0 = asm(force_tangential_smoothness, bu, chi=chi0,
+                         t=np.stack([t[0][rq, cq], t[1][rq, cq]]))
+            else:
+                K0 = asm(force_smoothness, bu, chi=chi0)
+            K0 = (sp.diags(keep) @ K0 @ sp.diags(keep)).tocsr()
+            K0.eliminate_zeros()
+            self.band = np.flatnonzero(np.diff(K0.indptr) > 0)  # dofs the smoothness couples
+            self.Mf = (self.Mf + (self.alpha * kappa) * K0).tocsr()
         fb = FacetBasis(mesh, bu.elem, intorder=4)
         self.L = asm(forms.tangential_stiffness, fb).tocsr()[D][:, D].tocsr()
         self.m_g = np.asarray(asm(forms.vector_mass, fb).sum(axis=1)).ravel()[D]
@@ -314,7 +373,7 @@ class StokesLevel:
     def gradient(self, x: Controls, lu: np.ndarray, lp: np.ndarray) -> Controls:
         """Dual gradient of the reduced J (eq. 5.23 discretised) at controls ``x`` given λ."""
         lu_in = self.keep * lu
-        gf = self.Mc @ lu_in + self.alpha * (self.Malpha @ x.f)
+        gf = self.Mc @ lu_in + self.Mf @ x.f
         D = self.D
         gg = (-(self.A @ lu_in) + self.s * (1.0 - self.keep) * lu - self.B.T @ lp)[D]
         gg = gg + self.gamma * (self.L @ x.g)
@@ -353,8 +412,16 @@ class StokesLevel:
 
         (β = None: ``−δ M_p`` with δ = 10⁻¹⁰/α, i.e. ∇·u = 0 to that relative accuracy;
         ε = 10⁻¹⁰ and ε' = 10⁻⁸α only remove the constant pressure and the undetermined
-        parts of u and p; the pressure's mean is removed afterwards).  It is factorised
-        without pivoting in a geometric nested-dissection order
+        parts of u and p; the pressure's mean is removed afterwards).
+
+        With the force's smoothness in Ω₀ (κ > 0) the penalty ``½ fᵀ Mf f`` is no longer
+        diagonal on the band dofs b that κ couples, so their forces stay unknowns: a row
+        ``Mf_bb f_b − M_b λ_b = 0`` joins the positive block (Mf_bb is SPD), and the band's
+        momentum rows become ``G_b z − M_b f_b − δ' λ_b = 0`` (δ' = 10⁻¹⁰ m/α, the state
+        equation to that accuracy) instead of ``−M_b/(αχ)``.  The system stays
+        quasi-definite; ``Mf_bb`` is a Q2 stiffness, which couples within elements only, so
+        the f_b unknowns sit at their nodes in the same nested-dissection order.
+        It is factorised without pivoting in a geometric nested-dissection order
         (:class:`femflow.fem.solvers.QuasiDefiniteLU`), one refinement step.
         Returns ``(controls, u, p)``; the controls reproduce ``u`` through :meth:`state`.
         """
@@ -383,19 +450,29 @@ class StokesLevel:
         weight = self.alpha * self.pen_u[rows_m]
         Zc = (-(1e-10 / self.alpha) * self.m_p if self.beta is None
               else -self.m_p / self.beta)
-        blocks = [[sp.block_diag([Huu, Hpp]), G.T, C.T],
-                  [G, sp.diags(-self.m_u[rows_m] / weight), None],
-                  [C, None, sp.diags(Zc)]]
+        band = self.band  # forces coupled by the smoothness in Ω₀: explicit unknowns f_b
+        nb = band.size
+        jb = np.searchsorted(rows_m, band)
+        Zl = -self.m_u[rows_m] / weight
+        Zl[jb] = -(1e-10 / self.alpha) * self.m_u[band]  # M_b f_b = (G z)_b to 10⁻¹⁰
+        Sb = sp.csr_matrix((self.m_u[band], (jb, np.arange(nb))), shape=(rows_m.size, nb))
+        Wb = self.Mf[band][:, band]
+        blocks = [[sp.block_diag([Huu, Hpp]), None, G.T, C.T],
+                  [None, Wb, -Sb.T, None],
+                  [G, -Sb, sp.diags(Zl), None],
+                  [C, None, None, sp.diags(Zc)]]
+        if nb == 0:
+            blocks = [[r[0]] + r[2:] for r in (blocks[0], blocks[2], blocks[3])]
         if self.beta is not None:
             # ∫_Γ g·n = 0 (so that d is mean-free, as the projections of the controls ask)
             fl = np.zeros(nu + n_p)
             fl[D] = self.flux
             E = sp.csr_matrix(fl[None])
             blocks[0].append(E.T)
-            blocks[1].append(None)
-            blocks[2].append(None)
-            blocks.append([E, None, None, sp.csr_matrix(([-1e-10 / self.alpha], ([0], [0])),
-                                                        shape=(1, 1))])
+            for r in blocks[1:]:
+                r.append(None)
+            blocks.append([E] + [None] * (len(blocks[0]) - 2)
+                          + [sp.csr_matrix(([-1e-10 / self.alpha], ([0], [0])), shape=(1, 1))])
         K = sp.bmat(blocks, format="csr")
         b = np.zeros(K.shape[0])
         b[:nu] = -data.load(self, data.r0)  # −∂ data/∂u at u = 0
@@ -405,8 +482,8 @@ class StokesLevel:
             ux, uy = np.empty(nu), np.empty(nu)
             ux[dx], ux[dy], uy[dx], uy[dy] = pc, pc, pr, pr
             px, py = self.solver.basis_p.doflocs[:2]
-            X = np.concatenate([ux, px, ux[rows_m], px])
-            Y = np.concatenate([uy, py, uy[rows_m], py])
+            X = np.concatenate([ux, px, ux[band], ux[rows_m], px])
+            Y = np.concatenate([uy, py, uy[band], uy[rows_m], py])
             # no Taylor–Hood entry couples across an element edge (even pixel lines)
             self._perm = fgrid.nested_dissection(X, Y, np.arange(0, wp, 2),
                                                  np.arange(0, hp, 2))
@@ -421,21 +498,37 @@ class StokesLevel:
         st["direct_residual"] = lu.residual
         u, p = z[:nu], z[nu:nu + n_p]
         p = p - (self.m_p @ p) / self.m_p.sum()
-        lam = z[nu + n_p:nu + n_p + rows_m.size]
+        o = nu + n_p + nb
+        lam = z[o:o + rows_m.size]
         f = np.zeros(nu)
         f[rows_m] = lam / weight
+        f[band] = z[nu + n_p:o]
         d = None
         if self.beta is not None:
-            d = self.project_d(z[nu + n_p + rows_m.size:nu + 2 * n_p + rows_m.size] / self.beta)
+            o += rows_m.size
+            d = self.project_d(z[o:o + n_p] / self.beta)
         return Controls(f, u[D].copy(), d), u, p
 
     def penalty(self, x: Controls) -> float:
         """``α/2 ∫_{Ω∖Ω₀}|f|² + γ/2 ∫_Γ |∂_t g|² + β/2 ∫ d²``."""
-        out = 0.5 * self.alpha * float(x.f @ (self.Malpha @ x.f))
+        out = 0.5 * float(x.f @ (self.Mf @ x.f))
         out += 0.5 * self.gamma * float(x.g @ (self.L @ x.g))
         if x.d is not None:
             out += 0.5 * self.beta * float(np.sum(self.m_p * x.d * x.d))
         return out
+
+
+def _band_tangent(band: np.ndarray, sigma: float = 1.0, rho: float = 4.0) -> np.ndarray:
+    """Unit tangent (x, y components, (2, h, w)) of thin bands: the normal is the principal
+    eigenvector of the structure tensor of the smoothed indicator (both edges of a band
+    give the same normal axis, so it is defined on the band's centre line too)."""
+    c = ndimage.gaussian_filter(band.astype(np.float64), sigma)
+    gy, gx = np.gradient(c)
+    jxx, jxy, jyy = (ndimage.gaussian_filter(a, rho) for a in (gx * gx, gx * gy, gy * gy))
+    # principal direction angle of [[jxx, jxy], [jxy, jyy]]
+    theta = 0.5 * np.arctan2(2.0 * jxy, jxx - jyy)
+    nx, ny = np.cos(theta), np.sin(theta)
+    return np.stack([-ny, nx])
 
 
 @dataclass
@@ -796,9 +889,14 @@ def estimate(
     boundary_smoothness : float
         γ of ``γ/2 ∫_Γ |∂_t g|²`` (default 6·10⁻², = 2α as in the thesis).
     no_penalty_mask : (H, W) bool, optional
-        Ω₀: where forces are expected (thin bands along solid–fluid interfaces),
-        the force penalty is reduced to ``NO_PENALTY_FACTOR`` α (10⁻³ α; exactly zero
-        would leave the velocity there undetermined where the image has no texture).
+        Ω₀: where forces are expected (thin bands along solid–fluid interfaces).
+        There the force is not penalised pointwise but as a force distributed along
+        the wall, like a wall shear stress: ``α/2 ∫_{Ω₀} (ε|f|² + κ|∇f|²)`` with
+        ε = ``NO_PENALTY_FACTOR`` (10⁻³; exactly zero would leave the velocity there
+        undetermined where the image has no texture) and κ = ``NO_PENALTY_SMOOTHNESS``
+        (100 px²).  The pointwise model (κ = 0) put large noisy forces into the bands
+        and never helped; with κ the bands lower the annular gap's RMS by 4–9 % and
+        leave Poiseuille unchanged (docs/stokes.md, "The force in Ω₀").
         Must not cover the whole image.
     divergence_penalty : float, optional
         β of the relaxed model ``∇·u = −d`` with ``β/2 ∫ d²`` (§5.3.1) for
