@@ -427,9 +427,123 @@ def masks_markdown(res: dict) -> str:
     return "\n".join(out)
 
 
+MARK_AUTO = "robustness-auto"
+#: the λ sweep the automatic choice is compared with (contains the default 5·10⁻³)
+AUTO_SWEEP = (1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 1e-1)
+
+
+def _auto_row(im1, im2, ut, vt, sel, *, lambdas=AUTO_SWEEP, **kw) -> dict:
+    """λ chosen by ``smoothness="auto"``, its error, the default's and the best of a sweep."""
+    sweep, secs = {}, {}
+    for lam in lambdas:
+        f, t = _estimate(im1, im2, smoothness=lam, **kw)
+        sweep[lam] = _epe(f.u, f.v, ut, vt, sel)
+        secs[lam] = t
+    f, t = _estimate(im1, im2, smoothness="auto", **kw)
+    best = min(sweep, key=sweep.get)
+    from femflow.estimators.horn_schunck import DEFAULT_SMOOTHNESS
+    row = dict(chosen=f.info["smoothness"], auto=_epe(f.u, f.v, ut, vt, sel),
+               default=sweep[DEFAULT_SMOOTHNESS], best_lambda=best, best=sweep[best],
+               time_ratio=t / secs[DEFAULT_SMOOTHNESS], sweep=sweep)
+    print({k: row[k] for k in ("chosen", "auto", "default", "best_lambda", "best",
+                               "time_ratio")}, flush=True)
+    return row
+
+
+def auto_synthetic(*, size: int = 256) -> dict:
+    """The robustness sweeps' pairs (same seeds as their tables) and the turbulence pair."""
+    rows = {}
+    t = flows.turbulence.cemagref_like_pair(seed=1403, n=size)
+    rows["turbulence (cemagref-like, seed 1403)"] = _auto_row(t.im1, t.im2, t.u, t.v,
+                                                              interior(t.u.shape))
+    for n, seed in ((0.0, 1200), (5.0, 1200), (10.0, 1200), (20.0, 1200)):
+        p = syn.make_pair((size, size), vortex_drift(size, 6.0), ppp=0.05, diameter=3.0,
+                          diameter_std=0.5, noise=n, seed=seed)
+        rows[f"noise {n:g} %"] = _auto_row(p.im1, p.im2, p.u, p.v, interior(p.u.shape, 14))
+    for k, d in enumerate((1, 2, 4, 8, 16, 25)):
+        p = syn.make_pair((size, size), vortex_drift(size, d), ppp=0.05, diameter=3.0,
+                          diameter_std=0.5, noise=2.0, seed=1000 + k)
+        rows[f"displacement {d} px"] = _auto_row(p.im1, p.im2, p.u, p.v,
+                                                 interior(p.u.shape, 8 + int(d)))
+    for dens in (0.01, 0.02, 0.05, 0.1):
+        p = syn.make_pair((size, size), vortex_drift(size, 6.0), ppp=dens, diameter=3.0,
+                          diameter_std=0.5, noise=2.0, seed=1300)
+        rows[f"seeding {dens:g} ppp"] = _auto_row(p.im1, p.im2, p.u, p.v,
+                                                  interior(p.u.shape, 14))
+    return rows
+
+
+def auto_data(quenot=("perfect", "noise10", "addrm10", "mixed20"),
+              shifts=(96, 112, 128)) -> dict:
+    """Every kind of pair with truth in ``$FEMFLOW_DATA`` (a subset of the cyl10 variants)."""
+    from femflow import datasets
+
+    rows = {}
+    d = datasets.fluid_dns_pair()
+    rows["FLUID DNS turbulence"] = _auto_row(d.im1, d.im2, d.u, d.v, interior(d.u.shape))
+    for case in datasets.CAI2019_CASES:
+        c = datasets.cai2019(case)
+        rows[f"Cai 2019 {case}"] = _auto_row(c.im1, c.im2, c.u, c.v,
+                                             c.mask & interior(c.u.shape))
+    for n in shifts:
+        c = datasets.uniform_shift(n)
+        rows[f"uniform shift {n / 32:g} px"] = _auto_row(c.im1, c.im2, c.u, c.v,
+                                                        interior(c.u.shape))
+    for var in quenot:
+        q = datasets.quenot_cylinders(var, frames=(1, 2))
+        ut, vt = quenot_truth(q.u, q.v, 1)
+        rows[f"Quénot cyl10 {var} 1→2"] = _auto_row(q.im1, q.im2, ut, vt,
+                                                   q.mask & interior(q.mask.shape))
+    return rows
+
+
+def run_auto(*, size: int = 256, data: bool = True) -> dict:
+    """The automatic-smoothness section (``python studies/robustness.py auto``)."""
+    res = {}
+    if data:
+        from femflow import datasets
+        if datasets.data_root(required=False) is not None:
+            res["data"] = auto_data()
+    res["synthetic"] = auto_synthetic(size=size)
+    return res
+
+
+def auto_markdown(res: dict) -> str:
+    out = []
+    allrows = []
+    for key, title in (("data", "Pairs with truth in the benchmark data"),
+                       ("synthetic", "Synthetic sets of this page (256², seeds 1000+) and the "
+                                     "turbulence pair")):
+        if key not in res:
+            continue
+        out += [f"**{title}** — mean endpoint error (px); best = best λ of the sweep "
+                + ", ".join(f"{x:g}" for x in AUTO_SWEEP), "",
+                "| pair | λ chosen | auto | default (5·10⁻³) | best λ | best | auto / best "
+                "| default / best | time auto / default |", "|---" * 9 + "|"]
+        for k, r in res[key].items():
+            allrows.append(r)
+            out.append(f"| {k} | {r['chosen']:.3g} | {r['auto']:.4f} | {r['default']:.4f} | "
+                       f"{r['best_lambda']:g} | {r['best']:.4f} | {r['auto'] / r['best']:.2f} | "
+                       f"{r['default'] / r['best']:.2f} | {r['time_ratio']:.2f} |")
+        out.append("")
+    if allrows:
+        ga = np.exp(np.mean([np.log(r["auto"] / r["best"]) for r in allrows]))
+        gd = np.exp(np.mean([np.log(r["default"] / r["best"]) for r in allrows]))
+        wins = sum(r["auto"] < r["default"] for r in allrows)
+        tr = np.median([r["time_ratio"] for r in allrows])
+        out += [f"Over all {len(allrows)} pairs: error / best λ's error, geometric mean: "
+                f"auto {ga:.3f}, default {gd:.3f}; auto better than the default on {wins}; "
+                f"median time ratio auto / default {tr:.2f}.", ""]
+    return "\n".join(out)
+
+
 if __name__ == "__main__":
     doc = Path(__file__).resolve().parents[1] / "docs" / "robustness.md"
-    if sys.argv[1:] == ["masks"]:
+    if sys.argv[1:] == ["auto"]:
+        result = run_auto()
+        write_section(doc, MARK_AUTO, auto_markdown(result))
+        print(auto_markdown(result))
+    elif sys.argv[1:] == ["masks"]:
         result = run_masks()
         write_section(doc, MARK_MASKS, masks_markdown(result))
         print(masks_markdown(result))

@@ -37,6 +37,7 @@ flow beside it, which is what the cut avoids).
 from __future__ import annotations
 
 import logging
+import math
 import warnings
 from dataclasses import dataclass
 
@@ -45,8 +46,9 @@ from scipy import ndimage
 
 from .._validate import check_positive
 from ..fem import grid as fgrid
-from ..fem import multigrid
+from ..fem import multigrid, solvers
 from ..flow import Flow
+from . import smoothness as _auto
 from .coarse_to_fine import DEFAULT_NORMALISE, Linearisation, coarse_to_fine
 
 log = logging.getLogger(__name__)
@@ -152,6 +154,7 @@ class HornSchunckSolver:
     maxiter: int = 400
     integration: float | None = None
     boundary: str = "natural"
+    auto: bool = False
 
     @property
     def components(self) -> int:
@@ -167,6 +170,7 @@ class HornSchunckSolver:
             w = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
             cells = fluid_cells(None if at_rest is not None else lin.fluid)
             cache["mg"] = multigrid.GridMultigrid(shape, w, cell_weights=cells)
+            cache["cells"] = cells
             cache["fill"] = None if cells is None else \
                 nearest_fill_index(cache["mg"].hierarchy.active[0].reshape(shape))
         mg, fill = cache["mg"], cache["fill"]
@@ -181,8 +185,11 @@ class HornSchunckSolver:
             blocks[at_rest, 0, 0] += pull
             blocks[at_rest, 1, 1] += pull
             rhs[at_rest, :2] = 0.0
-        mg.update(blocks)  # only the pointwise blocks change between linearisations
-        del blocks
+        select = (self.auto and lin.level == 0 and lin.cutoff >= math.pi - 1e-9
+                  and "auto" not in cache)
+        if not select:
+            mg.update(blocks)  # only the pointwise blocks change between linearisations
+            del blocks
         x0 = np.empty((shape[0] * shape[1], c))
         x0[:, 0] = state["u"].ravel()
         x0[:, 1] = state["v"].ravel()
@@ -192,9 +199,25 @@ class HornSchunckSolver:
             off = ~mg.hierarchy.active[0]
             rhs[off] = 0.0
             x0[off] = 0.0
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            x, info = mg.solve(rhs, x0=x0, rtol=self.rtol, maxiter=self.maxiter)
+        if select:  # the finest level's first unfiltered linearisation: choose λ by GCV
+            weight = fgrid.lumped_mass(shape) * lin.valid.ravel()
+            if fill is not None:
+                weight = weight * mg.hierarchy.active[0]
+            extra = [] if self.brightness is None else [self.brightness]
+            gres = _auto.choose(lin, weight, blocks, rhs, x0=x0, start=self.smoothness, extra_weights=extra,
+                                     cell_weights=cache["cells"], rtol=self.rtol,
+                                     maxiter=self.maxiter)
+            del blocks, weight
+            cache["auto"] = gres
+            cache["mg"] = multigrid.GridMultigrid(shape, [gres.smoothness] * 2 + extra,
+                                                  cell_weights=cache["cells"])
+            x = gres.x
+            info = solvers.SolveInfo(gres.iterations, float("nan"), gres.converged,
+                                               "cg+gmg (gcv)", 0.0)
+        else:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                x, info = mg.solve(rhs, x0=x0, rtol=self.rtol, maxiter=self.maxiter)
         if fill is not None:
             x = x[fill]
         out = dict(state)
@@ -204,6 +227,8 @@ class HornSchunckSolver:
             out["b"] = x[:, 2].reshape(shape)
         rec = {"iterations": info.iterations, "residual": info.residual,
                "converged": info.converged}
+        if select:
+            rec["auto_smoothness"] = gres.record()
         if not info.converged:
             rec["warning"] = (f"CG did not converge at level {lin.level} (cut-off "
                               f"{lin.cutoff:.3f}): relative residual {info.residual:.2e} after "
@@ -216,7 +241,7 @@ def estimate(
     im2: np.ndarray,
     *,
     mask: np.ndarray | None = None,
-    smoothness: float = DEFAULT_SMOOTHNESS,
+    smoothness: float | str = DEFAULT_SMOOTHNESS,
     brightness: float | None = None,
     levels: int | None = None,
     scale_space: int = 5,
@@ -243,8 +268,15 @@ def estimate(
         regulariser is cut at them (no smoothing across a body, a natural
         boundary at its edge); the result there is the nearest fluid value
         (``flow.mask`` marks it).
-    smoothness : float
-        λ (thesis 5·10⁻³).
+    smoothness : float or "auto"
+        λ (thesis 5·10⁻³).  ``"auto"`` chooses λ for this pair on the finest
+        level's first unfiltered linearisation, by modified generalised
+        cross-validation with a Hutchinson (Rademacher) estimate of the
+        influence matrix's trace (:mod:`femflow.estimators.smoothness`: 5–7
+        candidate λ in [10⁻³, 0.2], two multigrid solves each); the coarse
+        levels use 5·10⁻³.  The chosen value is ``flow.info["smoothness"]``,
+        the GCV curve ``flow.info["auto_smoothness"]``.  Needs
+        ``integration=None``.
     brightness : float or None
         μ of the additive illumination field b (thesis 10); ``None``
         (default) disables b.  With b the result has ``fields["brightness"]``.
@@ -290,16 +322,23 @@ def estimate(
     -------
     Flow
         ``u, v`` (px/frame, frame-1 grid); ``fields["brightness"]`` with b;
-        ``info`` with the per-step CG records.
+        ``info`` with the per-step CG records and the λ used (``"smoothness"``).
     """
-    check_positive(smoothness, "smoothness")
+    auto = isinstance(smoothness, str)
+    if auto and smoothness != "auto":
+        raise ValueError(f"smoothness must be a positive number or 'auto', got {smoothness!r}")
+    if auto and integration:
+        raise ValueError("smoothness='auto' needs the pointwise data term (integration=None)")
+    if not auto:
+        check_positive(smoothness, "smoothness")
     check_positive(brightness, "brightness", allow_none=True)
     check_positive(rtol, "rtol")
     if max_displacement is not None:
         check_positive(max_displacement, "max_displacement")
     if boundary not in BOUNDARIES:
         raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
-    solver = HornSchunckSolver(boundary=boundary, smoothness=float(smoothness),
+    solver = HornSchunckSolver(boundary=boundary, auto=auto,
+                               smoothness=DEFAULT_SMOOTHNESS if auto else float(smoothness),
                                brightness=None if brightness is None else float(brightness),
                                rtol=float(rtol), maxiter=int(maxiter),
                                integration=None if not integration else float(integration))
@@ -315,4 +354,11 @@ def estimate(
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
                    maxiter=maxiter, normalise=normalise, integration=integration,
                    boundary=boundary)
+    if auto:
+        rec = next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
+                   None)
+        res.info["smoothness"] = rec["smoothness"] if rec else DEFAULT_SMOOTHNESS
+        res.info["auto_smoothness"] = rec
+    else:
+        res.info["smoothness"] = float(smoothness)
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
