@@ -204,16 +204,17 @@ class HornSchunckSolver:
             if fill is not None:
                 weight = weight * mg.hierarchy.active[0]
             extra = [] if self.brightness is None else [self.brightness]
-            gres = _auto.choose(lin, weight, blocks, rhs, x0=x0, start=self.smoothness, extra_weights=extra,
-                                     cell_weights=cache["cells"], rtol=self.rtol,
-                                     maxiter=self.maxiter)
+            gres = _auto.choose(lin, weight, blocks, rhs, x0=x0, start=self.smoothness,
+                                extra_weights=extra, cell_weights=cache["cells"],
+                                rtol=self.rtol, maxiter=self.maxiter)
             del blocks, weight
             cache["auto"] = gres
             cache["mg"] = multigrid.GridMultigrid(shape, [gres.smoothness] * 2 + extra,
                                                   cell_weights=cache["cells"])
             x = gres.x
-            info = solvers.SolveInfo(gres.iterations, float("nan"), gres.converged,
-                                               "cg+gmg (gcv)", 0.0)
+            # the candidate solves converge to rtol (their residuals are not kept)
+            info = solvers.SolveInfo(gres.iterations, self.rtol if gres.converged else 1.0,
+                                     gres.converged, "cg+gmg (gcv)", 0.0)
         else:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
@@ -272,11 +273,11 @@ def estimate(
         λ (thesis 5·10⁻³).  ``"auto"`` chooses λ for this pair on the finest
         level's first unfiltered linearisation, by modified generalised
         cross-validation with a Hutchinson (Rademacher) estimate of the
-        influence matrix's trace (:mod:`femflow.estimators.smoothness`: 5–7
-        candidate λ in [10⁻³, 0.2], two multigrid solves each); the coarse
-        levels use 5·10⁻³.  The chosen value is ``flow.info["smoothness"]``,
-        the GCV curve ``flow.info["auto_smoothness"]``.  Needs
-        ``integration=None``.
+        influence matrix's trace (:mod:`femflow.estimators.smoothness`: 3–5
+        candidate λ in [10⁻³, 0.2], two multigrid solves each, and one solve
+        at the interpolated minimum); the coarse levels use 5·10⁻³.  The
+        chosen value is ``flow.info["smoothness"]``, the GCV curve
+        ``flow.info["auto_smoothness"]``.  Needs ``integration=None``.
     brightness : float or None
         μ of the additive illumination field b (thesis 10); ``None``
         (default) disables b.  With b the result has ``fields["brightness"]``.

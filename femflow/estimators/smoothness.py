@@ -19,8 +19,9 @@ influence matrix is estimated by Hutchinson's method with Rademacher probes
 and candidate λ; the same probes serve every candidate (common random
 numbers: the GCV curve is smooth in λ even with few probes).
 
-The candidates form a logarithmic grid around the thesis value; the search
-is a coarse grid refined once around its minimum (:func:`choose`).
+The candidates lie on a logarithmic grid through the thesis value; the
+search walks downhill to a bracketed minimum and interpolates it
+(:func:`choose`).
 """
 
 from __future__ import annotations
