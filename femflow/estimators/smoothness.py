@@ -45,7 +45,8 @@ LAMBDA_RANGE = (1e-3, 2e-1)
 SEARCH_STEP = 10 ** 0.5
 #: Hutchinson probes per candidate
 PROBES = 1
-#: CG tolerance of the probe solves (the trace needs ≈ 1 %, the candidate fields use ``rtol``)
+#: CG tolerance of the candidate and probe solves (the score needs ≈ 1 %); the chosen λ's
+#: field is then solved to the estimate's ``rtol``
 PROBE_RTOL = 1e-2
 #: γ of the modified GCV score ``RSS / (n − γ tr H)²`` (γ = 1: classical GCV).  Classical GCV
 #: under-smooths here: the data residuals are correlated over the derivative filters' support,
@@ -100,7 +101,7 @@ def gcv(lam: float, lin, weight: np.ndarray, blocks: np.ndarray, rhs: np.ndarray
     ys = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        x, info = mg.solve(rhs, x0=x0, rtol=rtol, maxiter=maxiter)
+        x, info = mg.solve(rhs, x0=x0, rtol=PROBE_RTOL, maxiter=maxiter)
         its += info.iterations
         ok &= info.converged
         g, r0 = _rows(lin, c)
@@ -175,15 +176,15 @@ def choose(lin, weight: np.ndarray, blocks: np.ndarray, rhs: np.ndarray, *, star
         if curv > 0:
             shift = 0.5 * (ya - yc) / curv  # grid steps, within ±0.5 at a bracketed minimum
             out_lam = float(best * step ** float(np.clip(shift, -0.5, 0.5)))
-    if out_lam != best:
-        mg = multigrid.GridMultigrid(lin.shape, [out_lam, out_lam, *extra_weights],
-                                     cell_weights=cell_weights)
-        mg.update(blocks)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            x_best, info = mg.solve(rhs, x0=x_best, rtol=rtol, maxiter=maxiter)
-        out.iterations += info.iterations
-        out.converged &= info.converged
+    # the candidates were solved to PROBE_RTOL only: the field of the chosen λ to rtol
+    mg = multigrid.GridMultigrid(lin.shape, [out_lam, out_lam, *extra_weights],
+                                 cell_weights=cell_weights)
+    mg.update(blocks)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        x_best, info = mg.solve(rhs, x0=x_best, rtol=rtol, maxiter=maxiter)
+    out.iterations += info.iterations
+    out.converged &= info.converged
     for j in sorted(sols):
         out.lambdas.append(float(lam0 * step ** j))
         out.scores.append(float(sols[j][0]))
