@@ -36,6 +36,16 @@ log = logging.getLogger("femflow")
 _FLOWS = ("rotation", "uniform", "lamb-oseen", "sinusoidal", "poiseuille")
 
 
+def _smoothness(text: str):
+    """``--smoothness``: a number, or ``auto`` (chosen per pair by Horn–Schunck)."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'auto', got {text!r}") from None
+
+
 def _ints(text: str) -> tuple[int, ...]:
     try:
         return tuple(int(t) for t in text.split(",") if t.strip())
@@ -340,7 +350,8 @@ def cmd_track(args) -> int:
 
 def _add_method_options(e) -> None:
     """Tuning options shared by estimate and batch."""
-    e.add_argument("--smoothness", type=float, help="λ (default 5e-3)")
+    e.add_argument("--smoothness", type=_smoothness,
+                   help="λ (default 5e-3), or 'auto' (horn-schunck: GCV per pair)")
     e.add_argument("--brightness", type=float, help="μ of the brightness field b (0 = off)")
     e.add_argument("--levels", type=int, help="pyramid levels (default automatic)")
     e.add_argument("--scale-space", type=int, dest="scale_space", help="scale-space steps")

@@ -151,3 +151,17 @@ def test_track_cli_no_predictor_flag(tmp_path):
     args = _cli.build_parser().parse_args(["track", str(a), str(b), "--no-predictor"])
     assert args.no_predictor is True
     assert _cli.main(["track", str(a), str(b), "--no-predictor"]) == 0
+
+
+def test_cli_smoothness_auto_and_bad_values(tmp_path):
+    """``--smoothness auto`` reaches Horn–Schunck's GCV choice (the λ used is in the
+    file's info); a word that is neither a number nor 'auto' is refused by the parser."""
+    pair = tmp_path / "pair"
+    assert cli.main(["synth", "--flow", "uniform", "--size", "64", "--out", str(pair)]) == 0
+    a, b = str(pair / "frame1.tif"), str(pair / "frame2.tif")
+    out = tmp_path / "r.npz"
+    assert cli.main(["estimate", a, b, "-o", str(out), "--smoothness", "auto", "-q"]) == 0
+    lam = io.load_flow(out).info["smoothness"]
+    assert isinstance(lam, float) and 1e-3 <= lam <= 0.2, lam
+    with pytest.raises(SystemExit):
+        cli.main(["estimate", a, b, "-o", str(out), "--smoothness", "lots"])
