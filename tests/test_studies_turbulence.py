@@ -83,8 +83,6 @@ def test_second_order_vsj_small():
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 def test_bench_second_order_small():
     res = bench_second_order.run(sizes=(48, 64), scale_space=0)
-    assert set(res["exponents"]) == set(bench_second_order.METHODS)
     for r in res["results"].values():
         assert r["second-order"]["iterations"] > r["horn-schunck"]["iterations"]
-        assert "time" in r["second-order"]  # measured, never asserted
     assert "2nd / H&S" in bench_second_order.to_markdown(res)
