@@ -390,9 +390,9 @@ def test_nested_dissection_separates_the_grid():
     lev = StokesLevel((21, 25), viscosity=1.0, force_penalty=1e-2, boundary_smoothness=2e-2,
                       divergence_penalty=None, no_penalty=None)
     hp, wp = lev.padded
+    x, y = fgrid.velocity_dof_coordinates(lev.dof_x, lev.dof_y, lev.padded)
     pr, pc = np.divmod(np.arange(hp * wp), wp)
-    x = np.empty(lev.nu)
-    x[lev.dof_x], x[lev.dof_y] = pc, pc
+    assert np.array_equal(x[lev.dof_x], pc) and np.array_equal(y[lev.dof_y], pr)
     perm = fgrid.nested_dissection(x, np.zeros_like(x), np.arange(0, wp, 2), [], leaf=8)
     assert np.array_equal(np.sort(perm), np.arange(lev.nu))
     s = x[perm[-1]]  # the first separator is a column of element edges

@@ -477,16 +477,11 @@ class StokesLevel:
         b = np.zeros(K.shape[0])
         b[:nu] = -data.load(self, data.r0)  # −∂ data/∂u at u = 0
         if not hasattr(self, "_perm"):
-            hp, wp = self.padded
-            pr, pc = np.divmod(np.arange(hp * wp), wp)
-            ux, uy = np.empty(nu), np.empty(nu)
-            ux[dx], ux[dy], uy[dx], uy[dy] = pc, pc, pr, pr
+            ux, uy = fgrid.velocity_dof_coordinates(dx, dy, self.padded)
             px, py = self.solver.basis_p.doflocs[:2]
             X = np.concatenate([ux, px, ux[band], ux[rows_m], px])
             Y = np.concatenate([uy, py, uy[band], uy[rows_m], py])
-            # no Taylor–Hood entry couples across an element edge (even pixel lines)
-            self._perm = fgrid.nested_dissection(X, Y, np.arange(0, wp, 2),
-                                                 np.arange(0, hp, 2))
+            self._perm = fgrid.taylor_hood_order(X, Y, self.padded)
             if self.beta is not None:  # the dense flux row last
                 self._perm = np.append(self._perm, X.size)
         lu = solvers.QuasiDefiniteLU(K, perm=self._perm, refine=1)

@@ -316,14 +316,10 @@ class VorticityTransportSolver:
         ts = time.perf_counter()
         if self.inner == "direct" and "perm" not in cache:
             # geometric nested dissection: separators on element edges (even pixel lines)
-            Hp, Wp = th.shape
-            pr, pc = np.divmod(np.arange(Hp * Wp), Wp)
-            X, Y = np.empty(ntot), np.empty(ntot)
-            X[th.iu], X[th.iv], Y[th.iu], Y[th.iv] = pc, pc, pr, pr
-            qr, qc = np.divmod(th.q1_pixels, Wp)
-            X[nu:], Y[nu:] = qc, qr
-            cache["perm"] = fgrid.nested_dissection(X, Y, np.arange(0, Wp, 2),
-                                                    np.arange(0, Hp, 2))
+            ux, uy = fgrid.velocity_dof_coordinates(th.iu, th.iv, th.shape)
+            qr, qc = np.divmod(th.q1_pixels, th.shape[1])
+            cache["perm"] = fgrid.taylor_hood_order(np.concatenate([ux, qc]),
+                                                    np.concatenate([uy, qr]), th.shape)
         inner = solvers.InnerSolve(A, method=self.inner, rtol=self.inner_rtol,
                                    perm=cache.get("perm"))
         y0 = cache.get("multipliers")

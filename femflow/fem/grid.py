@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["nested_dissection", "check_grid", "to_nodes", "to_grid", "GridOperators",
+__all__ = ["nested_dissection", "velocity_dof_coordinates", "taylor_hood_order", "check_grid", "to_nodes", "to_grid", "GridOperators",
            "grid_operators", "line_operators", "grid_aggregates", "grid_stiffness", "lumped_mass", "odd_shape", "pad_to",
            "taylor_hood_pixel_dofs", "q1_to_pixels_matrix"]
 
@@ -349,3 +349,22 @@ def nested_dissection(x: np.ndarray, y: np.ndarray, cuts_x: np.ndarray, cuts_y: 
         stack.append((idx[c < s], False))
     perm = np.concatenate(out) if out else np.zeros(0, dtype=np.int64)
     return perm.astype(np.int64)
+
+
+def velocity_dof_coordinates(dof_x: np.ndarray, dof_y: np.ndarray,
+                             shape) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates ``(x, y)`` (column, row) of the velocity dofs of a Taylor–Hood
+    pixel layout (:func:`taylor_hood_pixel_dofs`: both components at every pixel)."""
+    h, w = (int(s) for s in shape)
+    n = 2 * h * w
+    rows, cols = np.divmod(np.arange(h * w), w)
+    x, y = np.empty(n), np.empty(n)
+    x[dof_x], x[dof_y], y[dof_x], y[dof_y] = cols, cols, rows, rows
+    return x, y
+
+
+def taylor_hood_order(x: np.ndarray, y: np.ndarray, shape) -> np.ndarray:
+    """:func:`nested_dissection` of a system on the Taylor–Hood pixel layout (one element
+    per 2×2 pixel block): no entry couples across an element edge, the even pixel lines."""
+    h, w = (int(s) for s in shape)
+    return nested_dissection(x, y, np.arange(0, w, 2), np.arange(0, h, 2))

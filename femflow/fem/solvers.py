@@ -579,7 +579,7 @@ class InnerSolve:
     def __call__(self, r: np.ndarray) -> np.ndarray:
         self.calls += 1
         if self.method == "direct":
-            return self._lu._raw(np.asarray(r, dtype=np.float64))
+            return self._lu.apply(np.asarray(r, dtype=np.float64))
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             x, info = solve_spd(self.A, r, M=self.M, rtol=self.rtol, maxiter=self.maxiter)
@@ -718,16 +718,17 @@ class QuasiDefiniteLU:
         self.refine = int(refine)
         self.residual = np.nan
 
-    def _raw(self, b: np.ndarray) -> np.ndarray:
+    def apply(self, b: np.ndarray) -> np.ndarray:
+        """``K⁻¹ b`` from the factors alone (no refinement, no residual)."""
         x = np.empty_like(b)
         x[self.perm] = self._lu.solve(b[self.perm])
         return x
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         b = np.asarray(b, dtype=np.float64)
-        x = self._raw(b)
+        x = self.apply(b)
         for _ in range(self.refine):
-            x = x + self._raw(b - self.K @ x)
+            x = x + self.apply(b - self.K @ x)
         bn = float(np.linalg.norm(b))
         self.residual = float(np.linalg.norm(b - self.K @ x) / bn) if bn > 0 else 0.0
         return x
