@@ -99,7 +99,8 @@ def _vort(u, v):
     return np.gradient(v, axis=1) - np.gradient(u, axis=0)
 
 
-def test_div_curl_alpha_much_larger_than_beta_recovers_curl_better_than_hs():
+@pytest.mark.parametrize("preconditioner", ["auto", "grid"])  # auto: AMG at α/β = 100
+def test_div_curl_alpha_much_larger_than_beta_recovers_curl_better_than_hs(preconditioner):
     shape = (64, 64)
     disp = _vortex_pair(shape)
     pair = make_pair(shape, disp, ppp=0.08, diameter=3.0, seed=4)
@@ -111,7 +112,9 @@ def test_div_curl_alpha_much_larger_than_beta_recovers_curl_better_than_hs():
     lam = 5e-3
     hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=lam, **kw)
     # same curl weight as H&S' λ, but a 100× stronger divergence penalty
-    dcf = ff.estimate(pair.im1, pair.im2, method="div-curl", alpha=100 * lam, beta=lam, **kw)
+    dcf = ff.estimate(pair.im1, pair.im2, method="div-curl", alpha=100 * lam, beta=lam,
+                      preconditioner=preconditioner, **kw)
+    assert dcf.info["preconditioner"] == ("amg" if preconditioner == "auto" else "grid")
     e_hs = np.sqrt(np.mean((_vort(hs.u, hs.v) - wt)[sel] ** 2))
     e_dc = np.sqrt(np.mean((_vort(dcf.u, dcf.v) - wt)[sel] ** 2))
     assert e_dc < 0.9 * e_hs, (e_dc, e_hs)
@@ -128,6 +131,7 @@ def test_div_curl_with_equal_weights_is_close_to_horn_schunck():
     kw = dict(levels=1, scale_space=0)
     hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=5e-3, **kw)
     dcf = ff.estimate(pair.im1, pair.im2, method="div-curl", alpha=5e-3, beta=5e-3, **kw)
+    assert dcf.info["preconditioner"] == "grid"  # auto at α = β
     d = np.hypot(hs.u - dcf.u, hs.v - dcf.v)[4:-4, 4:-4].mean()
     assert d < 0.05 * np.hypot(hs.u, hs.v)[4:-4, 4:-4].mean(), d
 
@@ -234,9 +238,16 @@ def test_second_order_matrices_equal_the_divcurl_forms():
             assert abs(dcest._ru_matrix(new) - Ru).max() < 1e-15
             x = np.random.default_rng(1).standard_normal(Ru.shape[0])
             assert np.abs(dcest._ru_apply(new, x) - Ru @ x).max() < 1e-13
-            assert abs(new["B"] - B).max() < 1e-15
-            assert abs(new["BT"] - B.T).max() < 1e-15
-            assert new["B"].has_sorted_indices and new["BT"].has_sorted_indices
+            Bn, BTn = dcest._b_matrices(new)
+            assert abs(Bn - B).max() < 1e-15
+            assert abs(BTn - B.T).max() < 1e-15
+            assert Bn.has_sorted_indices and BTn.has_sorted_indices
+            # the matrix-free products through the scalar gx, gy
+            assert np.abs(dcest._b_apply(new, x) - B @ x).max() < 1e-13
+            s = np.random.default_rng(2).standard_normal(B.shape[0])
+            assert np.abs(dcest._bt_apply(new, s) - B.T @ s).max() < 1e-13
+            S2 = sp.block_diag([new["S"], new["S"]])
+            assert np.abs(dcest._s_apply(new, s) - S2 @ s).max() < 1e-13
 
 
 @pytest.mark.parametrize("stabilisation, lam, mu", [(0.0, 0.1, 1e-2), (1e-3, 0.1, 1e-2),
@@ -323,3 +334,43 @@ def test_second_order_default_tolerances_keep_the_accuracy():
         assert f.info["converged"]
     assert errs["tight"] < 0.05, errs  # measured 0.038 px (H&S 0.052) at a mean speed 0.34 px
     assert errs["default"] < 1.03 * errs["tight"], errs
+
+
+@pytest.mark.parametrize("alpha, beta, eps", [(0.5, 2e-3, 0.0), (5e-3, 5e-3, 0.0),
+                                              (2e-2, 2e-3, 1e-3)])
+def test_div_curl_grid_solve_is_the_assembled_minimiser(alpha, beta, eps):
+    # one linearisation: CG with the pixel-grid multigrid, CG with AMG and a direct solve of
+    # the assembled system (scikit-fem-verified div/curl matrices) give the same field
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from femflow.fem import grid as fgrid
+    from femflow.fem.forms.divcurl import grid_divcurl_operators
+    shape = (21, 26)
+    lin = _linearisation(shape, 5)
+    n = shape[0] * shape[1]
+    ops = grid_divcurl_operators(shape)
+    g = fgrid.grid_operators(shape)
+    R = alpha * ops.D + beta * ops.C + eps * sp.block_diag([g.K, g.K])
+    Dd, rhs, _ = dcest._data(lin, g.m_lumped)
+    A = (dcest.interleave(R, n) + Dd).tocsc()
+    x_ref = spla.spsolve(A, rhs).reshape(-1, 2)
+    scale = np.abs(x_ref).max()
+    state = {"u": np.zeros(shape), "v": np.zeros(shape)}
+    for pc in ("grid", "amg"):
+        solver = dcest.DivCurlSolver(alpha=alpha, beta=beta, stabilisation=eps, rtol=1e-11,
+                                     maxiter=3000, preconditioner=pc)
+        out, rec = solver(lin, state, {})
+        assert rec["converged"], (pc, rec)
+        assert np.abs(out["u"].ravel() - x_ref[:, 0]).max() < 1e-7 * scale, pc
+        assert np.abs(out["v"].ravel() - x_ref[:, 1]).max() < 1e-7 * scale, pc
+
+
+def test_div_curl_auto_preconditioner():
+    assert dcest.DivCurlSolver().resolved_preconditioner() == "amg"  # α/β = 250
+    assert dcest.DivCurlSolver(alpha=5e-3, beta=5e-3).resolved_preconditioner() == "grid"
+    assert dcest.DivCurlSolver(alpha=0.5, beta=2e-3,
+                               preconditioner="grid").resolved_preconditioner() == "grid"
+    im = np.random.default_rng(0).random((16, 16))
+    with pytest.raises(ValueError, match="preconditioner"):
+        ff.estimate(im, im, method="div-curl", preconditioner="ilu")

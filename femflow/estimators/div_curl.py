@@ -47,6 +47,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from .._validate import check_positive
 from ..fem import grid as fgrid
@@ -195,17 +196,63 @@ def _second_order_ops(shape, cache, lam: float, mu: float, eps: float) -> dict:
     E = kron(Gy, Gx.T) - kron(Gy.T, Gx)
     E.eliminate_zeros()
     gx, gy = kron(My, Gx), kron(Gy, Mx)
-    cu, cv = sp.csr_matrix(np.array([[1.0, 0.0]])), sp.csr_matrix(np.array([[0.0, 1.0]]))
-    Bd = kron(gx, cu) + kron(gy, cv)
-    Bc = kron(-gy, cu) + kron(gx, cv)
-    B = (-lam * sp.vstack([Bd, Bc])).tocsr()
-    B.eliminate_zeros()
     S = (lam * g.M + mu * g.K).tocsr()
+    # B and Bᵀ are applied through the scalar gx, gy on (N, 2) arrays (_b_apply, _bt_apply:
+    # half the matrix entries read of the 2N × 2N CSR B); the assembled B for the other paths
     ops = dict(n=n, shape=tuple(shape), m=g.m_lumped, M=g.M, K=g.K, E=E, ET=E.T.tocsr(),
-               lam=lam, eps=eps, B=B, BT=B.T.tocsr(), S=S,
+               lam=lam, eps=eps, gx=gx, gy=gy, gxT=gx.T.tocsr(), gyT=gy.T.tocsr(), S=S,
                sinv=np.tile(1.0 / S.diagonal(), 2))
     cache["so_ops"] = ops
     return ops
+
+
+def _b_matrices(ops: dict) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """``B = −λ[Bd; Bc]`` (interleaved columns) and ``Bᵀ`` assembled, built once per level."""
+    if "B" not in ops:
+        gx, gy = ops["gx"], ops["gy"]
+        kron = lambda a, b: sp.kron(a, b, format="csr")  # noqa: E731
+        cu, cv = sp.csr_matrix(np.array([[1.0, 0.0]])), sp.csr_matrix(np.array([[0.0, 1.0]]))
+        Bd = kron(gx, cu) + kron(gy, cv)
+        Bc = kron(-gy, cu) + kron(gx, cv)
+        B = (-ops["lam"] * sp.vstack([Bd, Bc])).tocsr()
+        B.eliminate_zeros()
+        ops["B"], ops["BT"] = B, B.T.tocsr()
+    return ops["B"], ops["BT"]
+
+
+def _b_apply(ops: dict, y: np.ndarray) -> np.ndarray:
+    """``B y`` for interleaved ``y`` (2N,): ``−λ(Bd y, Bc y)`` blocked (ξ part, ω part).
+
+    ``Bd y = gx u + gy v`` and ``Bc y = gx v − gy u``: two products of the scalar
+    gx, gy with the (N, 2) field.
+    """
+    Y = y.reshape(-1, 2)
+    n = Y.shape[0]
+    GX, GY = ops["gx"] @ Y, ops["gy"] @ Y
+    out = np.empty(2 * n)
+    np.add(GX[:, 0], GY[:, 1], out=out[:n])
+    np.subtract(GX[:, 1], GY[:, 0], out=out[n:])
+    out *= -ops["lam"]
+    return out
+
+
+def _bt_apply(ops: dict, s: np.ndarray) -> np.ndarray:
+    """``Bᵀ s`` for blocked ``s = (ξ, ω)`` (2N,), interleaved result (2N,)."""
+    n = s.size // 2
+    S2 = np.empty((n, 2))
+    S2[:, 0], S2[:, 1] = s[:n], s[n:]
+    GX, GY = ops["gxT"] @ S2, ops["gyT"] @ S2
+    out = np.empty((n, 2))
+    np.subtract(GX[:, 0], GY[:, 1], out=out[:, 0])
+    np.add(GY[:, 0], GX[:, 1], out=out[:, 1])
+    out *= -ops["lam"]
+    return out.ravel()
+
+
+def _s_apply(ops: dict, v: np.ndarray) -> np.ndarray:
+    """``(S ⊗ I) v`` on the blocked ``(ξ, ω)`` (2N,): one product with an (N, 2) array."""
+    n = v.size // 2
+    return (ops["S"] @ v.reshape(2, n).T).T.ravel()
 
 
 #: above λ/μ = this ratio the preconditioner replaces S⁻¹ by Chebyshev-accelerated Jacobi
@@ -252,6 +299,22 @@ def _ru_matrix(ops: dict) -> sp.csr_matrix:
     return ops["Ru"]
 
 
+#: ``preconditioner="auto"`` of first-order div-curl takes the grid multigrid up to this
+#: weight ratio max(α, β)/min(α, β) and AMG above (Cemagref-like 256² pair, rtol 10⁻⁶, CPU
+#: time grid / AMG: 0.30 at α = β, 0.53 at 10, 1.12 at 50, 1.25 at 250; docs/speed.md)
+GRID_WEIGHT_RATIO = 30.0
+
+
+def divcurl_weight(alpha: float, beta: float) -> float:
+    """Weight w of the first-order grid preconditioner ``data + w K ⊗ I`` (DivCurlSolver).
+
+    ``αD + βC`` lies between ``min(α, β)(D + C)`` and ``max(α, β)(D + C)``, and
+    ``D + C = K ⊗ I + E`` (E a border term): the geometric mean ``√(αβ)`` splits the
+    spectral distance evenly, a condition number ``√(max/min)`` on either side.
+    """
+    return float(np.sqrt(alpha * beta))
+
+
 @dataclass
 class DivCurlSolver:
     """Per-level solve of first-order div-curl (5.4), plugged into :func:`coarse_to_fine`.
@@ -264,6 +327,20 @@ class DivCurlSolver:
         ε of an optional ``ε ∫|∇u|²`` term (0 = pure div-curl).
     rtol, maxiter : float, int
         CG tolerance and iteration cap per linearisation.
+    preconditioner : {"auto", "grid", "amg"}
+        ``"auto"`` (default): ``"grid"`` if the weight ratio ``max(α, β)/min(α, β)``
+        (ε added to both) is at most :data:`GRID_WEIGHT_RATIO`, else ``"amg"``.
+        ``"grid"``: CG on the exact operator (the assembled regulariser
+        ``αD + βC [+ εK ⊗ I]`` plus the block-diagonal data term, never summed into
+        one matrix), preconditioned by one V-cycle of the pixel-grid multigrid of
+        Horn–Schunck (:class:`femflow.fem.multigrid.GridMultigrid`) for
+        ``data + (w + ε) K ⊗ I`` with ``w = √(αβ)`` (:func:`divcurl_weight`),
+        spectrally equivalent for moderate α/β (CG iterations grow like
+        ``(α/β)^¼``: 451 at α = β, 1737 at α/β = 250 on a 256² pair where AMG
+        takes 336–685); no per-linearisation setup but a sum of the data blocks
+        down the levels.  ``"amg"``: smoothed-aggregation
+        AMG on the assembled matrix (hierarchy cached per level, rebuilt when it
+        degrades).
     """
 
     alpha: float = DEFAULT_ALPHA
@@ -271,19 +348,65 @@ class DivCurlSolver:
     stabilisation: float = 0.0
     rtol: float = 1e-6
     maxiter: int = 500
+    preconditioner: str = "auto"
+
+    def resolved_preconditioner(self) -> str:
+        """``"grid"`` or ``"amg"``: what ``preconditioner`` (possibly ``"auto"``) means here."""
+        if self.preconditioner != "auto":
+            return self.preconditioner
+        a, b = self.alpha + self.stabilisation, self.beta + self.stabilisation
+        return "grid" if max(a, b) <= GRID_WEIGHT_RATIO * min(a, b) else "amg"
+
+    def _regulariser(self, shape, cache):
+        if "R" not in cache:
+            n = shape[0] * shape[1]
+            dc = grid_divcurl_operators(shape)
+            R = self.alpha * dc.D + self.beta * dc.C
+            if self.stabilisation > 0:
+                K = fgrid.grid_operators(shape).K
+                R = R + self.stabilisation * sp.block_diag([K, K])
+            cache["R"] = interleave(R, n)
+            cache["m"] = fgrid.grid_operators(shape).m_lumped
+        return cache["R"]
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
+        with solvers._single_threaded_blas():  # also the dense coarse factor (see below)
+            return self._step(lin, state, cache)
+
+    def _step(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
-        ops = _level_ops(shape, cache)
-        if "R" not in cache:
-            R = self.alpha * ops["D"] + self.beta * ops["C"]
-            if self.stabilisation > 0:
-                R = R + self.stabilisation * ops["Kv"]
-            cache["R"] = R.tocsr()
-        Dd, rhs, _ = _data(lin, ops["m"])
-        A = (cache["R"] + Dd).tocsr()
+        R = self._regulariser(shape, cache)
         x0 = np.stack([state["u"].ravel(), state["v"].ravel()], axis=1).ravel()
-        x, info = _solve(A, rhs, x0, cache, "amg", self.rtol, self.maxiter, 2)
+        if self.resolved_preconditioner() == "grid":
+            if "gmg" not in cache:
+                w = divcurl_weight(self.alpha, self.beta) + self.stabilisation
+                cache["gmg"] = multigrid.GridMultigrid(shape, [w, w])
+            g = cache["gmg"]
+            g.release()  # the previous blocks go before the new ones come
+            blocks, rhs, _ = _data_blocks(lin, cache["m"])
+            g.update(blocks)
+            n = shape[0] * shape[1]
+            idx = np.arange(n + 1)
+            Dm = sp.bsr_matrix((blocks, idx[:-1], idx), shape=(2 * n, 2 * n))
+
+            def matvec(x):
+                x = np.asarray(x, dtype=np.float64).ravel()
+                out = R @ x
+                out += Dm @ x
+                return out
+
+            A = spla.LinearOperator(R.shape, matvec=matvec, dtype=np.float64)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                x, info = solvers.solve_spd(A, rhs, x0=x0, M=g.preconditioner, rtol=self.rtol,
+                                            maxiter=self.maxiter)
+            info = solvers.SolveInfo(info.iterations, info.residual, info.converged,
+                                     "cg+grid", info.time)
+            del blocks, Dm
+        else:
+            Dd, rhs, _ = _data(lin, cache["m"])
+            A = (R + Dd).tocsr()
+            x, info = _solve(A, rhs, x0, cache, "amg", self.rtol, self.maxiter, 2)
         x = x.reshape(-1, 2)
         out = dict(state)
         out["u"], out["v"] = x[:, 0].reshape(shape), x[:, 1].reshape(shape)
@@ -343,7 +466,7 @@ class SecondOrderSolver:
         s = np.concatenate([xi, om])
         # λ∫(div u − ξ)² + (curl u − ω)² = λ xᵀ(D + C)x + 2 sᵀ B x + λ(ξᵀMξ + ωᵀMω)
         # with B = −λ[Bd; Bc] (exact Q1 integrals)
-        cpl = (x @ _ru_apply(ops, x, stab=False) + 2 * (s @ (ops["B"] @ x))
+        cpl = (x @ _ru_apply(ops, x, stab=False) + 2 * (s @ _b_apply(ops, x))
                + lam * (xi @ (ops["M"] @ xi) + om @ (ops["M"] @ om)))
         smo = xi @ (ops["K"] @ xi) + om @ (ops["K"] @ om)
         parts = {"data": data_energy(x), "coupling": float(cpl),
@@ -355,9 +478,15 @@ class SecondOrderSolver:
         return parts
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
+        solver = self
         if lin.level > 0 and self.coarse_rtol is not None and self.coarse_rtol != self.rtol:
-            return replace(self, rtol=self.coarse_rtol)._step(lin, state, cache)
-        return self._step(lin, state, cache)
+            solver = replace(self, rtol=self.coarse_rtol)
+        # one BLAS thread for the whole linearisation, not only inside the CG loop: the
+        # coarsest level's dense Cholesky factor (GridMultigrid.update) after a loop with
+        # one thread re-spawned the OpenBLAS threads, 50-180 ms per linearisation on a
+        # loaded 2-core machine for a 128 x 128 factor (docs/speed.md, "Second order")
+        with solvers._single_threaded_blas():
+            return solver._step(lin, state, cache)
 
     def _step(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
@@ -415,12 +544,12 @@ class SecondOrderSolver:
         iters, converged, resid = 0, True, 0.0
         for _ in range(int(self.alternations)):
             # (b) ξ- and ω-steps: (λM + μK) ξ = λ Bd u, (λM + μK) ω = λ Bc u
-            bs = -(ops["B"] @ x)  # λ Bd u, λ Bc u
+            bs = -_b_apply(ops, x)  # λ Bd u, λ Bc u
             xi, i1 = _solve(S, bs[:n], xi, cache, "amg_s", self.rtol, self.maxiter, None)
             om, i2 = _solve(S, bs[n:], om, cache, "amg_s", self.rtol, self.maxiter, None)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             # (a) u-step: (data + λ(D + C)) u = data rhs + λ(Bdᵀ ξ + Bcᵀ ω)
-            b = rhs_data - ops["BT"] @ np.concatenate([xi, om])
+            b = rhs_data - _bt_apply(ops, np.concatenate([xi, om]))
             x, i3 = _solve(A, b, x, cache, "amg_u", self.rtol, self.maxiter, 2)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             iters += i1.iterations + i2.iterations + i3.iterations
@@ -455,7 +584,7 @@ class SecondOrderSolver:
         import time
 
         lam, n = self.coupling, ops["n"]
-        B, BT, sinv, S = ops["B"], ops["BT"], ops["sinv"], ops["S"]
+        sinv = ops["sinv"]
         if "gmg_u" not in cache:  # w from the first linearisation of the level
             d = float(np.sum(blocks[:, 0, 0] + blocks[:, 1, 1]) / np.sum(ops["m"]))
             w = schur_weight(lam, self.smoothness, d) + self.stabilisation
@@ -467,12 +596,12 @@ class SecondOrderSolver:
         Dm = sp.bsr_matrix((blocks, idx[:-1], idx), shape=(2 * n, 2 * n))
 
         def apply_s(v):  # (S ⊗ I) on the blocked (ξ, ω)
-            return np.concatenate([S @ v[:n], S @ v[n:]])
+            return _s_apply(ops, v)
 
         def top(y1, y2):  # A y₁ + Bᵀ y₂
             out = _ru_apply(ops, y1)
             out += Dm @ y1
-            out += BT @ y2
+            out += _bt_apply(ops, y2)
             return out
 
         Y, HY, tmp = np.empty(4 * n), np.empty(4 * n), np.empty(4 * n)
@@ -500,24 +629,24 @@ class SecondOrderSolver:
 
         def prec(r):  # preconditioned residual Y and the products HY = H Y (in place)
             s2 = jinv(r[2 * n:])
-            t = BT @ s2
+            t = _bt_apply(ops, s2)
             np.subtract(r[:2 * n], t, out=t)
             y1 = g.vcycle(t.reshape(n, 2)).ravel()
-            by1 = B @ y1
+            by1 = _b_apply(ops, y1)
             Y[:2 * n] = y1
             y2 = Y[2 * n:]
             y2[:] = jinv(by1)
             np.subtract(s2, y2, out=y2)
             HY[:2 * n] = top(y1, y2)
-            HY[2 * n:3 * n] = S @ y2[:n]
-            HY[3 * n:] = S @ y2[n:]
+            HY[2 * n:] = apply_s(y2)
             HY[2 * n:] += by1
 
         t0 = time.perf_counter()
         b = np.concatenate([rhs_data, np.zeros(2 * n)])
         z = np.concatenate([x, xi, om])
         with solvers._single_threaded_blas():
-            hz = np.concatenate([top(z[:2 * n], z[2 * n:]), B @ z[:2 * n] + apply_s(z[2 * n:])])
+            hz = np.concatenate([top(z[:2 * n], z[2 * n:]),
+                                 _b_apply(ops, z[:2 * n]) + apply_s(z[2 * n:])])
             r = b - hz
             e_start = c0 - float(b @ z) - float(r @ z)
             bnorm = float(np.linalg.norm(b)) or 1.0
@@ -559,7 +688,8 @@ class SecondOrderSolver:
 
         lam = self.coupling
         n = ops["n"]
-        full = sp.bmat([[A, ops["BT"]], [ops["B"], sp.block_diag([S, S])]], format="csr")
+        B, BT = _b_matrices(ops)
+        full = sp.bmat([[A, BT], [B, sp.block_diag([S, S])]], format="csr")
         # block-diagonal preconditioner (preconditioner="amg"): AMG on the u-block and the
         # pixel-grid multigrid (fem.multigrid) on the (ξ, ω) block λM + μK, with λM replaced
         # by the spectrally equivalent lumped λM_L; the default "grid" path is _coupled_grid
@@ -613,6 +743,7 @@ def estimate_div_curl(
     backwarp: bool = True,
     rtol: float = 1e-6,
     maxiter: int = 500,
+    preconditioner: str = "auto",
     initial: dict | None = None,
     progress=None,
 ) -> Flow:
@@ -634,6 +765,12 @@ def estimate_div_curl(
         As for :func:`femflow.estimators.horn_schunck.estimate`.
     rtol, maxiter : float, int
         CG tolerance and iteration cap per linearisation.
+    preconditioner : {"auto", "grid", "amg"}
+        Of the CG (:class:`DivCurlSolver`): the pixel-grid multigrid or
+        smoothed-aggregation AMG on the assembled matrix (same system); ``"auto"``
+        (default) takes the grid one for weight ratios up to
+        :data:`GRID_WEIGHT_RATIO` (the default α/β = 250 gets AMG).
+        ``flow.info["preconditioner"]`` says which one ran.
 
     Returns
     -------
@@ -646,9 +783,12 @@ def estimate_div_curl(
     check_positive(beta, "beta")
     check_positive(stabilisation, "stabilisation", allow_zero=True)
     _common_checks(levels, max_displacement, rtol)
+    if preconditioner not in ("auto", "grid", "amg"):
+        raise ValueError(f"preconditioner must be 'auto', 'grid' or 'amg', got "
+                         f"{preconditioner!r}")
     solver = DivCurlSolver(alpha=float(alpha), beta=float(beta),
                            stabilisation=float(stabilisation), rtol=float(rtol),
-                           maxiter=int(maxiter))
+                           maxiter=int(maxiter), preconditioner=preconditioner)
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
                          initial=initial, progress=progress)
@@ -656,9 +796,11 @@ def estimate_div_curl(
     options = dict(alpha=alpha, beta=beta, stabilisation=stabilisation,
                    levels=res.info["levels"], scale_space=scale_space,
                    max_displacement=max_displacement, warps=warps, backwarp=backwarp,
-                   rtol=rtol, maxiter=maxiter)
-    return res.to_flow("div-curl", options, mask=mask,
+                   rtol=rtol, maxiter=maxiter, preconditioner=preconditioner)
+    flow = res.to_flow("div-curl", options, mask=mask,
                        fields={"vorticity": curl, "divergence": div})
+    flow.info["preconditioner"] = solver.resolved_preconditioner()
+    return flow
 
 
 def estimate_second_order(
