@@ -209,7 +209,9 @@ def to_markdown(res: dict) -> str:
              "5.22, 5.24). Femflow's turbulence solver: `femflow.flows.turbulence` "
              "(2-D pseudo-spectral vorticity transport, 2/3 dealiasing, integrating-factor "
              "RK4, hyperviscosity, drag, band forcing). Estimators: `method=\"div-curl\"` "
-             "(eq. 5.4) and `method=\"second-order\"` (eq. 5.6, alternating minimisation).", ""]
+             "(eq. 5.4) and `method=\"second-order\"` (eq. 5.6; by default CG on the joint "
+             "(u, ξ, ω) system with the grid-multigrid block preconditioner, "
+             "`scheme=\"alternating\"` for the thesis' alternating minimisation).", ""]
     v = res.get("verification")
     if v:
         tg = v["taylor_green"]

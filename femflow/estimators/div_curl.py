@@ -71,9 +71,9 @@ DEFAULT_BETA = 2e-3
 #: second-order defaults (λ, μ of eq. 5.6), ratio λ/μ = 10 as the thesis' λ₁/λ₂
 DEFAULT_COUPLING = 0.1
 DEFAULT_SMOOTHNESS_2ND = 1e-2
-#: second-order CG tolerances: finest level, coarser levels (docs/turbulence.md, "Cost")
-DEFAULT_RTOL_2ND = 3e-3
-DEFAULT_COARSE_RTOL_2ND = 3e-2
+#: second-order CG tolerances: finest level, coarser levels (docs/speed.md, "Second order")
+DEFAULT_RTOL_2ND = 1e-2
+DEFAULT_COARSE_RTOL_2ND = 5e-2
 
 
 def interleave(A: sp.spmatrix, n: int) -> sp.csr_matrix:
@@ -852,9 +852,11 @@ def estimate_second_order(
         As for :func:`femflow.estimators.horn_schunck.estimate`.
     rtol, maxiter : float, int
         CG tolerance and iteration cap of each sub-solve on the finest level.
-        Each solve is one linearisation of the warping fixed point: 3·10⁻³ gave
-        the endpoint error of 10⁻⁶ within 0.3 % on the Cemagref-like pairs at
-        about a quarter of the CG iterations (docs/turbulence.md, "Cost").
+        Each solve is one linearisation of the warping fixed point: the default
+        10⁻² (with ``coarse_rtol`` 5·10⁻²) gave endpoint errors within +1.2 % of
+        3·10⁻³ / 3·10⁻² on three Cemagref-like pairs and the FLUID DNS pair, equal
+        or lower on the VSJ-like pairs (two seeds), at 39 % less CPU time; 3·10⁻³
+        was itself within 0.3 % of 10⁻⁶ (docs/speed.md, "Second order").
     coarse_rtol : float or None
         CG tolerance on the coarser pyramid levels, whose field only starts the
         next level (None = ``rtol``).

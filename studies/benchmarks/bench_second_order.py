@@ -51,7 +51,10 @@ def run(*, sizes=(256, 512), scale_space: int = 5, repeat: int = 1, seed: int = 
     The methods run in turn ``repeat`` times (so that each sees the same machine load and
     warm caches); the minimum of the repeats is reported.
     """
-    out = {"sizes": list(sizes), "results": {}, "repeat": repeat}
+    import os
+
+    out = {"sizes": list(sizes), "results": {}, "repeat": repeat,
+           "blas_threads": os.environ.get("OPENBLAS_NUM_THREADS", "unset")}
     for n in sizes:
         p = cemagref_like_pair(n=n, seed=seed)
         runs = {m: [] for m in methods}
@@ -79,7 +82,8 @@ def to_markdown(res: dict) -> str:
              "pairs (seed 2006), R+S (5 scale-space steps), same driver, the methods in turn "
              f"{res.get('repeat', 1)}× in the same run; minimum CPU (process) and wall time "
              "of the repeats, untraced (the machine is shared: CPU time is the steadier "
-             "figure), peak traced Python heap from one separate traced call.", "",
+             "figure), peak traced Python heap from one separate traced call; "
+             f"OPENBLAS_NUM_THREADS = {res.get('blas_threads', 'unset')}.", "",
              "| size | H&S CPU (s) | 2nd-order CPU (s) | **2nd / H&S CPU** | 2nd / H&S wall | "
              "div-curl CPU (s) | H&S peak (MB) | 2nd peak (MB) | CG iterations H&S / 2nd |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -101,7 +105,7 @@ if __name__ == "__main__":
     sys.path.insert(0, str(root / "studies"))
     from turbulence_dns import write_section
 
-    result = run(repeat=2)
+    result = run(repeat=3)
     text = to_markdown(result)
     write_section(root / "docs" / "turbulence.md", "bench_second_order", text)
     print(text)
