@@ -28,7 +28,8 @@ against the truth (4-px border excluded).  Scaling exponent p of ``t ∝ N^p``
 (N = pixels, CPU time) by ``np.polyfit(log N, log t, 1)``.
 
 ``python studies/benchmarks/bench_horn_schunck.py [--large]`` writes its
-section of docs/horn_schunck.md.
+section of docs/horn_schunck.md.  A subset (``--sizes 256,512 --tools
+femflow,openpiv --pairs vortices``) only prints its table.
 """
 
 from __future__ import annotations
@@ -235,10 +236,24 @@ if __name__ == "__main__":
     if len(sys.argv) >= 5 and sys.argv[1] == "--worker":
         print(json.dumps(_worker(sys.argv[2], int(sys.argv[3]), sys.argv[4])))
         sys.exit(0)
+    import argparse
+
     sys.path.insert(0, str(HERE.parents[1]))
     from hs_common import DOCS, write_section
 
-    result = run(large="--large" in sys.argv)
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--large", action="store_true", help="add 2048² on the first pair")
+    ap.add_argument("--sizes", default="256,512,1024", help="comma-separated image sizes")
+    ap.add_argument("--tools", default=",".join(TOOLS), help=f"subset of {TOOLS}")
+    ap.add_argument("--pairs", default=",".join(PAIRS), help=f"subset of {PAIRS}")
+    args = ap.parse_args()
+    sizes = tuple(int(x) for x in args.sizes.split(","))
+    tools, pairs = tuple(args.tools.split(",")), tuple(args.pairs.split(","))
+    for name, got, allowed in (("tools", tools, TOOLS), ("pairs", pairs, PAIRS)):
+        if not set(got) <= set(allowed):
+            ap.error(f"--{name} must be a subset of {allowed}, got {got}")
+    result = run(sizes=sizes, tools=tools, pairs=pairs, large=args.large)
     text = to_markdown(result)
-    write_section(DOCS, MARK, text)
+    if (sizes, tools, pairs) == ((256, 512, 1024), TOOLS, PAIRS):
+        write_section(DOCS, MARK, text)  # only the full run replaces the docs' section
     print(text)
