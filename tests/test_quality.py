@@ -99,6 +99,32 @@ def test_confidence_ranks_errors_around_a_seeding_hole():
     assert f.fields["confidence"][hole].mean() < 0.5 * c.mean()
 
 
+def test_confidence_ranks_turbulence_errors():
+    # an ordinary 256² turbulence pair (seed 41, not used to build the map): errors are
+    # spread (smoothed small eddies); the residual and structure factors lift the ranking
+    # from 1.88x (correlation and texture alone) to 2.18x
+    t = flows.turbulence.cemagref_like_pair(seed=41, n=256)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        f = ff.estimate(t.im1, t.im2)
+    m = _interior(t.im1.shape)
+    c, e = f.fields["confidence"][m], np.hypot(f.u - t.u, f.v - t.v)[m]
+    ratio = e[c <= np.quantile(c, 0.2)].mean() / e[c >= np.quantile(c, 0.5)].mean()
+    assert ratio >= 2.0, ratio
+
+
+def test_relative_penalty_only_reorders():
+    valid = np.ones((8, 8), bool)
+    np.testing.assert_array_equal(Q._relative_penalty(np.full((8, 8), 3.0), valid), 1.0)
+    x = np.arange(64.0).reshape(8, 8) + 1.0
+    h = Q._relative_penalty(x, valid)
+    med = np.median(x)
+    assert h.max() == 1.0 and np.all(h[x <= med] == 1.0)
+    np.testing.assert_allclose(h[x > med], 2.0 / (1.0 + x[x > med] / med))
+    assert np.all(np.diff(h.ravel()) <= 0)  # monotone in x
+    np.testing.assert_array_equal(Q._relative_penalty(np.zeros((4, 4)), valid[:4, :4]), 1.0)
+
+
 def test_illumination_patch_35_percent_within_1p5x(good):
     p, f = good
     m = _interior(p.im1.shape)

@@ -10,7 +10,7 @@ of pixel x therefore asks whether the frames agree at the estimate *and
 better than at nearby wrong displacements*, like the peak ratio of
 correlation PIV:
 
-    c(x) = τ(x) · max(0, (ρ(x) − ρ_b(x)) / (1 − ρ_b(x))),
+    c(x) = τ(x) · max(0, (ρ(x) − ρ_b(x)) / (1 − ρ_b(x))) · h(r(x)) · h(s(x)),
 
 * ρ — the normalised cross-correlation of ``I₁`` and ``I₂(x + ū(x))`` in a
   Gaussian window (σ = :data:`CONFIDENCE_SIGMA` px), on locally
@@ -22,15 +22,23 @@ correlation PIV:
   the background level a wrong displacement reaches (clipped at 0);
 * τ — the local texture ``G/(G + κ² Ḡ)`` (G the local mean |∇I|², Ḡ its
   image mean, κ = :data:`TEXTURE_FLOOR`): without texture (seeding holes,
-  bodies) the data say nothing, whatever the correlation.
+  bodies) the data say nothing, whatever the correlation;
+* h(r), h(s) — relative evidence within the image, ``h(x) = min(1, 2/(1 + x/x̃))``
+  with x̃ the median over the valid pixels (1 up to the median, ½ at three
+  times it): r the residual after warping in px of displacement,
+  ``sqrt(G_σ*(I₂(x+ū) − I₁)² / G_σ*|∇I₁|²)``, and s the estimate's own fine
+  structure ``|∇ω|`` (smoothed over :data:`STRUCTURE_SIGMA` px), where the
+  regulariser's smoothing bias sits.  Both only reorder pixels within one
+  image (a uniform r or s leaves c unchanged up to the median's spread).
 
 c is 0 where ``x + u`` leaves the image or the pixel is outside the fluid
 mask.  It lies in [0, 1]; high = trustworthy.  Measured (docs/robustness.md):
-mean 0.91 on a clean synthetic rotation pair, 0.04 for two unrelated particle
-frames, 0.2–0.9 on real recordings (noisy, out-of-plane losses); the 20 %
-least-confident pixels carry ≈ 27× the mean error of the 50 % most confident
-around a seeding hole, but only ≈ 2.4× on ordinary turbulence pairs, whose
-errors (smoothed small eddies) leave little trace in the warped frames.
+mean 0.79 on a clean synthetic rotation pair, 0.06 for two unrelated particle
+frames, 0.2–0.8 on real recordings (noisy, out-of-plane losses); the 20 %
+least-confident pixels carry ≈ 57× the mean error of the 50 % most confident
+around a seeding hole, but only ≈ 2.0–2.4× on ordinary turbulence pairs, whose
+errors (smoothed small eddies, ≈ 0.1 px) are spread over the whole field:
+even ranking by the *true* vorticity gradient gives only 2.4× there.
 :func:`quality` condenses the map with the displacement range into
 ``flow.info["quality"]`` and the warnings an implausible estimate raises.
 """
@@ -54,6 +62,8 @@ FIELD_SIGMA = 4.0
 SHIFT_FACTOR = 2.0
 #: local contrast normalisation σ (px) applied to both frames before correlating
 NORMALISE_SIGMA = 8.0
+#: σ (px) of the smoothing of the field's vorticity gradient in the structure factor
+STRUCTURE_SIGMA = 2.0
 #: κ of the texture factor, a fraction of the image's global contrast
 TEXTURE_FLOOR = 0.3
 #: pixels below this confidence count as low-confidence in ``info["quality"]``
@@ -99,6 +109,7 @@ def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarra
     b = filters.local_contrast(im2, NORMALISE_SIGMA, scale=s)
     # the field as the frames can confirm it: smoothed over the correlation window, so
     # that a field fitted to noise (which matches any two frames pixel by pixel) cannot
+    u0, v0 = u, v
     u = ndimage.gaussian_filter(u, FIELD_SIGMA, mode="nearest")
     v = ndimage.gaussian_filter(v, FIELD_SIGMA, mode="nearest")
     if midpoint:
@@ -129,10 +140,31 @@ def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarra
         background = np.maximum(background, ncc(np.roll(bw, (shift * dy, shift * dx), (0, 1))))
     tex = grad2 / (grad2 + TEXTURE_FLOOR ** 2 * grad2.mean())
     conf = np.clip((rho - background) / np.maximum(1.0 - background, 1e-12), 0.0, 1.0) * tex
-    conf[~ok] = 0.0
-    if mask is not None:
-        conf[~np.asarray(mask, bool)] = 0.0
+    del background, rho, tex
+    valid = ok if mask is None else ok & np.asarray(mask, bool)
+    # relative evidence within the image: the residual left after warping, in px of
+    # displacement (|I₂(x+ū) − I₁| over the local |∇I₁|), and the field's own fine
+    # structure |∇ω| (where the regulariser's bias sits), each against its median
+    resid = np.sqrt(g((bw - a) ** 2) / np.maximum(grad2, 1e-300))
+    conf *= _relative_penalty(resid, valid)
+    del resid
+    # the unsmoothed field's vorticity gradient: np.gradient in (y, x) order
+    uy, ux = np.gradient(u0)
+    vy, vx = np.gradient(v0)
+    del ux, vy
+    wy, wx = np.gradient(vx - uy)
+    conf *= _relative_penalty(ndimage.gaussian_filter(np.hypot(wx, wy), STRUCTURE_SIGMA,
+                                                      mode="nearest"), valid)
+    conf[~valid] = 0.0
     return conf
+
+
+def _relative_penalty(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """``min(1, 2 / (1 + x / median(x)))``: 1 up to the median, 1/2 at three times it."""
+    m = float(np.median(x[valid])) if valid.any() else 0.0
+    if not m > 0:
+        return np.ones(x.shape)
+    return np.minimum(1.0, 2.0 / (1.0 + x / m))
 
 
 def quality(u: np.ndarray, v: np.ndarray, confidence: np.ndarray, *,
