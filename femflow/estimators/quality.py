@@ -145,16 +145,23 @@ def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarra
     # relative evidence within the image: the residual left after warping, in px of
     # displacement (|I₂(x+ū) − I₁| over the local |∇I₁|), and the field's own fine
     # structure |∇ω| (where the regulariser's bias sits), each against its median
-    resid = np.sqrt(g((bw - a) ** 2) / np.maximum(grad2, 1e-300))
+    bw -= a
+    np.square(bw, out=bw)
+    resid = g(bw)
+    del bw
+    resid /= np.maximum(grad2, 1e-300)
+    np.sqrt(resid, out=resid)
     conf *= _relative_penalty(resid, valid)
     del resid
-    # the unsmoothed field's vorticity gradient: np.gradient in (y, x) order
-    uy, ux = np.gradient(u0)
-    vy, vx = np.gradient(v0)
-    del ux, vy
-    wy, wx = np.gradient(vx - uy)
-    conf *= _relative_penalty(ndimage.gaussian_filter(np.hypot(wx, wy), STRUCTURE_SIGMA,
-                                                      mode="nearest"), valid)
+    # the unsmoothed field's vorticity ω = ∂v/∂x − ∂u/∂y and its gradient magnitude
+    w = np.gradient(v0, axis=1)
+    w -= np.gradient(u0, axis=0)
+    s = np.square(np.gradient(w, axis=0))
+    s += np.square(np.gradient(w, axis=1))
+    del w
+    np.sqrt(s, out=s)
+    conf *= _relative_penalty(ndimage.gaussian_filter(s, STRUCTURE_SIGMA, mode="nearest"),
+                              valid)
     conf[~valid] = 0.0
     return conf
 
