@@ -208,3 +208,27 @@ def test_stokes_3d_delaunay_tets():
     assert np.abs(B @ u).max() < 1e-7 * np.abs(u).max()
     mp = asm(forms.mass, S.basis_p) @ np.ones(S.basis_p.N)
     assert abs(mp @ p) < 1e-10 * np.abs(p).max()
+
+
+def test_cg_columns_solves_every_column_of_one_spd_matrix():
+    # the 2-D Laplacian plus a varying diagonal, three right-hand sides of different scale
+    n = 24
+    lap = sp.diags([-1.0, 2.0, -1.0], [-1, 0, 1], shape=(n, n))
+    A = (sp.kronsum(lap, lap) + sp.diags(np.linspace(0.1, 2.0, n * n))).tocsr()
+    rng = np.random.default_rng(3)
+    B = rng.standard_normal((n * n, 3)) * np.array([1.0, 1e-3, 1e3])
+    X, its, ok = solvers.cg_columns(A, B, np.zeros_like(B), 1.0 / A.diagonal(), rtol=1e-10,
+                                    maxiter=2000)
+    assert ok.all() and 0 < its < 2000
+    ref = spla.spsolve(A.tocsc(), B)
+    rel = np.linalg.norm(X - ref, axis=0) / np.linalg.norm(ref, axis=0)
+    assert np.all(rel < 1e-7), rel
+    # a zero column stays zero and counts as converged
+    B[:, 1] = 0.0
+    X, _, ok = solvers.cg_columns(A, B, np.zeros_like(B), 1.0 / A.diagonal(), rtol=1e-10,
+                                  maxiter=2000)
+    assert ok.all() and not X[:, 1].any()
+    # a capped run reports the columns that did not converge
+    _, its, ok = solvers.cg_columns(A, B, np.zeros_like(B), 1.0 / A.diagonal(), rtol=1e-12,
+                                    maxiter=3)
+    assert its == 3 and not ok[0] and not ok[2]

@@ -22,8 +22,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["SolveInfo", "solve_spd", "amg", "StokesSolver", "InnerSolve", "solve_schur_cg",
-           "QuasiDefiniteLU"]
+__all__ = ["SolveInfo", "solve_spd", "cg_columns", "amg", "StokesSolver", "InnerSolve",
+           "solve_schur_cg", "QuasiDefiniteLU"]
 
 logger = logging.getLogger(__name__)
 
@@ -242,6 +242,53 @@ def solve_spd(
             stacklevel=2,
         )
     return x, info
+
+
+def cg_columns(A, B: np.ndarray, X0: np.ndarray, dinv: np.ndarray, *,
+               rtol: float, maxiter: int) -> tuple[np.ndarray, int, np.ndarray]:
+    """Jacobi-preconditioned CG on d right-hand sides of one SPD matrix at once.
+
+    The d systems share the matrix, so one sparse matrix × (n, d) block product
+    serves all columns per iteration (one pass over A instead of d); every column
+    keeps its own CG coefficients and stops at ``‖r‖ ≤ rtol ‖b‖`` (used by the
+    PTV grid solve for the d displacement components).
+
+    Parameters
+    ----------
+    A : (n, n) sparse matrix or any object with ``@`` on (n, d) arrays
+    B, X0 : (n, d) right-hand sides and initial guesses
+    dinv : (n,) inverse of A's diagonal (the Jacobi preconditioner)
+    rtol, maxiter : relative residual tolerance, iteration cap
+
+    Returns
+    -------
+    X : (n, d) solution, iterations (max over columns), converged (d,) bool.
+    The caller reports unconverged columns (the PTV solver counts them in
+    ``info`` and warns).
+    """
+    X = np.array(X0, dtype=float, order="C")
+    R = B - A @ X
+    bn = np.linalg.norm(B, axis=0)
+    bn[bn == 0] = 1.0
+    Z = dinv[:, None] * R
+    P = Z.copy()
+    rz = np.einsum("ij,ij->j", R, Z)
+    active = np.linalg.norm(R, axis=0) > rtol * bn
+    it = 0
+    while active.any() and it < maxiter:
+        Q = A @ P
+        pq = np.einsum("ij,ij->j", P, Q)
+        alpha = np.divide(rz, pq, out=np.zeros_like(rz), where=active & (pq > 0))
+        X += alpha * P
+        R -= alpha * Q
+        active &= np.linalg.norm(R, axis=0) > rtol * bn
+        Z = dinv[:, None] * R
+        rz_new = np.einsum("ij,ij->j", R, Z)
+        beta = np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0)
+        P = Z + beta * P
+        rz = rz_new
+        it += 1
+    return X, it, ~active
 
 
 class StokesSolver:

@@ -223,8 +223,8 @@ class _SPDSystem:
         from ..fem import solvers
 
         if self.kind == "jacobi":
-            x, its, ok = _pcg_columns(A, rhs, x0, 1.0 / diag, rtol=self.rtol,
-                                      maxiter=20 * A.shape[0])
+            x, its, ok = solvers.cg_columns(A, rhs, x0, 1.0 / diag, rtol=self.rtol,
+                                            maxiter=20 * A.shape[0])
             self.cg_iterations += its
             self.unconverged += int(np.count_nonzero(~ok))
             return x
@@ -359,43 +359,6 @@ def _grid_interpolation(points: np.ndarray, lo: np.ndarray, shape: tuple,
     n = len(points)
     rows = np.tile(np.arange(n), idx.shape[0])
     return sp.csr_matrix((wts.ravel(), (rows, idx.ravel())), shape=(n, int(np.prod(shape))))
-
-
-def _pcg_columns(A: sp.csr_matrix, B: np.ndarray, X0: np.ndarray, dinv: np.ndarray, *,
-                 rtol: float, maxiter: int) -> tuple[np.ndarray, int, np.ndarray]:
-    """Jacobi-preconditioned CG on all d displacement components at once.
-
-    The d systems share the matrix, so one sparse matrix × (n, d) block product
-    serves all columns per iteration (one pass over A instead of d); every column
-    keeps its own CG coefficients and stops at ``‖r‖ ≤ rtol ‖b‖``.
-
-    Returns
-    -------
-    X : (n, d) solution, iterations (max over columns), converged (d,) bool.
-    """
-    X = np.array(X0, dtype=float, order="C")
-    R = B - A @ X
-    bn = np.linalg.norm(B, axis=0)
-    bn[bn == 0] = 1.0
-    Z = dinv[:, None] * R
-    P = Z.copy()
-    rz = np.einsum("ij,ij->j", R, Z)
-    active = np.linalg.norm(R, axis=0) > rtol * bn
-    it = 0
-    while active.any() and it < maxiter:
-        Q = A @ P
-        pq = np.einsum("ij,ij->j", P, Q)
-        alpha = np.divide(rz, pq, out=np.zeros_like(rz), where=active & (pq > 0))
-        X += alpha * P
-        R -= alpha * Q
-        active &= np.linalg.norm(R, axis=0) > rtol * bn
-        Z = dinv[:, None] * R
-        rz_new = np.einsum("ij,ij->j", R, Z)
-        beta = np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0)
-        P = Z + beta * P
-        rz = rz_new
-        it += 1
-    return X, it, ~active
 
 
 # --------------------------------------------------------------------------- core loop
