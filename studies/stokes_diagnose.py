@@ -28,7 +28,7 @@ study takes the estimates apart:
   method grows as the regulariser is removed.
 
 ``run(case, scale, seed)`` returns the numbers; ``python studies/stokes_diagnose.py
-[scale] [seed]`` writes the tables into docs/stokes.md (section "diagnosis").
+[scale] [seed ...]`` writes the tables into docs/stokes.md (section "diagnosis").
 """
 
 from __future__ import annotations
@@ -198,7 +198,8 @@ def _tables(results: list[dict]) -> str:
     for r in results:
         for kind in ("rendered", "thesis-style"):
             for loc in r[kind]["Stokes Ω₀"]["location"]:
-                lines.append(f"| {r['case']} {r['shape'][0]}² | {kind} | {loc['region']} | "
+                lines.append(f"| {r['case']} {r['shape'][0]}² seed {r['seed']} | {kind} | "
+                             f"{loc['region']} | "
                              f"{loc['area']:.2f} | {loc['share']:.2f} | {loc['rms']:.4f} |")
     en = [r for r in results if "energy" in r]
     if en:
@@ -218,9 +219,9 @@ if __name__ == "__main__":
     from correlation_openpiv import write_section
 
     scale = float(sys.argv[1]) if len(sys.argv) > 1 else 1.0
-    seed = int(sys.argv[2]) if len(sys.argv) > 2 else 101
-    res = [run("poiseuille", scale=scale, seed=seed, small_lambda=scale < 1),
-           run("annular", scale=0.6 * scale, seed=seed, small_lambda=scale < 1)]
+    seeds = [int(a) for a in sys.argv[2:]] or [101]
+    res = [run(case, scale=scale * f, seed=seed, small_lambda=scale < 1)
+           for seed in seeds for case, f in (("poiseuille", 1.0), ("annular", 0.6))]
     for r in res:
         print({k: v for k, v in r.items() if k != "energy"})
     write_section(DOCS, "diagnosis", _tables(res))

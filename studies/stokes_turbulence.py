@@ -7,6 +7,12 @@ Stokes estimate (thesis parameters μ = 1, α = 10⁻³, γ = 2·10⁻³) and of
 H&S, and their ratios (thesis, Cemagref pair: Stokes 0.0480 px vs H&S 0.0821 px,
 ratio 0.58).  ``n`` < 256 crops the pair's centre (same flow, smaller image).
 ``python studies/stokes_turbulence.py [n] [seed]`` writes the table into docs/stokes.md.
+
+:func:`vorticity_spectrum` splits the vorticity error of both estimates into
+wavenumber bands (Hann-windowed FFT of the error over the interior): how much of
+it is noise at the grid scale, how much lost small-scale vorticity, and how much
+of it a light Gaussian smoothing of the field would remove.
+``python studies/stokes_turbulence.py spectrum [n] [seed ...]`` writes that table.
 """
 
 from __future__ import annotations
@@ -44,6 +50,65 @@ def run(*, seed: int = 7, n: int = 256, **options) -> dict:
     return out
 
 
+BANDS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.71)  # cycles/px
+
+
+def _vorticity(u, v):
+    return np.gradient(v, axis=1) - np.gradient(u, axis=0)
+
+
+def vorticity_spectrum(*, seed: int = 7, n: int = 128, smooth=(0.7,), **options) -> dict:
+    """Share of the vorticity error's power per |k| band (:data:`BANDS`, cycles/px) for
+    default H&S and Stokes, the true vorticity's share per band, the regression slope of
+    the error on the true vorticity (negative = lost amplitude), and the vorticity RMS
+    after Gaussian smoothing of the estimate with each σ in ``smooth``."""
+    from scipy import ndimage
+
+    pair = T.cemagref_like_pair(seed=seed)
+    o = (pair.im1.shape[0] - n) // 2
+    sl = (slice(o, o + n), slice(o, o + n))
+    im1, im2, ut, vt = pair.im1[sl], pair.im2[sl], pair.u[sl], pair.v[sl]
+    inner = (slice(8, -8), slice(8, -8))
+    wt = _vorticity(ut, vt)[inner]
+    m = wt.shape[0]
+    win = np.outer(np.hanning(m), np.hanning(m))
+    f = np.fft.fftfreq(m)
+    k = np.hypot(*np.meshgrid(f, f, indexing="ij"))
+
+    def shares(a):
+        p = np.abs(np.fft.fft2(a * win)) ** 2
+        return [float(p[(k >= lo) & (k < hi)].sum() / p.sum())
+                for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True)]
+
+    out: dict = {"seed": seed, "n": n, "truth": shares(wt)}
+    for name, method, opts in (("hs", "horn-schunck", {}), ("stokes", "stokes", options)):
+        est = ff.estimate(im1, im2, method=method, **opts)
+        err = _vorticity(est.u, est.v)[inner] - wt
+        rec = {"rms": float(np.sqrt(np.mean(err**2))), "bands": shares(err),
+               "slope": float(np.sum(err * wt) / np.sum(wt * wt))}
+        for s_ in smooth:
+            us, vs = ndimage.gaussian_filter(est.u, s_), ndimage.gaussian_filter(est.v, s_)
+            rec[f"smoothed {s_}"] = float(np.sqrt(np.mean((_vorticity(us, vs)[inner] - wt) ** 2)))
+        out[name] = rec
+    return out
+
+
+def _spectrum_table(rows: list[dict]) -> str:
+    bands = [f"{lo:g}–{hi:g}" for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True)]
+    lines = ["| pair | field | vorticity RMS | share of the error power per band "
+             f"(cycles/px: {', '.join(bands)}) | slope on true ω | RMS after σ = 0.7 px "
+             "smoothing |", "|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| seed {r['seed']}, {r['n']}² | truth (power, not error) | — | "
+                     f"{' / '.join(f'{x:.2f}' for x in r['truth'])} | — | — |")
+        for name, label in (("hs", "H&S"), ("stokes", "Stokes")):
+            e = r[name]
+            lines.append(f"| seed {r['seed']}, {r['n']}² | {label} | {e['rms']:.4f} | "
+                         f"{' / '.join(f'{x:.2f}' for x in e['bands'])} | {e['slope']:.3f} | "
+                         f"{e['smoothed 0.7']:.4f} |")
+    return "\n".join(lines) + "\n"
+
+
 def _table(rows: list[dict]) -> str:
     lines = ["| pair | H&S EPE (px) | Stokes EPE (px) | EPE ratio (thesis 0.58) | "
              "vorticity RMS ratio | Stokes time (s) |", "|---|---|---|---|---|---|"]
@@ -58,6 +123,14 @@ if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from correlation_openpiv import write_section
 
+    if len(sys.argv) > 1 and sys.argv[1] == "spectrum":
+        n = int(sys.argv[2]) if len(sys.argv) > 2 else 128
+        seeds = [int(a) for a in sys.argv[3:]] or [7]
+        rows = [vorticity_spectrum(seed=s, n=n) for s in seeds]
+        for r in rows:
+            print(r)
+        write_section(DOCS, "vorticity_spectrum", _spectrum_table(rows))
+        sys.exit(0)
     n = int(sys.argv[1]) if len(sys.argv) > 1 else 256
     seed = int(sys.argv[2]) if len(sys.argv) > 2 else 7
     res = run(seed=seed, n=n)
