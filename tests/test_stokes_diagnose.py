@@ -51,3 +51,16 @@ def test_thesis_style_pair_is_frame_one_moved_by_the_truth():
     x = np.arange(20, im1.shape[1] - 20, dtype=float)
     moved = np.interp(x - s, np.arange(im1.shape[1]), im1[r])
     assert np.abs(moved - im2[r, 20:-20]).mean() < 0.1 * np.abs(im2[r]).mean()
+
+
+def test_vorticity_spectrum_bands_partition_the_error():
+    import stokes_turbulence
+
+    r = stokes_turbulence.vorticity_spectrum(seed=3, n=64)
+    assert sum(r["truth"]) == pytest.approx(1.0)
+    for name in ("hs", "stokes"):
+        assert sum(r[name]["bands"]) == pytest.approx(1.0)
+        assert r[name]["rms"] > 0 and np.isfinite(r[name]["slope"])
+    # the true vorticity of the turbulence pair is large-scale (most power below 0.1 cycles/px)
+    assert r["truth"][0] + r["truth"][1] > 0.5
+    assert "seed 3, 64²" in stokes_turbulence._spectrum_table([r])
