@@ -15,7 +15,10 @@ Problem.  Synthetic particle pairs (3 ± 1 px particles, thesis density
 ``scale`` shrinks both geometries (lengths × scale, the pressure gradient /
 angular speed adjusted so that the maximum displacement stays the thesis'
 one); ``scale=1`` is the thesis case.  Errors are the RMS of the endpoint
-error over the fluid.  ``run`` returns the numbers; ``python
+error over the fluid, and over the fluid without the image's 16 px border
+(``BORDER``: in Poiseuille the inflow/outflow columns, where particles enter and
+leave and a midpoint's sample lies outside a frame, carry most of the error;
+``studies/stokes_diagnose.py``).  ``run`` returns the numbers; ``python
 studies/stokes_analytic.py`` writes the table into docs/stokes.md.
 """
 
@@ -60,6 +63,9 @@ def annular_case(scale: float = 1.0, *, seed: int = 0):
     return pair, flow, omega0, gap
 
 
+BORDER = 16  # px removed for the "without the image border" RMS
+
+
 def _rms(flow, pair, sel):
     return float(np.sqrt(np.mean((flow.u - pair.u)[sel] ** 2 + (flow.v - pair.v)[sel] ** 2)))
 
@@ -70,16 +76,20 @@ def run(case: str = "poiseuille", *, scale: float = 0.5, seed: int = 0,
     make = {"poiseuille": poiseuille_case, "annular": annular_case}[case]
     pair, flow, omega0, fluid = make(scale, seed=seed)
     out: dict = {"case": case, "scale": scale, "seed": seed, "shape": pair.im1.shape}
+    inner = np.zeros(pair.im1.shape, dtype=bool)
+    inner[BORDER:-BORDER, BORDER:-BORDER] = True
     t = time.perf_counter()
     hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck")
-    out["hs"] = {"rms": _rms(hs, pair, fluid), "seconds": time.perf_counter() - t}
+    out["hs"] = {"rms": _rms(hs, pair, fluid), "rms_inner": _rms(hs, pair, fluid & inner),
+                 "seconds": time.perf_counter() - t}
     variants = {"omega0": dict(no_penalty_mask=omega0)}
     if with_penalised:
         variants = {"penalised": {}, **variants}
     for name, opts in variants.items():
         t = time.perf_counter()
         est = ff.estimate(pair.im1, pair.im2, method="stokes", **opts, **options)
-        rec = {"rms": _rms(est, pair, fluid), "seconds": time.perf_counter() - t,
+        rec = {"rms": _rms(est, pair, fluid), "rms_inner": _rms(est, pair, fluid & inner),
+               "seconds": time.perf_counter() - t,
                "solves": est.info["stokes"]["state_solves"] + est.info["stokes"]["adjoint_solves"],
                "converged": est.info["converged"]}
         p = est.fields["pressure"]
@@ -113,8 +123,9 @@ def _physics(case: str, rec: dict) -> str:
 
 def _table(results: list[dict]) -> str:
     lines = ["| case | image | seed | H&S RMS | Stokes RMS (f penalised) | Stokes RMS (Ω₀) | "
+             f"H&S / Stokes Ω₀ RMS without the {BORDER} px border | "
              "thesis (penalised → Ω₀) | physics (penalised / Ω₀) | truth | time Ω₀ (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         th = THESIS[r["case"]]
         om = r["omega0"]
@@ -128,6 +139,7 @@ def _table(results: list[dict]) -> str:
         pen_rms = "—" if pen is None else f"{pen['rms']:.4f}"
         lines.append(f"| {r['case']} | {r['shape'][0]}² | {r['seed']} | {r['hs']['rms']:.4f} | "
                      f"{pen_rms} | {om['rms']:.4f} | "
+                     f"{r['hs']['rms_inner']:.4f} / {om['rms_inner']:.4f} | "
                      f"{th['penalised']} → {th['omega0']} | {phys} | {truth} | "
                      f"{om['seconds']:.0f} |")
     return "\n".join(lines) + "\n"
@@ -138,8 +150,9 @@ if __name__ == "__main__":
     from correlation_openpiv import write_section
 
     scale = float(sys.argv[1]) if len(sys.argv) > 1 else 0.5
-    seed = int(sys.argv[2]) if len(sys.argv) > 2 else 101
-    res = [run("poiseuille", scale=scale, seed=seed), run("annular", scale=scale * 0.6, seed=seed)]
+    seeds = [int(a) for a in sys.argv[2:]] or [101]
+    res = [run(case, scale=scale * f, seed=seed) for seed in seeds
+           for case, f in (("poiseuille", 1.0), ("annular", 0.6))]
     for r in res:
         print(r)
     write_section(DOCS, "analytic", _table(res))

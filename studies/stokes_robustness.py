@@ -74,7 +74,8 @@ def noise_study(*, scale: float = 0.5, seed: int = 303, levels=(0.0, 10.0, 25.0,
             warnings.simplefilter("ignore", RuntimeWarning)
             hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck")
             st = ff.estimate(pair.im1, pair.im2, method="stokes")
-        rows.append({"noise": noise, "shape": (n, n), "hs": _rms(hs, pair), "stokes": _rms(st, pair)})
+        rows.append({"noise": noise, "shape": (n, n), "hs": _rms(hs, pair),
+                     "stokes": _rms(st, pair)})
     return rows
 
 
