@@ -76,11 +76,11 @@ def run(case: str = "poiseuille", *, scale: float = 0.5, seed: int = 0,
     make = {"poiseuille": poiseuille_case, "annular": annular_case}[case]
     pair, flow, omega0, fluid = make(scale, seed=seed)
     out: dict = {"case": case, "scale": scale, "seed": seed, "shape": pair.im1.shape}
-    inner = np.zeros(pair.im1.shape, dtype=bool)
-    inner[BORDER:-BORDER, BORDER:-BORDER] = True
+    core = np.zeros(pair.im1.shape, dtype=bool)  # the fluid without the image border
+    core[BORDER:-BORDER, BORDER:-BORDER] = True
     t = time.perf_counter()
     hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck")
-    out["hs"] = {"rms": _rms(hs, pair, fluid), "rms_inner": _rms(hs, pair, fluid & inner),
+    out["hs"] = {"rms": _rms(hs, pair, fluid), "rms_inner": _rms(hs, pair, fluid & core),
                  "seconds": time.perf_counter() - t}
     variants = {"omega0": dict(no_penalty_mask=omega0)}
     if with_penalised:
@@ -88,7 +88,7 @@ def run(case: str = "poiseuille", *, scale: float = 0.5, seed: int = 0,
     for name, opts in variants.items():
         t = time.perf_counter()
         est = ff.estimate(pair.im1, pair.im2, method="stokes", **opts, **options)
-        rec = {"rms": _rms(est, pair, fluid), "rms_inner": _rms(est, pair, fluid & inner),
+        rec = {"rms": _rms(est, pair, fluid), "rms_inner": _rms(est, pair, fluid & core),
                "seconds": time.perf_counter() - t,
                "solves": est.info["stokes"]["state_solves"] + est.info["stokes"]["adjoint_solves"],
                "converged": est.info["converged"]}

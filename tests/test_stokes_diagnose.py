@@ -64,3 +64,12 @@ def test_vorticity_spectrum_bands_partition_the_error():
     # the true vorticity of the turbulence pair is large-scale (most power below 0.1 cycles/px)
     assert r["truth"][0] + r["truth"][1] > 0.5
     assert "seed 3, 64²" in stokes_turbulence._spectrum_table([r])
+
+
+def test_analytic_study_rms_without_the_border():
+    """Poiseuille: the inflow/outflow columns carry most of the error, so the RMS without
+    the image border is well below the whole-image RMS (H&S and Stokes)."""
+    r = stokes_diagnose.sa.run("poiseuille", scale=0.25, seed=5, with_penalised=False)
+    for rec in (r["hs"], r["omega0"]):
+        assert rec["rms_inner"] < 0.7 * rec["rms"], rec
+    assert f"without the {stokes_diagnose.sa.BORDER} px border" in stokes_diagnose.sa._table([r])
