@@ -60,6 +60,15 @@ DEFAULT_NORMALISE = 4.0
 DEPTH_MARGIN = 1.5
 #: warp cap per scale-space step with ``warps="auto"``
 MAX_AUTO_WARPS = 5
+#: the finest data term is weighted by ``w = min(1, Q₀ / Q)``, Q the noise-to-roughness ratio
+#: of :func:`noise_level` (chosen on vortex/rotation pairs with seeds 7000+ that no table uses:
+#: Q₀ = λ₀ = 5·10⁻³ makes H&S's effective λ track Q, which followed the best λ of a sweep on
+#: those pairs and on the benchmark pairs with truth)
+NOISE_RATIO_REF = 5e-3
+#: σ (px) of the local motion fit that separates noise from misfit in :func:`noise_level`
+NOISE_WINDOW = 2.0
+#: σ (px) over which the field is smoothed before its roughness is measured
+ROUGHNESS_WINDOW = 4.0
 
 
 @dataclass(frozen=True)
@@ -248,6 +257,7 @@ def coarse_to_fine(
     order: int = 3,
     initial: dict | None = None,
     normalise: float | None = DEFAULT_NORMALISE,
+    noise_weight: bool = True,
     progress: Callable[[int, int], None] | None = None,
 ) -> CoarseToFineResult:
     """Run ``solve_level`` over pyramid levels, scale-space steps and warps.
@@ -342,6 +352,7 @@ def coarse_to_fine(
     mpyr2 = _with_saturation(mpyr, saturated(im2))
 
     state = _initial_state(initial, pyr1[-1].shape, levels)
+    noise = None  # noise_level of the finest unfiltered linearisation (noise_weight)
     steps = []
     total = levels * len(cutoffs) * max_warps
     done = 0
@@ -370,6 +381,10 @@ def coarse_to_fine(
             for k in range(max_warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr1[level], mpyr2[level],
                                  level, cutoff, order, fluid[level])
+                if noise_weight and level == 0 and cutoff >= math.pi - 1e-9:
+                    if noise is None:
+                        noise = noise_level(lin)
+                    lin = _weighted(lin, noise["weight"])
                 if k == max_warps - 1:
                     d1 = d2 = None  # last warp of the step: free the splines before the solve
                 ts = time.perf_counter()
@@ -404,6 +419,7 @@ def coarse_to_fine(
         "scale_space": int(scale_space),
         "cutoffs": [float(c) for c in cutoffs],
         "warps": warps if adaptive else int(warps),
+        "noise": noise,
         "steps": steps,
         "iterations": int(sum(s.get("iterations", 0) for s in steps)),
         "converged": all(s.get("converged", True) for s in steps),
@@ -440,6 +456,63 @@ def measure_displacement(im1: np.ndarray, im2: np.ndarray, *, size: int = 128) -
     if not mag.size:
         return 0.0
     return float(np.percentile(mag, 98) * 2 ** k)
+
+
+def noise_level(lin: Linearisation) -> dict:
+    """Image noise against flow structure, from the finest unfiltered linearisation.
+
+    ``It`` there holds image noise (independent in the two frames) *and* the
+    field's remaining misfit ``∇I·δu``, which the regulariser leaves where the
+    flow has structure finer than λ lets it follow.  A local least-squares
+    fit of a constant δu in a Gaussian window (σ = :data:`NOISE_WINDOW`, the
+    Lucas–Kanade normal equations ``J δ = b``) takes the misfit out; the
+    energy left, ``G*It² − bᵀ J⁻¹ b``, over the window's gradient energy
+    ``tr J`` is ν² (px²: the displacement uncertainty of one pixel's
+    constraint; medians over the data support).  The flow's roughness is
+    ``R = mean |∇ū|²`` of the current field smoothed over
+    :data:`ROUGHNESS_WINDOW` px.  Their ratio ``Q = ν² G / R`` (G the mean
+    gradient energy) is the λ a Wiener-type balance of noise against flow
+    structure asks for; ``weight = min(1, Q₀/Q)`` scales the data term
+    (:data:`NOISE_RATIO_REF` = Q₀): noisy images of smooth flows get a
+    proportionally stronger regulariser, clean or structured pairs none.
+
+    Returns
+    -------
+    dict
+        ``nu`` (px), ``ratio`` Q, ``weight`` w ∈ (0, 1].
+    """
+    sel = lin.valid if lin.valid.any() else np.ones(lin.shape, bool)
+    v = sel.astype(np.float64)
+
+    def g(a):
+        return ndimage.gaussian_filter(a * v, NOISE_WINDOW, mode="mirror")
+
+    g2 = lin.Ix * lin.Ix + lin.Iy * lin.Iy
+    j11, j12, j22 = g(lin.Ix * lin.Ix), g(lin.Ix * lin.Iy), g(lin.Iy * lin.Iy)
+    b1, b2, c = g(lin.Ix * lin.It), g(lin.Iy * lin.It), g(lin.It * lin.It)
+    det = j11 * j22 - j12 * j12
+    tr = j11 + j22
+    ok = sel & (det > 1e-12 * tr * tr) & (tr > 0)
+    if not ok.any():
+        return {"nu": 0.0, "ratio": 0.0, "weight": 1.0}
+    fit = (j22 * b1 * b1 - 2 * j12 * b1 * b2 + j11 * b2 * b2)[ok] / det[ok]
+    nu = math.sqrt(float(np.median(np.maximum(c[ok] - fit, 0.0))) / float(np.median(tr[ok])))
+    gu = np.gradient(ndimage.gaussian_filter(lin.u0, ROUGHNESS_WINDOW, mode="nearest"))
+    gv = np.gradient(ndimage.gaussian_filter(lin.v0, ROUGHNESS_WINDOW, mode="nearest"))
+    rough = float(np.mean((gu[0] ** 2 + gu[1] ** 2 + gv[0] ** 2 + gv[1] ** 2)[sel]))
+    ratio = nu * nu * float(np.mean(g2[sel])) / max(rough, 1e-12)
+    weight = 1.0 if ratio <= NOISE_RATIO_REF else NOISE_RATIO_REF / ratio
+    return {"nu": nu, "ratio": ratio, "weight": weight}
+
+
+def _weighted(lin: Linearisation, w: float) -> Linearisation:
+    """The linearisation with its data term scaled by ``w`` (Ix, Iy, It by √w)."""
+    if w >= 1.0:
+        return lin
+    r = math.sqrt(w)
+    return Linearisation(Ix=lin.Ix * r, Iy=lin.Iy * r, It=lin.It * r, valid=lin.valid,
+                         u0=lin.u0, v0=lin.v0, level=lin.level, cutoff=lin.cutoff,
+                         fluid=lin.fluid)
 
 
 def _mean_change(lin: Linearisation, state: dict) -> float:

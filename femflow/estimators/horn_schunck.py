@@ -256,6 +256,7 @@ def estimate(
     normalise: float | None = DEFAULT_NORMALISE,
     integration: float | None = None,
     boundary: str = "natural",
+    noise_weight: bool = True,
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -316,6 +317,11 @@ def estimate(
         pixels resolve); ``"no-slip"`` holds static bodies at rest on the
         finest level (a resolved viscous boundary layer; measured in
         docs/robustness.md).
+    noise_weight : bool
+        Weight the finest data term down when the images are noisy against
+        the flow's structure (:func:`~femflow.estimators.coarse_to_fine.noise_level`:
+        the effective λ becomes ``max(λ, Q)``; ``flow.info["noise"]``);
+        ``False`` keeps λ as given (the thesis).
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -346,7 +352,7 @@ def estimate(
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
                          order=interpolation_order, initial=initial, normalise=normalise,
-                         progress=progress)
+                         noise_weight=bool(noise_weight), progress=progress)
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
@@ -354,7 +360,7 @@ def estimate(
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
                    maxiter=maxiter, normalise=normalise, integration=integration,
-                   boundary=boundary)
+                   boundary=boundary, noise_weight=bool(noise_weight))
     if auto:
         rec = next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
                    None)
