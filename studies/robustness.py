@@ -44,6 +44,11 @@ METHODS = {
     "femflow default": dict(),
     "H&S raw (thesis)": dict(normalise=None),
 }
+#: the held-out noise section also shows the default without the noise weight
+NOISE_METHODS = {
+    "femflow default": dict(),
+    "default, noise_weight=False": dict(noise_weight=False),
+}
 
 
 def vortex_drift(size: int, max_displacement: float):
@@ -401,6 +406,67 @@ def to_markdown(res: dict) -> str:
     return "\n".join(out)
 
 
+@dataclass(frozen=True)
+class ShearLayer(flows.analytic.AnalyticFlow):
+    """Plane shear layer ``u = U tanh((y − y₀)/δ)``, ``v = 0`` (px/frame; exact displacement)."""
+
+    y0: float = 128.0
+    thickness: float = 12.0
+    speed: float = 3.0
+
+    def velocity(self, x, y):
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        return self.speed * np.tanh((y - self.y0) / self.thickness), np.zeros(np.shape(x))
+
+    def displacement(self, x, y):
+        return self.velocity(x, y)
+
+
+def heldout_flows(size: int = 256) -> dict:
+    """Flows no default was chosen on: a vortex pair, a cellular flow, a shear layer (≤ 5 px)."""
+    c = size / 2
+    a = flows.LambOseen(center=(c - size / 6, c + size / 16), circulation=600.0,
+                        core_radius=size / 14)
+    b = flows.LambOseen(center=(c + size / 6, c - size / 16), circulation=600.0,
+                        core_radius=size / 14)
+
+    def pair(x, y):  # two co-rotating vortices (the displacement of each rotation, summed)
+        ua, va = a.displacement(x, y)
+        ub, vb = b.displacement(x, y)
+        return ua + ub, va + vb
+
+    return {"vortex pair": pair,
+            "cellular flow": flows.Sinusoidal(amplitude=3.0, wavelength=size / 4),
+            "shear layer": ShearLayer(y0=size / 2, thickness=size / 20, speed=3.0)}
+
+
+def noise_heldout(*, size: int = 256, noises=(2.0, 5.0, 10.0), seed: int = 9000,
+                  peers: bool = True) -> dict:
+    """Held-out noisy pairs: flows and seeds (9000+) never used to choose the noise weight."""
+    rows = {}
+    for k, (name, fl) in enumerate(heldout_flows(size).items()):
+        for j, n in enumerate(noises):
+            p = syn.make_pair((size, size), fl, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                              noise=n, seed=seed + 10 * k + j)
+            rows[f"{name}, {n:g} % noise"] = evaluate(p, interior(p.u.shape, 14), peers=peers,
+                                                      methods=NOISE_METHODS)
+    return rows
+
+
+MARK_NOISE = "robustness-noise"
+
+
+def noise_markdown(rows: dict) -> str:
+    out = ["**Held-out noisy pairs (256², 0.05 ppp, seeds 9000+)** — mean endpoint error (px), "
+           "interior (14-px border)", ""]
+    out += _table(rows, "pair")
+    if all("OpenPIV windef" in r for r in rows.values()):
+        q = [r["femflow default"]["epe"] / r["OpenPIV windef"]["epe"] for r in rows.values()]
+        out += ["", "femflow default / OpenPIV windef: " + ", ".join(f"{x:.2f}" for x in q)
+                + f" (geometric mean {float(np.exp(np.mean(np.log(q)))):.2f})"]
+    return "\n".join(out + [""])
+
+
 MARK_MASKS = "robustness-masks"
 
 
@@ -543,6 +609,10 @@ if __name__ == "__main__":
         result = run_auto()
         write_section(doc, MARK_AUTO, auto_markdown(result))
         print(auto_markdown(result))
+    elif sys.argv[1:] == ["noise"]:
+        result = noise_heldout()
+        write_section(doc, MARK_NOISE, noise_markdown(result))
+        print(noise_markdown(result))
     elif sys.argv[1:] == ["masks"]:
         result = run_masks()
         write_section(doc, MARK_MASKS, masks_markdown(result))

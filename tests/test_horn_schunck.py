@@ -227,9 +227,44 @@ def test_local_integration_helps_on_noisy_images():
     lo = flows.LambOseen(center=(63.5, 63.5), circulation=300.0, core_radius=14.0)
     p = synthetic.make_pair((128, 128), lo, ppp=0.05, noise=20.0, seed=21)
     m = _interior(p.u.shape, 10)
-    f0 = ff.estimate(p.im1, p.im2)
+    # against the pointwise term at the same λ (the noise weight raises λ by itself)
+    f0 = ff.estimate(p.im1, p.im2, noise_weight=False)
     e0 = np.hypot(f0.u - p.u, f0.v - p.v)[m].mean()
-    f = ff.estimate(p.im1, p.im2, integration=3.0)
+    f = ff.estimate(p.im1, p.im2, integration=3.0, noise_weight=False)
     e3 = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
     assert e3 < e0, (e3, e0)
     assert f.info["options"]["integration"] == 3.0
+
+
+def _rotation_pair(noise, seed):
+    rot = flows.Rotation(center=(63.5, 63.5), rate=4.0 / (63.5 * np.sqrt(2)))
+    return synthetic.make_pair((128, 128), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                               noise=noise, seed=seed)
+
+
+def test_noise_weight_averages_image_noise():
+    """Noisy pair of a smooth flow: the noise weight cuts the error (ground truth, seed 31).
+
+    Measured: 10 % noise, 128² rotation (4 px): 0.168 px without the weight, 0.081 px with
+    it (ν ≈ 0.14 px, weight ≈ 0.08); a weight that did nothing would fail the 0.75 bound.
+    """
+    p = _rotation_pair(10.0, 31)
+    m = _interior(p.u.shape, 12)
+    f0 = ff.estimate(p.im1, p.im2, noise_weight=False)
+    f = ff.estimate(p.im1, p.im2)
+    e0 = np.hypot(f0.u - p.u, f0.v - p.v)[m].mean()
+    e = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
+    assert e < 0.75 * e0, (e, e0)
+    n = f.info["noise"]
+    assert 0.07 < n["nu"] < 0.25 and 0 < n["weight"] < 0.5, n
+    assert f.info["options"]["noise_weight"] is True and f0.info["noise"] is None
+
+
+def test_noise_weight_leaves_clean_pairs_alone():
+    """Clean pair: ν small, weight exactly 1, the estimate bit-identical to noise_weight=False."""
+    p = _rotation_pair(0.0, 32)
+    f0 = ff.estimate(p.im1, p.im2, noise_weight=False)
+    f = ff.estimate(p.im1, p.im2)
+    assert f.info["noise"]["nu"] < 0.02 and f.info["noise"]["weight"] == 1.0
+    np.testing.assert_array_equal(f.u, f0.u)
+    np.testing.assert_array_equal(f.v, f0.v)
