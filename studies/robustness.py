@@ -453,6 +453,31 @@ def noise_heldout(*, size: int = 256, noises=(2.0, 5.0, 10.0), seed: int = 9000,
     return rows
 
 
+def floor_diagnosis(*, size: int = 256, seed: int = 1000) -> dict:
+    """The 1-px pair of the displacement sweep (seed 1000): where does its error floor come from?
+
+    The same particles with and without the 2 % noise, the default with and
+    without the noise weight, and a cross-correlation: a convention offset
+    (truth vs estimate grid) would show as a mean bias and stay without
+    noise; a noise floor vanishes without noise.
+    """
+    out = {}
+    for noise in (0.0, 2.0):
+        p = syn.make_pair((size, size), vortex_drift(size, 1.0), ppp=0.05, diameter=3.0,
+                          diameter_std=0.5, noise=noise, seed=seed)
+        sel = interior(p.u.shape, 9)
+        row = {}
+        for label, kw in (("default", {}), ("noise_weight=False", dict(noise_weight=False)),
+                          ("cross-correlation", dict(method="cross-correlation"))):
+            f, _ = _estimate(p.im1, p.im2, **kw)
+            du, dv = f.u - p.u, f.v - p.v
+            row[label] = dict(epe=_epe(f.u, f.v, p.u, p.v, sel), bias_u=float(du[sel].mean()),
+                              bias_v=float(dv[sel].mean()), error=np.hypot(du, dv),
+                              noise=f.info.get("noise"))
+        out[f"{noise:g} %"] = row
+    return out
+
+
 MARK_NOISE = "robustness-noise"
 
 
@@ -613,6 +638,20 @@ if __name__ == "__main__":
         result = noise_heldout()
         write_section(doc, MARK_NOISE, noise_markdown(result))
         print(noise_markdown(result))
+    elif sys.argv[1:] == ["floor"]:
+        import matplotlib.pyplot as plt
+
+        result = floor_diagnosis()
+        fig, axes = plt.subplots(2, 3, figsize=(11, 7), constrained_layout=True)
+        for i, (nz, row) in enumerate(result.items()):
+            for j, (label, r) in enumerate(row.items()):
+                ax = axes[i, j]
+                im = ax.imshow(r["error"], vmin=0, vmax=0.1, cmap="magma")
+                ax.set_title(f"{label}, {nz} noise: {r['epe']:.4f} px", fontsize=9)
+                ax.set_axis_off()
+                print(nz, label, {k: v for k, v in r.items() if k != "error"})
+        fig.colorbar(im, ax=axes, shrink=0.6, label="endpoint error (px)")
+        fig.savefig(doc.parent / "figures" / "robustness_floor.png", dpi=80)
     elif sys.argv[1:] == ["masks"]:
         result = run_masks()
         write_section(doc, MARK_MASKS, masks_markdown(result))

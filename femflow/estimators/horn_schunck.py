@@ -321,7 +321,8 @@ def estimate(
         Weight the finest data term down when the images are noisy against
         the flow's structure (:func:`~femflow.estimators.coarse_to_fine.noise_level`:
         the effective λ becomes ``max(λ, Q)``; ``flow.info["noise"]``);
-        ``False`` keeps λ as given (the thesis).
+        ``False`` keeps λ as given (the thesis).  Off with
+        ``smoothness="auto"`` (GCV already weighs noise against structure).
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -352,7 +353,8 @@ def estimate(
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
                          order=interpolation_order, initial=initial, normalise=normalise,
-                         noise_weight=bool(noise_weight), progress=progress)
+                         noise_weight=bool(noise_weight) and not auto,
+                         progress=progress)
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
