@@ -42,7 +42,8 @@ from correlation_openpiv import dense, openpiv_windef, write_section  # noqa: E4
 MARK = "robustness"
 METHODS = {
     "femflow default": dict(),
-    "H&S raw (thesis)": dict(normalise=None),
+    "default, noise_weight=False": dict(noise_weight=False),
+    "H&S raw (thesis)": dict(normalise=None, noise_weight=False),
 }
 #: the held-out noise section also shows the default without the noise weight
 NOISE_METHODS = {

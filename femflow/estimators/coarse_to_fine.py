@@ -65,6 +65,8 @@ MAX_AUTO_WARPS = 5
 #: Q₀ = λ₀ = 5·10⁻³ makes H&S's effective λ track Q, which followed the best λ of a sweep on
 #: those pairs and on the benchmark pairs with truth)
 NOISE_RATIO_REF = 5e-3
+#: c of ``w = Q₀ / (Q₀ + c·max(0, Q − Q₀))`` (H&S: effective λ = λ + c·max(0, Q − Q₀))
+NOISE_GAIN = 1.0
 #: σ (px) of the local motion fit that separates noise from misfit in :func:`noise_level`
 NOISE_WINDOW = 2.0
 #: σ (px) over which the field is smoothed before its roughness is measured
@@ -501,7 +503,8 @@ def noise_level(lin: Linearisation) -> dict:
     gv = np.gradient(ndimage.gaussian_filter(lin.v0, ROUGHNESS_WINDOW, mode="nearest"))
     rough = float(np.mean((gu[0] ** 2 + gu[1] ** 2 + gv[0] ** 2 + gv[1] ** 2)[sel]))
     ratio = nu * nu * float(np.mean(g2[sel])) / max(rough, 1e-12)
-    weight = 1.0 if ratio <= NOISE_RATIO_REF else NOISE_RATIO_REF / ratio
+    excess = max(0.0, ratio - NOISE_RATIO_REF)
+    weight = NOISE_RATIO_REF / (NOISE_RATIO_REF + NOISE_GAIN * excess)
     return {"nu": nu, "ratio": ratio, "weight": weight}
 
 
