@@ -37,3 +37,16 @@ def test_confidence_checks_small():
     assert c["seeding hole"]["rank"] >= 10, c
     assert c["large motion, 3 levels"]["rank"] >= 3, c
     assert np.isfinite(c["turbulence pair"]["rank"])
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_noise_heldout_small():
+    """Held-out noisy flows (seeds 9000+): the noise weight helps at 10 % noise, never hurts."""
+    rows = robustness.noise_heldout(size=128, noises=(10.0,), peers=False)
+    assert len(rows) == 3
+    for k, row in rows.items():
+        on, off = row["femflow default"]["epe"], row["default, noise_weight=False"]["epe"]
+        assert on <= 1.02 * off, (k, on, off)
+    assert rows["shear layer, 10 % noise"]["femflow default"]["epe"] < 0.8 * \
+        rows["shear layer, 10 % noise"]["default, noise_weight=False"]["epe"], rows
+    assert "Held-out noisy pairs" in robustness.noise_markdown(rows)
