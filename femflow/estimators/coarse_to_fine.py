@@ -60,13 +60,14 @@ DEFAULT_NORMALISE = 4.0
 DEPTH_MARGIN = 1.5
 #: warp cap per scale-space step with ``warps="auto"``
 MAX_AUTO_WARPS = 5
-#: the finest data term is weighted by ``w = min(1, Q₀ / Q)``, Q the noise-to-roughness ratio
-#: of :func:`noise_level` (chosen on vortex/rotation pairs with seeds 7000+ that no table uses:
-#: Q₀ = λ₀ = 5·10⁻³ makes H&S's effective λ track Q, which followed the best λ of a sweep on
-#: those pairs and on the benchmark pairs with truth)
+#: Q₀ of the noise weight of the finest data term (:func:`noise_level`; chosen on vortex/rotation
+#: pairs with seeds 7000+ that no table uses: Q₀ = λ₀ = 5·10⁻³ leaves every benchmark pair with
+#: truth whose best λ is ≤ 5·10⁻³ untouched, Q followed the best λ of a sweep on the others)
 NOISE_RATIO_REF = 5e-3
-#: c of ``w = Q₀ / (Q₀ + c·max(0, Q − Q₀))`` (H&S: effective λ = λ + c·max(0, Q − Q₀))
-NOISE_GAIN = 1.0
+#: c of ``w = Q₀ / (Q₀ + c·max(0, Q − Q₀))`` (H&S: effective λ = λ + c·max(0, Q − Q₀));
+#: on the tuning pairs c = 2 beat c = 1 on 6 of 8 noisy pairs (rotation 5–20 %: −18 to −22 %,
+#: vortex drift 5 %: −9 %; vortex drift 20 %: +7 %), c = 3 lost on the vortex drift at 10–20 %
+NOISE_GAIN = 2.0
 #: σ (px) of the local motion fit that separates noise from misfit in :func:`noise_level`
 NOISE_WINDOW = 2.0
 #: σ (px) over which the field is smoothed before its roughness is measured
@@ -474,9 +475,10 @@ def noise_level(lin: Linearisation) -> dict:
     ``R = mean |∇ū|²`` of the current field smoothed over
     :data:`ROUGHNESS_WINDOW` px.  Their ratio ``Q = ν² G / R`` (G the mean
     gradient energy) is the λ a Wiener-type balance of noise against flow
-    structure asks for; ``weight = min(1, Q₀/Q)`` scales the data term
-    (:data:`NOISE_RATIO_REF` = Q₀): noisy images of smooth flows get a
-    proportionally stronger regulariser, clean or structured pairs none.
+    structure asks for; ``weight = Q₀ / (Q₀ + c·max(0, Q − Q₀))`` scales the
+    data term (:data:`NOISE_RATIO_REF` = Q₀, :data:`NOISE_GAIN` = c): noisy
+    images of smooth flows get a proportionally stronger regulariser, clean
+    or structured pairs none.
 
     Returns
     -------
