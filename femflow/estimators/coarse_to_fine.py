@@ -66,8 +66,10 @@ MAX_AUTO_WARPS = 5
 NOISE_RATIO_REF = 5e-3
 #: c of ``w = Q₀ / (Q₀ + c·max(0, Q − Q₀))`` (H&S: effective λ = λ + c·max(0, Q − Q₀));
 #: on the tuning pairs c = 2 beat c = 1 on 6 of 8 noisy pairs (rotation 5–20 %: −18 to −22 %,
-#: vortex drift 5 %: −9 %; vortex drift 20 %: +7 %), c = 3 lost on the vortex drift at 10–20 %
-NOISE_GAIN = 2.0
+#: vortex drift 5 %: −9 %; vortex drift 20 %: +7 %), but on the tables' check it cost the
+#: PIV Challenge 2003 A pair 17 % (0.41 → 0.48 px median difference to correlation; c = 1:
+#: 0.40), so c = 1 (effective λ = max(λ, Q) at the default)
+NOISE_GAIN = 1.0
 #: σ (px) of the local motion fit that separates noise from misfit in :func:`noise_level`
 NOISE_WINDOW = 2.0
 #: σ (px) over which the field is smoothed before its roughness is measured

@@ -320,7 +320,7 @@ def estimate(
     noise_weight : bool
         Weight the finest data term down when the images are noisy against
         the flow's structure (:func:`~femflow.estimators.coarse_to_fine.noise_level`:
-        the effective λ becomes ``λ + 2 max(0, Q − 5·10⁻³)``; ``flow.info["noise"]``);
+        the effective λ becomes ``λ + max(0, Q − 5·10⁻³)``; ``flow.info["noise"]``);
         ``False`` keeps λ as given (the thesis).  Off with
         ``smoothness="auto"`` (GCV already weighs noise against structure).
     progress : callable, optional
