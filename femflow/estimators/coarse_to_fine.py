@@ -262,7 +262,7 @@ def coarse_to_fine(
     order: int = 3,
     initial: dict | None = None,
     normalise: float | None = DEFAULT_NORMALISE,
-    noise_weight: bool = True,
+    noise_weight: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> CoarseToFineResult:
     """Run ``solve_level`` over pyramid levels, scale-space steps and warps.
@@ -313,6 +313,11 @@ def coarse_to_fine(
         smooth additive and multiplicative illumination changes (uneven light
         sheets, a brighter second pulse, reflections).  ``None`` works on the
         raw gray values (the thesis' setting).
+    noise_weight : bool
+        Weight the data term of the finest unfiltered linearisation by
+        :func:`noise_level`'s ``weight`` (image noise against the field's
+        roughness).  Off by default in the driver; Horn–Schunck turns it on
+        (the other methods' tests were not re-measured with it).
     progress : callable, optional
         ``progress(done, total)`` after every step (for the CLI's bar).
     """
@@ -386,7 +391,9 @@ def coarse_to_fine(
             for k in range(max_warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr1[level], mpyr2[level],
                                  level, cutoff, order, fluid[level])
-                if noise_weight and level == 0 and cutoff >= math.pi - 1e-9:
+                # measured only once a field exists (not at a first linearisation at u = 0:
+                # levels=1 without scale space, where It is the whole motion)
+                if noise_weight and level == 0 and cutoff >= math.pi - 1e-9 and steps:
                     if noise is None:
                         noise = noise_level(lin)
                     lin = _weighted(lin, noise["weight"])
