@@ -35,10 +35,11 @@ MU = 10.0
 def variants(scale_space: int = 9, **common) -> dict:
     """The thesis' three H&S variants as ``ff.estimate`` options.
 
-    They work on the raw gray values as the thesis did (``normalise=None``);
-    femflow's default adds a local contrast normalisation (docs/robustness.md).
+    They work on the raw gray values with the thesis' fixed λ (``normalise=None``,
+    ``noise_weight=False``); femflow's default adds a local contrast
+    normalisation and a noise weight (docs/robustness.md).
     """
-    base = dict(smoothness=LAMBDA, normalise=None)
+    base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False)
     base.update(common)
     return {"H&S R": dict(base, scale_space=0),
             "H&S R+S": dict(base, scale_space=scale_space),
