@@ -370,7 +370,7 @@ class DivCurlSolver:
         return cache["R"]
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
-        with solvers._single_threaded_blas():  # also the dense coarse factor (see below)
+        with solvers.single_threaded_blas():  # also the dense coarse factor (see below)
             return self._step(lin, state, cache)
 
     def _step(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
@@ -485,7 +485,7 @@ class SecondOrderSolver:
         # coarsest level's dense Cholesky factor (GridMultigrid.update) after a loop with
         # one thread re-spawned the OpenBLAS threads, 50-180 ms per linearisation on a
         # loaded 2-core machine for a 128 x 128 factor (docs/speed.md, "Second order")
-        with solvers._single_threaded_blas():
+        with solvers.single_threaded_blas():
             return solver._step(lin, state, cache)
 
     def _step(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
@@ -644,7 +644,7 @@ class SecondOrderSolver:
         t0 = time.perf_counter()
         b = np.concatenate([rhs_data, np.zeros(2 * n)])
         z = np.concatenate([x, xi, om])
-        with solvers._single_threaded_blas():
+        with solvers.single_threaded_blas():
             hz = np.concatenate([top(z[:2 * n], z[2 * n:]),
                                  _b_apply(ops, z[:2 * n]) + apply_s(z[2 * n:])])
             r = b - hz

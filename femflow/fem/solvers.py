@@ -22,8 +22,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["SolveInfo", "solve_spd", "cg_columns", "amg", "StokesSolver", "InnerSolve",
-           "solve_schur_cg", "QuasiDefiniteLU"]
+__all__ = ["SolveInfo", "solve_spd", "cg_columns", "single_threaded_blas", "amg", "StokesSolver",
+           "InnerSolve", "solve_schur_cg", "QuasiDefiniteLU"]
 
 logger = logging.getLogger(__name__)
 
@@ -149,7 +149,7 @@ class _MultigridCycle(spla.LinearOperator):
         return self._cycle(0, b)
 
 
-def _single_threaded_blas():
+def single_threaded_blas():
     """Limit BLAS to one thread inside a Krylov loop (a no-op without threadpoolctl).
 
     CG on sparse matrices does only level-1 BLAS on vectors of the system size;
@@ -227,7 +227,7 @@ def solve_spd(
         iters += 1
 
     t0 = time.perf_counter()
-    with _single_threaded_blas():
+    with single_threaded_blas():
         x, _ = spla.cg(A, b, x0=x0, rtol=rtol, atol=0.0, maxiter=maxiter, M=M, callback=_count)
     elapsed = time.perf_counter() - t0
     res = float(np.linalg.norm(b - _as_operator(A).matvec(x)) / bnorm)
@@ -704,7 +704,7 @@ def solve_schur_cg(
         y = np.zeros(m) if y0 is None else np.asarray(y0, dtype=np.float64).copy()
         if y0 is None:
             return x_f, y, SolveInfo(0, 0.0, True, "schur-cg", time.perf_counter() - t0)
-    with _single_threaded_blas():
+    with single_threaded_blas():
         y, _ = spla.cg(S, rhs, x0=y0, rtol=rtol, atol=0.0, maxiter=maxiter, M=M,
                        callback=_count)
     x = solve_a(f - BT @ y)
