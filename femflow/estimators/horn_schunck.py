@@ -226,6 +226,8 @@ class HornSchunckSolver:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
                 x, info = mg.solve(rhs, x0=x0, rtol=self.rtol, maxiter=self.maxiter)
+        del rhs, x0
+        cache["mg"].release()  # the blocks are not needed while the driver warps the next step
         if fill is not None:
             x = x[fill]
         out = dict(state)
