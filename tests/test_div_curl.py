@@ -374,3 +374,27 @@ def test_div_curl_auto_preconditioner():
     im = np.random.default_rng(0).random((16, 16))
     with pytest.raises(ValueError, match="preconditioner"):
         ff.estimate(im, im, method="div-curl", preconditioner="ilu")
+
+
+@pytest.mark.parametrize("method", ["div-curl", "second-order"])
+def test_noise_weight_helps_div_curl_and_second_order(method):
+    """Noisy smooth flow (10 % noise, 128² rotation of 4 px, seed 31): the driver's noise
+    weight, on by default, cuts the error; a clean pair is bit-identical without it."""
+    from femflow import flows
+
+    rot = flows.Rotation(center=(63.5, 63.5), rate=4.0 / (63.5 * np.sqrt(2)))
+    m = np.zeros((128, 128), bool)
+    m[12:-12, 12:-12] = True
+    p = make_pair((128, 128), rot, ppp=0.05, diameter=3.0, diameter_std=0.5, noise=10.0,
+                  seed=31)
+    f0 = ff.estimate(p.im1, p.im2, method=method, noise_weight=False)
+    f = ff.estimate(p.im1, p.im2, method=method)
+    e0 = np.hypot(f0.u - p.u, f0.v - p.v)[m].mean()
+    e = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
+    assert e < 0.8 * e0, (e, e0)
+    assert f.info["options"]["noise_weight"] is True and 0 < f.info["noise"]["weight"] < 0.5
+    q = make_pair((128, 128), rot, ppp=0.05, diameter=3.0, diameter_std=0.5, seed=32)
+    g0 = ff.estimate(q.im1, q.im2, method=method, noise_weight=False)
+    g = ff.estimate(q.im1, q.im2, method=method)
+    assert g.info["noise"]["weight"] == 1.0
+    np.testing.assert_array_equal(g.u, g0.u)

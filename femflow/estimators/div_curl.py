@@ -744,6 +744,7 @@ def estimate_div_curl(
     rtol: float = 1e-6,
     maxiter: int = 500,
     preconditioner: str = "auto",
+    noise_weight: bool = True,
     initial: dict | None = None,
     progress=None,
 ) -> Flow:
@@ -771,6 +772,12 @@ def estimate_div_curl(
         (default) takes the grid one for weight ratios up to
         :data:`GRID_WEIGHT_RATIO` (the default α/β = 250 gets AMG).
         ``flow.info["preconditioner"]`` says which one ran.
+    noise_weight : bool
+        Weigh the finest data term by the measured image noise against the
+        field's roughness (:func:`~femflow.estimators.coarse_to_fine.noise_level`,
+        as for Horn–Schunck); clean pairs are unchanged (w = 1).  At 5 / 10 %
+        noise it lowered the error by 24 / 40 % (second order) and 24 / 45 %
+        (div-curl) on vortex-drift pairs (docs/robustness.md, "Noise").
 
     Returns
     -------
@@ -791,12 +798,13 @@ def estimate_div_curl(
                            maxiter=int(maxiter), preconditioner=preconditioner)
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
-                         initial=initial, progress=progress)
+                         initial=initial, progress=progress, noise_weight=bool(noise_weight))
     div, curl = nodal_div_curl(res.u, res.v)
     options = dict(alpha=alpha, beta=beta, stabilisation=stabilisation,
                    levels=res.info["levels"], scale_space=scale_space,
                    max_displacement=max_displacement, warps=warps, backwarp=backwarp,
-                   rtol=rtol, maxiter=maxiter, preconditioner=preconditioner)
+                   rtol=rtol, maxiter=maxiter, preconditioner=preconditioner,
+                   noise_weight=bool(noise_weight))
     flow = res.to_flow("div-curl", options, mask=mask,
                        fields={"vorticity": curl, "divergence": div})
     flow.info["preconditioner"] = solver.resolved_preconditioner()
@@ -822,6 +830,7 @@ def estimate_second_order(
     rtol: float = DEFAULT_RTOL_2ND,
     coarse_rtol: float | None = DEFAULT_COARSE_RTOL_2ND,
     maxiter: int = 500,
+    noise_weight: bool = True,
     initial: dict | None = None,
     progress=None,
 ) -> Flow:
@@ -862,6 +871,12 @@ def estimate_second_order(
         next level (None = ``rtol``).
     preconditioner : {"grid", "amg"}
         Preconditioner of the coupled scheme (:class:`SecondOrderSolver`).
+    noise_weight : bool
+        Weigh the finest data term by the measured image noise against the
+        field's roughness (:func:`~femflow.estimators.coarse_to_fine.noise_level`,
+        as for Horn–Schunck); clean pairs are unchanged (w = 1).  At 5 / 10 %
+        noise it lowered the error by 24 / 40 % (second order) and 24 / 45 %
+        (div-curl) on vortex-drift pairs (docs/robustness.md, "Noise").
 
     Returns
     -------
@@ -891,7 +906,7 @@ def estimate_second_order(
                                maxiter=int(maxiter))
     res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
                          scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
-                         initial=initial, progress=progress)
+                         initial=initial, progress=progress, noise_weight=bool(noise_weight))
     if backwarp:
         om = _to_frame1(res.state["vorticity"], res.u, res.v)
         xi = _to_frame1(res.state["divergence"], res.u, res.v)
@@ -901,6 +916,7 @@ def estimate_second_order(
                    scheme=scheme, preconditioner=preconditioner,
                    stabilisation=stabilisation, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
-                   backwarp=backwarp, rtol=rtol, coarse_rtol=coarse_rtol, maxiter=maxiter)
+                   backwarp=backwarp, rtol=rtol, coarse_rtol=coarse_rtol, maxiter=maxiter,
+                   noise_weight=bool(noise_weight))
     return res.to_flow("second-order", options, mask=mask,
                        fields={"vorticity": om, "divergence": xi})
