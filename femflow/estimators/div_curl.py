@@ -777,7 +777,7 @@ def estimate_div_curl(
         field's roughness (:func:`~femflow.estimators.coarse_to_fine.noise_level`,
         as for Horn–Schunck); clean pairs are unchanged (w = 1).  At 5 / 10 %
         noise it lowered the error by 24 / 40 % (second order) and 24 / 45 %
-        (div-curl) on vortex-drift pairs (docs/robustness.md, "Noise").
+        (div-curl) on vortex-drift pairs (docs/turbulence.md).
 
     Returns
     -------
@@ -872,11 +872,7 @@ def estimate_second_order(
     preconditioner : {"grid", "amg"}
         Preconditioner of the coupled scheme (:class:`SecondOrderSolver`).
     noise_weight : bool
-        Weigh the finest data term by the measured image noise against the
-        field's roughness (:func:`~femflow.estimators.coarse_to_fine.noise_level`,
-        as for Horn–Schunck); clean pairs are unchanged (w = 1).  At 5 / 10 %
-        noise it lowered the error by 24 / 40 % (second order) and 24 / 45 %
-        (div-curl) on vortex-drift pairs (docs/robustness.md, "Noise").
+        As for :func:`estimate_div_curl`.
 
     Returns
     -------
