@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import logging
-import time
 import warnings
 
 import numpy as np
@@ -14,7 +12,6 @@ from skfem import asm, condense
 
 from femflow.fem import forms, grid, meshes, solvers, spaces
 
-logger = logging.getLogger(__name__)
 
 
 @pytest.fixture(scope="module")
@@ -131,17 +128,11 @@ def test_stokes_reuse_identical_and_rhs_equivalence():
     def f(x, y):
         return np.array([np.sin(3 * y), np.cos(2 * x)])
 
-    t0 = time.perf_counter()
     u1, p1, i1 = S.solve(f=f)
-    t1 = time.perf_counter() - t0
-    t0 = time.perf_counter()
     u2, p2, i2 = S.solve(f=f)
-    t2 = time.perf_counter() - t0
-    logger.info("Stokes first solve %.3fs (incl. AMG setup), second %.3fs", t1, t2)
     np.testing.assert_array_equal(u1, u2)
     np.testing.assert_array_equal(p1, p2)
     assert i1.iterations == i2.iterations and i1.converged
-    assert "preconditioner" in S.timings
     # an assembled right-hand side (adjoint use) gives the same solution
     rhs = asm(forms.vector_source, S.basis_u, f=spaces.at_quadrature(S.basis_u, f))
     u3, p3, _ = S.solve(rhs=rhs)

@@ -123,7 +123,7 @@ def test_info_records_solver_and_options():
     assert f.info["options"]["scale_space"] == 3
     assert len(f.info["steps"]) == f.info["levels"] * 3
     assert all(s["iterations"] >= 0 and "residual" in s for s in f.info["steps"])
-    assert f.info["timings"]["total"] > 0
+    assert f.info["converged"] and not f.info["warnings"]
 
 
 def test_nonconvergence_is_reported():

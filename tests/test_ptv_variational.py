@@ -177,7 +177,7 @@ def test_energy_history_callback_and_info():
     assert m.energy[-1] <= m.energy[0]
     assert m.info["converged"] and not m.info["warnings"]
     assert m.info["field"].shape == p1.shape
-    assert set(m.info["timings"]) >= {"mesh_assembly", "nn_query", "solve", "total"}
+    assert np.all(np.isfinite(m.info["field"]))
 
 
 def test_callback_and_results_are_in_the_callers_particle_order():

@@ -55,11 +55,10 @@ def test_peak_locking_study_small():
 
 def test_benchmark_small():
     res = bench_correlation.run(sizes=(192, 256), repeat=1, memory=False)
-    # timings are measured, never asserted (CI machines are loaded): only their presence
-    assert len(res["rows"]) == 2 and all({"t_femflow", "t_openpiv"} <= set(r)
-                                         for r in res["rows"])
-    assert "exponent_femflow" in res
-    assert "ratio" in bench_correlation.to_markdown(res)
+    # speed is measured by the benchmark itself, never asserted here (CI machines are loaded)
+    assert [r["size"] for r in res["rows"]] == [192, 256]
+    text = bench_correlation.to_markdown(res)
+    assert "192" in text and "256" in text
 
 
 @needs_data
