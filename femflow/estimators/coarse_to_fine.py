@@ -37,12 +37,13 @@ import math
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy import ndimage
 
 from .._validate import as_mask
+from ..fem import solvers
 from ..flow import Flow
 from ..imaging import filters, pyramid
 from ..imaging.warp import SplineWarper, warp
@@ -316,8 +317,9 @@ def coarse_to_fine(
     noise_weight : bool
         Weight the data term of the finest unfiltered linearisation by
         :func:`noise_level`'s ``weight`` (image noise against the field's
-        roughness).  Off by default in the driver; Horn–Schunck turns it on
-        (the other methods' tests were not re-measured with it).
+        roughness).  Off by default in the driver; Horn–Schunck, div-curl and
+        second order turn it on (vorticity transport and Optical Stokes Flow
+        were not measured with it).
     progress : callable, optional
         ``progress(done, total)`` after every step (for the CLI's bar).
     """
@@ -400,7 +402,13 @@ def coarse_to_fine(
                 if k == max_warps - 1:
                     d1 = d2 = None  # last warp of the step: free the splines before the solve
                 ts = time.perf_counter()
-                state, sinfo = solve_level(lin, state, cache)
+                # one BLAS thread for the whole step: after a single-threaded CG loop the
+                # next BLAS call (a multigrid's small dense coarse factor) made OpenBLAS
+                # re-spawn its thread pool, 50–180 ms per step on a busy 2-core machine,
+                # no useful parallel work (H&S 256²: 1.29 → 0.82 s wall, 2.48 → 0.81 s
+                # CPU; Optical Stokes Flow 192²: unchanged; docs/speed.md)
+                with solvers.single_threaded_blas():
+                    state, sinfo = solve_level(lin, state, cache)
                 change = _mean_change(lin, state)
                 sinfo = dict(sinfo, level=level, cutoff=float(cutoff),
                              seconds=time.perf_counter() - ts,
@@ -524,9 +532,7 @@ def _weighted(lin: Linearisation, w: float) -> Linearisation:
     if w >= 1.0:
         return lin
     r = math.sqrt(w)
-    return Linearisation(Ix=lin.Ix * r, Iy=lin.Iy * r, It=lin.It * r, valid=lin.valid,
-                         u0=lin.u0, v0=lin.v0, level=lin.level, cutoff=lin.cutoff,
-                         fluid=lin.fluid)
+    return replace(lin, Ix=lin.Ix * r, Iy=lin.Iy * r, It=lin.It * r)
 
 
 def _mean_change(lin: Linearisation, state: dict) -> float:

@@ -116,10 +116,8 @@ def _data_blocks(lin: Linearisation, ops_m: np.ndarray):
 
 def _data(lin: Linearisation, ops_m: np.ndarray):
     """Interleaved data-term block matrix, rhs, and the data-energy function (lumped quadrature)."""
-    n = lin.shape[0] * lin.shape[1]
     blocks, rhs, energy = _data_blocks(lin, ops_m)
-    Dd = sp.bsr_matrix((blocks, np.arange(n), np.arange(n + 1)), shape=(2 * n, 2 * n)).tocsr()
-    return Dd, rhs, energy
+    return multigrid.block_diagonal(blocks).tocsr(), rhs, energy
 
 
 def schur_weight(coupling: float, smoothness: float, data: float) -> float:
@@ -370,10 +368,6 @@ class DivCurlSolver:
         return cache["R"]
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
-        with solvers.single_threaded_blas():  # also the dense coarse factor (see below)
-            return self._step(lin, state, cache)
-
-    def _step(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
         R = self._regulariser(shape, cache)
         x0 = np.stack([state["u"].ravel(), state["v"].ravel()], axis=1).ravel()
@@ -385,9 +379,7 @@ class DivCurlSolver:
             g.release()  # the previous blocks go before the new ones come
             blocks, rhs, _ = _data_blocks(lin, cache["m"])
             g.update(blocks)
-            n = shape[0] * shape[1]
-            idx = np.arange(n + 1)
-            Dm = sp.bsr_matrix((blocks, idx[:-1], idx), shape=(2 * n, 2 * n))
+            Dm = multigrid.block_diagonal(blocks)
 
             def matvec(x):
                 x = np.asarray(x, dtype=np.float64).ravel()
@@ -478,15 +470,9 @@ class SecondOrderSolver:
         return parts
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
-        solver = self
         if lin.level > 0 and self.coarse_rtol is not None and self.coarse_rtol != self.rtol:
-            solver = replace(self, rtol=self.coarse_rtol)
-        # one BLAS thread for the whole linearisation, not only inside the CG loop: the
-        # coarsest level's dense Cholesky factor (GridMultigrid.update) after a loop with
-        # one thread re-spawned the OpenBLAS threads, 50-180 ms per linearisation on a
-        # loaded 2-core machine for a 128 x 128 factor (docs/speed.md, "Second order")
-        with solvers.single_threaded_blas():
-            return solver._step(lin, state, cache)
+            return replace(self, rtol=self.coarse_rtol)._step(lin, state, cache)
+        return self._step(lin, state, cache)
 
     def _step(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape

@@ -161,13 +161,6 @@ class HornSchunckSolver:
         return 2 if self.brightness is None else 3
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
-        # one BLAS thread for the whole linearisation: the coarsest level's small dense
-        # factor otherwise makes OpenBLAS restart its thread pool after every CG loop
-        # (256²: 1.29 → 0.82 s wall, 2.48 → 0.81 s CPU; the threads did no useful work)
-        with solvers.single_threaded_blas():
-            return self._step(lin, state, cache)
-
-    def _step(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
         c = self.components
         at_rest = None  # no-slip: the bodies of the finest level are held at u = 0
@@ -180,8 +173,7 @@ class HornSchunckSolver:
             cache["cells"] = cells
             cache["fill"] = None if cells is None else \
                 nearest_fill_index(cache["mg"].hierarchy.active[0].reshape(shape))
-        mg, fill = cache["mg"], cache["fill"]
-        mg.release()  # the previous linearisation's blocks go before the new ones come
+        mg, fill = cache["mg"], cache["fill"]  # its blocks were released after the last solve
         weight = fgrid.lumped_mass(shape) * lin.valid.ravel()
         if fill is not None:
             weight = weight * mg.hierarchy.active[0]

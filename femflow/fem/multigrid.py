@@ -57,7 +57,7 @@ import scipy.sparse.linalg as spla
 from . import grid as fgrid
 from . import solvers
 
-__all__ = ["GridMultigrid", "grid_hierarchy", "GridHierarchy", "Q1Stencil", "DEFAULT_MAX_COARSE",
+__all__ = ["GridMultigrid", "block_diagonal", "grid_hierarchy", "GridHierarchy", "Q1Stencil", "DEFAULT_MAX_COARSE",
            "cell_stiffness", "masked_grid_hierarchy", "MaskedGridHierarchy"]
 
 log = logging.getLogger(__name__)
@@ -376,7 +376,7 @@ def masked_grid_hierarchy(cell_weights: np.ndarray, *,
     return MaskedGridHierarchy(shapes, Ks, [K.diagonal() for K in Ks], active)
 
 
-def _block_diagonal(D: np.ndarray) -> sp.bsr_matrix:
+def block_diagonal(D: np.ndarray) -> sp.bsr_matrix:
     """Block-diagonal BSR matrix of ``D (n, c, c)`` (shares D's memory).
 
     Its product with the flattened ``(n, c)`` array is the fastest pointwise
@@ -516,7 +516,7 @@ class GridMultigrid:
         for lvl in range(len(hier.K) - 1):
             Ds.append(hier.restrict(lvl, Ds[-1].reshape(-1, c * c)).reshape(-1, c, c))
         self._D = Ds
-        self._Dm = [_block_diagonal(D) for D in Ds]
+        self._Dm = [block_diagonal(D) for D in Ds]
         wdiag = np.diag(self.weights)
         self._Binv = []
         for lvl, D in enumerate(Ds[:-1]):
@@ -530,7 +530,7 @@ class GridMultigrid:
                     lone &= hier.active[0]  # the decoupled fine nodes have their unit block
                 if lone.any():
                     B[lone] += wdiag[None] + np.eye(c)[None]
-            self._Binv.append(_block_diagonal(_block_inverse(B)))
+            self._Binv.append(block_diagonal(_block_inverse(B)))
         # coarsest level: dense matrix (interleaved), Cholesky or pseudo-inverse
         Kc = hier.stiffness(len(hier.K) - 1).toarray()
         nc = Kc.shape[0]
