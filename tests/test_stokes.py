@@ -450,3 +450,39 @@ def test_smooth_force_in_omega0_helps_in_the_annular_gap(monkeypatch):
     pointwise = rms(omega0)
     assert smooth < 0.97 * penalised, (smooth, penalised)  # measured 0.243 vs 0.261
     assert smooth < 0.6 * pointwise, (smooth, pointwise)   # measured 0.482
+
+
+def test_lbfgs_rejects_steps_of_inexact_solves():
+    """With a state/adjoint tolerance far too loose for the grid, an "exact" line-search
+    step can raise J (seen on the 441² annular gap at the default 10⁻⁵).  L-BFGS rejects
+    such a step, tightens the solves and goes on to the exact minimiser; before, it stopped
+    after 3–5 iterations 7–17 % above the minimum and called that converged."""
+    rng = np.random.default_rng(12)
+    shape = (17, 19)
+    lin = _random_lin(shape, rng)
+
+    def level(rtol):
+        return StokesLevel(shape, viscosity=30.0, force_penalty=0.3, boundary_smoothness=0.3,
+                           divergence_penalty=None, no_penalty=None, rtol=rtol)
+
+    _, rec_d, _ = _optimise(level(1e-11), lin, "direct", 1, 1e-4)
+    lev = level(1e-1)
+    _, rec_l, _ = _optimise(lev, lin, "lbfgs", 200, 1e-12)
+    assert rec_l["rejected_steps"] >= 1
+    assert rec_l["solve_rtol"] < 1e-1 and lev.solver.rtol == rec_l["solve_rtol"]
+    assert rec_l["energy"] <= rec_l["energy_start"]
+    assert rec_l["energy"] == pytest.approx(rec_d["energy"], rel=1e-5)
+
+
+def test_auto_optimizer_follows_the_memory_the_direct_solve_needs():
+    """``optimizer="auto"``: direct up to 320² on any machine, above only while the
+    predicted peak of the factorisation fits in the machine's memory share."""
+    from femflow.estimators.stokes import DIRECT_MEMORY_SHARE, auto_optimizer, direct_peak_bytes
+
+    assert auto_optimizer(320 * 320, memory=1) == "direct"
+    assert auto_optimizer(321 * 321, memory=1) == "lbfgs"
+    need = direct_peak_bytes(441 * 441)
+    assert 10e9 < need < 13e9  # measured 11.3 GB (docs/stokes.md)
+    assert auto_optimizer(441 * 441, memory=int(need / DIRECT_MEMORY_SHARE) + 1) == "direct"
+    assert auto_optimizer(441 * 441, memory=int(need / DIRECT_MEMORY_SHARE) - 1) == "lbfgs"
+    assert direct_peak_bytes(512 * 512) > need

@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -113,8 +114,49 @@ NO_PENALTY_SMOOTHNESS = 100.0
 #: 1–4 % lower RMS on the annular gap but 1.5–2.2× the pressure spread)
 NO_PENALTY_DERIVATIVE = "gradient"
 _DERIVATIVES = ("gradient", "tangential")
-#: largest padded finest level (pixels) solved by the direct optimiser under "auto"
+#: tightest MINRES tolerance L-BFGS falls back to when an inexact step raised J
+LBFGS_MIN_RTOL = 1e-10
+#: padded finest level (pixels) up to which "auto" always uses the direct optimiser
 DIRECT_MAX_PIXELS = 320 * 320
+#: peak resident memory of the direct optimiser, measured on the annular-gap pairs:
+#: 3.3 GB at 257², 11.3 GB at 441² (fill 1.2·10⁸ and 4.4·10⁸ entries); the fit
+#: ``DIRECT_PEAK_GB_257 · (N / 257²) ** DIRECT_PEAK_EXPONENT`` through both
+DIRECT_PEAK_GB_257 = 3.3
+DIRECT_PEAK_EXPONENT = 1.15
+#: share of the machine's physical memory "auto" lets the direct optimiser use above
+#: DIRECT_MAX_PIXELS (24 GB: up to ≈ 480²; 16 GB: ≈ 410²)
+DIRECT_MEMORY_SHARE = 0.6
+
+
+def direct_peak_bytes(pixels: int) -> float:
+    """Predicted peak memory (bytes) of :meth:`StokesLevel.minimise` on ``pixels`` pixels."""
+    return DIRECT_PEAK_GB_257 * 1e9 * (float(pixels) / 257.0**2) ** DIRECT_PEAK_EXPONENT
+
+
+def physical_memory() -> int | None:
+    """The machine's physical memory in bytes (None where the OS does not say)."""
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def auto_optimizer(pixels: int, memory: int | None = None) -> str:
+    """The optimiser ``optimizer="auto"`` uses on a padded level of ``pixels`` pixels.
+
+    ``"direct"`` (the exact minimiser) up to :data:`DIRECT_MAX_PIXELS`, and above as
+    long as its predicted peak (:func:`direct_peak_bytes`) stays within
+    :data:`DIRECT_MEMORY_SHARE` of ``memory`` (default: this machine's physical
+    memory); ``"lbfgs"`` beyond.  L-BFGS is far from the minimiser within its default
+    budget on such grids (annular gap 441²: J 70× the minimum after 25 iterations),
+    so above that size the estimate is a budgeted one and says so (``info``, warning).
+    """
+    if pixels <= DIRECT_MAX_PIXELS:
+        return "direct"
+    mem = physical_memory() if memory is None else memory
+    if mem is not None and direct_peak_bytes(pixels) <= DIRECT_MEMORY_SHARE * mem:
+        return "direct"
+    return "lbfgs"
 
 
 @dataclass
@@ -624,7 +666,7 @@ class StokesControlSolver:
     def _resolve(self, lev: StokesLevel) -> str:
         if self.optimizer != "auto":
             return self.optimizer
-        return "direct" if lev.padded[0] * lev.padded[1] <= DIRECT_MAX_PIXELS else "lbfgs"
+        return auto_optimizer(lev.padded[0] * lev.padded[1])
 
     def _no_penalty(self, level: int, shape) -> np.ndarray | None:
         if self.no_penalty_mask is None:
@@ -682,7 +724,11 @@ class StokesControlSolver:
             rec["warning"] = (f"Optical Stokes Flow ({opt}) did not converge at the "
                               f"finest level: relative decrease of J "
                               f"{rec['relative_decrease']:.2e} > tol {self.tol:.1e} after "
-                              f"{rec['iterations']} iterations; raise max_iterations")
+                              f"{rec['iterations']} iterations; raise max_iterations"
+                              + ("" if opt == "direct" else
+                                 ", or use optimizer='direct' (exact; predicted peak "
+                                 f"{direct_peak_bytes(lev.padded[0] * lev.padded[1]) / 1e9:.0f}"
+                                 " GB)"))
         if lev.stats["minres_failures"] and "warning" not in rec and final:
             rec["warning"] = (f"{lev.stats['minres_failures']} Stokes solves did not reach "
                               f"rtol {self.rtol:.0e}")
@@ -710,7 +756,17 @@ class StokesControlSolver:
         return 2.0 * (data.energy(drho) + lev.penalty(p))
 
     def _lbfgs(self, lev: StokesLevel, data: _Data, cache: dict, maxit: int) -> dict:
-        """L-BFGS in the L² inner product with exact line search (J is quadratic here)."""
+        """L-BFGS in the L² inner product with exact line search (J is quadratic here).
+
+        The line search and the gradient are exact only up to the MINRES tolerance of the
+        state and adjoint solves.  On large grids (441² and up) a relative residual of
+        10⁻⁵ leaves errors in u large enough that an "exact" step *raises* J (measured:
+        the annular gap at 441², J 472 → 499 after one step).  Such a step is rejected:
+        the solve tolerance is tightened 100× (down to :data:`LBFGS_MIN_RTOL`), the state
+        and the gradient are recomputed at the current controls, the memory is cleared,
+        and the iteration goes on.  A step that still raises J at the tightest tolerance
+        ends the run unconverged.
+        """
         x, u, p = cache["x"], cache["u"], cache["p"]
         rho = data.rho(lev, u)
         J = data.energy(rho) + lev.penalty(x)
@@ -720,6 +776,7 @@ class StokesControlSolver:
         G = lev.riesz(dual)
         mem: list = cache["memory"]
         it, rel, converged = 0, np.inf, False
+        rejected = 0
         for k in range(maxit):
             it = k + 1
             # two-loop recursion in the L² inner product
@@ -748,9 +805,25 @@ class StokesControlSolver:
             drho = data.drho(lev, du)
             curv = self._curvature(lev, data, d, drho)
             t = -slope / curv
-            x = x.axpy(t, d)
-            u, p, rho = u + t * du, p + t * dp, rho + t * drho
-            J_new = data.energy(rho) + lev.penalty(x)
+            x_new = x.axpy(t, d)
+            rho_new = rho + t * drho
+            J_new = data.energy(rho_new) + lev.penalty(x_new)
+            if J_new > J * (1.0 + 1e-12):
+                # the solves are too inexact for this step: reject it, tighten, recompute
+                rejected += 1
+                mem.clear()
+                if lev.solver.rtol <= LBFGS_MIN_RTOL * (1 + 1e-9):
+                    rel = (J - J_new) / max(abs(J_new), 1e-300)
+                    break
+                lev.solver.rtol = max(LBFGS_MIN_RTOL, 0.01 * lev.solver.rtol)
+                u, p = lev.state(x, x0=np.concatenate([u, p]))
+                rho = data.rho(lev, u)
+                J = data.energy(rho) + lev.penalty(x)
+                lu, lp = lev.adjoint(data.load(lev, rho), x0=np.concatenate([lu, lp]))
+                G = lev.riesz(lev.gradient(x, lu, lp))
+                continue
+            x = x_new
+            u, p, rho = u + t * du, p + t * dp, rho_new
             rel = (J - J_new) / max(abs(J_new), 1e-300)
             J = J_new
             lu, lp = lev.adjoint(data.load(lev, rho), x0=np.concatenate([lu, lp]))
@@ -768,6 +841,7 @@ class StokesControlSolver:
         cache.update(x=x, u=u, p=p, adj=np.concatenate([lu, lp]))
         return {"iterations": it, "energy": J, "energy_start": J0,
                 "relative_decrease": float(rel), "converged": converged,
+                "rejected_steps": rejected, "solve_rtol": float(lev.solver.rtol),
                 "gradient_norm": math.sqrt(max(lev.inner(G, G), 0.0))}
 
     def _direct(self, lev: StokesLevel, data: _Data, cache: dict, maxit: int) -> dict:
@@ -902,7 +976,10 @@ def estimate(
         memory grows like N log N: about 3.4 GB peak at 256²).  ``"lbfgs"``: L-BFGS on the
         reduced functional in the L² inner product (state and adjoint Stokes solves);
         ``"gradient"``: the thesis' Algorithm 1 with two adaptive step sizes.
-        ``"auto"`` (default): direct up to 320² pixels, L-BFGS above.
+        ``"auto"`` (default): direct up to 320² pixels, and above while its predicted
+        peak memory fits in 60 % of the machine's RAM (:func:`auto_optimizer`; 441²
+        measured at 11.3 GB and 84 s); L-BFGS beyond, which its default budget leaves far
+        from the minimiser there (the warning says so).
     stokes_levels : int
         Number of finest pyramid levels whose last scale-space step is solved with
         Optical Stokes Flow; everything before uses Horn–Schunck (default λ) to
