@@ -151,8 +151,10 @@ if __name__ == "__main__":
 
     scale = float(sys.argv[1]) if len(sys.argv) > 1 else 0.5
     seeds = [int(a) for a in sys.argv[2:]] or [101]
-    res = [run(case, scale=scale * f, seed=seed) for seed in seeds
-           for case, f in (("poiseuille", 1.0), ("annular", 0.6))]
+    # both at the thesis size with scale 1 (the 441² annular gap runs the direct optimiser
+    # where the machine has the memory, optimizer="auto"; it ran at 0.6 of that size before)
+    res = [run(case, scale=scale, seed=seed) for seed in seeds
+           for case in ("poiseuille", "annular")]
     for r in res:
         print(r)
     write_section(DOCS, "analytic", _table(res))
