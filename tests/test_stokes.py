@@ -474,15 +474,57 @@ def test_lbfgs_rejects_steps_of_inexact_solves():
     assert rec_l["energy"] == pytest.approx(rec_d["energy"], rel=1e-5)
 
 
-def test_auto_optimizer_follows_the_memory_the_direct_solve_needs():
-    """``optimizer="auto"``: direct up to 320² on any machine, above only while the
-    predicted peak of the factorisation fits in the machine's memory share."""
-    from femflow.estimators.stokes import DIRECT_MEMORY_SHARE, auto_optimizer, direct_peak_bytes
+def test_auto_optimizer_is_direct_then_tiled():
+    """``optimizer="auto"``: the exact minimiser up to 320², tiles of it above."""
+    from femflow.estimators.stokes import auto_optimizer, direct_peak_bytes, tile_starts
 
-    assert auto_optimizer(320 * 320, memory=1) == "direct"
-    assert auto_optimizer(321 * 321, memory=1) == "lbfgs"
-    need = direct_peak_bytes(441 * 441)
-    assert 10e9 < need < 13e9  # measured 11.3 GB (docs/stokes.md)
-    assert auto_optimizer(441 * 441, memory=int(need / DIRECT_MEMORY_SHARE) + 1) == "direct"
-    assert auto_optimizer(441 * 441, memory=int(need / DIRECT_MEMORY_SHARE) - 1) == "lbfgs"
-    assert direct_peak_bytes(512 * 512) > need
+    assert auto_optimizer(320 * 320) == "direct"
+    assert auto_optimizer(321 * 321) == "tiled"
+    assert 10e9 < direct_peak_bytes(441 * 441) < 13e9  # measured 11.3 GB (docs/stokes.md)
+    for n in (256, 300, 441, 1000):
+        starts = tile_starts(n, 256, 64)
+        assert starts[0] == 0 and starts[-1] + 256 == max(n, 256)
+        assert all(b - a <= 256 - 64 for a, b in zip(starts, starts[1:], strict=False))
+
+
+def test_tiled_optimizer_is_near_the_exact_minimiser(monkeypatch):
+    """Exact minimisers on overlapping tiles, blended, stay close to the global exact
+    minimiser (Poiseuille 129×193, 6 tiles of 96 px with 32 px overlap): the same error
+    against the truth within 10 %, velocity differences small against the error, the
+    pressure gradient within 10 %, and no step at the seams.  Measured: RMS 0.0580
+    tiled against 0.0597 direct, velocity difference RMS 0.005 px."""
+    from femflow.estimators import stokes as S
+
+    monkeypatch.setattr(S, "TILE_SIZE", 96)
+    monkeypatch.setattr(S, "TILE_OVERLAP", 32)
+    n = 129
+    flow = ff.flows.Poiseuille(height=float(n), dpdx=-48.0 / n**2)
+    pair = ff.imaging.synthetic.make_pair((n, 193), flow, ppp=0.08, diameter=3.0, seed=3)
+    npm = np.zeros(pair.im1.shape, dtype=bool)
+    npm[:2] = npm[-2:] = True
+    out = {}
+    for opt in ("direct", "tiled"):
+        f = ff.estimate(pair.im1, pair.im2, method="stokes", no_penalty_mask=npm,
+                        optimizer=opt)
+        p = f.fields["pressure"]
+        prof = p[n // 4: 3 * n // 4].mean(axis=0)
+        x = np.arange(p.shape[1], dtype=float)
+        out[opt] = (f, float(np.sqrt(np.mean((f.u - pair.u) ** 2 + (f.v - pair.v) ** 2))),
+                    float(np.polyfit(x[8:-8], prof[8:-8], 1)[0]))
+    (fd, ed, gd), (ft, et, gt) = out["direct"], out["tiled"]
+    last = ft.info["steps"][-1]
+    assert last["optimizer"] == "tiled" and last["tiles"] == 6
+    assert ft.info["stokes"]["direct_solves"] == 6
+    assert et < 1.1 * ed
+    assert np.sqrt(np.mean((ft.u - fd.u) ** 2 + (ft.v - fd.v) ** 2)) < 0.2 * ed
+    assert gt == pytest.approx(gd, rel=0.1)
+    for k in ("pressure", "force_x", "force_y"):
+        assert np.isfinite(ft.fields[k]).all()
+    # no seam: away from the image border (16 px, where both are noisiest) the largest
+    # pixel-to-pixel jump of either component is not larger than the direct one's
+    # (measured 0.028 / 0.038 against 0.028 / 0.037 across the columns)
+    for comp in ("u", "v"):
+        for axis in (0, 1):
+            jt = np.abs(np.diff(getattr(ft, comp), axis=axis))[16:-16, 16:-16].max()
+            jd = np.abs(np.diff(getattr(fd, comp), axis=axis))[16:-16, 16:-16].max()
+            assert jt < 1.3 * jd, (comp, axis, jt, jd)

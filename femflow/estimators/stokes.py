@@ -61,8 +61,8 @@ Discretisation
 from __future__ import annotations
 
 import logging
+import dataclasses
 import math
-import os
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -99,7 +99,7 @@ DEFAULT_BOUNDARY_SMOOTHNESS = 6e-2
 #: units of the outputs (the image grid: lengths in px, time in frame intervals)
 PRESSURE_UNITS = "viscosity * (px/frame) / px"
 FORCE_UNITS = "viscosity * (px/frame) / px^2"
-_OPTIMIZERS = ("auto", "direct", "lbfgs", "gradient")
+_OPTIMIZERS = ("auto", "direct", "tiled", "lbfgs", "gradient")
 #: force penalty inside Ω₀ relative to α: an exactly unpenalised force leaves the velocity
 #: in Ω₀ undetermined wherever the image has no texture (the exact minimiser is singular)
 NO_PENALTY_FACTOR = 1e-3
@@ -123,9 +123,13 @@ DIRECT_MAX_PIXELS = 320 * 320
 #: ``DIRECT_PEAK_GB_257 · (N / 257²) ** DIRECT_PEAK_EXPONENT`` through both
 DIRECT_PEAK_GB_257 = 3.3
 DIRECT_PEAK_EXPONENT = 1.15
-#: share of the machine's physical memory "auto" lets the direct optimiser use above
-#: DIRECT_MAX_PIXELS (24 GB: up to ≈ 480²; 16 GB: ≈ 410²)
-DIRECT_MEMORY_SHARE = 0.6
+#: side (px) and overlap (px) of the tiles of ``optimizer="tiled"`` (the default above
+#: DIRECT_MAX_PIXELS): each tile is solved exactly, the tiles are blended with weights
+#: that ramp from 0 (TILE_SKIP px inside a seam's tile edge, where a free boundary
+#: control leaves the field noisy) to 1 across the overlap
+TILE_SIZE = 256
+TILE_OVERLAP = 64
+TILE_SKIP = 8
 
 
 def direct_peak_bytes(pixels: int) -> float:
@@ -133,30 +137,54 @@ def direct_peak_bytes(pixels: int) -> float:
     return DIRECT_PEAK_GB_257 * 1e9 * (float(pixels) / 257.0**2) ** DIRECT_PEAK_EXPONENT
 
 
-def physical_memory() -> int | None:
-    """The machine's physical memory in bytes (None where the OS does not say)."""
-    try:
-        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
-    except (AttributeError, OSError, ValueError):
-        return None
+def auto_optimizer(pixels: int) -> str:
+    """The optimiser ``optimizer="auto"`` uses on a padded level of ``pixels`` pixels:
+    ``"direct"`` (the exact minimiser) up to :data:`DIRECT_MAX_PIXELS`, ``"tiled"``
+    (the exact minimiser per overlapping tile, the memory of one tile) above.
 
-
-def auto_optimizer(pixels: int, memory: int | None = None) -> str:
-    """The optimiser ``optimizer="auto"`` uses on a padded level of ``pixels`` pixels.
-
-    ``"direct"`` (the exact minimiser) up to :data:`DIRECT_MAX_PIXELS`, and above as
-    long as its predicted peak (:func:`direct_peak_bytes`) stays within
-    :data:`DIRECT_MEMORY_SHARE` of ``memory`` (default: this machine's physical
-    memory); ``"lbfgs"`` beyond.  L-BFGS is far from the minimiser within its default
-    budget on such grids (annular gap 441²: J 70× the minimum after 25 iterations),
-    so above that size the estimate is a budgeted one and says so (``info``, warning).
+    Measured on the 441² annular gap (seed 5): tiled RMS 0.04237 px in 67 s and
+    3.5 GB peak, direct 0.04232 px in 84 s and 11.3 GB, L-BFGS 0.114 px after its
+    25-iteration budget (549 s, J 9× the minimum), H&S 0.069 px.
     """
-    if pixels <= DIRECT_MAX_PIXELS:
-        return "direct"
-    mem = physical_memory() if memory is None else memory
-    if mem is not None and direct_peak_bytes(pixels) <= DIRECT_MEMORY_SHARE * mem:
-        return "direct"
-    return "lbfgs"
+    return "direct" if pixels <= DIRECT_MAX_PIXELS else "tiled"
+
+
+def tile_starts(n: int, size: int, overlap: int) -> list[int]:
+    """Start indices of tiles of ``size`` covering ``[0, n)`` with overlaps ≥ ``overlap``."""
+    if n <= size:
+        return [0]
+    k = math.ceil((n - overlap) / (size - overlap))
+    return [int(round(a)) for a in np.linspace(0, n - size, k)]
+
+
+def tile_weight(n: int, start: int, stop: int, overlap: int, skip: int) -> np.ndarray:
+    """1-D blending weight of the tile ``[start, stop)`` of ``[0, n)``: 1 inside, a sin²
+    ramp from 0 (``skip`` px inside a seam edge) to 1 (``overlap`` px inside) towards
+    every edge shared with another tile; no ramp at the image's own border."""
+    i = np.arange(stop - start, dtype=np.float64) + 0.5
+    w = np.ones(stop - start)
+
+    def ramp(d):
+        t = np.clip((d - skip) / max(overlap - skip, 1), 0.0, 1.0)
+        return np.sin(0.5 * np.pi * t) ** 2
+
+    if start > 0:
+        w *= ramp(i)
+    if stop < n:
+        w *= ramp((stop - start) - i)
+    return w
+
+
+class _TileRecord:
+    """What :func:`estimate` reads from a solved level (shape, padding, statistics) for a
+    level solved in tiles; the tiles' own levels are freed after each solve."""
+
+    def __init__(self, shape) -> None:
+        self.shape = tuple(int(a) for a in shape)
+        self.padded = fgrid.odd_shape(self.shape)
+        self.stats = {"direct_solves": 0, "direct_time": 0.0, "direct_fill": 0,
+                      "state_solves": 0, "adjoint_solves": 0, "state_time": 0.0,
+                      "adjoint_time": 0.0, "minres_iterations": 0, "minres_failures": 0}
 
 
 @dataclass
@@ -662,11 +690,14 @@ class StokesControlSolver:
     levels: list = field(default_factory=list)
     max_cutoff: float = math.pi
     lumped: bool = True
+    tile_size: int | None = None  # None: TILE_SIZE at call time
+    tile_overlap: int | None = None  # None: TILE_OVERLAP
 
-    def _resolve(self, lev: StokesLevel) -> str:
+    def _resolve(self, shape) -> str:
         if self.optimizer != "auto":
             return self.optimizer
-        return auto_optimizer(lev.padded[0] * lev.padded[1])
+        hp, wp = fgrid.odd_shape(tuple(shape))
+        return auto_optimizer(hp * wp)
 
     def _no_penalty(self, level: int, shape) -> np.ndarray | None:
         if self.no_penalty_mask is None:
@@ -684,6 +715,9 @@ class StokesControlSolver:
             # coarse levels and the scale-space steps before the last one: Horn–Schunck
             return self.hs(lin, state, cache)
         scale = 2.0 ** lin.level  # forces of level L = 2^L × finest-level units
+        if self._resolve(lin.shape) == "tiled":
+            out, rec = self._tiled(lin, state, scale)
+            return out, self._finish(rec, lin, last, "tiled", None)
         if "level" not in cache:
             lev = StokesLevel(lin.shape, viscosity=self.viscosity,
                               force_penalty=self.force_penalty,
@@ -694,14 +728,14 @@ class StokesControlSolver:
             cache["level"] = lev
             self.levels.append(lev)
             cache.update(memory=[], tau=None)
-            if self._resolve(lev) != "direct":  # the iterative optimisers need a start
+            if self._resolve(lin.shape) != "direct":  # the iterative optimisers need a start
                 x = self._initial_controls(lev, state)
                 u, p = lev.state(x)
                 cache.update(x=lev.project(x), u=u, p=p)
         lev: StokesLevel = cache["level"]
         data = _Data.from_lin(lin, lev)
         maxit = self.max_iterations
-        opt = self._resolve(lev)
+        opt = self._resolve(lin.shape)
         run = {"lbfgs": self._lbfgs, "gradient": self._gradient, "direct": self._direct}[opt]
         rec = run(lev, data, cache, maxit)
         x, u, p = cache["x"], cache["u"], cache["p"]
@@ -713,6 +747,10 @@ class StokesControlSolver:
         if x.d is not None:
             out["divergence_control"] = lev.crop(lev.pressure_pixels(x.d))
         out["pressure"] = lev.crop(lev.pressure_pixels(p))
+        return out, self._finish(rec, lin, last, opt, lev)
+
+    def _finish(self, rec: dict, lin: Linearisation, last: bool, opt: str, lev) -> dict:
+        """The step record: optimiser, convergence of the finest level's last step, warnings."""
         rec["stokes"] = True
         rec["optimizer"] = opt
         final = last and lin.level == 0
@@ -728,10 +766,85 @@ class StokesControlSolver:
                               + ("" if opt == "direct" else
                                  ", or use optimizer='direct' (exact; predicted peak "
                                  f"{direct_peak_bytes(lev.padded[0] * lev.padded[1]) / 1e9:.0f}"
-                                 " GB)"))
-        if lev.stats["minres_failures"] and "warning" not in rec and final:
+                                 " GB) or 'tiled' (exact per tile)"))
+        if lev is not None and lev.stats["minres_failures"] and "warning" not in rec and final:
             rec["warning"] = (f"{lev.stats['minres_failures']} Stokes solves did not reach "
                               f"rtol {self.rtol:.0e}")
+        return rec
+
+    def _tiled(self, lin: Linearisation, state: dict, scale: float) -> tuple[dict, dict]:
+        """The exact minimiser on overlapping tiles, blended (``optimizer="tiled"``).
+
+        Each tile of :data:`TILE_SIZE` px (overlap :data:`TILE_OVERLAP`) is its own
+        Optical Stokes Flow problem with a free boundary control on the tile's border,
+        solved by :meth:`StokesLevel.minimise`; velocity, forces and pressure are blended
+        with :func:`tile_weight` (the pressure's constant of each tile matched to the
+        tiles already blended, in their overlap).  Memory is that of one tile (≈ 3.3 GB
+        at 256²); the result is not the global minimiser, but near it away from
+        seams that the ramps cover (docs/stokes.md, "Large images").
+        """
+        h, w = lin.shape
+        size = int(TILE_SIZE if self.tile_size is None else self.tile_size)
+        overlap = int(TILE_OVERLAP if self.tile_overlap is None else self.tile_overlap)
+        if not 0 <= overlap < size:
+            raise ValueError(f"tile_overlap must be in [0, tile_size), got {overlap}, {size}")
+        npm = self._no_penalty(lin.level, lin.shape)
+        keys = ["u", "v", "force_x", "force_y", "pressure"]
+        if self.divergence_penalty is not None:
+            keys.append("divergence_control")
+        acc = {k: np.zeros((h, w)) for k in keys}
+        wsum = np.zeros((h, w))
+        record = _TileRecord(lin.shape)
+        J = J0 = 0.0
+        tiles = 0
+        rows, cols = tile_starts(h, size, overlap), tile_starts(w, size, overlap)
+        for r0 in rows:
+            wr = tile_weight(h, r0, min(r0 + size, h), overlap, TILE_SKIP)
+            for c0 in cols:
+                sl = (slice(r0, min(r0 + size, h)), slice(c0, min(c0 + size, w)))
+                sub = dataclasses.replace(
+                    lin, Ix=lin.Ix[sl], Iy=lin.Iy[sl], It=lin.It[sl], valid=lin.valid[sl],
+                    u0=lin.u0[sl], v0=lin.v0[sl],
+                    fluid=None if lin.fluid is None else lin.fluid[sl])
+                lev = StokesLevel(sub.shape, viscosity=self.viscosity,
+                                  force_penalty=self.force_penalty,
+                                  boundary_smoothness=self.boundary_smoothness,
+                                  divergence_penalty=self.divergence_penalty,
+                                  no_penalty=None if npm is None else npm[sl],
+                                  rtol=self.rtol, lumped=True)
+                data = _Data.from_lin(sub, lev)
+                J0 += data.energy(data.rho(lev, np.zeros(lev.nu)))
+                x, u, p = lev.minimise(data)
+                J += data.energy(data.rho(lev, u)) + lev.penalty(x)
+                uu, vv = lev.to_pixels(u)
+                fx, fy = lev.to_pixels(x.f)
+                part = {"u": lev.crop(uu), "v": lev.crop(vv), "force_x": lev.crop(fx) / scale,
+                        "force_y": lev.crop(fy) / scale,
+                        "pressure": lev.crop(lev.pressure_pixels(p))}
+                if x.d is not None:
+                    part["divergence_control"] = lev.crop(lev.pressure_pixels(x.d))
+                wt = np.outer(wr, tile_weight(w, c0, min(c0 + size, w), overlap, TILE_SKIP))
+                seen = (wsum[sl] > 0) & (wt > 0)
+                if seen.any():  # the pressure is defined up to a constant per tile
+                    blended = acc["pressure"][sl][seen] / wsum[sl][seen]
+                    part["pressure"] = part["pressure"] + np.average(
+                        blended - part["pressure"][seen], weights=wt[seen])
+                for k in keys:
+                    acc[k][sl] += wt * part[k]
+                wsum[sl] += wt
+                for k in record.stats:
+                    if k == "direct_fill":
+                        record.stats[k] = max(record.stats[k], lev.stats[k])
+                    else:
+                        record.stats[k] += lev.stats[k]
+                tiles += 1
+                del lev, data
+        self.levels.append(record)
+        out = dict(state)
+        for k in keys:
+            out[k] = acc[k] / wsum
+        rec = {"iterations": 1, "energy": J, "energy_start": J0, "relative_decrease": 0.0,
+               "converged": True, "tiles": tiles, "tile_size": size, "tile_overlap": overlap}
         return out, rec
 
     # ------------------------------------------------------------ initial controls
@@ -970,16 +1083,18 @@ def estimate(
     divergence_penalty : float, optional
         β of the relaxed model ``∇·u = −d`` with ``β/2 ∫ d²`` (§5.3.1) for
         out-of-plane motion; ``None`` (default) = incompressible.
-    optimizer : {"auto", "direct", "lbfgs", "gradient"}
+    optimizer : {"auto", "direct", "tiled", "lbfgs", "gradient"}
         ``"direct"``: the exact minimiser of every linearisation, the optimality system
         factorised once in a nested-dissection order (:meth:`StokesLevel.minimise`;
         memory grows like N log N: about 3.4 GB peak at 256²).  ``"lbfgs"``: L-BFGS on the
         reduced functional in the L² inner product (state and adjoint Stokes solves);
         ``"gradient"``: the thesis' Algorithm 1 with two adaptive step sizes.
-        ``"auto"`` (default): direct up to 320² pixels, and above while its predicted
-        peak memory fits in 60 % of the machine's RAM (:func:`auto_optimizer`; 441²
-        measured at 11.3 GB and 84 s); L-BFGS beyond, which its default budget leaves far
-        from the minimiser there (the warning says so).
+        ``"tiled"``: the direct minimiser on overlapping 256² tiles (overlap 64 px),
+        blended (:meth:`StokesControlSolver._tiled`): the memory of one tile (≈ 3.3 GB)
+        at any image size.  ``"auto"`` (default): direct up to 320² pixels, tiled above
+        (:func:`auto_optimizer`; on the 441² annular gap tiled and direct differ by
+        0.1 % RMS, at 3.5 against 11.3 GB).  L-BFGS's default budget leaves it far
+        from the minimiser on such grids (the warning says so).
     stokes_levels : int
         Number of finest pyramid levels whose last scale-space step is solved with
         Optical Stokes Flow; everything before uses Horn–Schunck (default λ) to
