@@ -528,3 +528,32 @@ def test_tiled_optimizer_is_near_the_exact_minimiser(monkeypatch):
             jt = np.abs(np.diff(getattr(ft, comp), axis=axis))[16:-16, 16:-16].max()
             jd = np.abs(np.diff(getattr(fd, comp), axis=axis))[16:-16, 16:-16].max()
             assert jt < 1.3 * jd, (comp, axis, jt, jd)
+
+
+def test_pressure_from_momentum_converges_and_recovers_poiseuille():
+    """The tiled optimiser's global pressure: the least-squares pressure of the momentum
+    balance converges at second order to a manufactured potential (f = ∇φ, u = 0;
+    measured rate 2.08) and gives Poiseuille's dp/dx from the velocity alone (f = 0)."""
+    from femflow.estimators.stokes import pressure_from_momentum
+
+    ns = np.array([17, 33, 65])
+    errs = []
+    for n in ns:
+        h = 1.0 / (n - 1)
+        y, x = np.mgrid[0:n, 0:n] * h
+        phi = np.cos(np.pi * x) * np.cos(2 * np.pi * y) + 0.3 * np.sin(np.pi * x * y)
+        fx = -np.pi * np.sin(np.pi * x) * np.cos(2 * np.pi * y) + 0.3 * np.pi * y * np.cos(
+            np.pi * x * y)
+        fy = -2 * np.pi * np.cos(np.pi * x) * np.sin(2 * np.pi * y) + 0.3 * np.pi * x * np.cos(
+            np.pi * x * y)
+        z = np.zeros((n, n))
+        p = pressure_from_momentum(z, z, fx * h, fy * h, 1.0)  # per-pixel gradients
+        assert abs(p.mean()) < 1e-12
+        errs.append(np.sqrt(np.mean((p - (phi - phi.mean())) ** 2)))
+    rate = -np.polyfit(np.log(ns), np.log(errs), 1)[0]
+    assert rate > 1.9, (errs, rate)
+    n, height, dpdx = 65, 64.0, -1e-3
+    y, x = np.mgrid[0:n, 0:97].astype(float)
+    u = -dpdx / 2 * y * (height - y)
+    p = pressure_from_momentum(u, np.zeros_like(u), np.zeros_like(u), np.zeros_like(u), 1.0)
+    assert np.polyfit(x[n // 2], p[n // 2], 1)[0] == pytest.approx(dpdx, rel=1e-3)

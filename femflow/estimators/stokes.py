@@ -175,6 +175,45 @@ def tile_weight(n: int, start: int, stop: int, overlap: int, skip: int) -> np.nd
     return w
 
 
+def pressure_from_momentum(u: np.ndarray, v: np.ndarray, fx: np.ndarray, fy: np.ndarray,
+                           viscosity: float) -> np.ndarray:
+    """Zero-mean pressure whose gradient best fits the momentum balance ``f + μΔu``.
+
+    The least-squares pressure ``min_p ∫ |∇p − (f + μΔu)|²`` on the pixel grid (Q1,
+    natural boundary condition): ``K p = Gₓᵀ hₓ + G_yᵀ h_y`` with ``h = f + μΔu``,
+    ``Δu = −M_L⁻¹K u`` (the boundary ring copies its inner neighbours, where the
+    natural-boundary rows of K are no Laplacian).  Used for the tiled optimiser, whose
+    tiles' own pressures differ from the global one by more than a constant (each tile
+    leaves the flux through its border free): 441² annular gap, pressure spread
+    0.11–0.15 τ_w blended against 0.023–0.031 τ_w for the direct solution.
+    """
+    from ..fem.forms.divcurl import line_gradient
+
+    shape = u.shape
+    H, W = shape
+    g = fgrid.grid_operators(shape)
+
+    def laplacian(a):
+        lap = -(g.K @ a.ravel()) / g.m_lumped
+        lap = lap.reshape(shape)
+        lap[0], lap[-1] = lap[1], lap[-2]
+        lap[:, 0], lap[:, -1] = lap[:, 1], lap[:, -2]
+        return lap
+
+    hx = fx + viscosity * laplacian(u)
+    hy = fy + viscosity * laplacian(v)
+    Ky, My = fgrid.line_operators(H)
+    Kx, Mx = fgrid.line_operators(W)
+    gx = sp.kron(My, line_gradient(W), format="csr")  # ∫ φ_i ∂x φ_j
+    gy = sp.kron(line_gradient(H), Mx, format="csr")
+    b = gx.T @ hx.ravel() + gy.T @ hy.ravel()
+    b -= b.mean()  # exactly compatible with the constant null space
+    A = (g.K + 1e-10 * sp.diags(g.m_lumped)).tocsr()
+    p, _ = solvers.solve_spd(A, b, rtol=1e-8)
+    p = p.reshape(shape)
+    return p - p.mean()
+
+
 class _TileRecord:
     """What :func:`estimate` reads from a solved level (shape, padding, statistics) for a
     level solved in tiles; the tiles' own levels are freed after each solve."""
@@ -843,6 +882,10 @@ class StokesControlSolver:
         out = dict(state)
         for k in keys:
             out[k] = acc[k] / wsum
+        if tiles > 1:  # one pressure for the whole image from the blended momentum balance
+            out["pressure"] = pressure_from_momentum(
+                out["u"], out["v"], out["force_x"] * scale, out["force_y"] * scale,
+                self.viscosity)
         rec = {"iterations": 1, "energy": J, "energy_start": J0, "relative_decrease": 0.0,
                "converged": True, "tiles": tiles, "tile_size": size, "tile_overlap": overlap}
         return out, rec
