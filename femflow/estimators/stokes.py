@@ -816,11 +816,11 @@ class StokesControlSolver:
 
         Each tile of :data:`TILE_SIZE` px (overlap :data:`TILE_OVERLAP`) is its own
         Optical Stokes Flow problem with a free boundary control on the tile's border,
-        solved by :meth:`StokesLevel.minimise`; velocity, forces and pressure are blended
-        with :func:`tile_weight` (the pressure's constant of each tile matched to the
-        tiles already blended, in their overlap).  Memory is that of one tile (≈ 3.3 GB
-        at 256²); the result is not the global minimiser, but near it away from
-        seams that the ramps cover (docs/stokes.md, "Large images").
+        solved by :meth:`StokesLevel.minimise`; velocity and forces are blended with
+        :func:`tile_weight`, and the pressure of the whole image follows from the
+        blended momentum balance (:func:`pressure_from_momentum`).  Memory is that of
+        one tile (≈ 3.3 GB at 256²); the result is not the global minimiser, but near it
+        away from seams that the ramps cover (docs/stokes.md, "Large images").
         """
         h, w = lin.shape
         size = int(TILE_SIZE if self.tile_size is None else self.tile_size)
@@ -828,7 +828,7 @@ class StokesControlSolver:
         if not 0 <= overlap < size:
             raise ValueError(f"tile_overlap must be in [0, tile_size), got {overlap}, {size}")
         npm = self._no_penalty(lin.level, lin.shape)
-        keys = ["u", "v", "force_x", "force_y", "pressure"]
+        keys = ["u", "v", "force_x", "force_y", "pressure"]  # a single tile keeps its own p
         if self.divergence_penalty is not None:
             keys.append("divergence_control")
         acc = {k: np.zeros((h, w)) for k in keys}
@@ -863,11 +863,6 @@ class StokesControlSolver:
                 if x.d is not None:
                     part["divergence_control"] = lev.crop(lev.pressure_pixels(x.d))
                 wt = np.outer(wr, tile_weight(w, c0, min(c0 + size, w), overlap, TILE_SKIP))
-                seen = (wsum[sl] > 0) & (wt > 0)
-                if seen.any():  # the pressure is defined up to a constant per tile
-                    blended = acc["pressure"][sl][seen] / wsum[sl][seen]
-                    part["pressure"] = part["pressure"] + np.average(
-                        blended - part["pressure"][seen], weights=wt[seen])
                 for k in keys:
                     acc[k][sl] += wt * part[k]
                 wsum[sl] += wt
