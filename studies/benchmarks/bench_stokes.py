@@ -24,15 +24,21 @@ import femflow as ff
 from femflow.flows.turbulence import cemagref_like_pair
 
 METHODS = {"horn-schunck": ("horn-schunck", {}), "second-order": ("second-order", {}),
-           "stokes": ("stokes", {}),  # default: the direct optimiser up to 320²
+           "stokes": ("stokes", {}),  # default: direct up to 320², tiled above
            "stokes-lbfgs": ("stokes", {"optimizer": "lbfgs"})}
 
 
 def run(*, sizes=(128, 256), seed: int = 2006, methods=None) -> dict:
-    pair = cemagref_like_pair(seed=seed)
+    """Sizes up to 256 are centre crops of the 256² pair; larger sizes are pairs of
+    their own size (same seed and settings)."""
+    pairs = {256: cemagref_like_pair(seed=seed)}
     out: dict = {"sizes": list(sizes), "results": {}}
     names = list(METHODS) if methods is None else list(methods)
     for n in sizes:
+        m = max(256, n)
+        if m not in pairs:
+            pairs[m] = cemagref_like_pair(seed=seed, n=m)
+        pair = pairs[m]
         o = (pair.im1.shape[0] - n) // 2
         sl = (slice(o, o + n), slice(o, o + n))
         inner = (slice(8, -8), slice(8, -8))
@@ -73,7 +79,8 @@ def to_markdown(res: dict) -> str:
                 solves = (f"{s['state_solves']} + {s['adjoint_solves']} "
                           f"({s['state_time'] + s['adjoint_time']:.1f} s)")
                 conv = str(s["converged"])
-            lines.append(f"| {n}² | {name} | {s['time']:.1f} | {s['time'] / t_hs:.1f}× | "
+            label = name if "optimizer" not in s else f"{name} ({', '.join(s['optimizer'])})"
+            lines.append(f"| {n}² | {label} | {s['time']:.1f} | {s['time'] / t_hs:.1f}× | "
                          f"{s['epe']:.4f} | {fact} | {solves} | {conv} |")
     if "stokes_exponent" in res:
         lines.append(f"\nDefault Stokes time ∝ pixels^{res['stokes_exponent']:.2f}.")
@@ -84,8 +91,11 @@ if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     from correlation_openpiv import write_section
 
-    sizes = tuple(int(a) for a in sys.argv[1:]) or (128, 256)
-    result = run(sizes=sizes)
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
+    sizes = tuple(int(a) for a in args) or (128, 256)
+    # --no-lbfgs: skip the 25-iteration L-BFGS column (≈ 10 min per size above 256²)
+    names = [m for m in METHODS if not (m == "stokes-lbfgs" and "--no-lbfgs" in sys.argv)]
+    result = run(sizes=sizes, methods=names)
     text = to_markdown(result)
     write_section(Path(__file__).resolve().parents[2] / "docs" / "stokes.md", "benchmark", text)
     print(text)
