@@ -252,9 +252,11 @@ def test_second_order_matrices_equal_the_divcurl_forms():
 
 @pytest.mark.parametrize("stabilisation, lam, mu", [(0.0, 0.1, 1e-2), (1e-3, 0.1, 1e-2),
                                                    (0.0, 0.5, 5e-3)])  # last: Chebyshev S⁻¹
-def test_grid_preconditioned_coupled_solve_is_the_assembled_minimiser(stabilisation, lam, mu):
-    # one linearisation: the grid-preconditioned CG, the AMG-preconditioned CG and a direct
-    # solve of the joint system assembled from the scikit-fem-verified div/curl matrices agree
+def test_grid_preconditioned_coupled_solve_is_the_assembled_minimiser(stabilisation, lam, mu,
+                                                                     monkeypatch):
+    # one linearisation: the grid-preconditioned CG, the AMG-preconditioned CG, the solver's
+    # own sparse LU of small levels (DIRECT_LEVEL_PIXELS) and a direct solve of the joint
+    # system assembled from the scikit-fem-verified div/curl matrices agree
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
@@ -278,12 +280,15 @@ def test_grid_preconditioned_coupled_solve_is_the_assembled_minimiser(stabilisat
     u_ref, v_ref = z[:n].reshape(shape), z[n:2 * n].reshape(shape)
     xi_ref = z[2 * n:3 * n].reshape(shape)
     scale = np.abs(z[:2 * n]).max()
-    for pc in ("grid", "amg"):
+    assert n <= dcest.DIRECT_LEVEL_PIXELS  # this level is solved by the LU by default
+    for pc, direct in (("grid", 0), ("grid", dcest.DIRECT_LEVEL_PIXELS), ("amg", 0)):
+        monkeypatch.setattr(dcest, "DIRECT_LEVEL_PIXELS", direct)
         solver = dcest.SecondOrderSolver(coupling=lam, smoothness=mu, scheme="coupled",
                                          preconditioner=pc, rtol=1e-11, maxiter=2000,
                                          stabilisation=stabilisation)
         out, rec = solver(lin, state, {})
         assert rec["converged"], rec
+        assert (rec["iterations"] == 0) == (direct > 0)
         assert np.abs(out["u"] - u_ref).max() < 1e-7 * scale
         assert np.abs(out["v"] - v_ref).max() < 1e-7 * scale
         assert np.abs(out["divergence"] - xi_ref).max() < 1e-7 * scale

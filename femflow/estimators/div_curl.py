@@ -253,6 +253,10 @@ def _s_apply(ops: dict, v: np.ndarray) -> np.ndarray:
     return (ops["S"] @ v.reshape(2, n).T).T.ravel()
 
 
+#: second order (coupled, grid preconditioner): levels up to this many pixels are solved
+#: by a sparse LU of the joint system instead of CG (32²: 4096 unknowns)
+DIRECT_LEVEL_PIXELS = 32 * 32
+
 #: above λ/μ = this ratio the preconditioner replaces S⁻¹ by Chebyshev-accelerated Jacobi
 #: steps instead of one Jacobi step (128² turbulent pair: λ/μ = 100 took 1161 → 196 and
 #: 194 → 65 CG iterations with 3 steps, 3.9× / 2× less time; at λ/μ = 10 fewer
@@ -491,7 +495,13 @@ class SecondOrderSolver:
             Dd, rhs_data, data_energy = _data(lin, ops["m"])
             A = (_ru_matrix(ops) + Dd).tocsr()
         iters, converged, resid = 0, True, 0.0
-        if grid:
+        if grid and ops["n"] <= DIRECT_LEVEL_PIXELS:
+            x, xi, om, info, energies = self._coupled_direct(
+                blocks, rhs_data, x, xi, om, ops, data_energy(np.zeros_like(x)))
+            del blocks
+            iters, converged, resid = info.iterations, info.converged, info.residual
+            energies = list(energies)
+        elif grid:
             x, xi, om, info, energies = self._coupled_grid(
                 blocks, rhs_data, x, xi, om, ops, cache, data_energy(np.zeros_like(x)))
             del blocks
@@ -542,6 +552,38 @@ class SecondOrderSolver:
             converged &= i1.converged and i2.converged and i3.converged
             resid = max(resid, i1.residual, i2.residual, i3.residual)
         return x, xi, om, iters, converged, resid
+
+    def _coupled_direct(self, blocks, rhs_data, x, xi, om, ops, c0):
+        """The joint (u, ξ, ω) system of :meth:`_coupled_grid` solved by a sparse LU on
+        small levels (≤ :data:`DIRECT_LEVEL_PIXELS`): the same matrix, assembled.
+
+        On the coarse levels CG needed most of an estimate's iterations (FLUID DNS pair
+        256²: 792 of 1009 on the 16² and 32² levels), each a preconditioner's worth of
+        Python calls on a few thousand unknowns; one factorisation there costs
+        milliseconds.  Returns as :meth:`_coupled_grid` (``iterations`` = 0,
+        ``residual`` the true relative residual).
+        """
+        import time
+
+        import scipy.sparse.linalg as spla
+
+        t0 = time.perf_counter()
+        n = ops["n"]
+        A = (_ru_matrix(ops) + multigrid.block_diagonal(blocks)).tocsr()
+        B, BT = _b_matrices(ops)
+        H = sp.bmat([[A, BT], [B, sp.block_diag([ops["S"], ops["S"]])]], format="csc")
+        b = np.concatenate([rhs_data, np.zeros(2 * n)])
+        z0 = np.concatenate([x, xi, om])
+        e_start = c0 - float(b @ z0) - float((b - H @ z0) @ z0)
+        with solvers.single_threaded_blas():
+            # symmetric positive definite: a symmetric fill-reducing order, no pivoting
+            z = spla.splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                          options={"SymmetricMode": True}).solve(b)
+        r = b - H @ z
+        e_end = c0 - float(b @ z) - float(r @ z)
+        res = float(np.linalg.norm(r)) / (float(np.linalg.norm(b)) or 1.0)
+        info = solvers.SolveInfo(0, res, res <= self.rtol, "direct", time.perf_counter() - t0)
+        return z[:2 * n], z[2 * n:3 * n], z[3 * n:], info, (e_start, e_end)
 
     def _coupled_grid(self, blocks, rhs_data, x, xi, om, ops, cache, c0):
         """PCG on the joint (u, ξ, ω) system with the block-factorised grid preconditioner.
