@@ -35,7 +35,7 @@ def test_benchmark_runs_small():
     lb = res["results"][48]["stokes-lbfgs"]
     assert lb["state_solves"] > 0 and lb["adjoint_solves"] > 0 and lb["direct_solves"] == 0
     table = bench_stokes.to_markdown(res)
-    assert "| 48² | stokes |" in table and "| 48² | stokes-lbfgs |" in table
+    assert "| 48² | stokes (direct) |" in table and "| 48² | stokes-lbfgs (lbfgs) |" in table
 
 
 def test_robustness_study_small():
