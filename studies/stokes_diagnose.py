@@ -1,7 +1,7 @@
 """Where the Optical Stokes Flow error sits on the analytic creeping flows, and why.
 
 Problem.  ``studies/stokes_analytic.py`` measures 0.066 px (Poiseuille 257²) and
-0.070 px (annular gap 265²) where the thesis reports 0.0212 and 0.0079 px.  This
+0.044 px (annular gap 441²) where the thesis reports 0.0212 and 0.0079 px.  This
 study takes the estimates apart:
 
 * **Where** (:func:`error_location`): the share of the squared endpoint error and
@@ -220,8 +220,10 @@ if __name__ == "__main__":
 
     scale = float(sys.argv[1]) if len(sys.argv) > 1 else 1.0
     seeds = [int(a) for a in sys.argv[2:]] or [101]
-    res = [run(case, scale=scale * f, seed=seed, small_lambda=scale < 1)
-           for seed in seeds for case, f in (("poiseuille", 1.0), ("annular", 0.6))]
+    # both at the thesis size with scale 1 (the annular gap ran at 0.6 of it before the
+    # tiled optimiser)
+    res = [run(case, scale=scale, seed=seed, small_lambda=scale < 1)
+           for seed in seeds for case in ("poiseuille", "annular")]
     for r in res:
         print({k: v for k, v in r.items() if k != "energy"})
     write_section(DOCS, "diagnosis", _tables(res))

@@ -804,7 +804,7 @@ class StokesControlSolver:
                               f"{rec['iterations']} iterations; raise max_iterations"
                               + ("" if opt == "direct" else
                                  ", or use optimizer='direct' (exact; predicted peak "
-                                 f"{direct_peak_bytes(lev.padded[0] * lev.padded[1]) / 1e9:.0f}"
+                                 f"{direct_peak_bytes(lev.padded[0] * lev.padded[1]) / 1e9:.1f}"
                                  " GB) or 'tiled' (exact per tile)"))
         if lev is not None and lev.stats["minres_failures"] and "warning" not in rec and final:
             rec["warning"] = (f"{lev.stats['minres_failures']} Stokes solves did not reach "
