@@ -60,8 +60,8 @@ Discretisation
 
 from __future__ import annotations
 
-import logging
 import dataclasses
+import logging
 import math
 import time
 import warnings
