@@ -557,3 +557,25 @@ def test_pressure_from_momentum_converges_and_recovers_poiseuille():
     u = -dpdx / 2 * y * (height - y)
     p = pressure_from_momentum(u, np.zeros_like(u), np.zeros_like(u), np.zeros_like(u), 1.0)
     assert np.polyfit(x[n // 2], p[n // 2], 1)[0] == pytest.approx(dpdx, rel=1e-3)
+
+
+def test_noise_weight_helps_stokes():
+    """25 % noise on a 97² Poiseuille pair (seed 33): the driver's noise weight, on by
+    default for Stokes too, cuts the error (the weighted linearisation is the Stokes
+    step); a clean pair is bit-identical without it."""
+    n = 97
+    flow = ff.flows.Poiseuille(height=float(n), dpdx=-1e-3 * (257.0 / n) ** 2)
+    kw = dict(n_particles=int(10000 * (n / 257) ** 2), diameter=3.0, diameter_std=1.0)
+    p = ff.imaging.synthetic.make_pair((n, n), flow, noise=25.0, seed=33, **kw)
+    f0 = ff.estimate(p.im1, p.im2, method="stokes", noise_weight=False)
+    f = ff.estimate(p.im1, p.im2, method="stokes")
+    e0 = np.sqrt(np.mean((f0.u - p.u) ** 2 + (f0.v - p.v) ** 2))
+    e = np.sqrt(np.mean((f.u - p.u) ** 2 + (f.v - p.v) ** 2))
+    assert e < 0.8 * e0, (e, e0)
+    assert f.info["options"]["noise_weight"] is True and 0 < f.info["noise"]["weight"] < 0.5
+    q = ff.imaging.synthetic.make_pair((n, n), flow, seed=34, **kw)
+    g0 = ff.estimate(q.im1, q.im2, method="stokes", noise_weight=False)
+    g = ff.estimate(q.im1, q.im2, method="stokes")
+    assert g.info["noise"]["weight"] == 1.0
+    np.testing.assert_array_equal(g.u, g0.u)
+    np.testing.assert_array_equal(g.fields["pressure"], g0.fields["pressure"])

@@ -317,9 +317,9 @@ def coarse_to_fine(
     noise_weight : bool
         Weight the data term of the finest unfiltered linearisation by
         :func:`noise_level`'s ``weight`` (image noise against the field's
-        roughness).  Off by default in the driver; Horn–Schunck, div-curl and
-        second order turn it on (vorticity transport and Optical Stokes Flow
-        were not measured with it).
+        roughness).  Off by default in the driver; Horn–Schunck, div-curl,
+        second order and Optical Stokes Flow turn it on (vorticity transport's
+        tests failed with it).
     progress : callable, optional
         ``progress(done, total)`` after every step (for the CLI's bar).
     """
