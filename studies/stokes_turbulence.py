@@ -30,21 +30,39 @@ DOCS = Path(__file__).resolve().parents[1] / "docs" / "stokes.md"
 THESIS_RATIO = 0.0480 / 0.0821
 
 
-def run(*, seed: int = 7, n: int = 256, **options) -> dict:
-    pair = T.cemagref_like_pair(seed=seed)
+def run(*, seed: int = 7, n: int = 256, pair=None, label: str | None = None,
+        others: bool = True, **options) -> dict:
+    """EPE and vorticity RMS (interior, 8 px border removed) of default H&S and Stokes
+    (``options``), and with ``others`` of cross-correlation (32/16/8 px windows) and
+    default second order.
+
+    ``pair`` (with ``.im1, .im2, .u, .v``) replaces the Cemagref-like pair of ``seed``;
+    ``n`` < its size crops the centre, ``n`` > 256 generates a pair of that size.
+    """
+    if pair is None:
+        pair = T.cemagref_like_pair(seed=seed, n=max(256, n))
+        label = label or f"Cemagref-like seed {seed}, {n}²"
     o = (pair.im1.shape[0] - n) // 2
     sl = (slice(o, o + n), slice(o, o + n))
     im1, im2, ut, vt = pair.im1[sl], pair.im2[sl], pair.u[sl], pair.v[sl]
     inner = (slice(8, -8), slice(8, -8))
     wt = np.gradient(vt, axis=1) - np.gradient(ut, axis=0)
-    out: dict = {"seed": seed, "n": n}
-    for name, method, opts in (("hs", "horn-schunck", {}), ("stokes", "stokes", options)):
+    out: dict = {"seed": seed, "n": n, "label": label or f"{n}²"}
+    runs = [("hs", "horn-schunck", {}), ("stokes", "stokes", options)]
+    if others:
+        # CC with the multi-pass windows that reproduce the thesis CC on the DNS pair
+        # (docs/turbulence.md: 0.1446 px against 0.1420)
+        runs += [("cc", "cross-correlation", {"window_sizes": (32, 16, 8)}),
+                 ("second", "second-order", {})]
+    for name, method, opts in runs:
         t = time.perf_counter()
         est = ff.estimate(im1, im2, method=method, **opts)
         epe = np.hypot(est.u - ut, est.v - vt)[inner].mean()
         w_rms = np.sqrt(np.mean((est.vorticity() - wt)[inner] ** 2))
         out[name] = {"epe": float(epe), "vorticity_rms": float(w_rms),
                      "seconds": time.perf_counter() - t}
+        if method == "stokes":
+            out[name]["optimizer"] = ", ".join(est.info["stokes"]["optimizer"])
     out["epe_ratio"] = out["stokes"]["epe"] / out["hs"]["epe"]
     out["vorticity_ratio"] = out["stokes"]["vorticity_rms"] / out["hs"]["vorticity_rms"]
     return out
@@ -110,12 +128,20 @@ def _spectrum_table(rows: list[dict]) -> str:
 
 
 def _table(rows: list[dict]) -> str:
-    lines = ["| pair | H&S EPE (px) | Stokes EPE (px) | EPE ratio (thesis 0.58) | "
-             "vorticity RMS ratio | Stokes time (s) |", "|---|---|---|---|---|---|"]
+    lines = ["| pair | CC EPE (px) | H&S EPE (px) | 2nd-order EPE (px) | Stokes EPE (px) | "
+             "EPE ratio Stokes / H&S (thesis 0.58) | vorticity RMS ratio | Stokes time (s) |",
+             "|---|---|---|---|---|---|---|---|",
+             "| *thesis, Cemagref pair* | *0.1420* | *0.0821* | *0.0525* | *0.0480* | *0.58* | "
+             "— | — |"]
+
+    def epe(r, k):
+        return f"{r[k]['epe']:.4f}" if k in r else "—"
+
     for r in rows:
-        lines.append(f"| Cemagref-like seed {r['seed']}, {r['n']}² | {r['hs']['epe']:.4f} | "
-                     f"{r['stokes']['epe']:.4f} | {r['epe_ratio']:.2f} | "
-                     f"{r['vorticity_ratio']:.2f} | {r['stokes']['seconds']:.0f} |")
+        lines.append(f"| {r['label']} | {epe(r, 'cc')} | {epe(r, 'hs')} | {epe(r, 'second')} | "
+                     f"{epe(r, 'stokes')} ({r['stokes'].get('optimizer', '')}) | "
+                     f"{r['epe_ratio']:.2f} | {r['vorticity_ratio']:.2f} | "
+                     f"{r['stokes']['seconds']:.0f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -131,8 +157,17 @@ if __name__ == "__main__":
             print(r)
         write_section(DOCS, "vorticity_spectrum", _spectrum_table(rows))
         sys.exit(0)
-    n = int(sys.argv[1]) if len(sys.argv) > 1 else 256
-    seed = int(sys.argv[2]) if len(sys.argv) > 2 else 7
-    res = run(seed=seed, n=n)
-    print(res)
-    write_section(DOCS, "turbulence", _table([res]))
+    # python studies/stokes_turbulence.py [n:seed ...]; default 256:7 512:2031, plus the
+    # FLUID DNS pair when FEMFLOW_DATA holds it
+    specs = [a.split(":") for a in sys.argv[1:]] or [["256", "7"], ["512", "2031"]]
+    rows = [run(seed=int(sd), n=int(n)) for n, sd in specs]
+    try:
+        dns = ff.datasets.fluid_dns_pair()
+    except (FileNotFoundError, OSError, ValueError) as exc:
+        print(f"FLUID DNS pair skipped: {exc}")
+    else:
+        rows.append(run(pair=dns, n=dns.im1.shape[0], label="FLUID DNS pair (thesis' Cemagref "
+                        f"pair), {dns.im1.shape[0]}²"))
+    for r in rows:
+        print(r)
+    write_section(DOCS, "turbulence", _table(rows))

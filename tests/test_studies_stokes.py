@@ -51,3 +51,16 @@ def test_robustness_study_small():
     assert set(res["rows"]) == {"cross-correlation", "horn-schunck", "stokes", "stokes β=0.1"}
     assert all(0 < v < 1.5 for v in res["rows"].values()), res
     assert "| stokes β=0.1 |" in stokes_robustness._oop_table(res)
+
+
+def test_turbulence_study_small():
+    """The turbulence comparison runs small (96² crop): every method's EPE is finite and
+    below the motion's size, and the table carries the thesis row and the optimiser."""
+    import stokes_turbulence
+
+    r = stokes_turbulence.run(seed=3, n=96)
+    assert set(r) >= {"hs", "stokes", "cc", "second", "epe_ratio", "vorticity_ratio"}
+    assert all(0 < r[k]["epe"] < 3.0 for k in ("hs", "stokes", "cc", "second"))
+    table = stokes_turbulence._table([r])
+    assert "*thesis, Cemagref pair*" in table and "Cemagref-like seed 3, 96²" in table
+    assert "(direct)" in table
