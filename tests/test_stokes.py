@@ -487,7 +487,7 @@ def test_auto_optimizer_is_direct_then_tiled():
         assert all(b - a <= 256 - 64 for a, b in zip(starts, starts[1:], strict=False))
 
 
-def test_tiled_optimizer_is_near_the_exact_minimiser(monkeypatch):
+def test_tiled_optimizer_is_near_the_exact_minimiser(monkeypatch, caplog):
     """Exact minimisers on overlapping tiles, blended, stay close to the global exact
     minimiser (Poiseuille 129×193, 6 tiles of 96 px with 32 px overlap): the same error
     against the truth within 10 %, velocity differences small against the error, the
@@ -503,6 +503,7 @@ def test_tiled_optimizer_is_near_the_exact_minimiser(monkeypatch):
     npm = np.zeros(pair.im1.shape, dtype=bool)
     npm[:2] = npm[-2:] = True
     out = {}
+    caplog.set_level("INFO", logger="femflow.estimators.stokes")
     for opt in ("direct", "tiled"):
         f = ff.estimate(pair.im1, pair.im2, method="stokes", no_penalty_mask=npm,
                         optimizer=opt)
@@ -514,6 +515,7 @@ def test_tiled_optimizer_is_near_the_exact_minimiser(monkeypatch):
     (fd, ed, gd), (ft, et, gt) = out["direct"], out["tiled"]
     last = ft.info["steps"][-1]
     assert last["optimizer"] == "tiled" and last["tiles"] == 6
+    assert sum("tile 6/6" in m for m in caplog.messages) == 1  # progress per tile
     assert ft.info["stokes"]["direct_solves"] == 6
     assert et < 1.1 * ed
     assert np.sqrt(np.mean((ft.u - fd.u) ** 2 + (ft.v - fd.v) ** 2)) < 0.2 * ed

@@ -872,6 +872,9 @@ class StokesControlSolver:
                     else:
                         record.stats[k] += lev.stats[k]
                 tiles += 1
+                log.info("Optical Stokes Flow: tile %d/%d (rows %d–%d, columns %d–%d) solved "
+                         "in %.1f s", tiles, len(rows) * len(cols), sl[0].start, sl[0].stop,
+                         sl[1].start, sl[1].stop, lev.stats["direct_time"])
                 del lev, data
         self.levels.append(record)
         out = dict(state)
