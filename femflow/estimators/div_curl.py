@@ -73,12 +73,12 @@ DEFAULT_COUPLING = 0.1
 DEFAULT_SMOOTHNESS_2ND = 1e-2
 #: second-order CG tolerances: finest level, coarser levels (docs/speed.md, "Second order")
 DEFAULT_RTOL_2ND = 1e-2
+DEFAULT_COARSE_RTOL_2ND = 5e-2
 #: CG tolerance of first-order div-curl per linearisation.  10⁻⁶ before; at 10⁻³ the
 #: endpoint error moved by ≤ 0.05 % (Cemagref-like seeds 2006 / 7: 0.07325 → 0.07329,
 #: 0.08746 → 0.08748 px; FLUID DNS 0.07931 → 0.07928) and the estimate took 45–52 %
 #: less CPU (682 → 264 CG iterations); 10⁻² cost +0.6–1.0 % error
 DEFAULT_RTOL_DIVCURL = 1e-3
-DEFAULT_COARSE_RTOL_2ND = 5e-2
 
 
 def interleave(A: sp.spmatrix, n: int) -> sp.csr_matrix:
@@ -221,6 +221,12 @@ def _b_matrices(ops: dict) -> tuple[sp.csr_matrix, sp.csr_matrix]:
         B.eliminate_zeros()
         ops["B"], ops["BT"] = B, B.T.tocsr()
     return ops["B"], ops["BT"]
+
+
+def _joint_matrix(ops: dict, A: sp.spmatrix, fmt: str) -> sp.spmatrix:
+    """The assembled joint (u, ξ, ω) Hessian ``[[A, Bᵀ], [B, S ⊗ I]]`` of second order."""
+    B, BT = _b_matrices(ops)
+    return sp.bmat([[A, BT], [B, sp.block_diag([ops["S"], ops["S"]])]], format=fmt)
 
 
 def _b_apply(ops: dict, y: np.ndarray) -> np.ndarray:
@@ -514,7 +520,7 @@ class SecondOrderSolver:
             energies = list(energies)
         elif self.scheme == "coupled":
             energies = [self.energy_parts(x, xi, om, ops, data_energy)["total"]]
-            x, xi, om, info = self._coupled(A, S, rhs_data, x, xi, om, ops, cache)
+            x, xi, om, info = self._coupled(A, rhs_data, x, xi, om, ops, cache)
             energies.append(self.energy_parts(x, xi, om, ops, data_energy)["total"])
             iters, converged, resid = info.iterations, info.converged, info.residual
         else:
@@ -570,13 +576,9 @@ class SecondOrderSolver:
         """
         import time
 
-        import scipy.sparse.linalg as spla
-
         t0 = time.perf_counter()
         n = ops["n"]
-        A = (_ru_matrix(ops) + multigrid.block_diagonal(blocks)).tocsr()
-        B, BT = _b_matrices(ops)
-        H = sp.bmat([[A, BT], [B, sp.block_diag([ops["S"], ops["S"]])]], format="csc")
+        H = _joint_matrix(ops, _ru_matrix(ops) + multigrid.block_diagonal(blocks), "csc")
         b = np.concatenate([rhs_data, np.zeros(2 * n)])
         z0 = np.concatenate([x, xi, om])
         e_start = c0 - float(b @ z0) - float((b - H @ z0) @ z0)
@@ -716,13 +718,10 @@ class SecondOrderSolver:
                                  time.perf_counter() - t0)
         return z[:2 * n], z[2 * n:3 * n], z[3 * n:], info, (e_start, e_end)
 
-    def _coupled(self, A, S, rhs_data, x, xi, om, ops, cache):
-        import scipy.sparse.linalg as spla
-
+    def _coupled(self, A, rhs_data, x, xi, om, ops, cache):
         lam = self.coupling
         n = ops["n"]
-        B, BT = _b_matrices(ops)
-        full = sp.bmat([[A, BT], [B, sp.block_diag([S, S])]], format="csr")
+        full = _joint_matrix(ops, A, "csr")
         # block-diagonal preconditioner (preconditioner="amg"): AMG on the u-block and the
         # pixel-grid multigrid (fem.multigrid) on the (ξ, ω) block λM + μK, with λM replaced
         # by the spectrally equivalent lumped λM_L; the default "grid" path is _coupled_grid

@@ -74,6 +74,7 @@ from scipy import ndimage
 from .._validate import as_mask, check_positive
 from ..fem import forms, meshes, solvers
 from ..fem import grid as fgrid
+from ..fem.forms.divcurl import grid_divcurl_operators
 from ..fem.forms.stokes import force_smoothness, force_tangential_smoothness
 from ..flow import Flow
 from ..imaging import pyramid
@@ -187,10 +188,8 @@ def pressure_from_momentum(u: np.ndarray, v: np.ndarray, fx: np.ndarray, fy: np.
     leaves the flux through its border free): 441² annular gap, pressure spread
     0.11–0.15 τ_w blended against 0.023–0.031 τ_w for the direct solution.
     """
-    from ..fem.forms.divcurl import line_gradient
-
     shape = u.shape
-    H, W = shape
+    n = u.size
     g = fgrid.grid_operators(shape)
 
     def laplacian(a):
@@ -202,16 +201,20 @@ def pressure_from_momentum(u: np.ndarray, v: np.ndarray, fx: np.ndarray, fy: np.
 
     hx = fx + viscosity * laplacian(u)
     hy = fy + viscosity * laplacian(v)
-    Ky, My = fgrid.line_operators(H)
-    Kx, Mx = fgrid.line_operators(W)
-    gx = sp.kron(My, line_gradient(W), format="csr")  # ∫ φ_i ∂x φ_j
-    gy = sp.kron(line_gradient(H), Mx, format="csr")
-    b = gx.T @ hx.ravel() + gy.T @ hy.ravel()
+    bd = grid_divcurl_operators(shape).Bd  # [Gₓ, G_y]: ∫ φ_i ∂x φ_j, ∫ φ_i ∂y φ_j
+    b = bd[:, :n].T @ hx.ravel() + bd[:, n:].T @ hy.ravel()
     b -= b.mean()  # exactly compatible with the constant null space
     A = (g.K + 1e-10 * sp.diags(g.m_lumped)).tocsr()
     p, _ = solvers.solve_spd(A, b, rtol=1e-8)
     p = p.reshape(shape)
     return p - p.mean()
+
+
+def _empty_stats() -> dict:
+    """Solve counters of a level (:attr:`StokesLevel.stats`), summed in ``info["stokes"]``."""
+    return {"direct_solves": 0, "direct_time": 0.0, "direct_fill": 0, "state_solves": 0,
+            "adjoint_solves": 0, "state_time": 0.0, "adjoint_time": 0.0,
+            "minres_iterations": 0, "minres_failures": 0}
 
 
 class _TileRecord:
@@ -221,9 +224,7 @@ class _TileRecord:
     def __init__(self, shape) -> None:
         self.shape = tuple(int(a) for a in shape)
         self.padded = fgrid.odd_shape(self.shape)
-        self.stats = {"direct_solves": 0, "direct_time": 0.0, "direct_fill": 0,
-                      "state_solves": 0, "adjoint_solves": 0, "state_time": 0.0,
-                      "adjoint_time": 0.0, "minres_iterations": 0, "minres_failures": 0}
+        self.stats = _empty_stats()
 
 
 @dataclass
@@ -387,9 +388,7 @@ class StokesLevel:
         self.A = self.solver.velocity_matrix
         self.B = self.solver.divergence_matrix
         self.s = self.solver.dirichlet_scale
-        self.stats = {"direct_solves": 0, "direct_time": 0.0, "direct_fill": 0,
-                      "state_solves": 0, "adjoint_solves": 0, "state_time": 0.0,
-                      "adjoint_time": 0.0, "minres_iterations": 0, "minres_failures": 0}
+        self.stats = _empty_stats()
 
     # ------------------------------------------------------------ pixel <-> dofs
     def pad(self, a: np.ndarray) -> np.ndarray:
@@ -754,27 +753,23 @@ class StokesControlSolver:
             # coarse levels and the scale-space steps before the last one: Horn–Schunck
             return self.hs(lin, state, cache)
         scale = 2.0 ** lin.level  # forces of level L = 2^L × finest-level units
-        if self._resolve(lin.shape) == "tiled":
+        opt = self._resolve(lin.shape)
+        if opt == "tiled":
             out, rec = self._tiled(lin, state, scale)
-            return out, self._finish(rec, lin, last, "tiled", None)
+            return out, self._finish(rec, lin, last, opt, None)
         if "level" not in cache:
-            lev = StokesLevel(lin.shape, viscosity=self.viscosity,
-                              force_penalty=self.force_penalty,
-                              boundary_smoothness=self.boundary_smoothness,
-                              divergence_penalty=self.divergence_penalty,
-                              no_penalty=self._no_penalty(lin.level, lin.shape), rtol=self.rtol,
-                              lumped=self.lumped)
+            lev = self._new_level(lin.shape, self._no_penalty(lin.level, lin.shape),
+                                  self.lumped)
             cache["level"] = lev
             self.levels.append(lev)
             cache.update(memory=[], tau=None)
-            if self._resolve(lin.shape) != "direct":  # the iterative optimisers need a start
+            if opt != "direct":  # the iterative optimisers need a start
                 x = self._initial_controls(lev, state)
                 u, p = lev.state(x)
                 cache.update(x=lev.project(x), u=u, p=p)
         lev: StokesLevel = cache["level"]
         data = _Data.from_lin(lin, lev)
         maxit = self.max_iterations
-        opt = self._resolve(lin.shape)
         run = {"lbfgs": self._lbfgs, "gradient": self._gradient, "direct": self._direct}[opt]
         rec = run(lev, data, cache, maxit)
         x, u, p = cache["x"], cache["u"], cache["p"]
@@ -787,6 +782,13 @@ class StokesControlSolver:
             out["divergence_control"] = lev.crop(lev.pressure_pixels(x.d))
         out["pressure"] = lev.crop(lev.pressure_pixels(p))
         return out, self._finish(rec, lin, last, opt, lev)
+
+    def _new_level(self, shape, no_penalty, lumped: bool) -> StokesLevel:
+        """A :class:`StokesLevel` with this solver's parameters."""
+        return StokesLevel(shape, viscosity=self.viscosity, force_penalty=self.force_penalty,
+                           boundary_smoothness=self.boundary_smoothness,
+                           divergence_penalty=self.divergence_penalty, no_penalty=no_penalty,
+                           rtol=self.rtol, lumped=lumped)
 
     def _finish(self, rec: dict, lin: Linearisation, last: bool, opt: str, lev) -> dict:
         """The step record: optimiser, convergence of the finest level's last step, warnings."""
@@ -845,12 +847,8 @@ class StokesControlSolver:
                     lin, Ix=lin.Ix[sl], Iy=lin.Iy[sl], It=lin.It[sl], valid=lin.valid[sl],
                     u0=lin.u0[sl], v0=lin.v0[sl],
                     fluid=None if lin.fluid is None else lin.fluid[sl])
-                lev = StokesLevel(sub.shape, viscosity=self.viscosity,
-                                  force_penalty=self.force_penalty,
-                                  boundary_smoothness=self.boundary_smoothness,
-                                  divergence_penalty=self.divergence_penalty,
-                                  no_penalty=None if npm is None else npm[sl],
-                                  rtol=self.rtol, lumped=True)
+                # the exact minimiser needs the pixel-quadrature masses (lumped)
+                lev = self._new_level(sub.shape, None if npm is None else npm[sl], True)
                 data = _Data.from_lin(sub, lev)
                 J0 += data.energy(data.rho(lev, np.zeros(lev.nu)))
                 x, u, p = lev.minimise(data)
@@ -1216,9 +1214,7 @@ def estimate(
         for k, comp in (("boundary_u", "u"), ("boundary_v", "v")):
             fields[k] = np.where(border, st[comp], np.nan)
     info = res.info
-    stats = {"direct_solves": 0, "direct_time": 0.0, "direct_fill": 0,
-             "state_solves": 0, "adjoint_solves": 0, "state_time": 0.0, "adjoint_time": 0.0,
-             "minres_iterations": 0, "minres_failures": 0}
+    stats = _empty_stats()
     for lev in solver.levels:
         for k in stats:
             stats[k] += lev.stats[k]
