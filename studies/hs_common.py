@@ -35,11 +35,12 @@ MU = 10.0
 def variants(scale_space: int = 9, **common) -> dict:
     """The thesis' three H&S variants as ``ff.estimate`` options.
 
-    They work on the raw gray values with the thesis' fixed λ (``normalise=None``,
-    ``noise_weight=False``); femflow's default adds a local contrast
-    normalisation and a noise weight (docs/robustness.md).
+    They work on the raw gray values with the thesis' fixed λ and one
+    linearisation per scale-space step (``normalise=None``, ``noise_weight=False``,
+    ``warps=1``); femflow's default adds a local contrast normalisation, a noise
+    weight and adaptive warps (docs/robustness.md).
     """
-    base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False)
+    base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False, warps=1)
     base.update(common)
     return {"H&S R": dict(base, scale_space=0),
             "H&S R+S": dict(base, scale_space=scale_space),

@@ -42,8 +42,9 @@ from correlation_openpiv import dense, openpiv_windef, write_section  # noqa: E4
 MARK = "robustness"
 METHODS = {
     "femflow default": dict(),
+    "default, warps=1": dict(warps=1),
     "default, noise_weight=False": dict(noise_weight=False),
-    "H&S raw (thesis)": dict(normalise=None, noise_weight=False),
+    "H&S raw (thesis)": dict(normalise=None, noise_weight=False, warps=1),
 }
 #: the held-out noise section also shows the default without the noise weight
 NOISE_METHODS = {
@@ -268,8 +269,8 @@ MASK_METHODS = {
     "femflow default, no mask": dict(),
     "femflow default, fluid mask": dict(mask=True),
     "fluid mask, boundary=\"no-slip\"": dict(mask=True, boundary="no-slip"),
-    "warps=\"auto\", no mask": dict(warps="auto"),
-    "warps=\"auto\", fluid mask": dict(warps="auto", mask=True),
+    "warps=1, no mask": dict(warps=1),
+    "warps=1, fluid mask": dict(warps=1, mask=True),
 }
 
 
@@ -519,6 +520,89 @@ def masks_markdown(res: dict) -> str:
     return "\n".join(out)
 
 
+MARK_WARPS = "robustness-warps"
+#: the adaptive-warps section: the default (``warps="auto"``) against one warp per step
+WARP_METHODS = {"warps=\"auto\" (default)": dict(), "warps=1": dict(warps=1)}
+
+
+def _cpu(im1, im2, **kw):
+    t0 = time.process_time()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        f = ff.estimate(im1, im2, **kw)
+    return f, time.process_time() - t0
+
+
+def warps_pairs(*, size: int = 256, data: bool = True) -> dict:
+    """Pairs of the adaptive-warps section: name -> (im1, im2, u, v, selection)."""
+    from femflow import datasets
+    from femflow.flows import turbulence as T
+
+    pairs = {}
+    for k, d in enumerate((1, 2, 4, 8, 16, 25)):  # the displacement sweep's pairs (seeds 1000+)
+        p = syn.make_pair((size, size), vortex_drift(size, d), ppp=0.05, diameter=3.0,
+                          diameter_std=0.5, noise=2.0, seed=1000 + k)
+        pairs[f"vortex drift {d} px (seed {1000 + k})"] = (p.im1, p.im2, p.u, p.v,
+                                                          interior(p.u.shape, 8 + d))
+    for seed in (1737, 1738):  # the 16-px pair with seeds no table used
+        p = syn.make_pair((size, size), vortex_drift(size, 16), ppp=0.05, diameter=3.0,
+                          diameter_std=0.5, noise=2.0, seed=seed)
+        pairs[f"vortex drift 16 px (seed {seed})"] = (p.im1, p.im2, p.u, p.v,
+                                                     interior(p.u.shape, 24))
+    for seed in (7, 41):
+        t = T.cemagref_like_pair(seed=seed, n=size)
+        pairs[f"cemagref-like turbulence (seed {seed})"] = (t.im1, t.im2, t.u, t.v,
+                                                           interior(t.u.shape))
+    if data and datasets.data_root(required=False) is not None:
+        d = datasets.fluid_dns_pair()
+        pairs["FLUID DNS turbulence"] = (d.im1, d.im2, d.u, d.v, interior(d.u.shape))
+        for case in ("backstep", "sqg", "cylinder", "uniform"):
+            c = datasets.cai2019(case)
+            pairs[f"Cai 2019 {case}"] = (c.im1, c.im2, c.u, c.v, interior(c.u.shape))
+        for var in ("perfect", "noise10", "mixed10"):
+            base = datasets.quenot_cylinders(var, frames=(1, 2))
+            sel = base.mask & interior(base.mask.shape)
+            for k in (1, 2):
+                q = datasets.quenot_cylinders(var, frames=(1, 1 + k))
+                ut, vt = quenot_truth(base.u, base.v, k)
+                pairs[f"Quénot cyl10 {var} 1→{1 + k}"] = (q.im1, q.im2, ut, vt, sel)
+    return pairs
+
+
+def warps_comparison(*, size: int = 256, data: bool = True,
+                     methods=("horn-schunck", "second-order")) -> dict:
+    """Default (adaptive warps) vs one warp per step: mean EPE, CPU s and warps per estimate."""
+    rows = {}
+    for name, (im1, im2, ut, vt, sel) in warps_pairs(size=size, data=data).items():
+        row = {}
+        for m in methods:
+            for label, kw in WARP_METHODS.items():
+                f, t = _cpu(im1, im2, method=m, **kw)
+                row[f"{m}, {label}"] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t,
+                                           steps=len(f.info["steps"]))
+        rows[name] = row
+        print(name, {k: round(v["epe"], 4) for k, v in row.items()}, flush=True)
+    return rows
+
+
+def warps_markdown(rows: dict) -> str:
+    labels = list(WARP_METHODS)
+    methods = list(dict.fromkeys(k.rsplit(", ", 1)[0] for r in rows.values() for k in r))
+    head = "| pair |" + "".join(f" {m}: {labels[0]} / {labels[1]} (px) | CPU ratio | warps |"
+                               for m in methods)
+    out = ["Mean endpoint error, default (`warps=\"auto\"`) / one warp per scale-space step; "
+           "CPU time ratio auto / 1; warps in the auto estimate (25 with one warp per step).",
+           "", head, "|---" * (1 + 3 * len(methods)) + "|"]
+    for name, r in rows.items():
+        cells = []
+        for m in methods:
+            a, b = r[f"{m}, {labels[0]}"], r[f"{m}, {labels[1]}"]
+            cells.append(f" {a['epe']:.4f} / {b['epe']:.4f} | {a['seconds'] / b['seconds']:.2f} | "
+                         f"{a['steps']} |")
+        out.append(f"| {name} |" + "".join(cells))
+    return "\n".join(out + [""])
+
+
 MARK_AUTO = "robustness-auto"
 #: the λ sweep the automatic choice is compared with (contains the default 5·10⁻³)
 AUTO_SWEEP = (1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 1e-1)
@@ -653,6 +737,10 @@ if __name__ == "__main__":
                 print(nz, label, {k: v for k, v in r.items() if k != "error"})
         fig.colorbar(im, ax=axes, shrink=0.6, label="endpoint error (px)")
         fig.savefig(doc.parent / "figures" / "robustness_floor.png", dpi=80)
+    elif sys.argv[1:] == ["warps"]:
+        result = warps_comparison()
+        write_section(doc, MARK_WARPS, warps_markdown(result))
+        print(warps_markdown(result))
     elif sys.argv[1:] == ["masks"]:
         result = run_masks()
         write_section(doc, MARK_MASKS, masks_markdown(result))

@@ -5,6 +5,7 @@ import pytest
 
 import femflow as ff
 from femflow import flows, metrics
+from femflow.estimators.coarse_to_fine import FINEST_WARP_TOL
 from femflow.imaging import synthetic
 
 
@@ -121,7 +122,9 @@ def test_info_records_solver_and_options():
     f = ff.estimate(p.im1, p.im2, scale_space=3)
     assert f.info["method"] == "horn-schunck"
     assert f.info["options"]["scale_space"] == 3
-    assert len(f.info["steps"]) == f.info["levels"] * 3
+    # warps="auto" (default): every (level, scale-space step) once, re-warped while it moves
+    assert len({(s["level"], s["cutoff"]) for s in f.info["steps"]}) == f.info["levels"] * 3
+    assert f.info["warps"] == "auto" and len(f.info["steps"]) <= f.info["levels"] * 3 * 5
     assert all(s["iterations"] >= 0 and "residual" in s for s in f.info["steps"])
     assert f.info["converged"] and not f.info["warnings"]
 
@@ -180,13 +183,13 @@ def test_auto_warps_settle_the_linearisation():
     lo = flows.LambOseen(center=(63.5, 63.5), circulation=700.0, core_radius=10.0)
     p = synthetic.make_pair((128, 128), lo, ppp=0.06, seed=2)
     m = _interior(p.u.shape, 8)
-    f1 = ff.estimate(p.im1, p.im2, scale_space=0, max_displacement=14)
+    f1 = ff.estimate(p.im1, p.im2, scale_space=0, max_displacement=14, warps=1)
     fa = ff.estimate(p.im1, p.im2, scale_space=0, max_displacement=14, warps="auto")
     e1 = np.hypot(f1.u - p.u, f1.v - p.v)[m].mean()
     ea = np.hypot(fa.u - p.u, fa.v - p.v)[m].mean()
     assert ea < 0.9 * e1, (e1, ea)  # measured 0.101 -> 0.085 px
     last = [s for s in fa.info["steps"] if s["level"] == 0][-1]
-    assert last["change"] < 0.01 and len(fa.info["steps"]) > fa.info["levels"]
+    assert last["change"] < FINEST_WARP_TOL and len(fa.info["steps"]) > fa.info["levels"]
     with pytest.raises(ValueError, match="auto"):
         ff.estimate(p.im1, p.im2, warps="many")
 
@@ -200,9 +203,9 @@ def test_quenot_variant_r_needs_auto_warps():
     except datasets.DataUnavailable as exc:
         pytest.skip(str(exc))
     kw = dict(scale_space=0, max_displacement=14, backwarp=False, mask=None)
-    f1 = ff.estimate(pair.im1, pair.im2, normalise=None, **kw)  # the thesis' raw gray values
+    f1 = ff.estimate(pair.im1, pair.im2, normalise=None, warps=1, **kw)  # thesis' gray values
     fa = ff.estimate(pair.im1, pair.im2, warps="auto", normalise=None, **kw)
-    fn = ff.estimate(pair.im1, pair.im2, **kw)  # femflow's default contrast normalisation
+    fn = ff.estimate(pair.im1, pair.im2, warps=1, **kw)  # femflow's contrast normalisation
     e1 = metrics.summary(f1.u, f1.v, pair.u, pair.v, mask=pair.mask)["endpoint_mean"]
     ea = metrics.summary(fa.u, fa.v, pair.u, pair.v, mask=pair.mask)["endpoint_mean"]
     en = metrics.summary(fn.u, fn.v, pair.u, pair.v, mask=pair.mask)["endpoint_mean"]

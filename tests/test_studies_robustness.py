@@ -59,3 +59,29 @@ def test_noise_heldout_small():
     assert rows["shear layer, 10 % noise"]["femflow default"]["epe"] < 0.8 * \
         rows["shear layer, 10 % noise"]["default, noise_weight=False"]["epe"], rows
     assert "Held-out noisy pairs" in robustness.noise_markdown(rows)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_adaptive_warps_default_catches_a_coarse_level_miss():
+    """The displacement sweep's 16-px pair (seed 1004): one warp per step left a coarse level
+    unconverged (0.153 px); the default warps="auto" re-warps it (0.107 px), at a few extra
+    coarse-level warps on a small-motion pair."""
+    import femflow as ff
+    from femflow.imaging import synthetic as syn
+
+    p = syn.make_pair((256, 256), robustness.vortex_drift(256, 16), ppp=0.05, diameter=3.0,
+                      diameter_std=0.5, noise=2.0, seed=1004)
+    sel = robustness.interior(p.u.shape, 24)
+    auto, one = ff.estimate(p.im1, p.im2), ff.estimate(p.im1, p.im2, warps=1)
+    e_auto = robustness._epe(auto.u, auto.v, p.u, p.v, sel)
+    e_one = robustness._epe(one.u, one.v, p.u, p.v, sel)
+    assert e_auto < 0.8 * e_one and e_auto < 0.13, (e_auto, e_one)
+    assert auto.info["warps"] == "auto" and one.info["warps"] == 1
+    small = syn.make_pair((128, 128), robustness.vortex_drift(128, 2), ppp=0.05, diameter=3.0,
+                          diameter_std=0.5, noise=2.0, seed=1001)
+    f = ff.estimate(small.im1, small.im2)
+    steps = f.info["steps"]
+    fine = [s for s in steps if s["level"] == 0]
+    # the extra warps sit on the coarse levels: at most one extra on the finest
+    assert len(fine) <= 6 and len(steps) <= 1.4 * f.info["levels"] * 5, [
+        (s["level"], s["warp"], s["change"]) for s in steps]

@@ -61,6 +61,14 @@ DEFAULT_NORMALISE = 4.0
 DEPTH_MARGIN = 1.5
 #: warp cap per scale-space step with ``warps="auto"``
 MAX_AUTO_WARPS = 5
+#: ``warps="auto"`` stops a step's warps once the mean change of the field is below this
+#: (px of the level) on the coarser levels, which decide whether a large motion is caught
+#: and where a warp costs ¼ⁿ of a finest-level one ...
+AUTO_WARP_TOL = 0.03
+#: ... and below this on the finest level, where the prolongated field is within a
+#: fraction of a pixel and every scale-space step re-linearises anyway (measured:
+#: docs/robustness.md, "Adaptive warps")
+FINEST_WARP_TOL = 0.05
 #: Q₀ of the noise weight of the finest data term (:func:`noise_level`; chosen on vortex/rotation
 #: pairs with seeds 7000+ that no table uses: Q₀ = λ₀ = 5·10⁻³ leaves every benchmark pair with
 #: truth whose best λ is ≤ 5·10⁻³ untouched, Q followed the best λ of a sweep on the others)
@@ -257,7 +265,7 @@ def coarse_to_fine(
     max_displacement: float | None = None,
     scale_space: int = 5,
     warps: int | str = 1,
-    warp_tol: float = 0.01,
+    warp_tol: float | None = None,
     mask: np.ndarray | None = None,
     backwarp: bool = True,
     order: int = 3,
@@ -291,8 +299,10 @@ def coarse_to_fine(
         of the field over the data support falls below ``warp_tol``: needed
         without scale space (variant R) and with strong regularisation, where
         one linearisation per step leaves large motions under-estimated.
-    warp_tol : float
-        Stopping tolerance of ``warps="auto"`` in px of the current level.
+    warp_tol : float, optional
+        Stopping tolerance of ``warps="auto"`` in px of the current level;
+        ``None``: :data:`AUTO_WARP_TOL` on the coarser levels and
+        :data:`FINEST_WARP_TOL` on the finest.
     mask : (H, W) bool, optional
         True = fluid.  Bodies (False) carry no data term, are reduced and
         normalised apart from the fluid, and are handed to the method per
@@ -350,6 +360,8 @@ def coarse_to_fine(
     if not adaptive and (not isinstance(warps, (int, np.integer)) or warps < 1):
         raise ValueError(f"warps must be a positive integer or 'auto', got {warps!r}")
     max_warps = MAX_AUTO_WARPS if adaptive else int(warps)
+    if warp_tol is not None and not warp_tol > 0:
+        raise ValueError(f"warp_tol must be a positive number of px, got {warp_tol!r}")
     cutoffs = filters.scale_space_cutoffs(scale_space) if scale_space else np.array([math.pi])
 
     t0 = time.perf_counter()
@@ -419,7 +431,8 @@ def coarse_to_fine(
                 done += 1
                 if progress is not None:
                     progress(done, total)
-                if adaptive and change < warp_tol:
+                tol = warp_tol or (FINEST_WARP_TOL if level == 0 else AUTO_WARP_TOL)
+                if adaptive and change < tol:
                     done += max_warps - 1 - k
                     break
     t_est = time.perf_counter() - t0

@@ -248,7 +248,7 @@ def estimate(
     levels: int | None = None,
     scale_space: int = 5,
     max_displacement: float | None = None,
-    warps: int | str = 1,
+    warps: int | str = "auto",
     backwarp: bool = True,
     interpolation_order: int = 3,
     rtol: float = 1e-3,
@@ -291,8 +291,12 @@ def estimate(
     max_displacement : float or None
         Hint for the automatic depth (px, default 16).
     warps : int or "auto"
-        Re-linearisations per scale-space step; ``"auto"`` repeats until the
-        field settles (recommended with ``scale_space=0`` or large λ).
+        Re-linearisations per scale-space step.  ``"auto"`` (default) repeats
+        a step's linearisation (at most 5 times) until the mean change of the
+        field is below 0.03 px of the level (0.05 px on the finest): large
+        motions converge on the coarse levels, small ones cost one or two
+        extra coarse warps (docs/robustness.md, "Adaptive warps").  An integer
+        is a fixed count (``1``: the thesis' setting and earlier default).
     backwarp : bool
         Move the midpoint field to the frame-1 grid (§4.1.2).
     interpolation_order : int
