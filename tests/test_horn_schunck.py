@@ -271,3 +271,11 @@ def test_noise_weight_leaves_clean_pairs_alone():
     assert f.info["noise"]["nu"] < 0.02 and f.info["noise"]["weight"] == 1.0
     np.testing.assert_array_equal(f.u, f0.u)
     np.testing.assert_array_equal(f.v, f0.v)
+
+
+def test_warp_tol_must_be_positive():
+    from femflow.estimators.coarse_to_fine import coarse_to_fine
+
+    im = np.random.default_rng(0).random((32, 32))
+    with pytest.raises(ValueError, match="warp_tol"):
+        coarse_to_fine(im, im, lambda lin, state, cache: (state, {}), warps="auto", warp_tol=0.0)
