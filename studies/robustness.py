@@ -119,12 +119,13 @@ def _epe(u, v, ut, vt, sel) -> float:
     return float(np.hypot(u - ut, v - vt)[sel].mean())
 
 
-def _estimate(im1, im2, **kw):
-    t0 = time.perf_counter()
+def _estimate(im1, im2, clock=time.perf_counter, **kw):
+    """``(flow, seconds)`` of one estimate (``clock``: wall by default, or CPU time)."""
+    t0 = clock()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         f = ff.estimate(im1, im2, **kw)
-    return f, time.perf_counter() - t0
+    return f, clock() - t0
 
 
 def _openpiv(im1, im2):
@@ -525,14 +526,6 @@ MARK_WARPS = "robustness-warps"
 WARP_METHODS = {"warps=\"auto\" (default)": dict(), "warps=1": dict(warps=1)}
 
 
-def _cpu(im1, im2, **kw):
-    t0 = time.process_time()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        f = ff.estimate(im1, im2, **kw)
-    return f, time.process_time() - t0
-
-
 def warps_pairs(*, size: int = 256, data: bool = True) -> dict:
     """Pairs of the adaptive-warps section: name -> (im1, im2, u, v, selection)."""
     from femflow import datasets
@@ -577,7 +570,7 @@ def warps_comparison(*, size: int = 256, data: bool = True,
         row = {}
         for m in methods:
             for label, kw in WARP_METHODS.items():
-                f, t = _cpu(im1, im2, method=m, **kw)
+                f, t = _estimate(im1, im2, clock=time.process_time, method=m, **kw)
                 row[f"{m}, {label}"] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t,
                                            steps=len(f.info["steps"]))
         rows[name] = row
@@ -597,7 +590,8 @@ def warps_markdown(rows: dict) -> str:
         cells = []
         for m in methods:
             a, b = r[f"{m}, {labels[0]}"], r[f"{m}, {labels[1]}"]
-            cells.append(f" {a['epe']:.4f} / {b['epe']:.4f} | {a['seconds'] / b['seconds']:.2f} | "
+            ratio = a["seconds"] / b["seconds"] if b["seconds"] > 0 else float("nan")
+            cells.append(f" {a['epe']:.4f} / {b['epe']:.4f} | {ratio:.2f} | "
                          f"{a['steps']} |")
         out.append(f"| {name} |" + "".join(cells))
     return "\n".join(out + [""])

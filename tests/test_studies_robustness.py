@@ -85,3 +85,15 @@ def test_adaptive_warps_default_catches_a_coarse_level_miss():
     # the extra warps sit on the coarse levels: at most one extra on the finest
     assert len(fine) <= 6 and len(steps) <= 1.4 * f.info["levels"] * 5, [
         (s["level"], s["warp"], s["change"]) for s in steps]
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_warps_comparison_small():
+    rows = robustness.warps_comparison(size=96, data=False, methods=("horn-schunck",))
+    assert len(rows) == 10
+    for r in rows.values():
+        a, b = r['horn-schunck, warps="auto" (default)'], r["horn-schunck, warps=1"]
+        assert b["steps"] <= a["steps"] <= 5 * b["steps"], r
+        assert np.isfinite(a["epe"]) and np.isfinite(b["epe"]), r
+    text = robustness.warps_markdown(rows)
+    assert "CPU ratio" in text and text.count("\n| ") == 11
