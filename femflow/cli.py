@@ -54,6 +54,19 @@ def _ints(text: str) -> tuple[int, ...]:
             f"expected comma-separated integers, got {text!r}") from exc
 
 
+def _warps(text: str) -> int | str:
+    if text == "auto":
+        return text
+    try:
+        n = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"--warps takes a positive integer or 'auto', got {text!r}") from exc
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--warps takes a positive integer or 'auto', got {n}")
+    return n
+
+
 def _progress_bar(quiet: bool):
     """A tqdm bar as ``progress(done, total)`` callback (None when quiet)."""
     if quiet:
@@ -357,7 +370,9 @@ def _add_method_options(e) -> None:
     e.add_argument("--scale-space", type=int, dest="scale_space", help="scale-space steps")
     e.add_argument("--max-displacement", type=float, dest="max_displacement",
                    help="upper bound of the displacement in px (sets the pyramid depth)")
-    e.add_argument("--warps", type=int, help="warps per scale-space step")
+    e.add_argument("--warps", type=_warps,
+                   help="warps per scale-space step: an integer, or 'auto' (the default of "
+                        "horn-schunck, div-curl and second-order: re-warp while the field moves)")
     e.add_argument("--window", type=_ints, help="cross-correlation windows, e.g. 64,32,16")
     e.add_argument("--overlap", type=_ints, help="cross-correlation overlaps, e.g. 32,16,8")
     e.add_argument("--peak-fit", dest="peak_fit", choices=("gaussian", "parabolic", "centroid"),

@@ -165,3 +165,18 @@ def test_cli_smoothness_auto_and_bad_values(tmp_path):
     assert isinstance(lam, float) and 1e-3 <= lam <= 0.2, lam
     with pytest.raises(SystemExit):
         cli.main(["estimate", a, b, "-o", str(out), "--smoothness", "lots"])
+
+
+def test_cli_warps_auto_integer_and_bad_values(tmp_path):
+    """``--warps auto`` and ``--warps 2`` reach the driver (recorded in the file's info);
+    zero or a word other than 'auto' is refused by the parser."""
+    pair = tmp_path / "pair"
+    assert cli.main(["synth", "--flow", "uniform", "--size", "64", "--out", str(pair)]) == 0
+    a, b = str(pair / "frame1.tif"), str(pair / "frame2.tif")
+    out = tmp_path / "r.npz"
+    for arg, want in (("auto", "auto"), ("2", 2)):
+        assert cli.main(["estimate", a, b, "-o", str(out), "--warps", arg, "-q"]) == 0
+        assert io.load_flow(out).info["warps"] == want
+    for bad in ("0", "many"):
+        with pytest.raises(SystemExit):
+            cli.main(["estimate", a, b, "-o", str(out), "--warps", bad])
