@@ -5,7 +5,7 @@ import pytest
 
 import femflow as ff
 from femflow import flows, metrics
-from femflow.estimators.coarse_to_fine import FINEST_WARP_TOL
+from femflow.estimators.coarse_to_fine import AUTO_WARP_TOL
 from femflow.imaging import synthetic
 
 
@@ -189,7 +189,7 @@ def test_auto_warps_settle_the_linearisation():
     ea = np.hypot(fa.u - p.u, fa.v - p.v)[m].mean()
     assert ea < 0.9 * e1, (e1, ea)  # measured 0.101 -> 0.085 px
     last = [s for s in fa.info["steps"] if s["level"] == 0][-1]
-    assert last["change"] < FINEST_WARP_TOL and len(fa.info["steps"]) > fa.info["levels"]
+    assert last["change"] < AUTO_WARP_TOL and len(fa.info["steps"]) > fa.info["levels"]
     with pytest.raises(ValueError, match="auto"):
         ff.estimate(p.im1, p.im2, warps="many")
 

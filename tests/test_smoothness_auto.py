@@ -58,9 +58,7 @@ def test_auto_close_to_best_of_sweep(noise):
 
 def test_auto_smooths_noisy_pairs_more():
     lam = [_run(_pair(n), "auto").info["smoothness"] for n in (0.0, 20.0)]
-    # measured 0.0100 / 0.0136 with adaptive warps (the default); with warps=1 the clean pair
-    # chose 0.0016 (0.072 px against 0.060 px now), hence the wider gap there
-    assert lam[1] > 1.25 * lam[0], lam
+    assert lam[1] > 1.5 * lam[0], lam
 
 
 def test_fixed_smoothness_reported_and_bad_values_refused():

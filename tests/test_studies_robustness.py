@@ -65,7 +65,7 @@ def test_noise_heldout_small():
 def test_adaptive_warps_default_catches_a_coarse_level_miss():
     """The displacement sweep's 16-px pair (seed 1004): one warp per step left a coarse level
     unconverged (0.153 px); the default warps="auto" re-warps it (0.107 px), at a few extra
-    coarse-level warps on a small-motion pair."""
+    coarse-level warps on a small-motion pair and none on its finest level."""
     import femflow as ff
     from femflow.imaging import synthetic as syn
 
@@ -82,8 +82,8 @@ def test_adaptive_warps_default_catches_a_coarse_level_miss():
     f = ff.estimate(small.im1, small.im2)
     steps = f.info["steps"]
     fine = [s for s in steps if s["level"] == 0]
-    # the extra warps sit on the coarse levels: at most one extra on the finest
-    assert len(fine) <= 6 and len(steps) <= 1.4 * f.info["levels"] * 5, [
+    # the extra warps sit on the coarse levels: one warp per scale-space step on the finest
+    assert len(fine) == 5 and len(steps) <= 1.4 * f.info["levels"] * 5, [
         (s["level"], s["warp"], s["change"]) for s in steps]
 
 

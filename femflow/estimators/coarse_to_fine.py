@@ -62,13 +62,13 @@ DEPTH_MARGIN = 1.5
 #: warp cap per scale-space step with ``warps="auto"``
 MAX_AUTO_WARPS = 5
 #: ``warps="auto"`` stops a step's warps once the mean change of the field is below this
-#: (px of the level) on the coarser levels, which decide whether a large motion is caught
-#: and where a warp costs ¼ⁿ of a finest-level one ...
+#: (px of the level).  With scale space, only the coarser levels re-warp: they decide
+#: whether a large motion is caught and a warp there costs ¼ⁿ of a finest-level one; on
+#: the finest level the field is within a fraction of a pixel and its scale-space steps
+#: are the re-linearisations (re-warping there too moved real recordings away from
+#: correlation, PIV Challenge 2003 A median 0.398 → 0.455 px, for no gain on the
+#: synthetic pairs: docs/robustness.md, "Adaptive warps")
 AUTO_WARP_TOL = 0.03
-#: ... and below this on the finest level, where the prolongated field is within a
-#: fraction of a pixel and every scale-space step re-linearises anyway (measured:
-#: docs/robustness.md, "Adaptive warps")
-FINEST_WARP_TOL = 0.05
 #: Q₀ of the noise weight of the finest data term (:func:`noise_level`; chosen on vortex/rotation
 #: pairs with seeds 7000+ that no table uses: Q₀ = λ₀ = 5·10⁻³ leaves every benchmark pair with
 #: truth whose best λ is ≤ 5·10⁻³ untouched, Q followed the best λ of a sweep on the others)
@@ -300,9 +300,9 @@ def coarse_to_fine(
         without scale space (variant R) and with strong regularisation, where
         one linearisation per step leaves large motions under-estimated.
     warp_tol : float, optional
-        Stopping tolerance of ``warps="auto"`` in px of the current level;
-        ``None``: :data:`AUTO_WARP_TOL` on the coarser levels and
-        :data:`FINEST_WARP_TOL` on the finest.
+        Stopping tolerance of ``warps="auto"`` in px of the current level
+        (``None``: :data:`AUTO_WARP_TOL`).  With scale-space steps the finest
+        level keeps one warp per step; without (variant R) it re-warps too.
     mask : (H, W) bool, optional
         True = fluid.  Bodies (False) carry no data term, are reduced and
         normalised apart from the fluid, and are handed to the method per
@@ -431,8 +431,8 @@ def coarse_to_fine(
                 done += 1
                 if progress is not None:
                     progress(done, total)
-                tol = warp_tol or (FINEST_WARP_TOL if level == 0 else AUTO_WARP_TOL)
-                if adaptive and change < tol:
+                settle = level > 0 or len(cutoffs) == 1  # re-warp here (see AUTO_WARP_TOL)
+                if adaptive and (not settle or change < (warp_tol or AUTO_WARP_TOL)):
                     done += max_warps - 1 - k
                     break
     t_est = time.perf_counter() - t0

@@ -292,11 +292,13 @@ def estimate(
         Hint for the automatic depth (px, default 16).
     warps : int or "auto"
         Re-linearisations per scale-space step.  ``"auto"`` (default) repeats
-        a step's linearisation (at most 5 times) until the mean change of the
-        field is below 0.03 px of the level (0.05 px on the finest): large
-        motions converge on the coarse levels, small ones cost one or two
-        extra coarse warps (docs/robustness.md, "Adaptive warps").  An integer
-        is a fixed count (``1``: the thesis' setting and earlier default).
+        a step's linearisation on the coarser levels (at most 5 times) until
+        the mean change of the field is below 0.03 px of the level; the
+        finest level's scale-space steps are its re-linearisations (without
+        scale space it re-warps too).  Large motions converge on the coarse
+        levels, small ones cost a few extra coarse warps (docs/robustness.md,
+        "Adaptive warps").  An integer is a fixed count per step everywhere
+        (``1``: the thesis' setting and the earlier default).
     backwarp : bool
         Move the midpoint field to the frame-1 grid (§4.1.2).
     interpolation_order : int
