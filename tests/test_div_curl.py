@@ -339,6 +339,16 @@ def test_second_order_default_tolerances_keep_the_accuracy():
         assert f.info["converged"]
     assert errs["tight"] < 0.05, errs  # measured 0.038 px (H&S 0.052) at a mean speed 0.34 px
     assert errs["default"] < 1.03 * errs["tight"], errs
+    # where the tolerances apply: coarse_rtol on every linearisation but the finest level's
+    # unfiltered one, rtol there
+    f = ff.estimate(pair.im1, pair.im2, method="second-order", **kw, rtol=1e-4,
+                    coarse_rtol=0.05)
+    last = f.info["steps"][-1]
+    assert last["level"] == 0 and last["cutoff"] == pytest.approx(np.pi)
+    assert last["residual"] <= 1e-4
+    assert all(s["residual"] <= 0.05 for s in f.info["steps"])
+    filtered = [s for s in f.info["steps"] if s["level"] == 0 and s["cutoff"] < np.pi - 1e-9]
+    assert filtered and all(s["residual"] > 1e-3 for s in filtered), filtered  # measured 0.050
 
 
 @pytest.mark.parametrize("alpha, beta, eps", [(0.5, 2e-3, 0.0), (5e-3, 5e-3, 0.0),

@@ -42,6 +42,7 @@ on femflow's own turbulent pair (docs/turbulence.md gives the sweep).
 from __future__ import annotations
 
 import logging
+import math
 import warnings
 from dataclasses import dataclass, replace
 
@@ -443,7 +444,8 @@ class SecondOrderSolver:
     rtol, maxiter : float, int
         CG tolerance and iteration cap of each sub-solve (finest pyramid level).
     coarse_rtol : float or None
-        CG tolerance on the coarser pyramid levels (None = ``rtol``).
+        CG tolerance on the coarser pyramid levels and on the finest level's
+        filtered scale-space steps (None = ``rtol``).
     scheme : {"alternating", "coupled"}
         ``"alternating"``: the thesis' block minimisation (ξ, ω)-step / u-step.
         ``"coupled"``: CG on the joint SPD system in (u, ξ, ω) (E is jointly
@@ -485,7 +487,10 @@ class SecondOrderSolver:
         return parts
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
-        if lin.level > 0 and self.coarse_rtol is not None and self.coarse_rtol != self.rtol:
+        # only the finest level's unfiltered linearisation is the result; every earlier one
+        # (coarser levels, the finest level's filtered scale-space steps) starts the next
+        if (self.coarse_rtol is not None and self.coarse_rtol != self.rtol
+                and (lin.level > 0 or lin.cutoff < math.pi - 1e-9)):
             return replace(self, rtol=self.coarse_rtol)._step(lin, state, cache)
         return self._step(lin, state, cache)
 
@@ -900,8 +905,13 @@ def estimate_second_order(
         or lower on the VSJ-like pairs (two seeds), at 39 % less CPU time; 3·10⁻³
         was itself within 0.3 % of 10⁻⁶ (docs/speed.md, "Second order").
     coarse_rtol : float or None
-        CG tolerance on the coarser pyramid levels, whose field only starts the
-        next level (None = ``rtol``).
+        CG tolerance on the coarser pyramid levels and on the finest level's
+        filtered scale-space steps, whose field only starts the next
+        linearisation (None = ``rtol``).  Before, the finest level's filtered
+        steps used ``rtol``: loosening them saved 10–28 % of the time and
+        lowered the error on 11 of 13 pairs with truth (FLUID DNS 0.0749 →
+        0.0746 px, Cai et al. uniform 0.057 → 0.051), +4.8 % on Quénot perfect
+        1 → 2 (docs/speed.md, "Second order to 2× H&S").
     preconditioner : {"grid", "amg"}
         Preconditioner of the coupled scheme (:class:`SecondOrderSolver`).
     noise_weight : bool
