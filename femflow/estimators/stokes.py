@@ -1086,7 +1086,7 @@ def estimate(
     levels: int | None = None,
     scale_space: int = 5,
     max_displacement: float | None = None,
-    warps: int | str = 1,
+    warps: int | str = "auto",
     backwarp: bool = True,
     interpolation_order: int = 3,
     initial: dict | None = None,
