@@ -444,8 +444,8 @@ class SecondOrderSolver:
     rtol, maxiter : float, int
         CG tolerance and iteration cap of each sub-solve (finest pyramid level).
     coarse_rtol : float or None
-        CG tolerance on the coarser pyramid levels and on the finest level's
-        filtered scale-space steps (None = ``rtol``).
+        CG tolerance on the coarser pyramid levels and, for the coupled scheme,
+        on the finest level's filtered scale-space steps (None = ``rtol``).
     scheme : {"alternating", "coupled"}
         ``"alternating"``: the thesis' block minimisation (ξ, ω)-step / u-step.
         ``"coupled"``: CG on the joint SPD system in (u, ξ, ω) (E is jointly
@@ -488,9 +488,13 @@ class SecondOrderSolver:
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         # only the finest level's unfiltered linearisation is the result; every earlier one
-        # (coarser levels, the finest level's filtered scale-space steps) starts the next
+        # (coarser levels, and for the coupled scheme the finest level's filtered scale-space
+        # steps) starts the next.  The alternating scheme's sub-solves do not converge the
+        # joint system per linearisation, and loosening its filtered steps cost it 18–20 %
+        # (FLUID DNS 0.0915 → 0.1087 px), so it keeps rtol there.
+        filtered = self.scheme == "coupled" and lin.cutoff < math.pi - 1e-9
         if (self.coarse_rtol is not None and self.coarse_rtol != self.rtol
-                and (lin.level > 0 or lin.cutoff < math.pi - 1e-9)):
+                and (lin.level > 0 or filtered)):
             return replace(self, rtol=self.coarse_rtol)._step(lin, state, cache)
         return self._step(lin, state, cache)
 
@@ -905,9 +909,9 @@ def estimate_second_order(
         or lower on the VSJ-like pairs (two seeds), at 39 % less CPU time; 3·10⁻³
         was itself within 0.3 % of 10⁻⁶ (docs/speed.md, "Second order").
     coarse_rtol : float or None
-        CG tolerance on the coarser pyramid levels and on the finest level's
-        filtered scale-space steps, whose field only starts the next
-        linearisation (None = ``rtol``).  Before, the finest level's filtered
+        CG tolerance on the coarser pyramid levels and (coupled scheme) on the
+        finest level's filtered scale-space steps, whose field only starts the
+        next linearisation (None = ``rtol``).  Before, the finest level's filtered
         steps used ``rtol``: loosening them saved 10–28 % of the time and
         lowered the error on 11 of 13 pairs with truth (FLUID DNS 0.0749 →
         0.0746 px, Cai et al. uniform 0.057 → 0.051), +4.8 % on Quénot perfect
