@@ -13,7 +13,6 @@ from skfem import asm, condense
 from femflow.fem import forms, grid, meshes, solvers, spaces
 
 
-
 @pytest.fixture(scope="module")
 def grid_system():
     ops = grid.grid_operators((48, 48))

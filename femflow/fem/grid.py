@@ -19,8 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["nested_dissection", "velocity_dof_coordinates", "taylor_hood_order", "check_grid", "to_nodes", "to_grid", "GridOperators",
-           "grid_operators", "line_operators", "grid_aggregates", "grid_stiffness", "lumped_mass", "odd_shape", "pad_to",
+__all__ = ["nested_dissection", "velocity_dof_coordinates", "taylor_hood_order", "check_grid",
+           "to_nodes", "to_grid", "GridOperators", "grid_operators", "line_operators",
+           "grid_aggregates", "grid_stiffness", "lumped_mass", "odd_shape", "pad_to",
            "taylor_hood_pixel_dofs", "q1_to_pixels_matrix"]
 
 

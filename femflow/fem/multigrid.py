@@ -57,8 +57,8 @@ import scipy.sparse.linalg as spla
 from . import grid as fgrid
 from . import solvers
 
-__all__ = ["GridMultigrid", "block_diagonal", "grid_hierarchy", "GridHierarchy", "Q1Stencil", "DEFAULT_MAX_COARSE",
-           "cell_stiffness", "masked_grid_hierarchy", "MaskedGridHierarchy"]
+__all__ = ["GridMultigrid", "block_diagonal", "grid_hierarchy", "GridHierarchy", "Q1Stencil",
+           "DEFAULT_MAX_COARSE", "cell_stiffness", "masked_grid_hierarchy", "MaskedGridHierarchy"]
 
 log = logging.getLogger(__name__)
 
