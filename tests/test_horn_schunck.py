@@ -279,3 +279,20 @@ def test_warp_tol_must_be_positive():
     im = np.random.default_rng(0).random((32, 32))
     with pytest.raises(ValueError, match="warp_tol"):
         coarse_to_fine(im, im, lambda lin, state, cache: (state, {}), warps="auto", warp_tol=0.0)
+
+
+def test_adaptive_warps_keep_the_memory_of_one_warp():
+    """warps="auto" does not re-warp the finest level, so its splines are freed before the
+    solve as with warps=1 (measured with tracemalloc at 256²: 25.4 MiB both; 28 MiB when
+    they were kept, +200 MiB of peak RSS at 2048²)."""
+    import tracemalloc
+
+    p = synthetic.make_pair((192, 192), flows.Uniform(2.3, -1.4), ppp=0.05, seed=3)
+    ff.estimate(p.im1, p.im2, scale_space=3)  # warm-up: caches filled outside the measurement
+    peaks = {}
+    for w in (1, "auto"):
+        tracemalloc.start()
+        ff.estimate(p.im1, p.im2, scale_space=3, warps=w)
+        peaks[w] = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    assert peaks["auto"] <= 1.02 * peaks[1], peaks

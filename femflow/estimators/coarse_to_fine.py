@@ -411,8 +411,12 @@ def coarse_to_fine(
                     if noise is None:
                         noise = noise_level(lin)
                     lin = _weighted(lin, noise["weight"])
-                if k == max_warps - 1:
-                    d1 = d2 = None  # last warp of the step: free the splines before the solve
+                # with warps="auto" the finest level (with scale space) does not re-warp
+                settle = level > 0 or len(cutoffs) == 1  # (see AUTO_WARP_TOL)
+                if k == max_warps - 1 or (adaptive and not settle):
+                    # last warp of the step: free the splines before the solve (memory: six
+                    # full-size coefficient arrays, 200 MiB at 2048²)
+                    d1 = d2 = None
                 ts = time.perf_counter()
                 # one BLAS thread for the whole step: after a single-threaded CG loop the
                 # next BLAS call (a multigrid's small dense coarse factor) made OpenBLAS
@@ -431,7 +435,6 @@ def coarse_to_fine(
                 done += 1
                 if progress is not None:
                     progress(done, total)
-                settle = level > 0 or len(cutoffs) == 1  # re-warp here (see AUTO_WARP_TOL)
                 if adaptive and (not settle or change < (warp_tol or AUTO_WARP_TOL)):
                     done += max_warps - 1 - k
                     break
