@@ -296,3 +296,16 @@ def test_adaptive_warps_keep_the_memory_of_one_warp():
         peaks[w] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
     assert peaks["auto"] <= 1.02 * peaks[1], peaks
+
+
+@pytest.mark.parametrize("warps, per_step", [("auto", 1), (2, 2)])
+def test_progress_counts_steps_or_warps(warps, per_step):
+    """``progress(done, total)``: one call per scale-space step with warps="auto" (however
+    many warps it took), one per warp with a fixed count; monotone, ending at total."""
+    p = synthetic.make_pair((64, 64), flows.Uniform(1.2, -0.4), ppp=0.06, seed=4)
+    calls = []
+    f = ff.estimate(p.im1, p.im2, scale_space=3, warps=warps,
+                    progress=lambda d, t: calls.append((d, t)))
+    total = f.info["levels"] * 3 * per_step
+    assert [d for d, _ in calls] == list(range(1, total + 1))
+    assert {t for _, t in calls} == {total}

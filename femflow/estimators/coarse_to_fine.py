@@ -331,7 +331,8 @@ def coarse_to_fine(
         second order and Optical Stokes Flow turn it on (vorticity transport's
         tests failed with it).
     progress : callable, optional
-        ``progress(done, total)`` after every step (for the CLI's bar).
+        ``progress(done, total)`` after every warp (fixed ``warps``) or every
+        scale-space step (``warps="auto"``), for the CLI's bar.
     """
     shape = im1.shape
     measured = None
@@ -378,7 +379,8 @@ def coarse_to_fine(
     state = _initial_state(initial, pyr1[-1].shape, levels)
     noise = None  # noise_level of the finest unfiltered linearisation (noise_weight)
     steps = []
-    total = levels * len(cutoffs) * max_warps
+    # progress counts warps when their number is fixed, scale-space steps with warps="auto"
+    total = levels * len(cutoffs) * (1 if adaptive else max_warps)
     done = 0
     for level in range(levels - 1, -1, -1):
         f1, f2 = pyr1[level], pyr2[level]
@@ -432,12 +434,16 @@ def coarse_to_fine(
                              change=change)
                 steps.append(sinfo)
                 del lin  # not alive while the next step warps (memory)
+                if not adaptive:
+                    done += 1
+                    if progress is not None:
+                        progress(done, total)
+                elif not settle or change < (warp_tol or AUTO_WARP_TOL):
+                    break
+            if adaptive:
                 done += 1
                 if progress is not None:
                     progress(done, total)
-                if adaptive and (not settle or change < (warp_tol or AUTO_WARP_TOL)):
-                    done += max_warps - 1 - k
-                    break
     t_est = time.perf_counter() - t0
 
     u_mid, v_mid = state["u"], state["v"]
