@@ -371,8 +371,9 @@ def _add_method_options(e) -> None:
     e.add_argument("--max-displacement", type=float, dest="max_displacement",
                    help="upper bound of the displacement in px (sets the pyramid depth)")
     e.add_argument("--warps", type=_warps,
-                   help="warps per scale-space step: an integer, or 'auto' (the default of "
-                        "horn-schunck, div-curl and second-order: re-warp while the field moves)")
+                   help="warps per scale-space step: an integer, or 'auto' (the default of the "
+                        "dense methods but vorticity: re-warp the coarser levels while the "
+                        "field moves)")
     e.add_argument("--window", type=_ints, help="cross-correlation windows, e.g. 64,32,16")
     e.add_argument("--overlap", type=_ints, help="cross-correlation overlaps, e.g. 32,16,8")
     e.add_argument("--peak-fit", dest="peak_fit", choices=("gaussian", "parabolic", "centroid"),

@@ -81,6 +81,13 @@ def vortex_drift(size: int, max_displacement: float):
     return disp
 
 
+def vortex_pair(size: int, max_displacement: float, seed: int, *, ppp: float = 0.05,
+                noise: float = 2.0):
+    """The sweeps' particle pair of :func:`vortex_drift` (3 ± 0.5 px particles)."""
+    return syn.make_pair((size, size), vortex_drift(size, max_displacement), ppp=ppp,
+                         diameter=3.0, diameter_std=0.5, noise=noise, seed=seed)
+
+
 @dataclass(frozen=True)
 class CylinderPotential(flows.analytic.AnalyticFlow):
     """Potential flow past a static cylinder: ``u − i v = U (1 − R²/z²)``, zero inside.
@@ -156,8 +163,7 @@ def evaluate(pair, sel, *, peers: bool = True, methods=None) -> dict:
 def displacement_sweep(*, size=256, displacements=(1, 2, 4, 8, 16, 25), seed=1000, **kw):
     rows = {}
     for k, d in enumerate(displacements):
-        p = syn.make_pair((size, size), vortex_drift(size, d), ppp=0.05, diameter=3.0,
-                          diameter_std=0.5, noise=2.0, seed=seed + k)
+        p = vortex_pair(size, d, seed + k)
         rows[f"{d} px"] = evaluate(p, interior(p.u.shape, 8 + int(d)), **kw)
     return rows
 
@@ -177,8 +183,7 @@ def illumination_sweep(*, size=256, amplitudes=(0.0, 0.1, 0.2, 0.35, 0.5), seed=
 def noise_sweep(*, size=256, noises=(0.0, 5.0, 10.0, 20.0), seed=1200, **kw):
     rows = {}
     for n in noises:
-        p = syn.make_pair((size, size), vortex_drift(size, 6.0), ppp=0.05, diameter=3.0,
-                          diameter_std=0.5, noise=n, seed=seed)
+        p = vortex_pair(size, 6.0, seed, noise=n)
         rows[f"{n:g} %"] = evaluate(p, interior(p.u.shape, 14), **kw)
     return rows
 
@@ -186,8 +191,7 @@ def noise_sweep(*, size=256, noises=(0.0, 5.0, 10.0, 20.0), seed=1200, **kw):
 def seeding_sweep(*, size=256, densities=(0.01, 0.02, 0.05, 0.1), seed=1300, **kw):
     rows = {}
     for d in densities:
-        p = syn.make_pair((size, size), vortex_drift(size, 6.0), ppp=d, diameter=3.0,
-                          diameter_std=0.5, noise=2.0, seed=seed)
+        p = vortex_pair(size, 6.0, seed, ppp=d)
         rows[f"{d:g} ppp"] = evaluate(p, interior(p.u.shape, 14), **kw)
     return rows
 
@@ -275,6 +279,22 @@ MASK_METHODS = {
 }
 
 
+def quenot_pairs(variants):
+    """Quénot cyl10 pairs at one and two frame intervals.
+
+    Yields ``(variant, k, pair, ut, vt, base)``: frames 1 → 1+k, the truth of
+    :func:`quenot_truth` on the frame-1 grid, and the 1 → 2 pair (``base.mask``:
+    the fluid).
+    """
+    from femflow import datasets
+
+    for var in variants:
+        base = datasets.quenot_cylinders(var, frames=(1, 2))
+        for k in (1, 2):
+            ut, vt = quenot_truth(base.u, base.v, k)
+            yield var, k, datasets.quenot_cylinders(var, frames=(1, 1 + k)), ut, vt, base
+
+
 def _mask_rows(im1, im2, fluid, ut, vt, sel, *, peers: bool, methods=None) -> dict:
     methods = MASK_METHODS if methods is None else methods
     out = {}
@@ -300,17 +320,11 @@ def masks_quenot(variants=("perfect", "noise10", "mixed10"), *, peers: bool = Tr
     8-px border.  The coarse-level mask margin was chosen on ``perfect``
     1 → 3; the other variants are held out.
     """
-    from femflow import datasets
-
     rows = {}
-    for var in variants:
-        base = datasets.quenot_cylinders(var, frames=(1, 2))
+    for var, k, p, ut, vt, base in quenot_pairs(variants):
         sel = base.mask & interior(base.mask.shape)
-        for k in (1, 2):
-            p = datasets.quenot_cylinders(var, frames=(1, 1 + k))
-            ut, vt = quenot_truth(base.u, base.v, k)
-            rows[f"{var}, frames 1→{1 + k}"] = _mask_rows(p.im1, p.im2, base.mask, ut, vt, sel,
-                                                      peers=peers)
+        rows[f"{var}, frames 1→{1 + k}"] = _mask_rows(p.im1, p.im2, base.mask, ut, vt, sel,
+                                                  peers=peers)
     return rows
 
 
@@ -466,8 +480,7 @@ def floor_diagnosis(*, size: int = 256, seed: int = 1000) -> dict:
     """
     out = {}
     for noise in (0.0, 2.0):
-        p = syn.make_pair((size, size), vortex_drift(size, 1.0), ppp=0.05, diameter=3.0,
-                          diameter_std=0.5, noise=noise, seed=seed)
+        p = vortex_pair(size, 1.0, seed, noise=noise)
         sel = interior(p.u.shape, 9)
         row = {}
         for label, kw in (("default", {}), ("noise_weight=False", dict(noise_weight=False)),
@@ -533,13 +546,11 @@ def warps_pairs(*, size: int = 256, data: bool = True) -> dict:
 
     pairs = {}
     for k, d in enumerate((1, 2, 4, 8, 16, 25)):  # the displacement sweep's pairs (seeds 1000+)
-        p = syn.make_pair((size, size), vortex_drift(size, d), ppp=0.05, diameter=3.0,
-                          diameter_std=0.5, noise=2.0, seed=1000 + k)
+        p = vortex_pair(size, d, 1000 + k)
         pairs[f"vortex drift {d} px (seed {1000 + k})"] = (p.im1, p.im2, p.u, p.v,
                                                           interior(p.u.shape, 8 + d))
     for seed in (1737, 1738):  # the 16-px pair with seeds no table used
-        p = syn.make_pair((size, size), vortex_drift(size, 16), ppp=0.05, diameter=3.0,
-                          diameter_std=0.5, noise=2.0, seed=seed)
+        p = vortex_pair(size, 16, seed)
         pairs[f"vortex drift 16 px (seed {seed})"] = (p.im1, p.im2, p.u, p.v,
                                                      interior(p.u.shape, 24))
     for seed in (7, 41):
@@ -552,13 +563,9 @@ def warps_pairs(*, size: int = 256, data: bool = True) -> dict:
         for case in ("backstep", "sqg", "cylinder", "uniform"):
             c = datasets.cai2019(case)
             pairs[f"Cai 2019 {case}"] = (c.im1, c.im2, c.u, c.v, interior(c.u.shape))
-        for var in ("perfect", "noise10", "mixed10"):
-            base = datasets.quenot_cylinders(var, frames=(1, 2))
-            sel = base.mask & interior(base.mask.shape)
-            for k in (1, 2):
-                q = datasets.quenot_cylinders(var, frames=(1, 1 + k))
-                ut, vt = quenot_truth(base.u, base.v, k)
-                pairs[f"Quénot cyl10 {var} 1→{1 + k}"] = (q.im1, q.im2, ut, vt, sel)
+        for var, k, q, ut, vt, base in quenot_pairs(("perfect", "noise10", "mixed10")):
+            pairs[f"Quénot cyl10 {var} 1→{1 + k}"] = (q.im1, q.im2, ut, vt,
+                                                      base.mask & interior(base.mask.shape))
     return pairs
 
 
@@ -627,17 +634,14 @@ def auto_synthetic(*, size: int = 256) -> dict:
     rows["turbulence (cemagref-like, seed 1403)"] = _auto_row(t.im1, t.im2, t.u, t.v,
                                                               interior(t.u.shape))
     for n, seed in ((0.0, 1200), (5.0, 1200), (10.0, 1200), (20.0, 1200)):
-        p = syn.make_pair((size, size), vortex_drift(size, 6.0), ppp=0.05, diameter=3.0,
-                          diameter_std=0.5, noise=n, seed=seed)
+        p = vortex_pair(size, 6.0, seed, noise=n)
         rows[f"noise {n:g} %"] = _auto_row(p.im1, p.im2, p.u, p.v, interior(p.u.shape, 14))
     for k, d in enumerate((1, 2, 4, 8, 16, 25)):
-        p = syn.make_pair((size, size), vortex_drift(size, d), ppp=0.05, diameter=3.0,
-                          diameter_std=0.5, noise=2.0, seed=1000 + k)
+        p = vortex_pair(size, d, 1000 + k)
         rows[f"displacement {d} px"] = _auto_row(p.im1, p.im2, p.u, p.v,
                                                  interior(p.u.shape, 8 + int(d)))
     for dens in (0.01, 0.02, 0.05, 0.1):
-        p = syn.make_pair((size, size), vortex_drift(size, 6.0), ppp=dens, diameter=3.0,
-                          diameter_std=0.5, noise=2.0, seed=1300)
+        p = vortex_pair(size, 6.0, 1300, ppp=dens)
         rows[f"seeding {dens:g} ppp"] = _auto_row(p.im1, p.im2, p.u, p.v,
                                                   interior(p.u.shape, 14))
     return rows

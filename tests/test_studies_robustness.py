@@ -67,18 +67,15 @@ def test_adaptive_warps_default_catches_a_coarse_level_miss():
     unconverged (0.153 px); the default warps="auto" re-warps it (0.107 px), at a few extra
     coarse-level warps on a small-motion pair and none on its finest level."""
     import femflow as ff
-    from femflow.imaging import synthetic as syn
 
-    p = syn.make_pair((256, 256), robustness.vortex_drift(256, 16), ppp=0.05, diameter=3.0,
-                      diameter_std=0.5, noise=2.0, seed=1004)
+    p = robustness.vortex_pair(256, 16, 1004)
     sel = robustness.interior(p.u.shape, 24)
     auto, one = ff.estimate(p.im1, p.im2), ff.estimate(p.im1, p.im2, warps=1)
     e_auto = robustness._epe(auto.u, auto.v, p.u, p.v, sel)
     e_one = robustness._epe(one.u, one.v, p.u, p.v, sel)
     assert e_auto < 0.8 * e_one and e_auto < 0.13, (e_auto, e_one)
     assert auto.info["warps"] == "auto" and one.info["warps"] == 1
-    small = syn.make_pair((128, 128), robustness.vortex_drift(128, 2), ppp=0.05, diameter=3.0,
-                          diameter_std=0.5, noise=2.0, seed=1001)
+    small = robustness.vortex_pair(128, 2, 1001)
     f = ff.estimate(small.im1, small.im2)
     steps = f.info["steps"]
     fine = [s for s in steps if s["level"] == 0]

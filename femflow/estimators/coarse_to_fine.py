@@ -122,6 +122,11 @@ class Linearisation:
     def shape(self) -> tuple[int, int]:
         return self.It.shape
 
+    @property
+    def unfiltered(self) -> bool:
+        """The step without scale-space pre-filter (cut-off π): on the finest level, the result."""
+        return self.cutoff >= math.pi - 1e-9
+
     def residual(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Linearised data residual ``Ix (u − u0) + Iy (v − v0) + It``."""
         return self.Ix * (u - self.u0) + self.Iy * (v - self.v0) + self.It
@@ -363,6 +368,7 @@ def coarse_to_fine(
     max_warps = MAX_AUTO_WARPS if adaptive else int(warps)
     if warp_tol is not None and not warp_tol > 0:
         raise ValueError(f"warp_tol must be a positive number of px, got {warp_tol!r}")
+    tol = AUTO_WARP_TOL if warp_tol is None else float(warp_tol)
     cutoffs = filters.scale_space_cutoffs(scale_space) if scale_space else np.array([math.pi])
 
     t0 = time.perf_counter()
@@ -397,6 +403,9 @@ def coarse_to_fine(
         if state["u"].shape != f1.shape:
             state = _prolong_state(state, f1.shape)
         cache: dict = {}
+        # warps per step on this level: with warps="auto" and scale space the finest level
+        # does not re-warp (its scale-space steps are its re-linearisations, AUTO_WARP_TOL)
+        step_warps = 1 if adaptive and level == 0 and len(cutoffs) > 1 else max_warps
         for cutoff in cutoffs:
             g1 = filters.prefilter(f1, cutoff)
             g2 = filters.prefilter(f2, cutoff)
@@ -404,18 +413,16 @@ def coarse_to_fine(
             del g1
             d2 = SplineWarper([_match_smoothing(g2), *filters.gradient(g2)], order=order)
             del g2
-            for k in range(max_warps):
+            for k in range(step_warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr1[level], mpyr2[level],
                                  level, cutoff, order, fluid[level])
                 # measured only once a field exists (not at a first linearisation at u = 0:
                 # levels=1 without scale space, where It is the whole motion)
-                if noise_weight and level == 0 and cutoff >= math.pi - 1e-9 and steps:
+                if noise_weight and level == 0 and lin.unfiltered and steps:
                     if noise is None:
                         noise = noise_level(lin)
                     lin = _weighted(lin, noise["weight"])
-                # with warps="auto" the finest level (with scale space) does not re-warp
-                settle = level > 0 or len(cutoffs) == 1  # (see AUTO_WARP_TOL)
-                if k == max_warps - 1 or (adaptive and not settle):
+                if k == step_warps - 1:
                     # last warp of the step: free the splines before the solve (memory: six
                     # full-size coefficient arrays, 200 MiB at 2048²)
                     d1 = d2 = None
@@ -438,7 +445,7 @@ def coarse_to_fine(
                     done += 1
                     if progress is not None:
                         progress(done, total)
-                elif not settle or change < (warp_tol or AUTO_WARP_TOL):
+                elif change < tol:
                     break
             if adaptive:
                 done += 1

@@ -42,7 +42,6 @@ on femflow's own turbulent pair (docs/turbulence.md gives the sweep).
 from __future__ import annotations
 
 import logging
-import math
 import warnings
 from dataclasses import dataclass, replace
 
@@ -492,7 +491,7 @@ class SecondOrderSolver:
         # steps) starts the next.  The alternating scheme's sub-solves do not converge the
         # joint system per linearisation, and loosening its filtered steps cost it 18–20 %
         # (FLUID DNS 0.0915 → 0.1087 px), so it keeps rtol there.
-        filtered = self.scheme == "coupled" and lin.cutoff < math.pi - 1e-9
+        filtered = self.scheme == "coupled" and not lin.unfiltered
         if (self.coarse_rtol is not None and self.coarse_rtol != self.rtol
                 and (lin.level > 0 or filtered)):
             return replace(self, rtol=self.coarse_rtol)._step(lin, state, cache)

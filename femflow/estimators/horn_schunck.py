@@ -37,7 +37,6 @@ flow beside it, which is what the cut avoids).
 from __future__ import annotations
 
 import logging
-import math
 import warnings
 from dataclasses import dataclass
 
@@ -184,7 +183,7 @@ class HornSchunckSolver:
             blocks[at_rest, 0, 0] += pull
             blocks[at_rest, 1, 1] += pull
             rhs[at_rest, :2] = 0.0
-        select = (self.auto and lin.level == 0 and lin.cutoff >= math.pi - 1e-9
+        select = (self.auto and lin.level == 0 and lin.unfiltered
                   and "auto" not in cache)
         if not select:
             mg.update(blocks)  # only the pointwise blocks change between linearisations
