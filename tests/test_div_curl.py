@@ -302,6 +302,38 @@ def test_grid_preconditioned_coupled_solve_is_the_assembled_minimiser(stabilisat
         assert abs(rec["energy"][-1] - e) < 1e-9 * abs(e)
 
 
+def test_small_level_reuses_its_factor_as_the_cg_preconditioner(monkeypatch):
+    # a small level's later linearisations run CG preconditioned by the first one's LU
+    # (a few iterations) and reach the minimiser of their own system; a CG that needs more
+    # than DIRECT_REUSE_ITERATIONS iterations falls back to a fresh factorisation
+    from dataclasses import replace
+
+    shape = (15, 18)
+    lam, mu = 0.1, 1e-2
+    first = _linearisation(shape, 3)
+    rng = np.random.default_rng(4)  # the next step's data: the blocks change by ≈ 10 %
+    second = replace(first, Ix=first.Ix * (1 + 0.1 * rng.random(shape)),
+                     It=first.It * (1 + 0.1 * rng.random(shape)))
+    state = {"u": np.zeros(shape), "v": np.zeros(shape)}
+    solver = dcest.SecondOrderSolver(coupling=lam, smoothness=mu, scheme="coupled", rtol=1e-6)
+    cache = {}
+    _, rec = solver(first, state, cache)
+    assert rec["iterations"] == 0 and "lu" in cache  # factorised
+    factor = cache["lu"]
+    out, rec = solver(second, state, cache)
+    assert 0 < rec["iterations"] <= dcest.DIRECT_REUSE_ITERATIONS
+    assert cache["lu"] is factor and rec["converged"] and rec["residual"] <= 1e-6
+    ref, rec_ref = solver(second, state, {})  # the second system factorised on its own
+    assert rec_ref["iterations"] == 0
+    scale = np.abs(ref["u"]).max()
+    for k in ("u", "v", "divergence", "vorticity"):
+        assert np.abs(out[k] - ref[k]).max() < 1e-4 * scale
+    monkeypatch.setattr(dcest, "DIRECT_REUSE_ITERATIONS", 1)
+    _, rec = solver(second, state, cache)
+    assert rec["iterations"] == 0 and cache["lu"] is not factor  # refactorised
+    assert rec["residual"] < 1e-10
+
+
 def test_helmholtz_jacobi_interval_contains_the_spectrum():
     import scipy.linalg as sla
 

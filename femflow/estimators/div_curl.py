@@ -267,6 +267,11 @@ def _s_apply(ops: dict, v: np.ndarray) -> np.ndarray:
 #: second order (coupled, grid preconditioner): levels up to this many pixels are solved
 #: by a sparse LU of the joint system instead of CG (32²: 4096 unknowns)
 DIRECT_LEVEL_PIXELS = 32 * 32
+#: a small level's LU factor is reused as the CG preconditioner of its later
+#: linearisations, to ``rtol`` / this factor …
+DIRECT_REUSE_TIGHTEN = 10.0
+#: … and replaced by a new factorisation when CG needs more iterations than this
+DIRECT_REUSE_ITERATIONS = 8
 
 #: above λ/μ = this ratio the preconditioner replaces S⁻¹ by Chebyshev-accelerated Jacobi
 #: steps instead of one Jacobi step (128² turbulent pair: λ/μ = 100 took 1161 → 196 and
@@ -516,7 +521,7 @@ class SecondOrderSolver:
         iters, converged, resid = 0, True, 0.0
         if grid and ops["n"] <= DIRECT_LEVEL_PIXELS:
             x, xi, om, info, energies = self._coupled_direct(
-                blocks, rhs_data, x, xi, om, ops, data_energy(np.zeros_like(x)))
+                blocks, rhs_data, x, xi, om, ops, data_energy(np.zeros_like(x)), cache)
             del blocks
             iters, converged, resid = info.iterations, info.converged, info.residual
             energies = list(energies)
@@ -572,15 +577,19 @@ class SecondOrderSolver:
             resid = max(resid, i1.residual, i2.residual, i3.residual)
         return x, xi, om, iters, converged, resid
 
-    def _coupled_direct(self, blocks, rhs_data, x, xi, om, ops, c0):
-        """The joint (u, ξ, ω) system of :meth:`_coupled_grid` solved by a sparse LU on
-        small levels (≤ :data:`DIRECT_LEVEL_PIXELS`): the same matrix, assembled.
+    def _coupled_direct(self, blocks, rhs_data, x, xi, om, ops, c0, cache):
+        """The joint (u, ξ, ω) system of :meth:`_coupled_grid` on small levels
+        (≤ :data:`DIRECT_LEVEL_PIXELS`), by a sparse LU of the same matrix, assembled.
 
         On the coarse levels CG needed most of an estimate's iterations (FLUID DNS pair
         256²: 792 of 1009 on the 16² and 32² levels), each a preconditioner's worth of
-        Python calls on a few thousand unknowns; one factorisation there costs
-        milliseconds.  Returns as :meth:`_coupled_grid` (``iterations`` = 0,
-        ``residual`` the true relative residual).
+        Python calls on a few thousand unknowns.  The first linearisation of a level is
+        factorised (milliseconds); the later ones (the next warps and scale-space steps,
+        whose data blocks differ a little) run CG preconditioned by that factor, to
+        ``rtol``/:data:`DIRECT_REUSE_TIGHTEN`, and factorise again only if CG needs more
+        than :data:`DIRECT_REUSE_ITERATIONS` iterations.  Returns as :meth:`_coupled_grid`
+        (``iterations``: the CG iterations, 0 for a fresh factorisation; ``residual``:
+        the true relative residual).
         """
         import time
 
@@ -590,14 +599,30 @@ class SecondOrderSolver:
         b = np.concatenate([rhs_data, np.zeros(2 * n)])
         z0 = np.concatenate([x, xi, om])
         e_start = c0 - float(b @ z0) - float((b - H @ z0) @ z0)
+        bnorm = float(np.linalg.norm(b)) or 1.0
+        it, z = 0, None
         with solvers.single_threaded_blas():
-            # symmetric positive definite: a symmetric fill-reducing order, no pivoting
-            z = spla.splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                          options={"SymmetricMode": True}).solve(b)
+            if "lu" in cache:  # the level's earlier factor as the preconditioner of CG
+                lu = cache["lu"]
+                M = spla.LinearOperator(H.shape, matvec=lu.solve, dtype=np.float64)
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    zc, cinfo = solvers.solve_spd(H, b, x0=z0, M=M,
+                                                  rtol=self.rtol / DIRECT_REUSE_TIGHTEN,
+                                                  maxiter=DIRECT_REUSE_ITERATIONS)
+                if cinfo.converged:
+                    z, it = zc, cinfo.iterations
+            if z is None:
+                # symmetric positive definite: a symmetric fill-reducing order, no pivoting
+                lu = spla.splu(H, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                               options={"SymmetricMode": True})
+                cache["lu"] = lu
+                z = lu.solve(b)
         r = b - H @ z
         e_end = c0 - float(b @ z) - float(r @ z)
-        res = float(np.linalg.norm(r)) / (float(np.linalg.norm(b)) or 1.0)
-        info = solvers.SolveInfo(0, res, res <= self.rtol, "direct", time.perf_counter() - t0)
+        res = float(np.linalg.norm(r)) / bnorm
+        info = solvers.SolveInfo(it, res, res <= self.rtol * (1 + 1e-9),
+                                 "direct" if it == 0 else "cg+lu", time.perf_counter() - t0)
         return z[:2 * n], z[2 * n:3 * n], z[3 * n:], info, (e_start, e_end)
 
     def _coupled_grid(self, blocks, rhs_data, x, xi, om, ops, cache, c0):
@@ -633,8 +658,7 @@ class SecondOrderSolver:
             w = schur_weight(lam, self.smoothness, d) + self.stabilisation
             cache["gmg_u"] = multigrid.GridMultigrid(ops["shape"], [w, w])
             cache["schur_weight"] = w
-        g = cache["gmg_u"]
-        g.update(blocks)
+        g = cache["gmg_u"]  # updated with the blocks only if CG has to iterate (below)
         idx = np.arange(n + 1)
         Dm = sp.bsr_matrix((blocks, idx[:-1], idx), shape=(2 * n, 2 * n))
 
@@ -696,6 +720,7 @@ class SecondOrderSolver:
             tol = self.rtol * bnorm
             rn, it = float(np.linalg.norm(r)), 0
             if rn > tol:
+                g.update(blocks)
                 prec(r)
                 p, q = Y.copy(), HY.copy()
                 rho = float(r @ Y)
