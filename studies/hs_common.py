@@ -37,10 +37,12 @@ def variants(scale_space: int = 9, **common) -> dict:
 
     They work on the raw gray values with the thesis' fixed λ and one
     linearisation per scale-space step (``normalise=None``, ``noise_weight=False``,
-    ``warps=1``); femflow's default adds a local contrast normalisation, a noise
-    weight and adaptive warps (docs/robustness.md).
+    ``warps=1``, the quadratic regulariser on every level: ``coarse_robust=None``);
+    femflow's default adds a local contrast normalisation, a noise weight, adaptive
+    warps and robust coarse levels (docs/robustness.md).
     """
-    base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False, warps=1)
+    base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False, warps=1,
+                coarse_robust=None)
     base.update(common)
     return {"H&S R": dict(base, scale_space=0),
             "H&S R+S": dict(base, scale_space=scale_space),

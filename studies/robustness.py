@@ -34,6 +34,7 @@ import numpy as np
 
 import femflow as ff
 from femflow import flows
+from femflow.estimators import quality
 from femflow.imaging import synthetic as syn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -44,7 +45,7 @@ METHODS = {
     "femflow default": dict(),
     "default, warps=1": dict(warps=1),
     "default, noise_weight=False": dict(noise_weight=False),
-    "H&S raw (thesis)": dict(normalise=None, noise_weight=False, warps=1),
+    "H&S raw (thesis)": dict(normalise=None, noise_weight=False, warps=1, coarse_robust=None),
 }
 #: the held-out noise section also shows the default without the noise weight
 NOISE_METHODS = {
@@ -363,10 +364,18 @@ def real_recordings(names=None, *, crop: int = 512) -> dict:
         row = {}
         for label, kw in METHODS.items():
             f, t = _estimate(a, b, **kw)
-            d = np.hypot(f.u - cc.u, f.v - cc.v)[sel]
-            row[label] = dict(median=float(np.median(d)), p90=float(np.percentile(d, 90)),
-                              seconds=t,
+            d = np.hypot(f.u - cc.u, f.v - cc.v)
+            row[label] = dict(median=float(np.median(d[sel])),
+                              p90=float(np.percentile(d[sel], 90)), seconds=t,
                               confidence=f.info.get("quality", {}).get("mean_confidence"))
+            if "confidence" in f.fields:  # does the map say where the two disagree?
+                sure = sel & (f.fields["confidence"] >= quality.LOW_CONFIDENCE)
+                unsure = sel & ~sure
+                row[label]["confident"] = dict(
+                    share=float(sure.sum() / sel.sum()),
+                    median=float(np.median(d[sure])) if sure.any() else float("nan"),
+                    p90=float(np.percentile(d[sure], 90)) if sure.any() else float("nan"),
+                    median_low=float(np.median(d[unsure])) if unsure.any() else float("nan"))
         out[f"{name} ({a.shape[0]}×{a.shape[1]})"] = row
     return out
 
@@ -400,16 +409,17 @@ def to_markdown(res: dict) -> str:
         if key in res:
             out += [f"**{key.capitalize()} sweep** — mean endpoint error (px), interior", ""]
             out += _table(res[key], title) + [""]
-    c = res["confidence"]
-    u = c["unrelated frames"]
-    out += ["**Confidence map**", "",
-            "| check | figure |", "|---|---|",
-            f"| mean confidence, good pair / unrelated frames | {u['good']:.3f} / {u['bad']:.3f} "
-            f"(ratio {u['ratio']:.3f}; warning raised: {u['warned']}) |"]
-    for k in ("seeding hole", "large motion, 3 levels", "turbulence pair"):
-        out.append(f"| {k}: error of the 20 % least / 50 % most confident pixels | "
-                   f"{c[k]['rank']:.1f}× (mean error {c[k]['epe']:.3f} px) |")
-    out.append("")
+    if "confidence" in res:
+        c = res["confidence"]
+        u = c["unrelated frames"]
+        out += ["**Confidence map**", "",
+                "| check | figure |", "|---|---|",
+                f"| mean confidence, good pair / unrelated frames | {u['good']:.3f} / "
+                f"{u['bad']:.3f} (ratio {u['ratio']:.3f}; warning raised: {u['warned']}) |"]
+        for k in ("seeding hole", "large motion, 3 levels", "turbulence pair"):
+            out.append(f"| {k}: error of the 20 % least / 50 % most confident pixels | "
+                       f"{c[k]['rank']:.1f}× (mean error {c[k]['epe']:.3f} px) |")
+        out.append("")
     if "real" in res:
         labels = list(METHODS)
         out += ["**Real recordings** — endpoint difference to femflow's cross-correlation "
@@ -419,6 +429,16 @@ def to_markdown(res: dict) -> str:
             out.append(f"| {k} | " + " | ".join(
                 f"{r[m]['median']:.3f} / {r[m]['p90']:.3f} (c {r[m]['confidence']:.2f})"
                 for m in labels) + " |")
+        first = labels[0]
+        out += ["", f"Where the map is sure ({first}): the same difference over the pixels of "
+                f"confidence ≥ {quality.LOW_CONFIDENCE} and over the others", "",
+                "| recording | share of pixels with c ≥ 0.5 | median / 90th pct. there (px) "
+                "| median elsewhere (px) |", "|---|---|---|---|"]
+        for k, r in res["real"].items():
+            c = r[first].get("confident")
+            if c is not None:
+                out.append(f"| {k} | {c['share']:.2f} | {c['median']:.3f} / {c['p90']:.3f} | "
+                           f"{c['median_low']:.3f} |")
         out.append("")
     return "\n".join(out)
 
@@ -604,6 +624,89 @@ def warps_markdown(rows: dict) -> str:
     return "\n".join(out + [""])
 
 
+MARK_ROBUST = "robustness-robust"
+
+
+def robust_pairs(*, size: int = 256, data: bool = True) -> dict:
+    """The adaptive-warps pairs plus flows and seeds chosen after ε was (seeds 3000+).
+
+    Name -> ``(im1, im2, u, v, selection[, fluid mask])``.
+    """
+    pairs = dict(warps_pairs(size=size, data=data))
+    for d, seed in ((12, 3001), (20, 3002), (20, 3003), (30, 3004)):
+        p = vortex_pair(size, d, seed)
+        pairs[f"vortex drift {d} px (seed {seed})"] = (p.im1, p.im2, p.u, p.v,
+                                                      interior(p.u.shape, 8 + d))
+    c = size / 2
+    p = syn.make_pair((size, size), flows.Rotation(center=(c, c), rate=0.1), ppp=0.05,
+                      diameter=3.0, diameter_std=0.5, noise=2.0, seed=3010)
+    pairs["rotation 0.1 rad/frame (max 18 px at 256²)"] = (p.im1, p.im2, p.u, p.v,
+                                                           interior(p.u.shape, 30))
+    h, w = int(0.8 * size), int(1.24 * size)
+    p = syn.make_pair((h, w), flows.Uniform(12.3, -4.7), ppp=0.05, diameter=2.5, seed=3011)
+    pairs[f"uniform 12.3, −4.7 px ({h}×{w})"] = (p.im1, p.im2, p.u, p.v,
+                                                 interior(p.u.shape, 20))
+    h, w = int(0.7 * size), int(1.17 * size)
+    lo = flows.LambOseen(center=(w / 2, h / 2), circulation=2500.0, core_radius=15.0)
+    p = syn.make_pair((h, w), lo, ppp=0.04, diameter=3.0, diameter_std=0.7, noise=3.0,
+                      seed=3012)
+    pairs[f"Lamb–Oseen Γ = 2500 ({h}×{w}, max ≈ 16 px)"] = (p.im1, p.im2, p.u, p.v,
+                                                           interior(p.u.shape, 16))
+    p = syn.make_pair((size, size), heldout_flows(size)["cellular flow"], ppp=0.05,
+                      diameter=3.0, diameter_std=0.5, noise=2.0, seed=3013)
+    pairs["cellular flow, 2 % noise"] = (p.im1, p.im2, p.u, p.v, interior(p.u.shape, 14))
+    from femflow import datasets
+    if data and datasets.data_root(required=False) is not None:
+        for var, k, q, ut, vt, base in quenot_pairs(("perfect", "mixed10")):
+            if k == 2:
+                pairs[f"Quénot cyl10 {var} 1→3, fluid mask"] = (
+                    q.im1, q.im2, ut, vt, base.mask & interior(base.mask.shape), base.mask)
+    return pairs
+
+
+def robust_comparison(*, size: int = 256, data: bool = True, peers: bool = True,
+                      pairs: dict | None = None) -> dict:
+    """Default H&S (robust coarse levels) vs ``coarse_robust=None``: mean EPE and CPU s."""
+    rows = {}
+    pairs = robust_pairs(size=size, data=data) if pairs is None else pairs
+    for name, v in pairs.items():
+        im1, im2, ut, vt, sel = v[:5]
+        kw = {"mask": v[5]} if len(v) > 5 else {}
+        row = {}
+        for label, opt in (("default", {}), ("coarse_robust=None", {"coarse_robust": None})):
+            f, t = _estimate(im1, im2, clock=time.process_time, **opt, **kw)
+            row[label] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t)
+        if peers:
+            o = _openpiv(im1, im2)
+            if o is not None:
+                row["OpenPIV windef"] = dict(epe=_epe(*o, ut, vt, sel))
+        rows[name] = row
+        print(name, {k: round(r["epe"], 4) for k, r in row.items()}, flush=True)
+    return rows
+
+
+def robust_markdown(rows: dict) -> str:
+    out = ["Mean endpoint error (px) of default H&S (robust coarse levels, ε = 1 × the RMS "
+           "gradient) and of the quadratic regulariser on every level (`coarse_robust=None`, "
+           "the previous default); CPU time ratio; OpenPIV windef in the same run.", "",
+           "| pair | default | coarse_robust=None | ratio | CPU ratio | OpenPIV windef |",
+           "|---|---|---|---|---|---|"]
+    for name, r in rows.items():
+        a, b = r["default"], r["coarse_robust=None"]
+        o = r.get("OpenPIV windef")
+        out.append(f"| {name} | {a['epe']:.4f} | {b['epe']:.4f} | {a['epe'] / b['epe']:.3f} | "
+                   f"{a['seconds'] / b['seconds']:.2f} | "
+                   f"{'—' if o is None else format(o['epe'], '.4f')} |")
+    ratios = np.array([r["default"]["epe"] / r["coarse_robust=None"]["epe"]
+                       for r in rows.values()])
+    cpu = np.array([r["default"]["seconds"] / r["coarse_robust=None"]["seconds"]
+                    for r in rows.values()])
+    gm = float(np.exp(np.log(ratios).mean()))
+    out += ["", f"Error ratio default / previous: geometric mean {gm:.3f}, range "
+            f"{ratios.min():.3f}–{ratios.max():.3f}; CPU ratio median {np.median(cpu):.2f}.", ""]
+    return "\n".join(out)
+
+
 MARK_AUTO = "robustness-auto"
 #: the λ sweep the automatic choice is compared with (contains the default 5·10⁻³)
 AUTO_SWEEP = (1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 1e-1)
@@ -739,6 +842,10 @@ if __name__ == "__main__":
         result = warps_comparison()
         write_section(doc, MARK_WARPS, warps_markdown(result))
         print(warps_markdown(result))
+    elif sys.argv[1:] == ["robust"]:
+        result = robust_comparison()
+        write_section(doc, MARK_ROBUST, robust_markdown(result))
+        print(robust_markdown(result))
     elif sys.argv[1:] == ["masks"]:
         result = run_masks()
         write_section(doc, MARK_MASKS, masks_markdown(result))

@@ -183,8 +183,11 @@ def test_auto_warps_settle_the_linearisation():
     lo = flows.LambOseen(center=(63.5, 63.5), circulation=700.0, core_radius=10.0)
     p = synthetic.make_pair((128, 128), lo, ppp=0.06, seed=2)
     m = _interior(p.u.shape, 8)
-    f1 = ff.estimate(p.im1, p.im2, scale_space=0, max_displacement=14, warps=1)
-    fa = ff.estimate(p.im1, p.im2, scale_space=0, max_displacement=14, warps="auto")
+    # the quadratic regulariser on every level (the robust coarse levels, tested below,
+    # also fix this pair with one warp: 0.101 -> 0.088 px)
+    kw = dict(scale_space=0, max_displacement=14, coarse_robust=None)
+    f1 = ff.estimate(p.im1, p.im2, warps=1, **kw)
+    fa = ff.estimate(p.im1, p.im2, warps="auto", **kw)
     e1 = np.hypot(f1.u - p.u, f1.v - p.v)[m].mean()
     ea = np.hypot(fa.u - p.u, fa.v - p.v)[m].mean()
     assert ea < 0.9 * e1, (e1, ea)  # measured 0.101 -> 0.085 px
@@ -202,7 +205,8 @@ def test_quenot_variant_r_needs_auto_warps():
         pair = datasets.quenot_cylinders("perfect", frames=(1, 2))
     except datasets.DataUnavailable as exc:
         pytest.skip(str(exc))
-    kw = dict(scale_space=0, max_displacement=14, backwarp=False, mask=None)
+    # variant R: no scale space, the thesis' quadratic regulariser on every level
+    kw = dict(scale_space=0, max_displacement=14, backwarp=False, mask=None, coarse_robust=None)
     f1 = ff.estimate(pair.im1, pair.im2, normalise=None, warps=1, **kw)  # thesis' gray values
     fa = ff.estimate(pair.im1, pair.im2, warps="auto", normalise=None, **kw)
     fn = ff.estimate(pair.im1, pair.im2, warps=1, **kw)  # femflow's contrast normalisation
@@ -309,3 +313,45 @@ def test_progress_counts_steps_or_warps(warps, per_step):
     total = f.info["levels"] * 3 * per_step
     assert [d for d, _ in calls] == list(range(1, total + 1))
     assert {t for _, t in calls} == {total}
+
+
+def test_robust_cell_weights():
+    from femflow.estimators.horn_schunck import robust_cell_weights
+    assert robust_cell_weights(np.full((6, 7), 2.0), np.zeros((6, 7)), 1.0) is None  # uniform
+    u = np.zeros((8, 9))
+    u[:, 5:] = 10.0  # a motion edge between columns 4 and 5
+    w = robust_cell_weights(u, np.zeros_like(u), 1.0)
+    assert w.shape == (7, 8)
+    assert np.all(w[:, 4] < 0.5) and np.allclose(np.delete(w, 4, axis=1), 1.0)
+    # scale-free: ε follows the RMS gradient, so units (px of a level) do not matter
+    assert np.allclose(robust_cell_weights(0.1 * u, np.zeros_like(u), 1.0), w)
+    # exact value: |∇u|² = 100 on the edge cells, mean 100/8, ε² = 12.5
+    assert np.allclose(w[:, 4], 1.0 / np.sqrt(1.0 + 100.0 / 12.5))
+    cells = np.ones((7, 8))
+    cells[0] = 0.0  # a solid row: weight 0 there, the mean over the fluid cells only
+    wc = robust_cell_weights(u, np.zeros_like(u), 1.0, cells)
+    assert np.all(wc[0] == 0) and np.allclose(wc[1:], w[1:])
+
+
+def test_robust_coarse_levels_catch_a_strong_vortex():
+    """Quadratic coarse levels drag a strong vortex's core flow (1.68 px mean error); the
+    robust coarse levels of the default resolve it (measured 0.73 px); the finest level is
+    the quadratic one either way (one level: identical results)."""
+    lo = flows.LambOseen(center=(72.0, 72.0), circulation=2500.0, core_radius=15.0)
+    p = synthetic.make_pair((144, 144), lo, ppp=0.04, diameter=3, diameter_std=0.7, noise=3,
+                            seed=22)
+    m = _interior(p.u.shape, 16)
+    fr = ff.estimate(p.im1, p.im2)
+    fq = ff.estimate(p.im1, p.im2, coarse_robust=None)
+    er = np.hypot(fr.u - p.u, fr.v - p.v)[m].mean()
+    eq = np.hypot(fq.u - p.u, fq.v - p.v)[m].mean()
+    assert er < 0.6 * eq, (er, eq)
+    assert fr.info["options"]["coarse_robust"] == 1.0
+    assert fq.info["options"]["coarse_robust"] is None
+    small = synthetic.make_pair((48, 48), flows.Uniform(0.6, -0.3), ppp=0.06, seed=5)
+    a = ff.estimate(small.im1, small.im2, levels=1, scale_space=2, coarse_robust=1.0)
+    b = ff.estimate(small.im1, small.im2, levels=1, scale_space=2, coarse_robust=None)
+    assert np.array_equal(a.u, b.u) and np.array_equal(a.v, b.v)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="coarse_robust"):
+            ff.estimate(small.im1, small.im2, coarse_robust=bad)

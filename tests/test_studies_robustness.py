@@ -31,6 +31,19 @@ def test_illumination_and_displacement_small():
     assert "Illumination sweep" in text and "least / 50 % most" in text
 
 
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_real_recording_small_with_the_confident_pixels():
+    from femflow import datasets
+    if datasets.data_root(required=False) is None:
+        pytest.skip("FEMFLOW_DATA is not set")
+    res = robustness.real_recordings(["vsj-standard-01"], crop=128)
+    (row,) = res.values()
+    c = row["femflow default"]["confident"]
+    assert 0 < c["share"] <= 1 and c["median"] <= row["femflow default"]["p90"], row
+    text = robustness.to_markdown({"real": res})
+    assert "Where the map is sure" in text and "vsj-standard-01" in text
+
+
 def test_confidence_checks_small():
     c = robustness.confidence_checks(size=128)
     assert c["unrelated frames"]["ratio"] <= 0.25 and c["unrelated frames"]["warned"], c
@@ -70,7 +83,10 @@ def test_adaptive_warps_default_catches_a_coarse_level_miss():
 
     p = robustness.vortex_pair(256, 16, 1004)
     sel = robustness.interior(p.u.shape, 24)
-    auto, one = ff.estimate(p.im1, p.im2), ff.estimate(p.im1, p.im2, warps=1)
+    # the warps alone: the quadratic regulariser on every level (the robust coarse levels
+    # of the default also catch this pair with one warp)
+    auto = ff.estimate(p.im1, p.im2, coarse_robust=None)
+    one = ff.estimate(p.im1, p.im2, warps=1, coarse_robust=None)
     e_auto = robustness._epe(auto.u, auto.v, p.u, p.v, sel)
     e_one = robustness._epe(one.u, one.v, p.u, p.v, sel)
     assert e_auto < 0.8 * e_one and e_auto < 0.13, (e_auto, e_one)

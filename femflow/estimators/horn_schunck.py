@@ -53,7 +53,8 @@ from .coarse_to_fine import DEFAULT_NORMALISE, Linearisation, coarse_to_fine
 log = logging.getLogger(__name__)
 
 __all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "fluid_cells",
-           "nearest_fill_index", "DEFAULT_SMOOTHNESS", "DEFAULT_BRIGHTNESS"]
+           "nearest_fill_index", "robust_cell_weights", "DEFAULT_SMOOTHNESS",
+           "DEFAULT_BRIGHTNESS", "DEFAULT_COARSE_ROBUST"]
 
 #: thesis §4.1.4: λ = 5·10⁻³ (gray values in [0, 1])
 DEFAULT_SMOOTHNESS = 5e-3
@@ -64,6 +65,11 @@ DEFAULT_BRIGHTNESS = 10.0
 NO_SLIP_WEIGHT = 1.0
 #: conditions at the edge of the fluid mask
 BOUNDARIES = ("natural", "no-slip")
+#: ε of the coarse levels' robust regulariser, relative to the field's RMS gradient
+#: (docs/robustness.md, "Robust coarse levels": 0.75 and 0.85 made a 16-px vortex drift
+#: 12 % and 9 % worse; 1.0 / 1.5 / 3 left every pair up to 16 px within 0.1 % and took
+#: Quénot mixed10 1→3 from 4.16 px to 0.44 / 0.54 / 3.74 px)
+DEFAULT_COARSE_ROBUST = 1.0
 
 
 def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
@@ -124,6 +130,30 @@ def nearest_fill_index(active: np.ndarray) -> np.ndarray:
     return (r * w + c).ravel()
 
 
+def robust_cell_weights(u: np.ndarray, v: np.ndarray, scale: float,
+                        cells: np.ndarray | None = None) -> np.ndarray | None:
+    """Cell weights ``ψ'(|∇u|²) = 1/√(1 + |∇u|²/ε²)`` of a Charbonnier regulariser.
+
+    ``|∇u|²`` is the squared Frobenius norm of the field's gradient at each cell
+    centre (the mean of the cell's two edge differences per axis), and
+    ``ε = scale · √⟨|∇u|²⟩`` with the mean over the (fluid) cells: the weight
+    is 1/√2 where the gradient is ``scale`` times its RMS and falls off beyond,
+    whatever the units or the level.  ``cells`` (:func:`fluid_cells`) multiplies
+    in.  ``None`` for a uniform field (nothing to weigh: the plain regulariser).
+    """
+    def cell_diffs(a):
+        ax = 0.5 * (a[1:, 1:] - a[1:, :-1] + a[:-1, 1:] - a[:-1, :-1])
+        ay = 0.5 * (a[1:, 1:] - a[:-1, 1:] + a[1:, :-1] - a[:-1, :-1])
+        return ax * ax + ay * ay
+
+    g2 = cell_diffs(np.asarray(u, dtype=np.float64)) + cell_diffs(np.asarray(v, dtype=np.float64))
+    mean = float(np.mean(g2) if cells is None else np.sum(g2 * cells) / max(np.sum(cells), 1.0))
+    if not mean > 0 or not np.isfinite(mean):
+        return None
+    w = 1.0 / np.sqrt(1.0 + g2 / (scale * scale * mean))
+    return w if cells is None else w * cells
+
+
 @dataclass
 class HornSchunckSolver:
     """The per-level solve of H&S (+B) plugged into :func:`coarse_to_fine`.
@@ -138,6 +168,11 @@ class HornSchunckSolver:
         Relative residual tolerance of CG at each linearisation.
     maxiter : int
         CG iteration cap per linearisation.
+    coarse_robust : float or None
+        ε of the coarse levels' Charbonnier regulariser relative to the field's
+        RMS gradient (:func:`robust_cell_weights`; ``None``: quadratic on every
+        level).  Every method that runs H&S on its coarse levels (Optical Stokes
+        Flow, vorticity transport's pyramid) gets it with this class.
 
     Notes
     -----
@@ -154,6 +189,7 @@ class HornSchunckSolver:
     integration: float | None = None
     boundary: str = "natural"
     auto: bool = False
+    coarse_robust: float | None = DEFAULT_COARSE_ROBUST
 
     @property
     def components(self) -> int:
@@ -165,14 +201,22 @@ class HornSchunckSolver:
         at_rest = None  # no-slip: the bodies of the finest level are held at u = 0
         if lin.fluid is not None and self.boundary == "no-slip" and lin.level == 0:
             at_rest = ~lin.fluid.ravel()
+        weights = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
         if "mg" not in cache:
-            w = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
             cells = fluid_cells(None if at_rest is not None else lin.fluid)
-            cache["mg"] = multigrid.GridMultigrid(shape, w, cell_weights=cells)
+            cache["mg"] = multigrid.GridMultigrid(shape, weights, cell_weights=cells)
             cache["cells"] = cells
             cache["fill"] = None if cells is None else \
                 nearest_fill_index(cache["mg"].hierarchy.active[0].reshape(shape))
         mg, fill = cache["mg"], cache["fill"]  # its blocks were released after the last solve
+        if self.coarse_robust is not None and lin.level > 0:
+            # robust coarse levels: the regulariser weighed down where the current field
+            # is steep (a motion edge), with its own hierarchy for this linearisation; the
+            # fluid cells (and so the fill) are those of the level's plain one
+            rw = robust_cell_weights(state["u"], state["v"], self.coarse_robust,
+                                     cache["cells"])
+            if rw is not None:
+                mg = multigrid.GridMultigrid(shape, weights, cell_weights=rw)
         weight = fgrid.lumped_mass(shape) * lin.valid.ravel()
         if fill is not None:
             weight = weight * mg.hierarchy.active[0]
@@ -218,7 +262,8 @@ class HornSchunckSolver:
                 warnings.simplefilter("ignore", RuntimeWarning)
                 x, info = mg.solve(rhs, x0=x0, rtol=self.rtol, maxiter=self.maxiter)
         del rhs, x0
-        cache["mg"].release()  # the blocks are not needed while the driver warps the next step
+        mg.release()  # the blocks are not needed while the driver warps the next step
+        cache["mg"].release()
         if fill is not None:
             x = x[fill]
         out = dict(state)
@@ -257,6 +302,7 @@ def estimate(
     integration: float | None = None,
     boundary: str = "natural",
     noise_weight: bool = True,
+    coarse_robust: float | None = DEFAULT_COARSE_ROBUST,
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -329,6 +375,16 @@ def estimate(
         the effective λ becomes ``λ + max(0, Q − 5·10⁻³)``; ``flow.info["noise"]``);
         ``False`` keeps λ as given (the thesis).  Off with
         ``smoothness="auto"`` (GCV already weighs noise against structure).
+    coarse_robust : float or None
+        Robust regulariser on the coarse pyramid levels: each linearisation
+        there weighs ``λ|∇u|²`` per cell by ``1/√(1 + |∇u|²/ε²)`` (Charbonnier,
+        one reweighting per warp) with ``ε = coarse_robust × ``the RMS gradient
+        of the current field (:func:`robust_cell_weights`), so that a fast
+        stream beside a static body or a vortex core is not dragged towards its
+        neighbours before the finest level resolves it.  The finest level keeps
+        the quadratic regulariser (smooth flows: unchanged within 0.1 %).
+        Default 1.0; ``None`` = quadratic everywhere (the thesis).  Measured in
+        docs/robustness.md ("Robust coarse levels").
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -351,7 +407,10 @@ def estimate(
         check_positive(max_displacement, "max_displacement")
     if boundary not in BOUNDARIES:
         raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+    check_positive(coarse_robust, "coarse_robust", allow_none=True)
     solver = HornSchunckSolver(boundary=boundary, auto=auto,
+                               coarse_robust=None if coarse_robust is None else
+                               float(coarse_robust),
                                smoothness=DEFAULT_SMOOTHNESS if auto else float(smoothness),
                                brightness=None if brightness is None else float(brightness),
                                rtol=float(rtol), maxiter=int(maxiter),
@@ -368,7 +427,8 @@ def estimate(
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
                    maxiter=maxiter, normalise=normalise, integration=integration,
-                   boundary=boundary, noise_weight=bool(noise_weight))
+                   boundary=boundary, noise_weight=bool(noise_weight),
+                   coarse_robust=coarse_robust)
     if auto:
         rec = next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
                    None)

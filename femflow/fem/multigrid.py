@@ -484,11 +484,21 @@ class GridMultigrid:
         self._D: list[np.ndarray] | None = None
         self._Binv: list[np.ndarray] = []
         self._coarse = None
+
+    # The operators are made on access: stored, their bound methods would tie the object
+    # to itself, and a reference cycle outlives its last use until the cyclic collector
+    # runs (one hierarchy per linearisation with the robust coarse levels of H&S).
+    @property
+    def operator(self) -> spla.LinearOperator:
+        """``A`` as a LinearOperator on flat interleaved vectors."""
         size = self.components * self.n
-        self.operator = spla.LinearOperator((size, size), matvec=self._matvec_flat,
-                                            dtype=np.float64)
-        self.preconditioner = spla.LinearOperator((size, size), matvec=self._vcycle_flat,
-                                                  dtype=np.float64)
+        return spla.LinearOperator((size, size), matvec=self._matvec_flat, dtype=np.float64)
+
+    @property
+    def preconditioner(self) -> spla.LinearOperator:
+        """One V-cycle from a zero guess, as a LinearOperator on flat vectors."""
+        size = self.components * self.n
+        return spla.LinearOperator((size, size), matvec=self._vcycle_flat, dtype=np.float64)
 
     # ------------------------------------------------------------------ setup
     def update(self, blocks: np.ndarray | None) -> None:
