@@ -67,6 +67,20 @@ def _warps(text: str) -> int | str:
     return n
 
 
+def _coarse_robust(text: str) -> float | str:
+    if text.lower() == "none":
+        return "none"
+    try:
+        x = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"--coarse-robust takes a positive number or 'none', got {text!r}") from exc
+    if not x > 0 or x == float("inf"):
+        raise argparse.ArgumentTypeError(
+            f"--coarse-robust takes a positive number or 'none', got {text!r}")
+    return x
+
+
 def _progress_bar(quiet: bool):
     """A tqdm bar as ``progress(done, total)`` callback (None when quiet)."""
     if quiet:
@@ -112,6 +126,10 @@ def _method_options(args) -> dict:
             opts[name] = val
     if args.brightness is not None:
         opts["brightness"] = None if args.brightness <= 0 else args.brightness
+    if args.coarse_robust is not None:
+        if args.method != "horn-schunck":
+            raise ValueError("--coarse-robust applies only to --method horn-schunck")
+        opts["coarse_robust"] = None if args.coarse_robust == "none" else args.coarse_robust
     cc_only = (args.window, args.overlap, args.peak_fit, args.no_deformation, args.no_validation,
                args.median_threshold, args.s2n_threshold)
     if any(a not in (None, False) for a in cc_only):
@@ -374,6 +392,10 @@ def _add_method_options(e) -> None:
                    help="warps per scale-space step: an integer, or 'auto' (the default of the "
                         "dense methods but vorticity: re-warp the coarser levels while the "
                         "field moves)")
+    e.add_argument("--coarse-robust", type=_coarse_robust, dest="coarse_robust",
+                   help="horn-schunck: ε of the coarse levels' robust regulariser relative to "
+                        "the field's RMS gradient (default 1.0), or 'none' (quadratic "
+                        "everywhere, the thesis)")
     e.add_argument("--window", type=_ints, help="cross-correlation windows, e.g. 64,32,16")
     e.add_argument("--overlap", type=_ints, help="cross-correlation overlaps, e.g. 32,16,8")
     e.add_argument("--peak-fit", dest="peak_fit", choices=("gaussian", "parabolic", "centroid"),
