@@ -394,7 +394,7 @@ def _add_method_options(e) -> None:
                         "field moves)")
     e.add_argument("--coarse-robust", type=_coarse_robust, dest="coarse_robust",
                    help="horn-schunck: ε of the coarse levels' robust regulariser relative to "
-                        "the field's RMS gradient (default 1.0), or 'none' (quadratic "
+                        "the field's RMS gradient (default 2.0), or 'none' (quadratic "
                         "everywhere, the thesis)")
     e.add_argument("--window", type=_ints, help="cross-correlation windows, e.g. 64,32,16")
     e.add_argument("--overlap", type=_ints, help="cross-correlation overlaps, e.g. 32,16,8")

@@ -335,8 +335,8 @@ def test_robust_cell_weights():
 
 def test_robust_coarse_levels_catch_a_strong_vortex():
     """Quadratic coarse levels drag a strong vortex's core flow (1.68 px mean error); the
-    robust coarse levels of the default resolve it (measured 0.73 px); the finest level is
-    the quadratic one either way (one level: identical results)."""
+    robust coarse levels of the default resolve it; the finest level is the quadratic one
+    either way (one level: identical results)."""
     lo = flows.LambOseen(center=(72.0, 72.0), circulation=2500.0, core_radius=15.0)
     p = synthetic.make_pair((144, 144), lo, ppp=0.04, diameter=3, diameter_std=0.7, noise=3,
                             seed=22)
@@ -345,8 +345,8 @@ def test_robust_coarse_levels_catch_a_strong_vortex():
     fq = ff.estimate(p.im1, p.im2, coarse_robust=None)
     er = np.hypot(fr.u - p.u, fr.v - p.v)[m].mean()
     eq = np.hypot(fq.u - p.u, fq.v - p.v)[m].mean()
-    assert er < 0.6 * eq, (er, eq)
-    assert fr.info["options"]["coarse_robust"] == 1.0
+    assert er < 0.75 * eq, (er, eq)  # measured 1.01 against 1.68 px
+    assert fr.info["options"]["coarse_robust"] == 2.0
     assert fq.info["options"]["coarse_robust"] is None
     small = synthetic.make_pair((48, 48), flows.Uniform(0.6, -0.3), ppp=0.06, seed=5)
     a = ff.estimate(small.im1, small.im2, levels=1, scale_space=2, coarse_robust=1.0)
@@ -355,3 +355,21 @@ def test_robust_coarse_levels_catch_a_strong_vortex():
     for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="coarse_robust"):
             ff.estimate(small.im1, small.im2, coarse_robust=bad)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_robust_coarse_levels_keep_a_strong_illumination_patch_right():
+    """A 50 % brightness patch (the robustness study's pair, seed 1100): with ε = 1.0 the
+    robust coarse levels kept a spurious coarse feature there (0.277 px against 0.013 px);
+    the default ε = 2.0 does not."""
+    c = 127.5
+    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
+    ill = dict(amplitude=0.5, center=(153.6, 102.4), sigma=30.0)
+    p = synthetic.make_pair((256, 256), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                            illumination=ill, seed=1100)
+    m = _interior(p.u.shape, 8)
+    f = ff.estimate(p.im1, p.im2)
+    g = ff.estimate(p.im1, p.im2, coarse_robust=None)
+    e = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
+    eg = np.hypot(g.u - p.u, g.v - p.v)[m].mean()
+    assert e < 1.1 * eg and e < 0.02, (e, eg)

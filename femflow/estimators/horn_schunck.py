@@ -67,9 +67,11 @@ NO_SLIP_WEIGHT = 1.0
 BOUNDARIES = ("natural", "no-slip")
 #: ε of the coarse levels' robust regulariser, relative to the field's RMS gradient
 #: (docs/robustness.md, "Robust coarse levels": 0.75 and 0.85 made a 16-px vortex drift
-#: 12 % and 9 % worse; 1.0 / 1.5 / 3 left every pair up to 16 px within 0.1 % and took
-#: Quénot mixed10 1→3 from 4.16 px to 0.44 / 0.54 / 3.74 px)
-DEFAULT_COARSE_ROBUST = 1.0
+#: 12 % and 9 % worse; 1.0 and 1.5 broke a 50 % illumination patch near the image corner
+#: on 4 and 2 of 4 seeds (0.013 -> 0.04-0.28 px), 2.0 on none; 1.0 / 1.5 / 2.0 left every
+#: pair up to 16 px within 0.1 % and took Quénot mixed10 1→3 from 4.16 px to 0.44 / 0.54
+#: / 0.63 px)
+DEFAULT_COARSE_ROBUST = 2.0
 
 
 def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
@@ -383,7 +385,7 @@ def estimate(
         stream beside a static body or a vortex core is not dragged towards its
         neighbours before the finest level resolves it.  The finest level keeps
         the quadratic regulariser (smooth flows: unchanged within 0.1 %).
-        Default 1.0; ``None`` = quadratic everywhere (the thesis).  Measured in
+        Default 2.0; ``None`` = quadratic everywhere (the thesis).  Measured in
         docs/robustness.md ("Robust coarse levels").
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
