@@ -380,7 +380,7 @@ def estimate(
     coarse_robust : float or None
         Robust regulariser on the coarse pyramid levels: each linearisation
         there weighs ``λ|∇u|²`` per cell by ``1/√(1 + |∇u|²/ε²)`` (Charbonnier,
-        one reweighting per warp) with ``ε = coarse_robust × ``the RMS gradient
+        one reweighting per warp) with ε = ``coarse_robust`` × the RMS gradient
         of the current field (:func:`robust_cell_weights`), so that a fast
         stream beside a static body or a vortex core is not dragged towards its
         neighbours before the finest level resolves it.  The finest level keeps

@@ -49,7 +49,8 @@ Discretisation
   gradient Algorithm 1 (``optimizer="gradient"``, two adaptive step sizes
   halved on increase and ×3/2 on success) two of each.
 * Coarse-to-fine: Horn–Schunck on the coarse levels and on the scale-space
-  steps before the last one (the thesis' cheaper option), Optical Stokes Flow
+  steps before the last one (the thesis' cheaper option; with H&S's default
+  robust coarse levels, ``HornSchunckSolver.coarse_robust``), Optical Stokes Flow
   on the last scale-space step (and its warps) of the ``stokes_levels`` finest
   levels.  Each Stokes step starts from the controls that reproduce the
   current field's divergence-free part (g its boundary trace, f the solenoidal
