@@ -138,3 +138,26 @@ def test_bad_input():
         mg.solve(np.zeros(10))
     with pytest.raises(ValueError, match="image grid needs at least 2x2"):
         multigrid.GridMultigrid((1, 8), [1.0])
+
+
+@pytest.mark.parametrize("shape", [(7, 9), (8, 8), (13, 6), (2, 5), (3, 2), (40, 33)])
+def test_masked_hierarchy_stencil_galerkin_equals_the_triple_product(shape):
+    """The masked hierarchy's coarse operators come from the 9-point stencils; they equal
+    the sparse triple products ``Pᵀ K P`` of the 2×2 aggregation, and the active sets
+    the aggregated ones, on even, odd and narrow grids with zero-weight cells."""
+    import scipy.sparse as sp
+
+    from femflow.fem import multigrid as fmg
+    rng = np.random.default_rng(sum(shape))
+    wc = rng.random((shape[0] - 1, shape[1] - 1))
+    wc[wc < 0.2] = 0.0
+    hier = fmg.masked_grid_hierarchy(wc, max_coarse=4)
+    K, act = fmg.cell_stiffness(wc).tocsr(), fmg.cell_stiffness(wc).diagonal() > 0
+    h, w = shape
+    for lvl in range(len(hier.K)):
+        assert hier.shapes[lvl] == (h, w)
+        assert abs(hier.K[lvl].tocsr() - K).max() < 1e-13 * abs(K).max()
+        assert np.array_equal(hier.active[lvl], act)
+        P = sp.kron(fmg._aggregation_1d(h), fmg._aggregation_1d(w), format="csr")
+        K, act = (P.T @ K @ P).tocsr(), (P.T @ act.astype(float)) > 0
+        h, w = (h + 1) // 2, (w + 1) // 2

@@ -312,6 +312,54 @@ def cell_stiffness(cell_weights: np.ndarray) -> sp.dia_matrix:
                          shape=(n, n))
 
 
+def _cell_stencil(wc: np.ndarray) -> dict:
+    """The nine stencil arrays of :func:`cell_stiffness`: ``S[(dy, dx)][r, c] =
+    K[(r, c), (r + dy, c + dx)]`` (zero where the neighbour lies outside the grid)."""
+    H, W = wc.shape[0] + 1, wc.shape[1] + 1
+    wp = np.zeros((H + 1, W + 1))
+    wp[1:-1, 1:-1] = wc
+    nw, ne = wp[:-1, :-1], wp[:-1, 1:]
+    sw, se = wp[1:, :-1], wp[1:, 1:]
+    return {(0, 0): (2.0 / 3.0) * (nw + ne + sw + se),
+            (0, 1): -(ne + se) / 6.0, (0, -1): -(nw + sw) / 6.0,
+            (1, 0): -(sw + se) / 6.0, (-1, 0): -(nw + ne) / 6.0,
+            (1, 1): -se / 3.0, (-1, -1): -nw / 3.0,
+            (1, -1): -sw / 3.0, (-1, 1): -ne / 3.0}
+
+
+def _galerkin_stencil(S: dict, h: int, w: int) -> dict:
+    """Stencil of ``Pᵀ K P`` for the 2×2 piecewise-constant aggregation P of an
+    ``(h, w)`` grid: every fine entry ``K[i, j]`` adds to ``Kc[agg(i), agg(j)]``."""
+    hc, wc = (h + 1) // 2, (w + 1) // 2
+    out = {(dy, dx): np.zeros((hc, wc)) for dy in (-1, 0, 1) for dx in (-1, 0, 1)}
+    for (dy, dx), a in S.items():
+        for py in (0, 1):
+            for px in (0, 1):
+                part = a[py::2, px::2]  # fine nodes (2R + py, 2C + px)
+                target = out[((py + dy) // 2, (px + dx) // 2)]
+                target[:part.shape[0], :part.shape[1]] += part
+    return out
+
+
+def _stencil_dia(S: dict, h: int, w: int) -> sp.dia_matrix:
+    """DIA matrix of a 9-point stencil (as :func:`_kron_sum_dia` stores it)."""
+    n = h * w
+    diags: dict[int, np.ndarray] = {}
+    for (dy, dx), a in S.items():
+        off = dy * w + dx
+        if abs(off) >= n:  # no node has such a neighbour (the stencil is zero there)
+            continue
+        flat = a.ravel()
+        d = diags.setdefault(off, np.zeros(n))  # narrow grids: offsets shared, rows disjoint
+        if off >= 0:
+            d[off:] += flat[:n - off]
+        else:
+            d[:n + off] += flat[-off:]
+    offsets = sorted(diags)
+    return sp.dia_matrix((np.stack([diags[o] for o in offsets]), np.array(offsets)),
+                         shape=(n, n))
+
+
 @dataclass(frozen=True)
 class MaskedGridHierarchy(GridHierarchy):
     """:class:`GridHierarchy` of a regulariser cut at a mask (cell weights).
@@ -362,6 +410,10 @@ def masked_grid_hierarchy(cell_weights: np.ndarray, *,
         raise ValueError(f"max_coarse must be a positive integer, got {max_coarse!r}")
     K = cell_stiffness(cell_weights)
     h, w = cell_weights.shape[0] + 1, cell_weights.shape[1] + 1
+    # the Galerkin products on the 9-point stencils (equal to the sparse triple products
+    # Pᵀ K P, tested; 5–10× faster: a hierarchy per linearisation for the robust coarse
+    # levels of H&S)
+    S = _cell_stencil(np.asarray(cell_weights, dtype=np.float64))
     shapes, Ks = [], []
     active = [K.diagonal() > 0]
     while True:
@@ -369,10 +421,13 @@ def masked_grid_hierarchy(cell_weights: np.ndarray, *,
         Ks.append(K)
         if h * w <= int(max_coarse) or min(h, w) < 2:
             break
-        P = sp.kron(_aggregation_1d(h), _aggregation_1d(w), format="csr")
-        K = sp.dia_matrix((P.T @ K.tocsr() @ P).tocsr())
-        active.append((P.T @ active[-1].astype(np.float64)) > 0)
+        S = _galerkin_stencil(S, h, w)
+        a = active[-1].reshape(h, w)
+        if h % 2 or w % 2:
+            a = np.pad(a, ((0, h % 2), (0, w % 2)))
         h, w = (h + 1) // 2, (w + 1) // 2
+        K = _stencil_dia(S, h, w)
+        active.append(a.reshape(h, 2, w, 2).any(axis=(1, 3)).ravel())
     return MaskedGridHierarchy(shapes, Ks, [K.diagonal() for K in Ks], active)
 
 
