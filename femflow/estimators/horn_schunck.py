@@ -264,8 +264,8 @@ class HornSchunckSolver:
                 warnings.simplefilter("ignore", RuntimeWarning)
                 x, info = mg.solve(rhs, x0=x0, rtol=self.rtol, maxiter=self.maxiter)
         del rhs, x0
-        mg.release()  # the blocks are not needed while the driver warps the next step
-        cache["mg"].release()
+        cache["mg"].release()  # the blocks are not needed while the driver warps the next step
+        mg.release()  # (the robust coarse levels' own hierarchy, if any)
         if fill is not None:
             x = x[fill]
         out = dict(state)

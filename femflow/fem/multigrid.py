@@ -91,25 +91,33 @@ def _kron_sum_dia(terms, h: int, w: int) -> sp.dia_matrix:
     9 values per node and no indices (72 bytes per pixel against 108 for
     CSR) and its product is the faster one on the 9-point pattern.
     """
-    n = h * w
-    diags: dict[int, np.ndarray] = {}
+    stencil = {}
     for a, dr in enumerate((-1, 0, 1)):
         for b, dc in enumerate((-1, 0, 1)):
-            off = dr * w + dc
-            val = np.zeros((h, w))
-            for ay, bx in terms:
-                val += ay[a][:, None] * bx[b][None, :]
-            flat = val.ravel()
-            # DIA convention: data[k, i + off] = A[i, i + off]; on grids 1 or 2 wide two
-            # (dr, dc) share an offset on disjoint rows (the 1-D factors vanish elsewhere)
-            d = diags.setdefault(off, np.zeros(n))
-            if off >= 0:
-                d[off:] += flat[:n - off]
-            else:
-                d[:n + off] += flat[-off:]
+            stencil[(dr, dc)] = sum(ay[a][:, None] * bx[b][None, :] for ay, bx in terms)
+    return _stencil_dia(stencil, h, w)
+
+
+def _stencil_dia(S: dict, h: int, w: int) -> sp.dia_matrix:
+    """DIA matrix of a 9-point stencil ``S[(dy, dx)][r, c] = A[(r, c), (r + dy, c + dx)]``
+    (zero where the neighbour lies outside the grid)."""
+    n = h * w
+    diags: dict[int, np.ndarray] = {}
+    for (dy, dx), a in S.items():
+        off = dy * w + dx
+        if abs(off) >= n:  # no node has such a neighbour (the stencil is zero there)
+            continue
+        flat = np.asarray(a, dtype=np.float64).ravel()
+        # DIA convention: data[k, i + off] = A[i, i + off]; on grids 1 or 2 wide two
+        # (dy, dx) share an offset on disjoint rows (the stencil vanishes elsewhere)
+        d = diags.setdefault(off, np.zeros(n))
+        if off >= 0:
+            d[off:] += flat[:n - off]
+        else:
+            d[:n + off] += flat[-off:]
     offsets = sorted(diags)
-    data = np.stack([diags[o] for o in offsets])
-    return sp.dia_matrix((data, np.array(offsets)), shape=(n, n))
+    return sp.dia_matrix((np.stack([diags[o] for o in offsets]), np.array(offsets)),
+                         shape=(n, n))
 
 
 class Q1Stencil:
@@ -280,41 +288,27 @@ def cell_stiffness(cell_weights: np.ndarray) -> sp.dia_matrix:
         the spacing in 2-D: 2/3 on the diagonal, −1/6 along the cell's
         edges, −1/3 across its diagonals.
     """
+    wc = _check_cell_weights(cell_weights)
+    return _stencil_dia(_cell_stencil(wc), wc.shape[0] + 1, wc.shape[1] + 1)
+
+
+def _check_cell_weights(cell_weights) -> np.ndarray:
     wc = np.asarray(cell_weights, dtype=np.float64)
     if wc.ndim != 2 or min(wc.shape) < 1:
         raise ValueError(f"cell_weights must be a 2-D array of shape (H-1, W-1), got "
                          f"shape {wc.shape}")
     if not np.all(np.isfinite(wc)) or np.any(wc < 0):
         raise ValueError("cell_weights must be finite and non-negative")
-    H, W = wc.shape[0] + 1, wc.shape[1] + 1
-    n = H * W
-    # zero-padded cell weights: cell (r, c) of the grid is wp[r + 1, c + 1]
-    wp = np.zeros((H + 1, W + 1))
-    wp[1:-1, 1:-1] = wc
-    nw, ne = wp[:-1, :-1], wp[:-1, 1:]   # cells up-left / up-right of every node
-    sw, se = wp[1:, :-1], wp[1:, 1:]     # cells down-left / down-right
-    centre = (2.0 / 3.0) * (nw + ne + sw + se)
-    east = -(ne + se) / 6.0              # node (r, c) – (r, c + 1)
-    south = -(sw + se) / 6.0             # node (r, c) – (r + 1, c)
-    south_east = -se / 3.0               # node (r, c) – (r + 1, c + 1)
-    south_west = -sw / 3.0               # node (r, c) – (r + 1, c − 1)
-    diags = {0: centre.ravel()}
-    for off, a in ((1, east), (W, south), (W + 1, south_east), (W - 1, south_west)):
-        flat = a.ravel()[:n - off]       # entry (i, i + off) belongs to node i
-        up = np.zeros(n)
-        up[off:] = flat                  # DIA: data[k, i + off] = A[i, i + off]
-        low = np.zeros(n)
-        low[:n - off] = flat             # the symmetric entry (i + off, i)
-        diags[off] = diags.get(off, 0) + up
-        diags[-off] = diags.get(-off, 0) + low
-    offsets = sorted(diags)
-    return sp.dia_matrix((np.stack([diags[o] for o in offsets]), np.array(offsets)),
-                         shape=(n, n))
+    return wc
 
 
 def _cell_stencil(wc: np.ndarray) -> dict:
     """The nine stencil arrays of :func:`cell_stiffness`: ``S[(dy, dx)][r, c] =
-    K[(r, c), (r + dy, c + dx)]`` (zero where the neighbour lies outside the grid)."""
+    K[(r, c), (r + dy, c + dx)]`` (zero where the neighbour lies outside the grid).
+
+    Each cell adds 2/3 of its weight to its four corners' diagonal, −1/6 to the
+    pairs along its edges and −1/3 to the pairs across its diagonals.
+    """
     H, W = wc.shape[0] + 1, wc.shape[1] + 1
     wp = np.zeros((H + 1, W + 1))
     wp[1:-1, 1:-1] = wc
@@ -339,25 +333,6 @@ def _galerkin_stencil(S: dict, h: int, w: int) -> dict:
                 target = out[((py + dy) // 2, (px + dx) // 2)]
                 target[:part.shape[0], :part.shape[1]] += part
     return out
-
-
-def _stencil_dia(S: dict, h: int, w: int) -> sp.dia_matrix:
-    """DIA matrix of a 9-point stencil (as :func:`_kron_sum_dia` stores it)."""
-    n = h * w
-    diags: dict[int, np.ndarray] = {}
-    for (dy, dx), a in S.items():
-        off = dy * w + dx
-        if abs(off) >= n:  # no node has such a neighbour (the stencil is zero there)
-            continue
-        flat = a.ravel()
-        d = diags.setdefault(off, np.zeros(n))  # narrow grids: offsets shared, rows disjoint
-        if off >= 0:
-            d[off:] += flat[:n - off]
-        else:
-            d[:n + off] += flat[-off:]
-    offsets = sorted(diags)
-    return sp.dia_matrix((np.stack([diags[o] for o in offsets]), np.array(offsets)),
-                         shape=(n, n))
 
 
 @dataclass(frozen=True)
@@ -408,12 +383,13 @@ def masked_grid_hierarchy(cell_weights: np.ndarray, *,
     """
     if int(max_coarse) < 1:
         raise ValueError(f"max_coarse must be a positive integer, got {max_coarse!r}")
-    K = cell_stiffness(cell_weights)
-    h, w = cell_weights.shape[0] + 1, cell_weights.shape[1] + 1
+    wc = _check_cell_weights(cell_weights)
+    h, w = wc.shape[0] + 1, wc.shape[1] + 1
     # the Galerkin products on the 9-point stencils (equal to the sparse triple products
-    # Pᵀ K P, tested; 5–10× faster: a hierarchy per linearisation for the robust coarse
+    # Pᵀ K P, tested; 5× faster: a hierarchy per linearisation for the robust coarse
     # levels of H&S)
-    S = _cell_stencil(np.asarray(cell_weights, dtype=np.float64))
+    S = _cell_stencil(wc)
+    K = _stencil_dia(S, h, w)
     shapes, Ks = [], []
     active = [K.diagonal() > 0]
     while True:
