@@ -136,6 +136,11 @@ def _estimate(im1, im2, clock=time.perf_counter, **kw):
     return f, clock() - t0
 
 
+def _default_uv(im1, im2):
+    f = ff.estimate(im1, im2)
+    return f.u, f.v
+
+
 def _openpiv(im1, im2):
     try:
         res = openpiv_windef(im1, im2)
@@ -240,13 +245,11 @@ def confidence_checks(*, size=256, seed=1400) -> dict:
     return out
 
 
-def quenot_truth(u1: np.ndarray, v1: np.ndarray, intervals: int, *, steps: int = 16):
-    """Displacement over ``intervals`` frame intervals from the frame-1 pixel centres.
+def quenot_pathline(u1: np.ndarray, v1: np.ndarray, intervals: int, *, steps: int = 16):
+    """Trajectory through the steady Quénot field from the frame-1 pixel centres.
 
-    The Quénot truth ``vitvue.uwo`` is a steady Eulerian field (px per frame
-    interval); trajectories are integrated through it with RK4 (bilinear
-    interpolation, ``steps`` substeps per interval).  For frames k → k+2
-    this differs from ``2 u`` by 0.024 px on average over the fluid.
+    RK4 through ``(u1, v1)`` (px per frame interval, bilinear interpolation),
+    ``steps`` substeps per interval, over ``intervals`` intervals.
     """
     from scipy import ndimage
 
@@ -268,6 +271,88 @@ def quenot_truth(u1: np.ndarray, v1: np.ndarray, intervals: int, *, steps: int =
         x = x + dt / 6 * (a[0] + 2 * b[0] + 2 * c[0] + d[0])
         y = y + dt / 6 * (a[1] + 2 * b[1] + 2 * c[1] + d[1])
     return x - x0, y - y0
+
+
+def quenot_truth(u1: np.ndarray, v1: np.ndarray, intervals: int, *, steps: int = 16):
+    """Displacement over ``intervals`` frame intervals from the frame-1 pixel centres.
+
+    The Quénot truth ``vitvue.uwo`` is a steady Eulerian field (px per frame
+    interval); one interval's displacement is the trajectory through it
+    (:func:`quenot_pathline`).  The sequence moves every particle by the
+    *same* displacement in each interval — straight lines, not pathlines:
+    the estimate of frames 2 → 3 agrees with the frame-1 displacement carried
+    along to 0.045 px far from the cylinders, and with a second interval of
+    pathline only to 0.29 px (:func:`quenot_motion_check`).  So the truth of
+    frames k → k + ``intervals`` is ``intervals`` × that displacement.  (Until
+    this check the studies used the pathline over both intervals, which put a
+    false 0.3-px error floor on every 1 → 3 estimate.)
+    """
+    u, v = quenot_pathline(u1, v1, 1, steps=steps)
+    return intervals * u, intervals * v
+
+
+MARK_MOTION = "robustness-quenot-motion"
+
+
+def motion_markdown(res: dict) -> str:
+    out = ["Mean endpoint difference (px) over the fluid farther than 25 px from the "
+           "cylinders; frames 2 → 3 on the frame-2 grid.", "",
+           "| variant | estimator | 1 → 2 vs one interval | 2 → 3 vs straight lines | "
+           "2 → 3 vs pathline |", "|---|---|---|---|---|"]
+    for var, row in res.items():
+        for name, r in row.items():
+            out.append(f"| {var} | {name} | " + " | ".join(f"{x:.3f}" for x in r.values())
+                       + " |")
+    return "\n".join(out + [""])
+
+
+def quenot_motion_check(variants=("perfect", "noise10")) -> dict:
+    """How the Quénot sequence moves its particles, measured by two estimators.
+
+    Frames 1 → 2 and 2 → 3 are estimated separately (femflow default and
+    OpenPIV windef when installed); the 2 → 3 field (frame-2 grid) is compared
+    with two models: the particle keeps its 1 → 2 displacement (straight
+    lines, :func:`quenot_truth`) or it follows the steady field for a second
+    interval (pathline).  Mean endpoint difference over the fluid farther than
+    25 px from the cylinders.
+    """
+    from scipy import ndimage
+
+    from femflow import datasets
+
+    out = {}
+    for var in variants:
+        base = datasets.quenot_cylinders(var, frames=(1, 2))
+        d1 = quenot_pathline(base.u, base.v, 1)
+        h, w = base.u.shape
+        y, x = np.mgrid[0:h, 0:w].astype(float)
+        far = ndimage.distance_transform_edt(base.mask) > 25
+        far &= interior(base.mask.shape, 16)
+
+        def at(a, yy, xx):
+            return ndimage.map_coordinates(a, [yy, xx], order=1, mode="nearest")
+
+        # straight lines: the frame-2 point x came from x1 with x1 + d(x1) = x
+        xb, yb = x.copy(), y.copy()
+        for _ in range(30):
+            xb, yb = x - at(d1[0], yb, xb), y - at(d1[1], yb, xb)
+        straight = at(d1[0], yb, xb), at(d1[1], yb, xb)
+        p23 = datasets.quenot_cylinders(var, frames=(2, 3))
+        row = {}
+        ests = {"femflow default": _default_uv, "OpenPIV windef": _openpiv}
+        for name, est in ests.items():
+            r12, r23 = est(base.im1, base.im2), est(p23.im1, p23.im2)
+            if r12 is None or r23 is None:
+                continue
+            row[name] = {
+                "1→2 vs one interval": float(np.hypot(r12[0] - d1[0], r12[1] - d1[1])[far].mean()),
+                "2→3 vs straight lines": float(np.hypot(r23[0] - straight[0],
+                                                        r23[1] - straight[1])[far].mean()),
+                "2→3 vs pathline": float(np.hypot(r23[0] - d1[0], r23[1] - d1[1])[far].mean()),
+            }
+        out[var] = row
+        print(var, row, flush=True)
+    return out
 
 
 #: estimates compared in the masks section (the fluid mask passed or not)
@@ -846,6 +931,10 @@ if __name__ == "__main__":
         result = robust_comparison()
         write_section(doc, MARK_ROBUST, robust_markdown(result))
         print(robust_markdown(result))
+    elif sys.argv[1:] == ["motion"]:
+        result = quenot_motion_check()
+        write_section(doc, MARK_MOTION, motion_markdown(result))
+        print(motion_markdown(result))
     elif sys.argv[1:] == ["masks"]:
         result = run_masks()
         write_section(doc, MARK_MASKS, masks_markdown(result))
