@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 import femflow as ff
+from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from correlation_openpiv import write_section  # noqa: E402,F401  (re-exported)
@@ -37,12 +38,12 @@ def variants(scale_space: int = 9, **common) -> dict:
 
     They work on the raw gray values with the thesis' fixed λ and one
     linearisation per scale-space step (``normalise=None``, ``noise_weight=False``,
-    ``warps=1``, the quadratic regulariser on every level: ``coarse_robust=None``);
+    ``warps=1``, the thesis' coarse levels: ``THESIS_COARSE_LEVELS``);
     femflow's default adds a local contrast normalisation, a noise weight, adaptive
     warps and robust coarse levels (docs/robustness.md).
     """
     base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False, warps=1,
-                coarse_robust=None)
+                **THESIS_COARSE_LEVELS)
     base.update(common)
     return {"H&S R": dict(base, scale_space=0),
             "H&S R+S": dict(base, scale_space=scale_space),

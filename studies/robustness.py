@@ -35,6 +35,7 @@ import numpy as np
 import femflow as ff
 from femflow import flows
 from femflow.estimators import quality
+from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS
 from femflow.imaging import synthetic as syn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -45,7 +46,8 @@ METHODS = {
     "femflow default": dict(),
     "default, warps=1": dict(warps=1),
     "default, noise_weight=False": dict(noise_weight=False),
-    "H&S raw (thesis)": dict(normalise=None, noise_weight=False, warps=1, coarse_robust=None),
+    "H&S raw (thesis)": dict(normalise=None, noise_weight=False, warps=1,
+                             **THESIS_COARSE_LEVELS),
 }
 #: the held-out noise section also shows the default without the noise weight
 NOISE_METHODS = {
@@ -792,6 +794,142 @@ def robust_markdown(rows: dict) -> str:
     return "\n".join(out)
 
 
+MARK_COARSE = "robustness-coarse"
+
+
+def previous_options(im1, im2) -> dict:
+    """Options that reproduce the default before the coarse-level change.
+
+    The automatic depth covered at least 16 px (now 8), the coarse levels had
+    the finest level's λ and no brightness field.
+    """
+    from femflow.estimators.coarse_to_fine import DEPTH_MARGIN, measure_displacement
+
+    return dict(max_displacement=max(16.0, DEPTH_MARGIN * measure_displacement(im1, im2)),
+                coarse_smoothness=None, coarse_brightness=None)
+
+
+def patch_pairs(*, size: int = 256, seeds=range(1110, 1120), amplitudes=(0.0, 0.2, 0.35, 0.5, 0.6)):
+    """Rotation pairs (max 8 px) with a σ = 30 px patch at a random place of the middle
+    (seeds 1110+, chosen after the defaults): ``(seed, amplitude) -> pair``."""
+    c = (size - 1) / 2
+    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
+    out = {}
+    for seed in seeds:
+        cen = tuple(np.random.default_rng(seed).uniform(0.3, 0.7, 2) * size)
+        for a in amplitudes:
+            ill = dict(amplitude=a, center=cen, sigma=30.0) if a else None
+            out[seed, a] = syn.make_pair((size, size), rot, ppp=0.05, diameter=3.0,
+                                         diameter_std=0.5, illumination=ill, seed=seed)
+    return out
+
+
+def coarse_comparison(*, size: int = 256, data: bool = True, peers: bool = True) -> dict:
+    """Default vs the previous default (:func:`previous_options`): EPE and CPU s.
+
+    The robust section's pairs (Quénot k → k+2 against the straight-line truth)
+    plus the held-out noisy pairs at 5 %, the patch pairs of :func:`patch_pairs`
+    and the real recordings (median / 90th percentile difference to
+    cross-correlation).
+    """
+    pairs = dict(robust_pairs(size=size, data=data))
+    for k, (name, fl) in enumerate(heldout_flows(size).items()):
+        p = syn.make_pair((size, size), fl, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                          noise=5.0, seed=9000 + 10 * k + 1)
+        pairs[f"{name}, 5 % noise (held out)"] = (p.im1, p.im2, p.u, p.v,
+                                                 interior(p.u.shape, 14))
+    res = {"pairs": {}, "patches": {}, "real": {}}
+    for name, v in pairs.items():
+        im1, im2, ut, vt, sel = v[:5]
+        kw = {"mask": v[5]} if len(v) > 5 else {}
+        row = {}
+        for label, opt in (("default", {}), ("previous", previous_options(im1, im2))):
+            f, t = _estimate(im1, im2, clock=time.process_time, **opt, **kw)
+            row[label] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t,
+                              levels=f.info["levels"])
+        if peers:
+            o = _openpiv(im1, im2)
+            if o is not None:
+                row["OpenPIV windef"] = dict(epe=_epe(*o, ut, vt, sel))
+        res["pairs"][name] = row
+        print(name, {k: round(r["epe"], 4) for k, r in row.items()}, flush=True)
+    for (seed, a), p in patch_pairs(size=size).items():
+        sel = interior(p.u.shape)
+        row = {}
+        for label, opt in (("default", {}), ("previous", previous_options(p.im1, p.im2))):
+            f, _ = _estimate(p.im1, p.im2, **opt)
+            row[label] = _epe(f.u, f.v, p.u, p.v, sel)
+        res["patches"][seed, a] = row
+    print("patches", res["patches"], flush=True)
+    from femflow import datasets
+    if data and datasets.data_root(required=False) is not None:
+        crop = 512
+        for name in datasets.REAL_DATASETS:
+            p = datasets.real(name)
+            H, W = p.im1.shape
+            s = (slice(max(0, H // 2 - crop // 2), H // 2 + crop // 2),
+                 slice(max(0, W // 2 - crop // 2), W // 2 + crop // 2))
+            a, b = p.im1[s], p.im2[s]
+            cc, _ = _estimate(a, b, method="cross-correlation")
+            sel = interior(a.shape, 32)
+            row = {}
+            for label, opt in (("default", {}), ("previous", previous_options(a, b))):
+                f, _ = _estimate(a, b, **opt)
+                d = np.hypot(f.u - cc.u, f.v - cc.v)[sel]
+                row[label] = (float(np.median(d)), float(np.percentile(d, 90)))
+            res["real"][f"{name} ({a.shape[0]}×{a.shape[1]})"] = row
+            print(name, row, flush=True)
+    return res
+
+
+def coarse_markdown(res: dict) -> str:
+    out = ["Mean endpoint error (px) of today's default and of the previous one (automatic "
+           "depth ≥ 16 px, coarse levels with the finest level's λ and no brightness field); "
+           "pyramid levels; CPU time ratio; OpenPIV windef in the same run.", "",
+           "| pair | default | previous | ratio | levels (default / previous) | CPU ratio | "
+           "OpenPIV windef |", "|---|---|---|---|---|---|---|"]
+    rows = res["pairs"]
+    for name, r in rows.items():
+        a, b = r["default"], r["previous"]
+        o = r.get("OpenPIV windef")
+        out.append(f"| {name} | {a['epe']:.4f} | {b['epe']:.4f} | {a['epe'] / b['epe']:.3f} | "
+                   f"{a['levels']} / {b['levels']} | {a['seconds'] / b['seconds']:.2f} | "
+                   f"{'—' if o is None else format(o['epe'], '.4f')} |")
+    ratios = np.array([r["default"]["epe"] / r["previous"]["epe"] for r in rows.values()])
+    cpu = np.array([r["default"]["seconds"] / r["previous"]["seconds"] for r in rows.values()])
+    out += ["", f"Error ratio default / previous over these {len(rows)} pairs: geometric mean "
+            f"{np.exp(np.log(ratios).mean()):.3f}, range {ratios.min():.3f}–{ratios.max():.3f}; "
+            f"CPU ratio median {np.median(cpu):.2f}.", ""]
+    pt = res["patches"]
+    if pt:
+        seeds = sorted({k[0] for k in pt})
+        amps = sorted({k[1] for k in pt if k[1]})
+        out += [f"**Illumination patches** (rotation, max 8 px, σ = 30 px patch at a random "
+                f"place of the middle, {len(seeds)} seeds {seeds[0]}–{seeds[-1]}): mean error "
+                "over the seeds, worst seed, and seeds failed (error > 3× the same pair "
+                "without the patch)", "",
+                "| amplitude | default: mean / worst (px) | failed | previous: mean / worst "
+                "(px) | failed |", "|---|---|---|---|---|"]
+        for a in amps:
+            cells = []
+            for label in ("default", "previous"):
+                e = np.array([pt[s, a][label] for s in seeds])
+                ref = np.array([pt[s, 0.0][label] for s in seeds])
+                cells.append(f" {e.mean():.4f} / {e.max():.4f} | {int((e > 3 * ref).sum())} |")
+            out.append(f"| {int(round(100 * a))} % |" + "".join(cells))
+        e0 = np.array([pt[s, 0.0]["default"] for s in seeds])
+        out += ["", f"Without a patch: {e0.mean():.4f} px (default).", ""]
+    if res["real"]:
+        out += ["**Real recordings** — median / 90th percentile difference to femflow's "
+                "cross-correlation (px, interior)", "", "| recording | default | previous |",
+                "|---|---|---|"]
+        for name, r in res["real"].items():
+            out.append(f"| {name} | {r['default'][0]:.3f} / {r['default'][1]:.3f} | "
+                       f"{r['previous'][0]:.3f} / {r['previous'][1]:.3f} |")
+        out.append("")
+    return "\n".join(out)
+
+
 MARK_AUTO = "robustness-auto"
 #: the λ sweep the automatic choice is compared with (contains the default 5·10⁻³)
 AUTO_SWEEP = (1e-3, 2e-3, 5e-3, 1e-2, 2e-2, 5e-2, 1e-1)
@@ -931,6 +1069,10 @@ if __name__ == "__main__":
         result = robust_comparison()
         write_section(doc, MARK_ROBUST, robust_markdown(result))
         print(robust_markdown(result))
+    elif sys.argv[1:] == ["coarse"]:
+        result = coarse_comparison()
+        write_section(doc, MARK_COARSE, coarse_markdown(result))
+        print(coarse_markdown(result))
     elif sys.argv[1:] == ["motion"]:
         result = quenot_motion_check()
         write_section(doc, MARK_MOTION, motion_markdown(result))

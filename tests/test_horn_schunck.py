@@ -6,6 +6,7 @@ import pytest
 import femflow as ff
 from femflow import flows, metrics
 from femflow.estimators.coarse_to_fine import AUTO_WARP_TOL
+from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS
 from femflow.imaging import synthetic
 
 
@@ -88,8 +89,8 @@ def test_brightness_term_cuts_illumination_error():
     patch = dict(amplitude=0.35, center=(70.0, 55.0), sigma=14.0)
     p = synthetic.make_pair((128, 128), rot, ppp=0.06, seed=6, illumination=patch)
     m = _interior(p.u.shape, 8)
-    # the thesis' setting: raw gray values (normalise=None)
-    f0 = ff.estimate(p.im1, p.im2, normalise=None)
+    # the thesis' setting: raw gray values (normalise=None), no b on any level
+    f0 = ff.estimate(p.im1, p.im2, normalise=None, coarse_brightness=None)
     fb = ff.estimate(p.im1, p.im2, brightness=10.0, normalise=None)
     r0 = metrics.summary(f0.u, f0.v, p.u, p.v, mask=m)["rms"]
     rb = metrics.summary(fb.u, fb.v, p.u, p.v, mask=m)["rms"]
@@ -183,9 +184,9 @@ def test_auto_warps_settle_the_linearisation():
     lo = flows.LambOseen(center=(63.5, 63.5), circulation=700.0, core_radius=10.0)
     p = synthetic.make_pair((128, 128), lo, ppp=0.06, seed=2)
     m = _interior(p.u.shape, 8)
-    # the quadratic regulariser on every level (the robust coarse levels, tested below,
-    # also fix this pair with one warp: 0.101 -> 0.088 px)
-    kw = dict(scale_space=0, max_displacement=14, coarse_robust=None)
+    # the thesis' coarse levels (the robust coarse levels and the coarse levels' smaller λ,
+    # tested below, also fix this pair with one warp: 0.101 -> 0.088 px)
+    kw = dict(scale_space=0, max_displacement=14, **THESIS_COARSE_LEVELS)
     f1 = ff.estimate(p.im1, p.im2, warps=1, **kw)
     fa = ff.estimate(p.im1, p.im2, warps="auto", **kw)
     e1 = np.hypot(f1.u - p.u, f1.v - p.v)[m].mean()
@@ -206,7 +207,8 @@ def test_quenot_variant_r_needs_auto_warps():
     except datasets.DataUnavailable as exc:
         pytest.skip(str(exc))
     # variant R: no scale space, the thesis' quadratic regulariser on every level
-    kw = dict(scale_space=0, max_displacement=14, backwarp=False, mask=None, coarse_robust=None)
+    kw = dict(scale_space=0, max_displacement=14, backwarp=False, mask=None,
+              **THESIS_COARSE_LEVELS)
     f1 = ff.estimate(pair.im1, pair.im2, normalise=None, warps=1, **kw)  # thesis' gray values
     fa = ff.estimate(pair.im1, pair.im2, warps="auto", normalise=None, **kw)
     fn = ff.estimate(pair.im1, pair.im2, warps=1, **kw)  # femflow's contrast normalisation
@@ -334,9 +336,10 @@ def test_robust_cell_weights():
 
 
 def test_robust_coarse_levels_catch_a_strong_vortex():
-    """Quadratic coarse levels drag a strong vortex's core flow (1.68 px mean error); the
-    robust coarse levels of the default resolve it; the finest level is the quadratic one
-    either way (one level: identical results)."""
+    """Quadratic coarse levels drag a strong vortex's core flow (0.98 px mean error with
+    today's coarse λ, 1.68 px with the finest level's); the robust coarse levels of the
+    default resolve it (0.70 px); the finest level is the quadratic one either way (one
+    level: identical results)."""
     lo = flows.LambOseen(center=(72.0, 72.0), circulation=2500.0, core_radius=15.0)
     p = synthetic.make_pair((144, 144), lo, ppp=0.04, diameter=3, diameter_std=0.7, noise=3,
                             seed=22)
@@ -345,7 +348,7 @@ def test_robust_coarse_levels_catch_a_strong_vortex():
     fq = ff.estimate(p.im1, p.im2, coarse_robust=None)
     er = np.hypot(fr.u - p.u, fr.v - p.v)[m].mean()
     eq = np.hypot(fq.u - p.u, fq.v - p.v)[m].mean()
-    assert er < 0.75 * eq, (er, eq)  # measured 1.01 against 1.68 px
+    assert er < 0.8 * eq, (er, eq)  # measured 0.70 against 0.98 px
     assert fr.info["options"]["coarse_robust"] == 2.0
     assert fq.info["options"]["coarse_robust"] is None
     small = synthetic.make_pair((48, 48), flows.Uniform(0.6, -0.3), ppp=0.06, seed=5)
@@ -373,3 +376,47 @@ def test_robust_coarse_levels_keep_a_strong_illumination_patch_right():
     e = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
     eg = np.hypot(g.u - p.u, g.v - p.v)[m].mean()
     assert e < 1.1 * eg and e < 0.02, (e, eg)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_coarse_levels_smooth_less_and_carry_a_brightness_field():
+    """The coarse levels use 0.4 λ and a brightness field b (μ = 10): the strong vortex
+    comes out better than with the finest level's λ and no b (measured 0.70 against
+    1.01 px); less smoothing alone lets a 60 % illumination patch be matched as motion
+    (measured 0.56 px against 0.0145 px with b); one level: identical results."""
+    lo = flows.LambOseen(center=(72.0, 72.0), circulation=2500.0, core_radius=15.0)
+    p = synthetic.make_pair((144, 144), lo, ppp=0.04, diameter=3, diameter_std=0.7, noise=3,
+                            seed=22)
+    m = _interior(p.u.shape, 16)
+    f = ff.estimate(p.im1, p.im2)
+    g = ff.estimate(p.im1, p.im2, coarse_smoothness=None, coarse_brightness=None)
+    ef = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
+    eg = np.hypot(g.u - p.u, g.v - p.v)[m].mean()
+    assert ef < 0.8 * eg, (ef, eg)
+    assert f.info["options"]["coarse_smoothness"] == 0.4  # "auto" on normalised frames
+    raw = ff.estimate(p.im1, p.im2, normalise=None, levels=1)
+    assert raw.info["options"]["coarse_smoothness"] is None  # raw gray values: λ everywhere
+    assert f.info["options"]["coarse_brightness"] == 10.0
+    assert "brightness" not in f.fields  # b lives on the coarse levels only
+    c = 127.5
+    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
+    ill = dict(amplitude=0.6, center=(153.6, 102.4), sigma=30.0)
+    q = synthetic.make_pair((256, 256), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                            illumination=ill, seed=1100)
+    mq = _interior(q.u.shape, 8)
+    a = ff.estimate(q.im1, q.im2)
+    b = ff.estimate(q.im1, q.im2, coarse_brightness=None)
+    ea = np.hypot(a.u - q.u, a.v - q.v)[mq].mean()
+    eb = np.hypot(b.u - q.u, b.v - q.v)[mq].mean()
+    assert ea < 0.02 and eb > 5 * ea, (ea, eb)
+    small = synthetic.make_pair((48, 48), flows.Uniform(0.6, -0.3), ppp=0.06, seed=5)
+    x = ff.estimate(small.im1, small.im2, levels=1, scale_space=2)
+    y = ff.estimate(small.im1, small.im2, levels=1, scale_space=2, coarse_smoothness=None,
+                    coarse_brightness=None)
+    assert np.array_equal(x.u, y.u) and np.array_equal(x.v, y.v)
+    with pytest.raises(ValueError, match="coarse_smoothness"):
+        ff.estimate(small.im1, small.im2, coarse_smoothness="less")
+    for name in ("coarse_smoothness", "coarse_brightness"):
+        for bad in (0.0, -1.0, float("nan")):
+            with pytest.raises(ValueError, match=name):
+                ff.estimate(small.im1, small.im2, **{name: bad})

@@ -135,6 +135,28 @@ def test_illumination_patch_35_percent_within_1p5x(good):
     assert _epe(g, q, m) <= 1.8 * _epe(f, p, m) + 1e-3, (_epe(g, q, m), _epe(f, p, m))
 
 
+def test_illumination_patch_near_the_image_centre():
+    """A patch near the centre of a 5-px-motion pair: with the automatic depth at least
+    16 px (five levels at 256², a 16 × 16 coarsest level) the estimate ran 50–63 px astray
+    at every amplitude from 20 %; with at least 8 px (four levels) a 35 % patch costs 1.4×
+    and a 50 % one 1.7× (measured 0.0108 / 0.0129 against 0.0076 px)."""
+    size, c = 256, 127.5
+    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
+    m = _interior((size, size))
+    errs = {}
+    for a in (0.0, 0.35, 0.5):
+        ill = dict(amplitude=a, center=(164.8, 144.05), sigma=30.0) if a else None
+        p = syn.make_pair((size, size), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                          illumination=ill, seed=1111)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            f = ff.estimate(p.im1, p.im2)
+        errs[a] = _epe(f, p, m)
+        assert f.info["levels"] == 4, f.info["levels"]
+    assert errs[0.35] <= 1.5 * errs[0.0] + 1e-3, errs
+    assert errs[0.5] <= 2.0 * errs[0.0] + 1e-3, errs
+
+
 def test_cross_correlation_carries_the_same_confidence(good):
     p, _ = good
     f = ff.estimate(p.im1, p.im2, method="cross-correlation", window_sizes=(32, 16))

@@ -55,6 +55,11 @@ __all__ = ["Linearisation", "CoarseToFineResult", "coarse_to_fine", "backwarp_mi
 
 #: default upper bound on the displacement (px) used for the automatic pyramid depth
 DEFAULT_MAX_DISPLACEMENT = 16.0
+#: the measured depth covers at least this displacement (px).  It was 16 px: a 256² pair
+#: of 5 px motion then got a fifth, 16 × 16 level, on which an illumination patch (σ = 30
+#: px, 2 coarse px there) is matched as motion; that level sent estimates 50–70 px astray
+#: with patches of 20–60 % near the image centre (docs/robustness.md, "Pyramid depth")
+MIN_MEASURED_DISPLACEMENT = 8.0
 #: σ (px of each level) of the local contrast normalisation of both frames
 DEFAULT_NORMALISE = 4.0
 #: the automatic depth covers this multiple of the measured displacement
@@ -295,7 +300,7 @@ def coarse_to_fine(
     max_displacement : float, optional
         Upper bound of the displacement in px.  Default (with ``levels`` None):
         1.5 × the displacement a coarse correlation measures
-        (:func:`measure_displacement`), at least 16 px.
+        (:func:`measure_displacement`), at least 8 px.
     scale_space : int
         Scale-space steps per level (cut-offs π/2 … π); 0 disables (R only).
     warps : int or "auto"
@@ -344,7 +349,7 @@ def coarse_to_fine(
     if max_displacement is None and levels is None:
         # cover the motion actually present: a coarse correlation measures it
         measured = measure_displacement(im1, im2)
-        max_displacement = max(DEFAULT_MAX_DISPLACEMENT, DEPTH_MARGIN * measured)
+        max_displacement = max(MIN_MEASURED_DISPLACEMENT, DEPTH_MARGIN * measured)
     elif max_displacement is None:
         max_displacement = DEFAULT_MAX_DISPLACEMENT
     if levels is None:

@@ -54,7 +54,8 @@ log = logging.getLogger(__name__)
 
 __all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "fluid_cells",
            "nearest_fill_index", "robust_cell_weights", "DEFAULT_SMOOTHNESS",
-           "DEFAULT_BRIGHTNESS", "DEFAULT_COARSE_ROBUST"]
+           "DEFAULT_BRIGHTNESS", "DEFAULT_COARSE_ROBUST", "DEFAULT_COARSE_SMOOTHNESS",
+           "DEFAULT_COARSE_BRIGHTNESS", "THESIS_COARSE_LEVELS"]
 
 #: thesis §4.1.4: λ = 5·10⁻³ (gray values in [0, 1])
 DEFAULT_SMOOTHNESS = 5e-3
@@ -72,6 +73,19 @@ BOUNDARIES = ("natural", "no-slip")
 #: pair up to 16 px within 0.1 % and took Quénot mixed10 1→3 from 4.16 px to 0.44 / 0.54
 #: / 0.63 px)
 DEFAULT_COARSE_ROBUST = 2.0
+#: λ of the coarse levels as a multiple of the finest level's (docs/robustness.md, "Coarse
+#: levels: less smoothing and a brightness field"): with the coarse brightness field below,
+#: 0.4 takes the Quénot pairs at twice their motion from 0.34–0.47 to 0.20–0.30 px and
+#: leaves every pair up to 16 px within 0.2 %; alone it broke illumination patches
+#: (0.0145 -> 0.56 px); 0.2 broke them even with the brightness field
+DEFAULT_COARSE_SMOOTHNESS = 0.4
+#: μ of a brightness field b on the coarse levels when the estimate has none: on a coarse
+#: level an illumination patch is narrower than the contrast normalisation's window, and b
+#: (thesis §4.1.1, μ = 10) takes up what is left of it instead of the motion
+DEFAULT_COARSE_BRIGHTNESS = 10.0
+#: options of :func:`estimate` that give the thesis' coarse levels: the finest level's
+#: quadratic regulariser and no brightness field (the thesis-replication studies use it)
+THESIS_COARSE_LEVELS = dict(coarse_robust=None, coarse_smoothness=None, coarse_brightness=None)
 
 
 def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
@@ -175,6 +189,11 @@ class HornSchunckSolver:
         RMS gradient (:func:`robust_cell_weights`; ``None``: quadratic on every
         level).  Every method that runs H&S on its coarse levels (Optical Stokes
         Flow, vorticity transport's pyramid) gets it with this class.
+    coarse_smoothness : float or None
+        λ of the coarse levels as a multiple of ``smoothness`` (``None`` = 1).
+    coarse_brightness : float or None
+        μ of a brightness field b on the coarse levels when ``brightness`` is
+        None (``None``: no b there either).
 
     Notes
     -----
@@ -192,18 +211,24 @@ class HornSchunckSolver:
     boundary: str = "natural"
     auto: bool = False
     coarse_robust: float | None = DEFAULT_COARSE_ROBUST
+    coarse_smoothness: float | None = DEFAULT_COARSE_SMOOTHNESS
+    coarse_brightness: float | None = DEFAULT_COARSE_BRIGHTNESS
 
-    @property
-    def components(self) -> int:
-        return 2 if self.brightness is None else 3
+    def level_weights(self, level: int) -> list[float]:
+        """Regulariser weights of pyramid ``level``: ``[λ, λ]`` or ``[λ, λ, μ]`` (with b)."""
+        lam, mu = self.smoothness, self.brightness
+        if level > 0:
+            lam *= 1.0 if self.coarse_smoothness is None else self.coarse_smoothness
+            mu = self.coarse_brightness if mu is None else mu
+        return [lam] * 2 + ([] if mu is None else [mu])
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
         shape = lin.shape
-        c = self.components
+        weights = self.level_weights(lin.level)
+        c = len(weights)
         at_rest = None  # no-slip: the bodies of the finest level are held at u = 0
         if lin.fluid is not None and self.boundary == "no-slip" and lin.level == 0:
             at_rest = ~lin.fluid.ravel()
-        weights = [self.smoothness] * 2 + ([] if self.brightness is None else [self.brightness])
         if "mg" not in cache:
             cells = fluid_cells(None if at_rest is not None else lin.fluid)
             cache["mg"] = multigrid.GridMultigrid(shape, weights, cell_weights=cells)
@@ -247,7 +272,7 @@ class HornSchunckSolver:
             weight = fgrid.lumped_mass(shape) * lin.valid.ravel()
             if fill is not None:
                 weight = weight * mg.hierarchy.active[0]
-            extra = [] if self.brightness is None else [self.brightness]
+            extra = weights[2:]
             gres = _auto.choose(lin, weight, blocks, rhs, x0=x0, start=self.smoothness,
                                 extra_weights=extra, cell_weights=cache["cells"],
                                 rtol=self.rtol, maxiter=self.maxiter)
@@ -273,6 +298,8 @@ class HornSchunckSolver:
         out["v"] = x[:, 1].reshape(shape)
         if c == 3:
             out["b"] = x[:, 2].reshape(shape)
+        else:  # the coarse levels' brightness field ends where the finest level has none
+            out.pop("b", None)
         rec = {"iterations": info.iterations, "residual": info.residual,
                "converged": info.converged}
         if select:
@@ -305,6 +332,8 @@ def estimate(
     boundary: str = "natural",
     noise_weight: bool = True,
     coarse_robust: float | None = DEFAULT_COARSE_ROBUST,
+    coarse_smoothness: float | str | None = "auto",
+    coarse_brightness: float | None = DEFAULT_COARSE_BRIGHTNESS,
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -387,6 +416,22 @@ def estimate(
         the quadratic regulariser (smooth flows: unchanged within 0.1 %).
         Default 2.0; ``None`` = quadratic everywhere (the thesis).  Measured in
         docs/robustness.md ("Robust coarse levels").
+    coarse_smoothness : float, "auto" or None
+        λ of the coarse pyramid levels as a multiple of ``smoothness`` (with
+        ``smoothness="auto"``: of 5·10⁻³).  ``"auto"`` (default): 0.4 on
+        contrast-normalised frames — the coarse levels only start the finer
+        ones, and less smoothing there lets a large motion beside a slow region
+        through — and 1 with ``normalise=None``, where the coarse levels see
+        the raw illumination (case B with b: 0.078 px RMS at 1, 1.40 px at
+        0.4); ``None`` = the same λ everywhere (the thesis).
+    coarse_brightness : float or None
+        μ of a brightness field b (§4.1.1) on the coarse levels when
+        ``brightness`` is None: on a coarse level an illumination patch is
+        narrower than the contrast normalisation's window, and b takes up
+        what is left of it instead of the motion.  Default 10 (the thesis' μ);
+        ``None`` = no b on any level (the thesis).  Both measured in
+        docs/robustness.md ("Coarse levels: less smoothing and a brightness
+        field").
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -410,9 +455,20 @@ def estimate(
     if boundary not in BOUNDARIES:
         raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
     check_positive(coarse_robust, "coarse_robust", allow_none=True)
+    if coarse_smoothness == "auto":
+        coarse_smoothness = DEFAULT_COARSE_SMOOTHNESS if normalise else None
+    elif isinstance(coarse_smoothness, str):
+        raise ValueError("coarse_smoothness must be a positive number, 'auto' or None, "
+                         f"got {coarse_smoothness!r}")
+    check_positive(coarse_smoothness, "coarse_smoothness", allow_none=True)
+    check_positive(coarse_brightness, "coarse_brightness", allow_none=True)
     solver = HornSchunckSolver(boundary=boundary, auto=auto,
                                coarse_robust=None if coarse_robust is None else
                                float(coarse_robust),
+                               coarse_smoothness=None if coarse_smoothness is None else
+                               float(coarse_smoothness),
+                               coarse_brightness=None if coarse_brightness is None else
+                               float(coarse_brightness),
                                smoothness=DEFAULT_SMOOTHNESS if auto else float(smoothness),
                                brightness=None if brightness is None else float(brightness),
                                rtol=float(rtol), maxiter=int(maxiter),
@@ -430,7 +486,8 @@ def estimate(
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
                    maxiter=maxiter, normalise=normalise, integration=integration,
                    boundary=boundary, noise_weight=bool(noise_weight),
-                   coarse_robust=coarse_robust)
+                   coarse_robust=coarse_robust, coarse_smoothness=coarse_smoothness,
+                   coarse_brightness=coarse_brightness)
     if auto:
         rec = next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
                    None)
