@@ -83,6 +83,11 @@ DEFAULT_COARSE_SMOOTHNESS = 0.4
 #: level an illumination patch is narrower than the contrast normalisation's window, and b
 #: (thesis §4.1.1, μ = 10) takes up what is left of it instead of the motion
 DEFAULT_COARSE_BRIGHTNESS = 10.0
+#: the coarse brightness field starts at this level: level 1 holds a quarter of the finest
+#: pixels, and b there cost 15 % of a 512² estimate (3.88 against 3.29 s CPU) with the same
+#: errors on every patch and large-motion pair measured (docs/robustness.md); from level 2
+#: on it costs 3 %
+COARSE_BRIGHTNESS_LEVEL = 2
 #: options of :func:`estimate` that give the thesis' coarse levels: the finest level's
 #: quadratic regulariser and no brightness field (the thesis-replication studies use it)
 THESIS_COARSE_LEVELS = dict(coarse_robust=None, coarse_smoothness=None, coarse_brightness=None)
@@ -192,8 +197,9 @@ class HornSchunckSolver:
     coarse_smoothness : float or None
         λ of the coarse levels as a multiple of ``smoothness`` (``None`` = 1).
     coarse_brightness : float or None
-        μ of a brightness field b on the coarse levels when ``brightness`` is
-        None (``None``: no b there either).
+        μ of a brightness field b on the coarse levels from
+        :data:`COARSE_BRIGHTNESS_LEVEL` (2) on, when ``brightness`` is None
+        (``None``: no b there either).
 
     Notes
     -----
@@ -219,7 +225,8 @@ class HornSchunckSolver:
         lam, mu = self.smoothness, self.brightness
         if level > 0:
             lam *= 1.0 if self.coarse_smoothness is None else self.coarse_smoothness
-            mu = self.coarse_brightness if mu is None else mu
+            if level >= COARSE_BRIGHTNESS_LEVEL:
+                mu = self.coarse_brightness if mu is None else mu
         return [lam] * 2 + ([] if mu is None else [mu])
 
     def __call__(self, lin: Linearisation, state: dict, cache: dict) -> tuple[dict, dict]:
@@ -425,8 +432,9 @@ def estimate(
         the raw illumination (case B with b: 0.078 px RMS at 1, 1.40 px at
         0.4); ``None`` = the same λ everywhere (the thesis).
     coarse_brightness : float or None
-        μ of a brightness field b (§4.1.1) on the coarse levels when
-        ``brightness`` is None: on a coarse level an illumination patch is
+        μ of a brightness field b (§4.1.1) on the coarse levels from the
+        second coarser one on (level ≥ 2) when ``brightness`` is None: on a
+        coarse level an illumination patch is
         narrower than the contrast normalisation's window, and b takes up
         what is left of it instead of the motion.  Default 10 (the thesis' μ);
         ``None`` = no b on any level (the thesis).  Both measured in
