@@ -775,7 +775,7 @@ def robust_comparison(*, size: int = 256, data: bool = True, peers: bool = True,
 def robust_markdown(rows: dict) -> str:
     out = ["Mean endpoint error (px) of default H&S (robust coarse levels, ε = 2 × the RMS "
            "gradient) and of the quadratic regulariser on every level (`coarse_robust=None`, "
-           "the previous default); CPU time ratio; OpenPIV windef in the same run.", "",
+           "everything else default); CPU time ratio; OpenPIV windef in the same run.", "",
            "| pair | default | coarse_robust=None | ratio | CPU ratio | OpenPIV windef |",
            "|---|---|---|---|---|---|"]
     for name, r in rows.items():

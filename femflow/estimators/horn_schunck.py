@@ -71,7 +71,7 @@ BOUNDARIES = ("natural", "no-slip")
 #: 12 % and 9 % worse; 1.0 and 1.5 broke a 50 % illumination patch near the image corner
 #: on 4 and 2 of 4 seeds (0.013 -> 0.04-0.28 px), 2.0 on none; 1.0 / 1.5 / 2.0 left every
 #: pair up to 16 px within 0.1 % and took Quénot mixed10 1→3 from 4.16 px to 0.44 / 0.54
-#: / 0.63 px)
+#: / 0.63 px, measured against the pathline truth the studies used then)
 DEFAULT_COARSE_ROBUST = 2.0
 #: λ of the coarse levels as a multiple of the finest level's (docs/robustness.md, "Coarse
 #: levels: less smoothing and a brightness field"): with the coarse brightness field below,
