@@ -43,7 +43,9 @@ def test_robustness_study_small():
     the motion's size, and the tables name every row."""
     import stokes_robustness
 
-    rows = stokes_robustness.noise_study(scale=0.2, levels=(0.0, 25.0))
+    # 77²: a 51² image caps the pyramid at two levels, short of its 8-px motion (H&S 1.2 px
+    # RMS with the finest level's λ on the coarse level, 2.2 px with 0.4 λ)
+    rows = stokes_robustness.noise_study(scale=0.3, levels=(0.0, 25.0))
     assert [r["noise"] for r in rows] == [0.0, 25.0]
     assert all(0 < r["stokes"] < 2.0 and 0 < r["hs"] < 2.0 for r in rows)
     assert "| 25 |" in stokes_robustness._noise_table(rows)
