@@ -434,12 +434,12 @@ def masks_synthetic(*, size=256, speeds=(4.0, 8.0, 12.0), seed=1600, peers: bool
     return rows
 
 
-def real_recordings(names=None, *, crop: int = 512) -> dict:
-    """Default dense estimate vs femflow's cross-correlation on real pairs (no truth)."""
+def real_crops(names=None, *, crop: int = 512):
+    """Central crops of the real pairs: yields ``(label, im1, im2, cc, interior)``, with
+    femflow's cross-correlation estimate ``cc`` (the reference without truth)."""
     from femflow import datasets
 
     names = tuple(datasets.REAL_DATASETS) if names is None else names
-    out = {}
     for name in names:
         p = datasets.real(name)
         H, W = p.im1.shape
@@ -447,7 +447,13 @@ def real_recordings(names=None, *, crop: int = 512) -> dict:
              slice(max(0, W // 2 - crop // 2), W // 2 + crop // 2))
         a, b = p.im1[s], p.im2[s]
         cc, _ = _estimate(a, b, method="cross-correlation")
-        sel = interior(a.shape, 32)
+        yield f"{name} ({a.shape[0]}×{a.shape[1]})", a, b, cc, interior(a.shape, 32)
+
+
+def real_recordings(names=None, *, crop: int = 512) -> dict:
+    """Default dense estimate vs femflow's cross-correlation on real pairs (no truth)."""
+    out = {}
+    for name, a, b, cc, sel in real_crops(names, crop=crop):
         row = {}
         for label, kw in METHODS.items():
             f, t = _estimate(a, b, **kw)
@@ -463,7 +469,7 @@ def real_recordings(names=None, *, crop: int = 512) -> dict:
                     median=float(np.median(d[sure])) if sure.any() else float("nan"),
                     p90=float(np.percentile(d[sure], 90)) if sure.any() else float("nan"),
                     median_low=float(np.median(d[unsure])) if unsure.any() else float("nan"))
-        out[f"{name} ({a.shape[0]}×{a.shape[1]})"] = row
+        out[name] = row
     return out
 
 
@@ -752,17 +758,25 @@ def robust_pairs(*, size: int = 256, data: bool = True) -> dict:
 
 
 def robust_comparison(*, size: int = 256, data: bool = True, peers: bool = True,
-                      pairs: dict | None = None) -> dict:
-    """Default H&S (robust coarse levels) vs ``coarse_robust=None``: mean EPE and CPU s."""
+                      pairs: dict | None = None, alternatives: dict | None = None) -> dict:
+    """Default H&S (robust coarse levels) vs ``coarse_robust=None``: mean EPE and CPU s.
+
+    ``alternatives`` (label -> options, or a function ``(im1, im2) -> options``) replaces
+    the two estimates compared; levels per estimate are kept too.
+    """
     rows = {}
     pairs = robust_pairs(size=size, data=data) if pairs is None else pairs
+    if alternatives is None:
+        alternatives = {"default": {}, "coarse_robust=None": {"coarse_robust": None}}
     for name, v in pairs.items():
         im1, im2, ut, vt, sel = v[:5]
         kw = {"mask": v[5]} if len(v) > 5 else {}
         row = {}
-        for label, opt in (("default", {}), ("coarse_robust=None", {"coarse_robust": None})):
+        for label, opt in alternatives.items():
+            opt = opt(im1, im2) if callable(opt) else opt
             f, t = _estimate(im1, im2, clock=time.process_time, **opt, **kw)
-            row[label] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t)
+            row[label] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t,
+                              levels=f.info["levels"])
         if peers:
             o = _openpiv(im1, im2)
             if o is not None:
@@ -824,7 +838,9 @@ def patch_pairs(*, size: int = 256, seeds=range(1110, 1120), amplitudes=(0.0, 0.
     return out
 
 
-def coarse_comparison(*, size: int = 256, data: bool = True, peers: bool = True) -> dict:
+def coarse_comparison(*, size: int = 256, data: bool = True, peers: bool = True,
+                      pairs: dict | None = None, patch_seeds=range(1110, 1120),
+                      amplitudes=(0.0, 0.2, 0.35, 0.5, 0.6)) -> dict:
     """Default vs the previous default (:func:`previous_options`): EPE and CPU s.
 
     The robust section's pairs (Quénot k → k+2 against the straight-line truth)
@@ -832,28 +848,18 @@ def coarse_comparison(*, size: int = 256, data: bool = True, peers: bool = True)
     and the real recordings (median / 90th percentile difference to
     cross-correlation).
     """
-    pairs = dict(robust_pairs(size=size, data=data))
-    for k, (name, fl) in enumerate(heldout_flows(size).items()):
-        p = syn.make_pair((size, size), fl, ppp=0.05, diameter=3.0, diameter_std=0.5,
-                          noise=5.0, seed=9000 + 10 * k + 1)
-        pairs[f"{name}, 5 % noise (held out)"] = (p.im1, p.im2, p.u, p.v,
-                                                 interior(p.u.shape, 14))
-    res = {"pairs": {}, "patches": {}, "real": {}}
-    for name, v in pairs.items():
-        im1, im2, ut, vt, sel = v[:5]
-        kw = {"mask": v[5]} if len(v) > 5 else {}
-        row = {}
-        for label, opt in (("default", {}), ("previous", previous_options(im1, im2))):
-            f, t = _estimate(im1, im2, clock=time.process_time, **opt, **kw)
-            row[label] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t,
-                              levels=f.info["levels"])
-        if peers:
-            o = _openpiv(im1, im2)
-            if o is not None:
-                row["OpenPIV windef"] = dict(epe=_epe(*o, ut, vt, sel))
-        res["pairs"][name] = row
-        print(name, {k: round(r["epe"], 4) for k, r in row.items()}, flush=True)
-    for (seed, a), p in patch_pairs(size=size).items():
+    if pairs is None:
+        pairs = dict(robust_pairs(size=size, data=data))
+        for k, (name, fl) in enumerate(heldout_flows(size).items()):
+            p = syn.make_pair((size, size), fl, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                              noise=5.0, seed=9000 + 10 * k + 1)
+            pairs[f"{name}, 5 % noise (held out)"] = (p.im1, p.im2, p.u, p.v,
+                                                     interior(p.u.shape, 14))
+    alternatives = {"default": {}, "previous": previous_options}
+    res = {"pairs": robust_comparison(pairs=pairs, peers=peers, alternatives=alternatives),
+           "patches": {}, "real": {}}
+    for (seed, a), p in patch_pairs(size=size, seeds=patch_seeds,
+                                    amplitudes=amplitudes).items():
         sel = interior(p.u.shape)
         row = {}
         for label, opt in (("default", {}), ("previous", previous_options(p.im1, p.im2))):
@@ -863,21 +869,13 @@ def coarse_comparison(*, size: int = 256, data: bool = True, peers: bool = True)
     print("patches", res["patches"], flush=True)
     from femflow import datasets
     if data and datasets.data_root(required=False) is not None:
-        crop = 512
-        for name in datasets.REAL_DATASETS:
-            p = datasets.real(name)
-            H, W = p.im1.shape
-            s = (slice(max(0, H // 2 - crop // 2), H // 2 + crop // 2),
-                 slice(max(0, W // 2 - crop // 2), W // 2 + crop // 2))
-            a, b = p.im1[s], p.im2[s]
-            cc, _ = _estimate(a, b, method="cross-correlation")
-            sel = interior(a.shape, 32)
+        for name, a, b, cc, sel in real_crops():
             row = {}
             for label, opt in (("default", {}), ("previous", previous_options(a, b))):
                 f, _ = _estimate(a, b, **opt)
                 d = np.hypot(f.u - cc.u, f.v - cc.v)[sel]
                 row[label] = (float(np.median(d)), float(np.percentile(d, 90)))
-            res["real"][f"{name} ({a.shape[0]}×{a.shape[1]})"] = row
+            res["real"][name] = row
             print(name, row, flush=True)
     return res
 

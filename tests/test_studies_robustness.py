@@ -112,3 +112,37 @@ def test_warps_comparison_small():
         assert np.isfinite(a["epe"]) and np.isfinite(b["epe"]), r
     text = robustness.warps_markdown(rows)
     assert "CPU ratio" in text and text.count("\n| ") == 11
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_coarse_comparison_small():
+    """The coarse-levels section runs small: default against the previous default, a
+    patch pair, and its table (at 96² both pyramids are capped at three levels)."""
+    p = robustness.vortex_pair(96, 4, 1002)
+    pairs = {"vortex drift 4 px": (p.im1, p.im2, p.u, p.v, robustness.interior(p.u.shape, 12))}
+    res = robustness.coarse_comparison(size=96, data=False, peers=False, pairs=pairs,
+                                       patch_seeds=(1110,), amplitudes=(0.0, 0.2))
+    row = res["pairs"]["vortex drift 4 px"]
+    assert row["previous"]["levels"] == row["default"]["levels"] == 3, row
+    assert row["default"]["epe"] < 0.2 and row["default"]["epe"] < 1.2 * row["previous"]["epe"]
+    assert set(res["patches"]) == {(1110, 0.0), (1110, 0.2)}
+    # a σ = 30 px patch covers much of a 96² image: 3x at 35 %
+    assert res["patches"][1110, 0.2]["default"] < 2.5 * res["patches"][1110, 0.0]["default"]
+    text = robustness.coarse_markdown(res)
+    assert "| vortex drift 4 px |" in text and "| 20 % |" in text
+
+
+def test_quenot_motion_check():
+    """Frames 2 → 3 of the Quénot sequence follow the straight-line model (each particle
+    keeps its displacement), not a second interval of pathline (measured 0.046 / 0.30 px)."""
+    from femflow import datasets
+
+    try:
+        datasets.quenot_cylinders("perfect", frames=(1, 2))
+    except datasets.DataUnavailable as exc:
+        pytest.skip(str(exc))
+    res = robustness.quenot_motion_check(("perfect",))
+    r = res["perfect"]["femflow default"]
+    assert r["2→3 vs straight lines"] < 1.5 * r["1→2 vs one interval"] + 0.01, r
+    assert r["2→3 vs pathline"] > 3 * r["2→3 vs straight lines"], r
+    assert "| perfect | femflow default |" in robustness.motion_markdown(res)
