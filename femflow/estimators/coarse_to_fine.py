@@ -58,7 +58,8 @@ DEFAULT_MAX_DISPLACEMENT = 16.0
 #: the measured depth covers at least this displacement (px).  It was 16 px: a 256² pair
 #: of 5 px motion then got a fifth, 16 × 16 level, on which an illumination patch (σ = 30
 #: px, 2 coarse px there) is matched as motion; that level sent estimates 50–70 px astray
-#: with patches of 20–60 % near the image centre (docs/robustness.md, "Pyramid depth")
+#: with patches of 20–60 % near the image centre (docs/robustness.md, "Coarse levels:
+#: less smoothing and a brightness field")
 MIN_MEASURED_DISPLACEMENT = 8.0
 #: σ (px of each level) of the local contrast normalisation of both frames
 DEFAULT_NORMALISE = 4.0

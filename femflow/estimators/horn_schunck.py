@@ -39,6 +39,7 @@ from __future__ import annotations
 import logging
 import warnings
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 from scipy import ndimage
@@ -75,8 +76,8 @@ BOUNDARIES = ("natural", "no-slip")
 DEFAULT_COARSE_ROBUST = 2.0
 #: λ of the coarse levels as a multiple of the finest level's (docs/robustness.md, "Coarse
 #: levels: less smoothing and a brightness field"): with the coarse brightness field below,
-#: 0.4 takes the Quénot pairs at twice their motion from 0.34–0.47 to 0.20–0.30 px and
-#: leaves every pair up to 16 px within 0.2 %; alone it broke illumination patches
+#: 0.4 takes the Quénot pairs at twice their motion from 0.34–0.47 to 0.20–0.28 px and
+#: leaves every pair up to 16 px within 0.5 %; alone it broke illumination patches
 #: (0.0145 -> 0.56 px); 0.2 broke them even with the brightness field
 DEFAULT_COARSE_SMOOTHNESS = 0.4
 #: μ of a brightness field b on the coarse levels when the estimate has none: on a coarse
@@ -90,7 +91,8 @@ DEFAULT_COARSE_BRIGHTNESS = 10.0
 COARSE_BRIGHTNESS_LEVEL = 2
 #: options of :func:`estimate` that give the thesis' coarse levels: the finest level's
 #: quadratic regulariser and no brightness field (the thesis-replication studies use it)
-THESIS_COARSE_LEVELS = dict(coarse_robust=None, coarse_smoothness=None, coarse_brightness=None)
+THESIS_COARSE_LEVELS = MappingProxyType(dict(coarse_robust=None, coarse_smoothness=None,
+                                             coarse_brightness=None))
 
 
 def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
