@@ -335,19 +335,37 @@ def test_robust_cell_weights():
     assert np.all(wc[0] == 0) and np.allclose(wc[1:], w[1:])
 
 
+def _patch_pair(amplitude: float):
+    """The robustness study's illumination pair (rotation, max 8 px, σ = 30 px patch)."""
+    c = 127.5
+    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
+    ill = dict(amplitude=amplitude, center=(153.6, 102.4), sigma=30.0)
+    return synthetic.make_pair((256, 256), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                               illumination=ill, seed=1100)
+
+
+def _mean_epe(p, m, **options):
+    """The default estimate with ``options``: its mean endpoint error over ``m``, and it."""
+    f = ff.estimate(p.im1, p.im2, **options)
+    return float(np.hypot(f.u - p.u, f.v - p.v)[m].mean()), f
+
+
+def _strong_vortex():
+    """A Lamb–Oseen vortex of Γ = 2500 on 144² (core flow up to ≈ 16 px)."""
+    lo = flows.LambOseen(center=(72.0, 72.0), circulation=2500.0, core_radius=15.0)
+    return synthetic.make_pair((144, 144), lo, ppp=0.04, diameter=3, diameter_std=0.7,
+                               noise=3, seed=22)
+
+
 def test_robust_coarse_levels_catch_a_strong_vortex():
     """Quadratic coarse levels drag a strong vortex's core flow (0.98 px mean error with
     today's coarse λ, 1.68 px with the finest level's); the robust coarse levels of the
     default resolve it (0.70 px); the finest level is the quadratic one either way (one
     level: identical results)."""
-    lo = flows.LambOseen(center=(72.0, 72.0), circulation=2500.0, core_radius=15.0)
-    p = synthetic.make_pair((144, 144), lo, ppp=0.04, diameter=3, diameter_std=0.7, noise=3,
-                            seed=22)
+    p = _strong_vortex()
     m = _interior(p.u.shape, 16)
-    fr = ff.estimate(p.im1, p.im2)
-    fq = ff.estimate(p.im1, p.im2, coarse_robust=None)
-    er = np.hypot(fr.u - p.u, fr.v - p.v)[m].mean()
-    eq = np.hypot(fq.u - p.u, fq.v - p.v)[m].mean()
+    er, fr = _mean_epe(p, m)
+    eq, fq = _mean_epe(p, m, coarse_robust=None)
     assert er < 0.8 * eq, (er, eq)  # measured 0.70 against 0.98 px
     assert fr.info["options"]["coarse_robust"] == 2.0
     assert fq.info["options"]["coarse_robust"] is None
@@ -365,16 +383,10 @@ def test_robust_coarse_levels_keep_a_strong_illumination_patch_right():
     """A 50 % brightness patch (the robustness study's pair, seed 1100): with ε = 1.0 the
     robust coarse levels kept a spurious coarse feature there (0.277 px against 0.013 px);
     the default ε = 2.0 does not."""
-    c = 127.5
-    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
-    ill = dict(amplitude=0.5, center=(153.6, 102.4), sigma=30.0)
-    p = synthetic.make_pair((256, 256), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
-                            illumination=ill, seed=1100)
+    p = _patch_pair(0.5)
     m = _interior(p.u.shape, 8)
-    f = ff.estimate(p.im1, p.im2)
-    g = ff.estimate(p.im1, p.im2, coarse_robust=None)
-    e = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
-    eg = np.hypot(g.u - p.u, g.v - p.v)[m].mean()
+    e, _ = _mean_epe(p, m)
+    eg, _ = _mean_epe(p, m, coarse_robust=None)
     assert e < 1.1 * eg and e < 0.02, (e, eg)
 
 
@@ -384,30 +396,20 @@ def test_coarse_levels_smooth_less_and_carry_a_brightness_field():
     comes out better than with the finest level's λ and no b (measured 0.70 against
     1.01 px); less smoothing alone lets a 60 % illumination patch be matched as motion
     (measured 0.56 px against 0.0145 px with b); one level: identical results."""
-    lo = flows.LambOseen(center=(72.0, 72.0), circulation=2500.0, core_radius=15.0)
-    p = synthetic.make_pair((144, 144), lo, ppp=0.04, diameter=3, diameter_std=0.7, noise=3,
-                            seed=22)
+    p = _strong_vortex()
     m = _interior(p.u.shape, 16)
-    f = ff.estimate(p.im1, p.im2)
-    g = ff.estimate(p.im1, p.im2, coarse_smoothness=None, coarse_brightness=None)
-    ef = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
-    eg = np.hypot(g.u - p.u, g.v - p.v)[m].mean()
+    ef, f = _mean_epe(p, m)
+    eg, _ = _mean_epe(p, m, coarse_smoothness=None, coarse_brightness=None)
     assert ef < 0.8 * eg, (ef, eg)
     assert f.info["options"]["coarse_smoothness"] == 0.4  # "auto" on normalised frames
     raw = ff.estimate(p.im1, p.im2, normalise=None, levels=1)
     assert raw.info["options"]["coarse_smoothness"] is None  # raw gray values: λ everywhere
     assert f.info["options"]["coarse_brightness"] == 10.0
     assert "brightness" not in f.fields  # b lives on the coarse levels only
-    c = 127.5
-    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
-    ill = dict(amplitude=0.6, center=(153.6, 102.4), sigma=30.0)
-    q = synthetic.make_pair((256, 256), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
-                            illumination=ill, seed=1100)
+    q = _patch_pair(0.6)
     mq = _interior(q.u.shape, 8)
-    a = ff.estimate(q.im1, q.im2)
-    b = ff.estimate(q.im1, q.im2, coarse_brightness=None)
-    ea = np.hypot(a.u - q.u, a.v - q.v)[mq].mean()
-    eb = np.hypot(b.u - q.u, b.v - q.v)[mq].mean()
+    ea, _ = _mean_epe(q, mq)
+    eb, _ = _mean_epe(q, mq, coarse_brightness=None)
     assert ea < 0.02 and eb > 5 * ea, (ea, eb)
     small = synthetic.make_pair((48, 48), flows.Uniform(0.6, -0.3), ppp=0.06, seed=5)
     x = ff.estimate(small.im1, small.im2, levels=1, scale_space=2)
