@@ -78,7 +78,7 @@ DEFAULT_COARSE_ROBUST = 2.0
 #: levels: less smoothing and a brightness field"): with the coarse brightness field below,
 #: 0.4 takes the Quénot pairs at twice their motion from 0.34–0.47 to 0.20–0.28 px and
 #: leaves every pair up to 16 px within 0.5 %; alone it broke illumination patches
-#: (0.0145 -> 0.56 px); 0.2 broke them even with the brightness field
+#: (0.0145 -> 0.56 px); 0.2 broke them even with the brightness field (16-px depth floor)
 DEFAULT_COARSE_SMOOTHNESS = 0.4
 #: μ of a brightness field b on the coarse levels when the estimate has none: on a coarse
 #: level an illumination patch is narrower than the contrast normalisation's window, and b
