@@ -1035,51 +1035,42 @@ def auto_markdown(res: dict) -> str:
     return "\n".join(out)
 
 
+#: sections run by ``python studies/robustness.py NAME``: (run, docs marker, table)
+SECTIONS = {
+    "auto": (run_auto, MARK_AUTO, auto_markdown),
+    "noise": (noise_heldout, MARK_NOISE, noise_markdown),
+    "warps": (warps_comparison, MARK_WARPS, warps_markdown),
+    "robust": (robust_comparison, MARK_ROBUST, robust_markdown),
+    "coarse": (coarse_comparison, MARK_COARSE, coarse_markdown),
+    "motion": (quenot_motion_check, MARK_MOTION, motion_markdown),
+    "masks": (run_masks, MARK_MASKS, masks_markdown),
+}
+
+
+def floor_figure(doc: Path) -> None:
+    """The error maps of :func:`floor_diagnosis` (docs/figures/robustness_floor.png)."""
+    import matplotlib.pyplot as plt
+
+    result = floor_diagnosis()
+    fig, axes = plt.subplots(2, 3, figsize=(11, 7), constrained_layout=True)
+    for i, (nz, row) in enumerate(result.items()):
+        for j, (label, r) in enumerate(row.items()):
+            ax = axes[i, j]
+            im = ax.imshow(r["error"], vmin=0, vmax=0.1, cmap="magma")
+            ax.set_title(f"{label}, {nz} noise: {r['epe']:.4f} px", fontsize=9)
+            ax.set_axis_off()
+            print(nz, label, {k: v for k, v in r.items() if k != "error"})
+    fig.colorbar(im, ax=axes, shrink=0.6, label="endpoint error (px)")
+    fig.savefig(doc.parent / "figures" / "robustness_floor.png", dpi=80)
+
+
 if __name__ == "__main__":
     doc = Path(__file__).resolve().parents[1] / "docs" / "robustness.md"
-    if sys.argv[1:] == ["auto"]:
-        result = run_auto()
-        write_section(doc, MARK_AUTO, auto_markdown(result))
-        print(auto_markdown(result))
-    elif sys.argv[1:] == ["noise"]:
-        result = noise_heldout()
-        write_section(doc, MARK_NOISE, noise_markdown(result))
-        print(noise_markdown(result))
-    elif sys.argv[1:] == ["floor"]:
-        import matplotlib.pyplot as plt
-
-        result = floor_diagnosis()
-        fig, axes = plt.subplots(2, 3, figsize=(11, 7), constrained_layout=True)
-        for i, (nz, row) in enumerate(result.items()):
-            for j, (label, r) in enumerate(row.items()):
-                ax = axes[i, j]
-                im = ax.imshow(r["error"], vmin=0, vmax=0.1, cmap="magma")
-                ax.set_title(f"{label}, {nz} noise: {r['epe']:.4f} px", fontsize=9)
-                ax.set_axis_off()
-                print(nz, label, {k: v for k, v in r.items() if k != "error"})
-        fig.colorbar(im, ax=axes, shrink=0.6, label="endpoint error (px)")
-        fig.savefig(doc.parent / "figures" / "robustness_floor.png", dpi=80)
-    elif sys.argv[1:] == ["warps"]:
-        result = warps_comparison()
-        write_section(doc, MARK_WARPS, warps_markdown(result))
-        print(warps_markdown(result))
-    elif sys.argv[1:] == ["robust"]:
-        result = robust_comparison()
-        write_section(doc, MARK_ROBUST, robust_markdown(result))
-        print(robust_markdown(result))
-    elif sys.argv[1:] == ["coarse"]:
-        result = coarse_comparison()
-        write_section(doc, MARK_COARSE, coarse_markdown(result))
-        print(coarse_markdown(result))
-    elif sys.argv[1:] == ["motion"]:
-        result = quenot_motion_check()
-        write_section(doc, MARK_MOTION, motion_markdown(result))
-        print(motion_markdown(result))
-    elif sys.argv[1:] == ["masks"]:
-        result = run_masks()
-        write_section(doc, MARK_MASKS, masks_markdown(result))
-        print(masks_markdown(result))
+    name = sys.argv[1] if len(sys.argv) == 2 else None
+    if name == "floor":
+        floor_figure(doc)
     else:
-        result = run()
-        write_section(doc, MARK, to_markdown(result))
-        print(to_markdown(result))
+        fn, mark, table = SECTIONS.get(name, (run, MARK, to_markdown))
+        text = table(fn())
+        write_section(doc, mark, text)
+        print(text)

@@ -464,21 +464,17 @@ def estimate(
         check_positive(max_displacement, "max_displacement")
     if boundary not in BOUNDARIES:
         raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
-    check_positive(coarse_robust, "coarse_robust", allow_none=True)
+    coarse_robust = check_positive(coarse_robust, "coarse_robust", allow_none=True)
     if coarse_smoothness == "auto":
         coarse_smoothness = DEFAULT_COARSE_SMOOTHNESS if normalise else None
     elif isinstance(coarse_smoothness, str):
         raise ValueError("coarse_smoothness must be a positive number, 'auto' or None, "
                          f"got {coarse_smoothness!r}")
-    check_positive(coarse_smoothness, "coarse_smoothness", allow_none=True)
-    check_positive(coarse_brightness, "coarse_brightness", allow_none=True)
-    solver = HornSchunckSolver(boundary=boundary, auto=auto,
-                               coarse_robust=None if coarse_robust is None else
-                               float(coarse_robust),
-                               coarse_smoothness=None if coarse_smoothness is None else
-                               float(coarse_smoothness),
-                               coarse_brightness=None if coarse_brightness is None else
-                               float(coarse_brightness),
+    coarse_smoothness = check_positive(coarse_smoothness, "coarse_smoothness", allow_none=True)
+    coarse_brightness = check_positive(coarse_brightness, "coarse_brightness", allow_none=True)
+    solver = HornSchunckSolver(boundary=boundary, auto=auto, coarse_robust=coarse_robust,
+                               coarse_smoothness=coarse_smoothness,
+                               coarse_brightness=coarse_brightness,
                                smoothness=DEFAULT_SMOOTHNESS if auto else float(smoothness),
                                brightness=None if brightness is None else float(brightness),
                                rtol=float(rtol), maxiter=int(maxiter),
