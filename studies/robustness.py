@@ -786,26 +786,31 @@ def robust_comparison(*, size: int = 256, data: bool = True, peers: bool = True,
     return rows
 
 
+def comparison_table(rows: dict, other: str, *, levels: bool = False) -> list[str]:
+    """Rows ``{pair: {"default": …, other: …[, "OpenPIV windef": …]}}`` of
+    :func:`robust_comparison` as table lines, with the error and CPU ratio summary."""
+    head = f"| pair | default | {other} | ratio |" + (f" levels (default / {other}) |"
+                                                       if levels else "")
+    out = [head + " CPU ratio | OpenPIV windef |", "|---" * (6 + levels) + "|"]
+    for name, r in rows.items():
+        a, b = r["default"], r[other]
+        o = r.get("OpenPIV windef")
+        out.append(f"| {name} | {a['epe']:.4f} | {b['epe']:.4f} | {a['epe'] / b['epe']:.3f} | "
+                   + (f"{a['levels']} / {b['levels']} | " if levels else "")
+                   + f"{a['seconds'] / b['seconds']:.2f} | "
+                   f"{'—' if o is None else format(o['epe'], '.4f')} |")
+    ratios = np.array([r["default"]["epe"] / r[other]["epe"] for r in rows.values()])
+    cpu = np.array([r["default"]["seconds"] / r[other]["seconds"] for r in rows.values()])
+    return out + ["", f"Error ratio default / {other} over these {len(rows)} pairs: geometric "
+                  f"mean {np.exp(np.log(ratios).mean()):.3f}, range {ratios.min():.3f}–"
+                  f"{ratios.max():.3f}; CPU ratio median {np.median(cpu):.2f}.", ""]
+
+
 def robust_markdown(rows: dict) -> str:
     out = ["Mean endpoint error (px) of default H&S (robust coarse levels, ε = 2 × the RMS "
            "gradient) and of the quadratic regulariser on every level (`coarse_robust=None`, "
-           "everything else default); CPU time ratio; OpenPIV windef in the same run.", "",
-           "| pair | default | coarse_robust=None | ratio | CPU ratio | OpenPIV windef |",
-           "|---|---|---|---|---|---|"]
-    for name, r in rows.items():
-        a, b = r["default"], r["coarse_robust=None"]
-        o = r.get("OpenPIV windef")
-        out.append(f"| {name} | {a['epe']:.4f} | {b['epe']:.4f} | {a['epe'] / b['epe']:.3f} | "
-                   f"{a['seconds'] / b['seconds']:.2f} | "
-                   f"{'—' if o is None else format(o['epe'], '.4f')} |")
-    ratios = np.array([r["default"]["epe"] / r["coarse_robust=None"]["epe"]
-                       for r in rows.values()])
-    cpu = np.array([r["default"]["seconds"] / r["coarse_robust=None"]["seconds"]
-                    for r in rows.values()])
-    gm = float(np.exp(np.log(ratios).mean()))
-    out += ["", f"Error ratio default / previous: geometric mean {gm:.3f}, range "
-            f"{ratios.min():.3f}–{ratios.max():.3f}; CPU ratio median {np.median(cpu):.2f}.", ""]
-    return "\n".join(out)
+           "everything else default); CPU time ratio; OpenPIV windef in the same run.", ""]
+    return "\n".join(out + comparison_table(rows, "coarse_robust=None"))
 
 
 MARK_COARSE = "robustness-coarse"
@@ -883,21 +888,8 @@ def coarse_comparison(*, size: int = 256, data: bool = True, peers: bool = True,
 def coarse_markdown(res: dict) -> str:
     out = ["Mean endpoint error (px) of today's default and of the previous one (automatic "
            "depth ≥ 16 px, coarse levels with the finest level's λ and no brightness field); "
-           "pyramid levels; CPU time ratio; OpenPIV windef in the same run.", "",
-           "| pair | default | previous | ratio | levels (default / previous) | CPU ratio | "
-           "OpenPIV windef |", "|---|---|---|---|---|---|---|"]
-    rows = res["pairs"]
-    for name, r in rows.items():
-        a, b = r["default"], r["previous"]
-        o = r.get("OpenPIV windef")
-        out.append(f"| {name} | {a['epe']:.4f} | {b['epe']:.4f} | {a['epe'] / b['epe']:.3f} | "
-                   f"{a['levels']} / {b['levels']} | {a['seconds'] / b['seconds']:.2f} | "
-                   f"{'—' if o is None else format(o['epe'], '.4f')} |")
-    ratios = np.array([r["default"]["epe"] / r["previous"]["epe"] for r in rows.values()])
-    cpu = np.array([r["default"]["seconds"] / r["previous"]["seconds"] for r in rows.values()])
-    out += ["", f"Error ratio default / previous over these {len(rows)} pairs: geometric mean "
-            f"{np.exp(np.log(ratios).mean()):.3f}, range {ratios.min():.3f}–{ratios.max():.3f}; "
-            f"CPU ratio median {np.median(cpu):.2f}.", ""]
+           "pyramid levels; CPU time ratio; OpenPIV windef in the same run.", ""]
+    out += comparison_table(res["pairs"], "previous", levels=True)
     pt = res["patches"]
     if pt:
         seeds = sorted({k[0] for k in pt})
