@@ -424,7 +424,10 @@ def estimate(
         neighbours before the finest level resolves it.  The finest level keeps
         the quadratic regulariser (smooth flows: unchanged within 0.1 %).
         Default 2.0; ``None`` = quadratic everywhere (the thesis).  Measured in
-        docs/robustness.md ("Robust coarse levels").
+        docs/robustness.md ("Robust coarse levels").  0.5 suits static, textured
+        bodies in view without a mask (Quénot 1 → 3: 0.199 → 0.135 px) when the
+        light is even: it lets strong illumination patches (50–60 %) through as
+        motion (docs/robustness.md, "What limits the targets").
     coarse_smoothness : float, "auto" or None
         λ of the coarse pyramid levels as a multiple of ``smoothness`` (with
         ``smoothness="auto"``: of 5·10⁻³).  ``"auto"`` (default): 0.4 on

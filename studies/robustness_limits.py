@@ -1,0 +1,247 @@
+"""What limits two of the robustness targets (docs/robustness.md, "What limits the targets").
+
+Two targets of the robustness work are not met by the default estimate: a mean
+endpoint error ≤ 0.15 px on clean large-motion pairs (Quénot cyl10 frames
+1 → 3, synthetic flows up to 25 px), and a confidence map whose 20 % least
+confident pixels carry ≥ 3× the mean error of its 50 % most confident ones on
+ordinary turbulence pairs.  This study measures what stands between the
+default and each target, rather than tuning towards it.
+
+``floors`` — large motion.  For each pair:
+
+* the estimate of the default;
+* the *energy floor*: the default's solver started at the exact midpoint
+  truth (:func:`frame1_to_midpoint`) on the finest 1, 2 or 3 pyramid levels.
+  Started at the truth on one level, the estimate ends where the energy's own
+  minimum near the truth is: no coarse-to-fine strategy can do better with
+  this data term and regulariser.  With more levels it shows on which level a
+  wrong minimum takes over;
+* the default with a stronger robust regulariser on the coarse levels
+  (``coarse_robust`` = 1 and 0.5, the API option), which lets the fast fluid
+  beside a static, textured body part from it;
+* the flow's displacement gradient, 99th percentile and maximum (a 16-px
+  particle window sees relative motion of ``16 × |∇u|`` px across it).
+
+The same ``coarse_robust`` values on the illumination patch pairs of
+:func:`robustness.patch_pairs` (50 % and 60 %), which decided against them.
+
+``oracle`` — the confidence ranking on turbulence.  The ranking of the default
+map beside rankings by the *true* error: the error itself, and the error
+smoothed with Gaussians of σ = 1…8 px (what a map that knows the error
+perfectly but resolves only σ can do).  A map built from image windows of
+σ = 4 px cannot rank better than the σ = 4 px oracle.
+
+Run ``python studies/robustness_limits.py floors|oracle`` (tables into
+docs/robustness.md); a small version of each runs in the test suite.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+import femflow as ff
+from femflow import flows
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import robustness as rb  # noqa: E402
+from correlation_openpiv import write_section  # noqa: E402
+
+MARK_FLOORS = "robustness-limits-floors"
+MARK_ORACLE = "robustness-limits-oracle"
+#: coarse_robust values compared with the default (2.0)
+ROBUST_VALUES = (1.0, 0.5)
+#: a patch pair counts as broken above this multiple of its error without the patch
+BROKEN_RATIO = 3.0
+#: σ (px) of the smoothed-error oracles
+ORACLE_SIGMAS = (1.0, 2.0, 4.0, 8.0)
+
+
+def frame1_to_midpoint(u: np.ndarray, v: np.ndarray, *, iterations: int = 60):
+    """The midpoint field of a frame-1 displacement field on the pixel grid.
+
+    A particle at ``x`` in frame 1 is at ``x + d(x)/2`` half-way; the midpoint
+    field solves ``d_m(m) = d(m − d_m(m)/2)`` (fixed point, bilinear sampling).
+    The iteration contracts by ≈ |∇d|/2, so it converges where |∇d| < 2.
+    """
+    h, w = u.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    um, vm = u.copy(), v.copy()
+    for _ in range(iterations):
+        c = np.array([yy - 0.5 * vm, xx - 0.5 * um])
+        um = ndimage.map_coordinates(u, c, order=1, mode="nearest")
+        vm = ndimage.map_coordinates(v, c, order=1, mode="nearest")
+    return um, vm
+
+
+def gradient_stats(u: np.ndarray, v: np.ndarray, sel: np.ndarray) -> tuple[float, float]:
+    """99th percentile and maximum of the displacement gradient's norm over ``sel`` (px/px).
+
+    The Frobenius norm of ∇(u, v) by central differences; the maximum of a field
+    that ends at a static body is the step at its edge, the percentile is the flow's.
+    """
+    g = np.sqrt(sum(a * a for a in (*np.gradient(u), *np.gradient(v))))[sel]
+    return float(np.percentile(g, 99)), float(g.max())
+
+
+def large_motion_pairs(*, size: int = 256, data: bool = True) -> dict:
+    """Name -> ``(im1, im2, u, v, selection)``: the large-motion pairs of the tables."""
+    pairs = {}
+    for d, seed in ((16, 1004), (25, 1005)):
+        p = rb.vortex_pair(size, d, seed)
+        pairs[f"vortex drift {d} px (seed {seed})"] = (p.im1, p.im2, p.u, p.v,
+                                                      rb.interior(p.u.shape, 8 + d))
+    from femflow import datasets
+    if data and datasets.data_root(required=False) is not None:
+        for var, k, q, ut, vt, base in rb.quenot_pairs(("perfect", "noise10")):
+            if k == 2:
+                pairs[f"Quénot cyl10 {var} 1→3"] = (q.im1, q.im2, ut, vt,
+                                                   base.mask & rb.interior(base.mask.shape))
+    return pairs
+
+
+def _epe(f, ut, vt, sel) -> float:
+    return float(np.hypot(f.u - ut, f.v - vt)[sel].mean())
+
+
+def energy_floors(pairs: dict | None = None, *, start_levels=(1, 2, 3),
+                  robust=ROBUST_VALUES) -> dict:
+    """Default, energy floors from the midpoint truth, coarse_robust variants per pair."""
+    pairs = large_motion_pairs() if pairs is None else pairs
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for name, (im1, im2, ut, vt, sel) in pairs.items():
+            t = time.process_time()
+            f = ff.estimate(im1, im2)
+            row = {"default": _epe(f, ut, vt, sel), "levels": f.info["levels"],
+                   "seconds": time.process_time() - t,
+                   "gradient": gradient_stats(ut, vt, sel)}
+            um, vm = frame1_to_midpoint(ut, vt)
+            for n in start_levels:
+                g = ff.estimate(im1, im2, initial={"u": um, "v": vm}, levels=n)
+                row[f"from truth, {n} level{'s' if n > 1 else ''}"] = _epe(g, ut, vt, sel)
+            for eps in robust:
+                g = ff.estimate(im1, im2, coarse_robust=eps)
+                row[f"coarse_robust={eps:g}"] = _epe(g, ut, vt, sel)
+            out[name] = row
+            print(name, row, flush=True)
+    return out
+
+
+def patch_effect(*, seeds=range(1110, 1120), amplitudes=(0.5, 0.6), robust=ROBUST_VALUES,
+                 size: int = 256) -> dict:
+    """``coarse_robust`` on the patch pairs: mean / worst EPE per amplitude and value.
+
+    ``broken`` counts the pairs whose error is above :data:`BROKEN_RATIO` × the
+    default's error on the same seed without a patch.
+    """
+    values = {"default (2)": {}} | {f"coarse_robust={e:g}": {"coarse_robust": e} for e in robust}
+    errs = {(lab, a): [] for lab in values for a in amplitudes}
+    clean = {}
+    for (seed, a), p in rb.patch_pairs(size=size, seeds=seeds,
+                                       amplitudes=(0.0, *amplitudes)).items():
+        sel = rb.interior(p.u.shape)
+        if a == 0.0:  # patch_pairs yields a seed's pair without a patch first
+            clean[seed] = _epe(ff.estimate(p.im1, p.im2), p.u, p.v, sel)
+            continue
+        for lab, opt in values.items():
+            e = _epe(ff.estimate(p.im1, p.im2, **opt), p.u, p.v, sel)
+            errs[lab, a].append((e, e / clean[seed]))
+    out = {"no patch": float(np.mean(list(clean.values())))}
+    for key, rows in errs.items():
+        e, ratio = np.asarray(rows).T
+        out[key] = dict(mean=float(e.mean()), worst=float(e.max()),
+                        worst_ratio=float(ratio.max()),
+                        broken=int(np.sum(ratio > BROKEN_RATIO)), n=int(e.size))
+    return out
+
+
+def run_floors(*, data: bool = True) -> dict:
+    return {"pairs": energy_floors(large_motion_pairs(data=data)), "patches": patch_effect()}
+
+
+def floors_markdown(res: dict) -> str:
+    rows = res["pairs"]
+    keys = [k for k in next(iter(rows.values())) if k not in ("levels", "seconds", "gradient")]
+    out = ["Mean endpoint error (px) over the interior (Quénot: the fluid, against the "
+           "straight-line truth).  \"From truth, n levels\": the default solver started at "
+           "the exact midpoint truth on the finest n pyramid levels.  \\|∇u\\|: the 99th "
+           "percentile / maximum of the truth's displacement gradient (px/px).", "",
+           "| pair | \\|∇u\\| | " + " | ".join(keys) + " |",
+           "|---" * (len(keys) + 2) + "|"]
+    for name, r in rows.items():
+        out.append(f"| {name} | {r['gradient'][0]:.2f} / {r['gradient'][1]:.2f} | "
+                   + " | ".join(f"{r[k]:.3f}" for k in keys) + " |")
+    pt = res["patches"]
+    out += ["", "The same options on the patch pairs (rotation, max 8 px, σ = 30 px patch; "
+            f"seeds 1110–1119).  Without a patch the default gives {pt['no patch']:.4f} px "
+            "on average; \"worst ratio\": the largest error over that of the same seed without "
+            f"the patch; \"broken\": pairs above {BROKEN_RATIO:g}× it:", "",
+            "| option | patch | mean (px) | worst (px) | worst ratio | broken |",
+            "|---|---|---|---|---|---|"]
+    for key, r in pt.items():
+        if key == "no patch":
+            continue
+        lab, a = key
+        out.append(f"| {lab} | {a:.0%} | {r['mean']:.4f} | {r['worst']:.4f} | "
+                   f"{r['worst_ratio']:.1f} | {r['broken']} of {r['n']} |")
+    return "\n".join(out) + "\n"
+
+
+def _rank_by(score: np.ndarray, err: np.ndarray, sel: np.ndarray) -> float:
+    """:func:`robustness._rank` with ``score`` high = confident."""
+    return rb._rank(score, err, sel)
+
+
+def confidence_oracle(*, seeds=(5001, 5002, 5003, 41), size: int = 256,
+                      sigmas=ORACLE_SIGMAS) -> dict:
+    """Ranking of the default map and of the true error (itself and smoothed) per pair."""
+    out = {}
+    pairs = {f"own turbulence, seed {s}": flows.turbulence.cemagref_like_pair(seed=s, n=size)
+             for s in seeds}
+    for name, t in pairs.items():
+        f = ff.estimate(t.im1, t.im2)
+        err = np.hypot(f.u - t.u, f.v - t.v)
+        sel = rb.interior(t.u.shape)
+        row = {"epe": float(err[sel].mean()),
+               "map": _rank_by(f.fields["confidence"], err, sel),
+               "error itself": _rank_by(-err, err, sel)}
+        for s in sigmas:
+            row[f"error, σ = {s:g} px"] = _rank_by(-ndimage.gaussian_filter(err, s), err, sel)
+        out[name] = row
+        print(name, row, flush=True)
+    return out
+
+
+def oracle_markdown(rows: dict) -> str:
+    keys = [k for k in next(iter(rows.values())) if k != "epe"]
+    out = ["Ranking = mean error of the 20 % lowest-scored pixels over that of the 50 % "
+           "highest-scored, interior (the issue asks ≥ 3×).  \"map\": the default confidence "
+           "map; the other columns score the pixels by the true error, itself or smoothed "
+           "with a Gaussian of σ px.", "",
+           "| pair | EPE (px) | " + " | ".join(keys) + " |", "|---" * (len(keys) + 2) + "|"]
+    for name, r in rows.items():
+        out.append(f"| {name} | {r['epe']:.4f} | "
+                   + " | ".join(f"{r[k]:.2f}" for k in keys) + " |")
+    return "\n".join(out) + "\n"
+
+
+SECTIONS = {
+    "floors": (run_floors, MARK_FLOORS, floors_markdown),
+    "oracle": (confidence_oracle, MARK_ORACLE, oracle_markdown),
+}
+
+if __name__ == "__main__":
+    doc = Path(__file__).resolve().parents[1] / "docs" / "robustness.md"
+    if len(sys.argv) != 2 or sys.argv[1] not in SECTIONS:
+        raise SystemExit(f"usage: python {Path(__file__).name} {'|'.join(SECTIONS)}")
+    fn, mark, table = SECTIONS[sys.argv[1]]
+    text = table(fn())
+    write_section(doc, mark, text)
+    print(text)
