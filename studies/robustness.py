@@ -119,6 +119,24 @@ class CylinderPotential(flows.analytic.AnalyticFlow):
         return np.hypot(x - self.center[0], y - self.center[1]) >= self.radius
 
 
+@dataclass(frozen=True)
+class CylinderBoundaryLayer(CylinderPotential):
+    """:class:`CylinderPotential` at rest on its wall: × (1 − exp(−(r − R)/δ)).
+
+    A no-slip wall with a boundary layer of thickness ``delta`` px that the
+    images resolve (not a solution of the flow equations: a test flow for
+    the wall condition of a mask).
+    """
+
+    delta: float = 8.0
+
+    def velocity(self, x, y):
+        u, v = super().velocity(x, y)
+        r = np.hypot(np.asarray(x, float) - self.center[0], np.asarray(y, float) - self.center[1])
+        damp = 1.0 - np.exp(-np.maximum(r - self.radius, 0.0) / self.delta)
+        return u * damp, v * damp
+
+
 def interior(shape, border: int = 8) -> np.ndarray:
     m = np.zeros(shape, bool)
     m[border:-border, border:-border] = True
@@ -361,6 +379,7 @@ def quenot_motion_check(variants=("perfect", "noise10")) -> dict:
 MASK_METHODS = {
     "femflow default, no mask": dict(),
     "femflow default, fluid mask": dict(mask=True),
+    "fluid mask, boundary=\"natural\"": dict(mask=True, boundary="natural"),
     "fluid mask, boundary=\"no-slip\"": dict(mask=True, boundary="no-slip"),
     "warps=1, no mask": dict(warps=1),
     "warps=1, fluid mask": dict(warps=1, mask=True),
@@ -416,21 +435,30 @@ def masks_quenot(variants=("perfect", "noise10", "mixed10"), *, peers: bool = Tr
     return rows
 
 
-def masks_synthetic(*, size=256, speeds=(4.0, 8.0, 12.0), seed=1600, peers: bool = True) -> dict:
-    """Potential flow past a static, particle-textured cylinder (slip at its wall).
+def masks_synthetic(*, size=256, speeds=(4.0, 8.0, 12.0), seed=1600, peers: bool = True,
+                    layers=(8.0,)) -> dict:
+    """Flow past a static, particle-textured cylinder: slip, and at rest on the wall.
 
-    Far-field speed U = ``speeds`` (px/frame; 2U beside the cylinder), radius
-    0.15·size, 2 % noise; seeds ``seed + k`` were never used to choose a default.
+    Potential flow (slip) at far-field speed U = ``speeds`` (px/frame; 2U
+    beside the cylinder), radius 0.15·size, 2 % noise, seeds ``seed + k``;
+    then the same flows with a boundary layer of δ = ``layers`` px
+    (:class:`CylinderBoundaryLayer`, seeds ``seed + 10 + k``).  No seed was
+    used to choose a default.
     """
     rows = {}
-    for k, s in enumerate(speeds):
-        flow = CylinderPotential(center=(0.45 * size, 0.5 * size), radius=0.15 * size, speed=s)
+    cases = [(s, None, seed + k) for k, s in enumerate(speeds)]
+    cases += [(s, d, seed + 10 + k) for d in layers for k, s in enumerate(speeds)]
+    for s, delta, sd in cases:
+        geo = dict(center=(0.45 * size, 0.5 * size), radius=0.15 * size, speed=s)
+        flow = CylinderPotential(**geo) if delta is None else CylinderBoundaryLayer(**geo,
+                                                                                   delta=delta)
         p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, diameter_std=0.5,
-                          noise=2.0, seed=seed + k)
+                          noise=2.0, seed=sd)
         fluid = flow.mask(p.u.shape)
         sel = fluid & interior(fluid.shape, 8 + int(2 * s))
-        rows[f"U = {s:g} px (max {2 * s:g} px)"] = _mask_rows(p.im1, p.im2, fluid, p.u, p.v, sel,
-                                                              peers=peers)
+        wall = "slip" if delta is None else f"boundary layer δ = {delta:g} px"
+        rows[f"U = {s:g} px (max {2 * s:g} px), {wall}"] = _mask_rows(p.im1, p.im2, fluid, p.u,
+                                                                      p.v, sel, peers=peers)
     return rows
 
 
@@ -638,8 +666,8 @@ def masks_markdown(res: dict) -> str:
     out = []
     for key, title in (("quenot", "Quénot two-cylinder pairs (cyl10), frame-1 grid, fluid minus "
                                   "an 8-px border"),
-                       ("synthetic", "Flow past a static textured cylinder (potential flow, 256², "
-                                     "seeds 1600+)")):
+                       ("synthetic", "Flow past a static textured cylinder (potential flow "
+                                     "with slip, and at rest on the wall; 256², seeds 1600+)")):
         if key not in res:
             continue
         out += [f"**{title}** — mean endpoint error (px)", ""]

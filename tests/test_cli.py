@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from femflow import cli, io
+from femflow.imaging.io import write_image
 
 
 def test_synth_then_estimate_writes_readable_results(tmp_path, capsys):
@@ -197,3 +198,29 @@ def test_cli_coarse_robust(tmp_path):
             cli.main(["estimate", a, b, "-o", str(out), "--coarse-robust", bad])
     assert cli.main(["estimate", a, b, "-o", str(out), "--method", "second-order",
                      "--coarse-robust", "1", "-q"]) != 0
+
+
+def test_cli_boundary(tmp_path):
+    """``--boundary`` reaches H&S with the mask (the choice recorded in the file); other
+    values are refused by the parser, other methods refuse the option."""
+    pair = tmp_path / "pair"
+    assert cli.main(["synth", "--flow", "uniform", "--size", "64", "--out", str(pair)]) == 0
+    a, b = str(pair / "frame1.tif"), str(pair / "frame2.tif")
+    mask = np.ones((64, 64), bool)
+    mask[24:40, 24:40] = False
+    mpath = tmp_path / "mask.png"
+    write_image(mpath, mask.astype(float))
+    out = tmp_path / "r.npz"
+    for arg in ("natural", "no-slip", "auto"):
+        assert cli.main(["estimate", a, b, "-o", str(out), "--mask", str(mpath), "--boundary",
+                         arg, "-q"]) == 0
+        info = io.load_flow(out).info
+        assert info["options"]["boundary"] == arg
+        assert info["boundary"]["chosen"] in ("natural", "no-slip")
+        if arg != "auto":
+            assert info["boundary"]["chosen"] == arg
+    with pytest.raises(SystemExit):
+        cli.main(["estimate", a, b, "-o", str(out), "--boundary", "slip"])
+    for method in ("second-order", "cross-correlation"):
+        assert cli.main(["estimate", a, b, "-o", str(out), "--method", method,
+                         "--boundary", "natural", "-q"]) != 0

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -15,6 +18,9 @@ from femflow.estimators import horn_schunck as hs
 from femflow.fem import grid, meshes, multigrid, spaces
 from femflow.flows.analytic import AnalyticFlow
 from femflow.imaging import synthetic as syn
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
+import robustness  # noqa: E402
 
 
 @BilinearForm
@@ -203,15 +209,13 @@ def test_bad_cell_weights():
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 def test_masks_study_small():
     """Small version of the robustness study's masks section (docs/robustness.md)."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
-    import robustness
-
-    rows = robustness.masks_synthetic(size=96, speeds=(3.0,), seed=9, peers=False)
-    row = rows["U = 3 px (max 6 px)"]
+    rows = robustness.masks_synthetic(size=96, speeds=(3.0,), seed=9, peers=False, layers=(5.0,))
+    row = rows["U = 3 px (max 6 px), slip"]
     assert row["femflow default, fluid mask"]["epe"] < row["femflow default, no mask"]["epe"]
+    # at rest on the wall: the default's choice is no worse than the right condition alone
+    row = rows["U = 3 px (max 6 px), boundary layer δ = 5 px"]
+    assert row["femflow default, fluid mask"]["epe"] <= \
+        row["fluid mask, boundary=\"no-slip\""]["epe"] + 1e-12, row
     assert "Flow past a static" in robustness.masks_markdown({"synthetic": rows})
 
 
@@ -227,3 +231,37 @@ def test_no_slip_holds_the_body_at_rest_and_bad_boundary():
     assert f.info["options"]["boundary"] == "no-slip"
     with pytest.raises(ValueError, match="boundary"):
         ff.estimate(p.im1, p.im2, mask=fluid, boundary="slip")
+
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("wall", ["natural", "no-slip"])
+def test_auto_boundary_picks_the_wall_the_flow_has(wall):
+    """Ground truth: 96² pairs past a static textured cylinder, slip or with a 5-px boundary
+    layer (seed 12).  ``boundary="auto"`` keeps the condition the flow has, its result is
+    the one that condition gives alone (bit for bit: the coarse levels are shared), and it
+    is the more accurate of the two."""
+    size = 96
+    centre, radius = (0.45 * size, 0.5 * size), 0.15 * size
+    flow = (_Cylinder(centre, radius, 3.0) if wall == "natural"
+            else robustness.CylinderBoundaryLayer(centre, radius, 3.0, delta=5.0))
+    p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, diameter_std=0.5, noise=2.0,
+                      seed=12)
+    fluid = _disc_fluid(p.u.shape, centre, radius)
+    sel = fluid.copy()
+    sel[:8], sel[-8:], sel[:, :8], sel[:, -8:] = False, False, False, False
+    fa = ff.estimate(p.im1, p.im2, mask=fluid)
+    rec = fa.info["boundary"]
+    assert fa.info["options"]["boundary"] == "auto" and rec["chosen"] == wall, rec
+    assert rec["band_px"] == hs.BOUNDARY_BAND
+    assert set(rec["band_confidence"]) == set(hs.BOUNDARIES[1:])
+    other = "no-slip" if wall == "natural" else "natural"
+    fw = ff.estimate(p.im1, p.im2, mask=fluid, boundary=wall)
+    fo = ff.estimate(p.im1, p.im2, mask=fluid, boundary=other)
+    assert np.array_equal(fa.u, fw.u) and np.array_equal(fa.v, fw.v)
+    assert fa.info["levels"] == fw.info["levels"] and fa.info["iterations"] == fw.info["iterations"]
+    ew, eo = (np.hypot(f.u - p.u, f.v - p.v)[sel].mean() for f in (fw, fo))
+    assert ew < eo, (ew, eo)
+    # without bodies there is nothing to decide: the natural run, recorded as such
+    f = ff.estimate(p.im1, p.im2)
+    assert f.info["boundary"] == {"chosen": "natural", "band_confidence": None}

@@ -51,7 +51,8 @@ from .quality import confidence_map, quality
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Linearisation", "CoarseToFineResult", "coarse_to_fine", "backwarp_midpoint"]
+__all__ = ["Linearisation", "CoarseToFineResult", "coarse_to_fine", "backwarp_midpoint",
+           "prolong_state"]
 
 #: default upper bound on the displacement (px) used for the automatic pyramid depth
 DEFAULT_MAX_DISPLACEMENT = 16.0
@@ -152,6 +153,8 @@ class CoarseToFineResult:
     state: dict
     info: dict = field(default_factory=dict)
     confidence: np.ndarray | None = None
+    #: the midpoint state after pyramid level ``keep_level`` (:func:`coarse_to_fine`)
+    kept: dict | None = None
 
     def to_flow(self, method: str, options: dict, *, mask=None, fields: dict | None = None,
                 stacklevel: int = 3) -> Flow:
@@ -284,6 +287,7 @@ def coarse_to_fine(
     normalise: float | None = DEFAULT_NORMALISE,
     noise_weight: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    keep_level: int | None = None,
 ) -> CoarseToFineResult:
     """Run ``solve_level`` over pyramid levels, scale-space steps and warps.
 
@@ -344,6 +348,10 @@ def coarse_to_fine(
     progress : callable, optional
         ``progress(done, total)`` after every warp (fixed ``warps``) or every
         scale-space step (``warps="auto"``), for the CLI's bar.
+    keep_level : int, optional
+        Keep a copy of the midpoint state after this pyramid level in
+        ``result.kept`` (px of that level): a second run of the finer levels
+        can start from it (:func:`prolong_state`, ``initial``).
     """
     shape = im1.shape
     measured = None
@@ -389,6 +397,7 @@ def coarse_to_fine(
     mpyr2 = _with_saturation(mpyr, saturated(im2))
 
     state = _initial_state(initial, pyr1[-1].shape, levels)
+    kept = None
     noise = None  # noise_level of the finest unfiltered linearisation (noise_weight)
     steps = []
     # progress counts warps when their number is fixed, scale-space steps with warps="auto"
@@ -407,7 +416,7 @@ def coarse_to_fine(
                 f1 = masked_contrast(f1, fluid[level], normalise, scale=sc)
                 f2 = masked_contrast(f2, fluid[level], normalise, scale=sc)
         if state["u"].shape != f1.shape:
-            state = _prolong_state(state, f1.shape)
+            state = prolong_state(state, f1.shape)
         cache: dict = {}
         # warps per step on this level: with warps="auto" and scale space the finest level
         # does not re-warp (its scale-space steps are its re-linearisations, AUTO_WARP_TOL)
@@ -457,6 +466,8 @@ def coarse_to_fine(
                 done += 1
                 if progress is not None:
                     progress(done, total)
+        if level == keep_level:
+            kept = {k: a.copy() for k, a in state.items()}
     t_est = time.perf_counter() - t0
 
     u_mid, v_mid = state["u"], state["v"]
@@ -482,7 +493,7 @@ def coarse_to_fine(
         "timings": {"estimate": t_est, "backwarp": time.perf_counter() - t0 - t_est - t_conf,
                     "confidence": t_conf},
     }
-    return CoarseToFineResult(u=u, v=v, state=state, info=info, confidence=conf)
+    return CoarseToFineResult(u=u, v=v, state=state, info=info, confidence=conf, kept=kept)
 
 
 def measure_displacement(im1: np.ndarray, im2: np.ndarray, *, size: int = 128) -> float:
@@ -593,7 +604,8 @@ def _initial_state(initial: dict | None, coarse_shape, levels: int) -> dict:
     return out
 
 
-def _prolong_state(state: dict, shape) -> dict:
+def prolong_state(state: dict, shape) -> dict:
+    """A level's midpoint state on the next finer level of ``shape`` (u, v in its px)."""
     u, v = pyramid.prolong_flow(state["u"], state["v"], shape)
     out = {"u": u, "v": v}
     for k, a in state.items():

@@ -31,7 +31,9 @@ level's prolongation and warps see) and in the result.
 (the regulariser uncut there, the body pixels pulled to u = 0 with weight
 :data:`NO_SLIP_WEIGHT`): a static wall with a resolved viscous boundary
 layer.  The coarse levels stay cut (at rest there, a body drags the fast
-flow beside it, which is what the cut avoids).
+flow beside it, which is what the cut avoids).  ``boundary="auto"`` (the
+default) runs the finest level with both and keeps the one the frames
+confirm better next to the bodies (:func:`choose_boundary`).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from __future__ import annotations
 import logging
 import warnings
 from dataclasses import dataclass
+from functools import partial
 from types import MappingProxyType
 
 import numpy as np
@@ -49,7 +52,7 @@ from ..fem import grid as fgrid
 from ..fem import multigrid, solvers
 from ..flow import Flow
 from . import smoothness as _auto
-from .coarse_to_fine import DEFAULT_NORMALISE, Linearisation, coarse_to_fine
+from .coarse_to_fine import DEFAULT_NORMALISE, Linearisation, coarse_to_fine, prolong_state
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +69,11 @@ DEFAULT_BRIGHTNESS = 10.0
 #: (200 λ: measured on the Quénot pair 1→2, 0.1 gives the same 0.064 px)
 NO_SLIP_WEIGHT = 1.0
 #: conditions at the edge of the fluid mask
-BOUNDARIES = ("natural", "no-slip")
+BOUNDARIES = ("auto", "natural", "no-slip")
+#: ``boundary="auto"`` compares the mean confidence of the two wall conditions over the
+#: fluid within this many px of a body (docs/robustness.md, "Masks": it picked the right
+#: wall on all nine pairs measured, Quénot no-slip cylinders and slip potential flow)
+BOUNDARY_BAND = 8.0
 #: ε of the coarse levels' robust regulariser, relative to the field's RMS gradient
 #: (docs/robustness.md, "Robust coarse levels": 0.75 and 0.85 made a 16-px vortex drift
 #: 12 % and 9 % worse; 1.0 and 1.5 broke a 50 % illumination patch near the image corner
@@ -320,6 +327,49 @@ class HornSchunckSolver:
         return out, rec
 
 
+def choose_boundary(run, solver: HornSchunckSolver, *, levels, max_displacement, initial,
+                    progress, mask: np.ndarray):
+    """``boundary="auto"``: the natural and the no-slip finest level from one coarse run.
+
+    ``run(solver, **kw)`` is :func:`coarse_to_fine` bound to the pair and the
+    shared options.  The natural boundary runs every level and keeps the state
+    after level 1; the no-slip one runs the finest level from it (the coarse
+    levels are the same for both: no-slip acts on the finest level only).  The
+    result with the higher mean confidence over the fluid within
+    :data:`BOUNDARY_BAND` px of a body is returned, its ``info["boundary"]``
+    holding both means; its steps are the coarse levels' and its own finest
+    level's, its timings the sum of both runs.
+    """
+    solver.boundary = "natural"
+    nat = run(solver, levels=levels, max_displacement=max_displacement, initial=initial,
+              progress=progress, keep_level=1)
+    if nat.kept is None:  # a single level: nothing shared, the no-slip run starts afresh
+        start, finest_levels = initial, nat.info["levels"]
+    else:
+        start, finest_levels = prolong_state(nat.kept, mask.shape), 1
+    solver.boundary = "no-slip"
+    nos = run(solver, levels=finest_levels, initial=start)
+    band = mask & (ndimage.distance_transform_edt(mask) <= BOUNDARY_BAND)
+    conf = {"natural": float(nat.confidence[band].mean()) if band.any() else 0.0,
+            "no-slip": float(nos.confidence[band].mean()) if band.any() else 0.0}
+    chosen = "no-slip" if conf["no-slip"] > conf["natural"] else "natural"
+    res = nos if chosen == "no-slip" else nat
+    info = res.info
+    if chosen == "no-slip" and nat.kept is not None:
+        coarse = [s for s in nat.info["steps"] if s["level"] > 0]
+        info = dict(info, levels=nat.info["levels"],
+                    measured_displacement=nat.info["measured_displacement"],
+                    steps=coarse + info["steps"])
+        info["iterations"] = int(sum(s.get("iterations", 0) for s in info["steps"]))
+        info["converged"] = all(s.get("converged", True) for s in info["steps"])
+        info["warnings"] = [s["warning"] for s in info["steps"] if s.get("warning")]
+    info["timings"] = {k: nat.info["timings"][k] + nos.info["timings"][k]
+                       for k in nat.info["timings"]}
+    info["boundary"] = {"chosen": chosen, "band_confidence": conf, "band_px": BOUNDARY_BAND}
+    res.info = info
+    return res
+
+
 def estimate(
     im1: np.ndarray,
     im2: np.ndarray,
@@ -338,7 +388,7 @@ def estimate(
     initial: dict | None = None,
     normalise: float | None = DEFAULT_NORMALISE,
     integration: float | None = None,
-    boundary: str = "natural",
+    boundary: str = "auto",
     noise_weight: bool = True,
     coarse_robust: float | None = DEFAULT_COARSE_ROBUST,
     coarse_smoothness: float | str | None = "auto",
@@ -403,12 +453,17 @@ def estimate(
         σ_ρ (px) of the local integration of the data term (combined
         local–global, :func:`pointwise_data_blocks`); ``None`` = pointwise
         (thesis).
-    boundary : {"natural", "no-slip"}
-        Condition at the edge of ``mask``: ``"natural"`` (default) leaves the
-        fluid free at the body (slip, or a boundary layer thinner than the
-        pixels resolve); ``"no-slip"`` holds static bodies at rest on the
-        finest level (a resolved viscous boundary layer; measured in
-        docs/robustness.md).
+    boundary : {"auto", "natural", "no-slip"}
+        Condition at the edge of ``mask``: ``"natural"`` leaves the fluid free
+        at the body (slip, or a boundary layer thinner than the pixels
+        resolve); ``"no-slip"`` holds static bodies at rest on the finest
+        level (a resolved viscous boundary layer).  ``"auto"`` (default)
+        solves the finest level with both from the same coarse levels (which
+        the condition does not change) and keeps the one with the higher mean
+        confidence over the fluid within :data:`BOUNDARY_BAND` px of a body;
+        ``flow.info["boundary"]`` records the choice.  It costs one more
+        finest level, only when the mask has bodies (measured in
+        docs/robustness.md, "Masks").
     noise_weight : bool
         Weight the finest data term down when the images are noisy against
         the flow's structure (:func:`~femflow.estimators.coarse_to_fine.noise_level`:
@@ -482,11 +537,18 @@ def estimate(
                                brightness=None if brightness is None else float(brightness),
                                rtol=float(rtol), maxiter=int(maxiter),
                                integration=None if not integration else float(integration))
-    res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
-                         scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
-                         order=interpolation_order, initial=initial, normalise=normalise,
-                         noise_weight=bool(noise_weight) and not auto,
-                         progress=progress)
+    run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
+                  backwarp=backwarp, order=interpolation_order, normalise=normalise,
+                  noise_weight=bool(noise_weight) and not auto)
+    bodies = mask is not None and not np.all(mask)
+    if boundary == "auto" and bodies:
+        res = choose_boundary(run, solver, levels=levels, max_displacement=max_displacement,
+                              initial=initial, progress=progress, mask=mask)
+    else:
+        solver.boundary = "natural" if boundary == "auto" else boundary
+        res = run(solver, levels=levels, max_displacement=max_displacement, initial=initial,
+                  progress=progress)
+        res.info["boundary"] = {"chosen": solver.boundary, "band_confidence": None}
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
