@@ -848,12 +848,13 @@ def previous_options(im1, im2) -> dict:
     """Options that reproduce the default before the coarse-level change.
 
     The automatic depth covered at least 16 px (now 8), the coarse levels had
-    the finest level's λ and no brightness field.
+    the finest level's λ and no brightness field, and a mask had the natural
+    boundary (now the frames choose, ``boundary="auto"``).
     """
     from femflow.estimators.coarse_to_fine import DEPTH_MARGIN, measure_displacement
 
     return dict(max_displacement=max(16.0, DEPTH_MARGIN * measure_displacement(im1, im2)),
-                coarse_smoothness=None, coarse_brightness=None)
+                coarse_smoothness=None, coarse_brightness=None, boundary="natural")
 
 
 def patch_pairs(*, size: int = 256, seeds=range(1110, 1120), amplitudes=(0.0, 0.2, 0.35, 0.5, 0.6)):
