@@ -995,25 +995,8 @@ def auto_synthetic(*, size: int = 256) -> dict:
 def auto_data(quenot=("perfect", "noise10", "addrm10", "mixed20"),
               shifts=(96, 112, 128)) -> dict:
     """Every kind of pair with truth in ``$FEMFLOW_DATA`` (a subset of the cyl10 variants)."""
-    from femflow import datasets
-
-    rows = {}
-    d = datasets.fluid_dns_pair()
-    rows["FLUID DNS turbulence"] = _auto_row(d.im1, d.im2, d.u, d.v, interior(d.u.shape))
-    for case in datasets.CAI2019_CASES:
-        c = datasets.cai2019(case)
-        rows[f"Cai 2019 {case}"] = _auto_row(c.im1, c.im2, c.u, c.v,
-                                             c.mask & interior(c.u.shape))
-    for n in shifts:
-        c = datasets.uniform_shift(n)
-        rows[f"uniform shift {n / 32:g} px"] = _auto_row(c.im1, c.im2, c.u, c.v,
-                                                        interior(c.u.shape))
-    for var in quenot:
-        q = datasets.quenot_cylinders(var, frames=(1, 2))
-        ut, vt = quenot_truth(q.u, q.v, 1)
-        rows[f"Quénot cyl10 {var} 1→2"] = _auto_row(q.im1, q.im2, ut, vt,
-                                                   q.mask & interior(q.mask.shape))
-    return rows
+    return {name: _auto_row(*pair)
+            for name, pair in third_party_pairs(quenot=quenot, shifts=shifts).items()}
 
 
 def run_auto(*, size: int = 256, data: bool = True) -> dict:
@@ -1057,6 +1040,76 @@ def auto_markdown(res: dict) -> str:
 
 
 #: sections run by ``python studies/robustness.py NAME``: (run, docs marker, table)
+MARK_TVL1 = "robustness-tvl1"
+#: scikit-image TV-L1 runs of the comparison (defaults, and the data weight the
+#: thesis-replication tables also use)
+TVL1_RUNS = {"TV-L1 (skimage)": {}, "TV-L1 attachment 100": dict(attachment=100.0)}
+
+
+def third_party_pairs(quenot=("perfect", "noise10", "mixed10"), shifts=(96, 112, 128)) -> dict:
+    """Every third-party pair with truth in ``$FEMFLOW_DATA``: name -> (im1, im2, u, v, sel).
+
+    The FLUID DNS pair, the four Cai et al. (2019) pairs, the uniform shifts
+    and the Quénot cyl10 frames 1 → 2 (their truth: :func:`quenot_truth`).
+    Empty without the data.
+    """
+    from femflow import datasets
+
+    if datasets.data_root(required=False) is None:
+        return {}
+    pairs = {}
+    d = datasets.fluid_dns_pair()
+    pairs["FLUID DNS turbulence"] = (d.im1, d.im2, d.u, d.v, interior(d.u.shape))
+    for case in datasets.CAI2019_CASES:
+        c = datasets.cai2019(case)
+        pairs[f"Cai 2019 {case}"] = (c.im1, c.im2, c.u, c.v, c.mask & interior(c.u.shape))
+    for n in shifts:
+        c = datasets.uniform_shift(n)
+        pairs[f"uniform shift {n / 32:g} px"] = (c.im1, c.im2, c.u, c.v, interior(c.u.shape))
+    for var in quenot:
+        q = datasets.quenot_cylinders(var, frames=(1, 2))
+        ut, vt = quenot_truth(q.u, q.v, 1)
+        pairs[f"Quénot cyl10 {var} 1→2"] = (q.im1, q.im2, ut, vt,
+                                           q.mask & interior(q.mask.shape))
+    return pairs
+
+
+def tvl1_comparison(pairs: dict | None = None) -> dict:
+    """Default H&S against scikit-image TV-L1 (:data:`TVL1_RUNS`) on third-party pairs."""
+    from hs_common import tvl1
+
+    pairs = third_party_pairs() if pairs is None else pairs
+    rows = {}
+    for name, (im1, im2, ut, vt, sel) in pairs.items():
+        f, t = _estimate(im1, im2)
+        row = {"femflow default": dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t)}
+        for label, kw in TVL1_RUNS.items():
+            u, v, t = tvl1(im1, im2, **kw)
+            row[label] = dict(epe=_epe(u, v, ut, vt, sel), seconds=t)
+        rows[name] = row
+        print(name, {k: round(r["epe"], 4) for k, r in row.items()}, flush=True)
+    return rows
+
+
+def tvl1_markdown(rows: dict) -> str:
+    """The comparison table; ratio = femflow's error over the better TV-L1 run's."""
+    labels = ["femflow default", *TVL1_RUNS]
+    out = ["Mean endpoint error (px) on every third-party pair with truth; ratio: femflow's "
+           "error over the better of the two TV-L1 runs (the issue asks ≤ 0.65).", "",
+           "| pair | " + " | ".join(labels) + " | ratio |", "|---" * (len(labels) + 2) + "|"]
+    ratios = []
+    for name, row in rows.items():
+        best = min(row[k]["epe"] for k in TVL1_RUNS)
+        ratios.append(row["femflow default"]["epe"] / best)
+        out.append(f"| {name} | " + " | ".join(f"{row[k]['epe']:.4f}" for k in labels)
+                   + f" | {ratios[-1]:.2f} |")
+    if ratios:
+        out += ["", f"Geometric mean of the ratio: {np.exp(np.mean(np.log(ratios))):.2f}; "
+                f"worst {max(ratios):.2f}; ≤ 0.65 on {sum(r <= 0.65 for r in ratios)} of "
+                f"{len(ratios)} pairs."]
+    return "\n".join(out) + "\n"
+
+
 SECTIONS = {
     "auto": (run_auto, MARK_AUTO, auto_markdown),
     "noise": (noise_heldout, MARK_NOISE, noise_markdown),
@@ -1065,6 +1118,7 @@ SECTIONS = {
     "coarse": (coarse_comparison, MARK_COARSE, coarse_markdown),
     "motion": (quenot_motion_check, MARK_MOTION, motion_markdown),
     "masks": (run_masks, MARK_MASKS, masks_markdown),
+    "tvl1": (tvl1_comparison, MARK_TVL1, tvl1_markdown),
 }
 
 

@@ -146,3 +146,21 @@ def test_quenot_motion_check():
     assert r["2→3 vs straight lines"] < 1.5 * r["1→2 vs one interval"] + 0.01, r
     assert r["2→3 vs pathline"] > 3 * r["2→3 vs straight lines"], r
     assert "| perfect | femflow default |" in robustness.motion_markdown(res)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_tvl1_comparison_small():
+    """The TV-L1 section on a pair the test makes (the shared pairs need the data)."""
+    from femflow import flows
+    from femflow.imaging import synthetic as syn
+
+    p = syn.make_pair((96, 96), flows.Uniform(2.3, -1.4), ppp=0.05, diameter=3.0, seed=5)
+    rows = robustness.tvl1_comparison({"uniform": (p.im1, p.im2, p.u, p.v,
+                                                   robustness.interior(p.u.shape, 12))})
+    row = rows["uniform"]
+    assert set(row) == {"femflow default", *robustness.TVL1_RUNS}
+    # a uniform shift of particles: the dense default is far below TV-L1's error
+    best = min(row[k]["epe"] for k in robustness.TVL1_RUNS)
+    assert row["femflow default"]["epe"] < 0.5 * best, row
+    text = robustness.tvl1_markdown(rows)
+    assert "| uniform |" in text and "≤ 0.65 on 1 of 1 pairs" in text
