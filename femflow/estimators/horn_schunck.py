@@ -71,8 +71,9 @@ NO_SLIP_WEIGHT = 1.0
 #: conditions at the edge of the fluid mask
 BOUNDARIES = ("auto", "natural", "no-slip")
 #: ``boundary="auto"`` compares the mean confidence of the two wall conditions over the
-#: fluid within this many px of a body (docs/robustness.md, "Masks": it picked the right
-#: wall on all nine pairs measured, Quénot no-slip cylinders and slip potential flow)
+#: fluid within this many px of a body, the contrast window's reach (docs/robustness.md,
+#: "Masks": it picked the right wall on all twelve pairs measured — the Quénot cylinders at
+#: rest, slip potential flow, and a boundary-layer cylinder added as a held-out check)
 BOUNDARY_BAND = 8.0
 #: ε of the coarse levels' robust regulariser, relative to the field's RMS gradient
 #: (docs/robustness.md, "Robust coarse levels": 0.75 and 0.85 made a 16-px vortex drift
@@ -349,7 +350,8 @@ def choose_boundary(run, solver: HornSchunckSolver, *, levels, max_displacement,
         start, finest_levels = prolong_state(nat.kept, mask.shape), 1
     solver.boundary = "no-slip"
     nos = run(solver, levels=finest_levels, initial=start)
-    band = mask & (ndimage.distance_transform_edt(mask) <= BOUNDARY_BAND)
+    fluid = np.asarray(mask, dtype=bool)
+    band = fluid & (ndimage.distance_transform_edt(fluid) <= BOUNDARY_BAND)
     conf = {"natural": float(nat.confidence[band].mean()) if band.any() else 0.0,
             "no-slip": float(nos.confidence[band].mean()) if band.any() else 0.0}
     chosen = "no-slip" if conf["no-slip"] > conf["natural"] else "natural"
