@@ -265,3 +265,26 @@ def test_auto_boundary_picks_the_wall_the_flow_has(wall):
     # without bodies there is nothing to decide: the natural run, recorded as such
     f = ff.estimate(p.im1, p.im2)
     assert f.info["boundary"] == {"chosen": "natural", "band_confidence": None}
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_auto_boundary_chooses_per_body():
+    """Ground truth: the annular gap of the Stokes study at 133² (seed 3): the inner cylinder
+    turns with the fluid, the outer wall (four corner bodies at this size) is at rest.
+    ``boundary="auto"`` keeps the free wall at the turning body and holds the others at rest,
+    which beats either condition for all bodies (measured 0.262 / 0.344 / 0.712 px)."""
+    import stokes_analytic
+
+    pair, _, _, gap = stokes_analytic.annular_case(0.3, seed=3)
+    sel = gap & (np.hypot(*np.gradient(gap.astype(float))) == 0)
+    f = ff.estimate(pair.im1, pair.im2, mask=gap)
+    rec = f.info["boundary"]
+    assert rec["chosen"] == "per body", rec
+    inner = max(rec["bodies"], key=lambda b: b["pixels"])  # the disc is the largest body
+    assert inner["chosen"] == "natural"
+    assert all(b["chosen"] == "no-slip" for b in rec["bodies"] if b is not inner)
+    err = {b: np.hypot(g.u - pair.u, g.v - pair.v)[sel].mean()
+           for b, g in (("auto", f),
+                        *((w, ff.estimate(pair.im1, pair.im2, mask=gap, boundary=w))
+                          for w in ("natural", "no-slip")))}
+    assert err["auto"] < err["natural"] < err["no-slip"], err

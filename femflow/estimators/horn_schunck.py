@@ -32,8 +32,8 @@ level's prolongation and warps see) and in the result.
 :data:`NO_SLIP_WEIGHT`): a static wall with a resolved viscous boundary
 layer.  The coarse levels stay cut (at rest there, a body drags the fast
 flow beside it, which is what the cut avoids).  ``boundary="auto"`` (the
-default) runs the finest level with both and keeps the one the frames
-confirm better next to the bodies (:func:`choose_boundary`).
+default) runs the finest level with both and keeps, body by body, the one the
+frames confirm better next to it (:func:`choose_boundary`).
 """
 
 from __future__ import annotations
@@ -73,7 +73,8 @@ BOUNDARIES = ("auto", "natural", "no-slip")
 #: ``boundary="auto"`` compares the mean confidence of the two wall conditions over the
 #: fluid within this many px of a body, the contrast window's reach (docs/robustness.md,
 #: "Masks": it picked the right wall on all twelve pairs measured — the Quénot cylinders at
-#: rest, slip potential flow, and a boundary-layer cylinder added as a held-out check)
+#: rest, slip potential flow, and a boundary-layer cylinder added as a held-out check — and
+#: per body on the annular gap, a turning cylinder inside a wall at rest)
 BOUNDARY_BAND = 8.0
 #: ε of the coarse levels' robust regulariser, relative to the field's RMS gradient
 #: (docs/robustness.md, "Robust coarse levels": 0.75 and 0.85 made a 16-px vortex drift
@@ -210,6 +211,9 @@ class HornSchunckSolver:
         μ of a brightness field b on the coarse levels from
         :data:`COARSE_BRIGHTNESS_LEVEL` (2) on, when ``brightness`` is None
         (``None``: no b there either).
+    rest_bodies : (H, W) bool or None
+        With ``boundary="no-slip"``: the body pixels held at rest on the finest
+        level (``None``: every body); the other bodies keep the natural boundary.
 
     Notes
     -----
@@ -229,6 +233,7 @@ class HornSchunckSolver:
     coarse_robust: float | None = DEFAULT_COARSE_ROBUST
     coarse_smoothness: float | None = DEFAULT_COARSE_SMOOTHNESS
     coarse_brightness: float | None = DEFAULT_COARSE_BRIGHTNESS
+    rest_bodies: np.ndarray | None = None
 
     def level_weights(self, level: int) -> list[float]:
         """Regulariser weights of pyramid ``level``: ``[λ, λ]`` or ``[λ, λ, μ]`` (with b)."""
@@ -245,9 +250,11 @@ class HornSchunckSolver:
         c = len(weights)
         at_rest = None  # no-slip: the bodies of the finest level are held at u = 0
         if lin.fluid is not None and self.boundary == "no-slip" and lin.level == 0:
-            at_rest = ~lin.fluid.ravel()
+            rest = ~lin.fluid if self.rest_bodies is None else self.rest_bodies & ~lin.fluid
+            at_rest = rest.ravel()
         if "mg" not in cache:
-            cells = fluid_cells(None if at_rest is not None else lin.fluid)
+            # no-slip bodies join the uncut regulariser, the others stay cut off
+            cells = fluid_cells(lin.fluid if at_rest is None else lin.fluid | rest)
             cache["mg"] = multigrid.GridMultigrid(shape, weights, cell_weights=cells)
             cache["cells"] = cells
             cache["fill"] = None if cells is None else \
@@ -328,36 +335,65 @@ class HornSchunckSolver:
         return out, rec
 
 
+def _body_bands(fluid: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Body labels (1…n) and, per fluid pixel within :data:`BOUNDARY_BAND` px of a body,
+    the label of the nearest one (0 elsewhere)."""
+    labels, n = ndimage.label(~fluid)
+    dist, (ri, ci) = ndimage.distance_transform_edt(fluid, return_indices=True)
+    near = np.where(fluid & (dist <= BOUNDARY_BAND), labels[ri, ci], 0)
+    return labels, near, n
+
+
 def choose_boundary(run, solver: HornSchunckSolver, *, levels, max_displacement, initial,
                     progress, mask: np.ndarray):
-    """``boundary="auto"``: the natural and the no-slip finest level from one coarse run.
+    """``boundary="auto"``: a free or an at-rest wall per body, from one coarse run.
 
     ``run(solver, **kw)`` is :func:`coarse_to_fine` bound to the pair and the
     shared options.  The natural boundary runs every level and keeps the state
     after level 1; the no-slip one runs the finest level from it (the coarse
-    levels are the same for both: no-slip acts on the finest level only).  The
-    result with the higher mean confidence over the fluid within
-    :data:`BOUNDARY_BAND` px of a body is returned, its ``info["boundary"]``
-    holding both means; its steps are the coarse levels' and its own finest
-    level's, its timings the sum of both runs.
+    levels are the same for both: no-slip acts on the finest level only).  Each
+    body (a connected part of the mask's complement) keeps the condition with
+    the higher mean confidence over the fluid within :data:`BOUNDARY_BAND` px
+    of it (its band: the fluid pixels nearest to it); when the bodies disagree,
+    a third finest level holds only the no-slip ones at rest.  The result's
+    ``info["boundary"]`` holds the choice and each body's two means; its steps
+    are the coarse levels' and its own finest level's, its timings the sum of
+    every run.
     """
+    fluid = np.asarray(mask, dtype=bool)
     solver.boundary = "natural"
     nat = run(solver, levels=levels, max_displacement=max_displacement, initial=initial,
               progress=progress, keep_level=1)
     if nat.kept is None:  # a single level: nothing shared, the no-slip run starts afresh
         start, finest_levels = initial, nat.info["levels"]
     else:
-        start, finest_levels = prolong_state(nat.kept, mask.shape), 1
+        start, finest_levels = prolong_state(nat.kept, fluid.shape), 1
     solver.boundary = "no-slip"
-    nos = run(solver, levels=finest_levels, initial=start)
-    fluid = np.asarray(mask, dtype=bool)
-    band = fluid & (ndimage.distance_transform_edt(fluid) <= BOUNDARY_BAND)
-    conf = {"natural": float(nat.confidence[band].mean()) if band.any() else 0.0,
-            "no-slip": float(nos.confidence[band].mean()) if band.any() else 0.0}
-    chosen = "no-slip" if conf["no-slip"] > conf["natural"] else "natural"
-    res = nos if chosen == "no-slip" else nat
+    runs = [nat, run(solver, levels=finest_levels, initial=start)]
+    labels, near, n = _body_bands(fluid)
+    bodies, rest = [], np.zeros(fluid.shape, dtype=bool)
+    for k in range(1, n + 1):
+        band = near == k
+        if not band.any():  # a body farther than the band from any fluid: nothing to decide
+            continue
+        conf = {b: float(r.confidence[band].mean())
+                for b, r in zip(BOUNDARIES[1:], runs[:2], strict=True)}
+        wall = "no-slip" if conf["no-slip"] > conf["natural"] else "natural"
+        bodies.append({"pixels": int(np.sum(labels == k)), "band_confidence": conf,
+                       "chosen": wall})
+        if wall == "no-slip":
+            rest |= labels == k
+    held = [b for b in bodies if b["chosen"] == "no-slip"]
+    if not held:
+        res, chosen = nat, "natural"
+    elif len(held) == len(bodies):
+        res, chosen = runs[1], "no-slip"
+    else:
+        solver.rest_bodies = rest
+        runs.append(run(solver, levels=finest_levels, initial=start))
+        res, chosen = runs[2], "per body"
     info = res.info
-    if chosen == "no-slip" and nat.kept is not None:
+    if res is not nat and nat.kept is not None:
         coarse = [s for s in nat.info["steps"] if s["level"] > 0]
         info = dict(info, levels=nat.info["levels"],
                     measured_displacement=nat.info["measured_displacement"],
@@ -365,9 +401,11 @@ def choose_boundary(run, solver: HornSchunckSolver, *, levels, max_displacement,
         info["iterations"] = int(sum(s.get("iterations", 0) for s in info["steps"]))
         info["converged"] = all(s.get("converged", True) for s in info["steps"])
         info["warnings"] = [s["warning"] for s in info["steps"] if s.get("warning")]
-    info["timings"] = {k: nat.info["timings"][k] + nos.info["timings"][k]
-                       for k in nat.info["timings"]}
-    info["boundary"] = {"chosen": chosen, "band_confidence": conf, "band_px": BOUNDARY_BAND}
+    info["timings"] = {k: sum(r.info["timings"][k] for r in runs) for k in nat.info["timings"]}
+    band_conf = {b: float(r.confidence[near > 0].mean()) if np.any(near) else 0.0
+                 for b, r in zip(BOUNDARIES[1:], runs[:2], strict=True)}
+    info["boundary"] = {"chosen": chosen, "band_confidence": band_conf,
+                        "band_px": BOUNDARY_BAND, "bodies": bodies}
     res.info = info
     return res
 
@@ -461,11 +499,11 @@ def estimate(
         resolve); ``"no-slip"`` holds static bodies at rest on the finest
         level (a resolved viscous boundary layer).  ``"auto"`` (default)
         solves the finest level with both from the same coarse levels (which
-        the condition does not change) and keeps the one with the higher mean
-        confidence over the fluid within :data:`BOUNDARY_BAND` px of a body;
-        ``flow.info["boundary"]`` records the choice.  It costs one more
-        finest level, only when the mask has bodies (measured in
-        docs/robustness.md, "Masks").
+        the condition does not change) and gives each body the one with the
+        higher mean confidence over the fluid within :data:`BOUNDARY_BAND` px
+        of it; ``flow.info["boundary"]`` records the choice per body.  It
+        costs one more finest level when the mask has bodies, two when they
+        disagree (measured in docs/robustness.md, "Masks").
     noise_weight : bool
         Weight the finest data term down when the images are noisy against
         the flow's structure (:func:`~femflow.estimators.coarse_to_fine.noise_level`:
