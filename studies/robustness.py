@@ -652,9 +652,25 @@ def noise_markdown(rows: dict) -> str:
 MARK_MASKS = "robustness-masks"
 
 
+def masks_moving(*, scale: float = 0.6, seeds=(3, 4), peers: bool = True) -> dict:
+    """A body that moves: the annular gap of the Stokes study (inner cylinder turning with
+    the fluid, outer wall at rest), mask = the gap, error over the gap's interior."""
+    from scipy import ndimage
+    from stokes_analytic import annular_case
+
+    rows = {}
+    for seed in seeds:
+        pair, _, _, gap = annular_case(scale, seed=seed)
+        sel = ndimage.binary_erosion(gap)
+        rows[f"annular gap {pair.u.shape[0]}², seed {seed}"] = _mask_rows(
+            pair.im1, pair.im2, gap, pair.u, pair.v, sel, peers=peers)
+    return rows
+
+
 def run_masks(*, size: int = 256, peers: bool = True, quenot: bool = True) -> dict:
     """The masks section alone (``python studies/robustness.py masks``)."""
-    res = {"synthetic": masks_synthetic(size=size, peers=peers)}
+    res = {"synthetic": masks_synthetic(size=size, peers=peers),
+           "moving": masks_moving(peers=peers)}
     if quenot:
         from femflow import datasets
         if datasets.data_root(required=False) is not None:
@@ -667,7 +683,9 @@ def masks_markdown(res: dict) -> str:
     for key, title in (("quenot", "Quénot two-cylinder pairs (cyl10), frame-1 grid, fluid minus "
                                   "an 8-px border"),
                        ("synthetic", "Flow past a static textured cylinder (potential flow "
-                                     "with slip, and at rest on the wall; 256², seeds 1600+)")):
+                                     "with slip, and at rest on the wall; 256², seeds 1600+)"),
+                       ("moving", "A body that moves: the annular gap (inner cylinder turning "
+                                  "with the fluid, outer wall at rest), error over the gap")):
         if key not in res:
             continue
         out += [f"**{title}** — mean endpoint error (px)", ""]

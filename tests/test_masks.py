@@ -288,3 +288,19 @@ def test_auto_boundary_chooses_per_body():
                         *((w, ff.estimate(pair.im1, pair.im2, mask=gap, boundary=w))
                           for w in ("natural", "no-slip")))}
     assert err["auto"] < err["natural"] < err["no-slip"], err
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_auto_boundary_with_many_small_bodies():
+    """A mask of 36 specks (3 × 3 px): one record per body, a valid field, and the choice is
+    one of the three outcomes."""
+    p = syn.make_pair((72, 72), ff.flows.Uniform(1.5, 0.5), ppp=0.05, diameter=3.0, seed=8)
+    fluid = np.ones((72, 72), dtype=bool)
+    for r in range(6, 72, 11):
+        for c in range(6, 72, 11):
+            fluid[r:r + 3, c:c + 3] = False
+    f = ff.estimate(p.im1, p.im2, mask=fluid)
+    rec = f.info["boundary"]
+    assert len(rec["bodies"]) == 36 and sum(b["pixels"] for b in rec["bodies"]) == 36 * 9
+    assert rec["chosen"] in ("natural", "no-slip", "per body")
+    assert np.all(np.isfinite(f.u)) and np.all(np.isfinite(f.v))

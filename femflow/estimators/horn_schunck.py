@@ -371,18 +371,18 @@ def choose_boundary(run, solver: HornSchunckSolver, *, levels, max_displacement,
     solver.boundary = "no-slip"
     runs = [nat, run(solver, levels=finest_levels, initial=start)]
     labels, near, n = _body_bands(fluid)
-    bodies, rest = [], np.zeros(fluid.shape, dtype=bool)
-    for k in range(1, n + 1):
-        band = near == k
-        if not band.any():  # a body farther than the band from any fluid: nothing to decide
-            continue
-        conf = {b: float(r.confidence[band].mean())
-                for b, r in zip(BOUNDARIES[1:], runs[:2], strict=True)}
+    count = np.bincount(near.ravel(), minlength=n + 1)
+    sums = {b: np.bincount(near.ravel(), weights=r.confidence.ravel(), minlength=n + 1)
+            for b, r in zip(BOUNDARIES[1:], runs[:2], strict=True)}
+    pixels = np.bincount(labels.ravel(), minlength=n + 1)
+    bodies, held_ids = [], []
+    for k in np.flatnonzero(count[1:]) + 1:  # bodies with fluid in their band
+        conf = {b: float(sums[b][k] / count[k]) for b in sums}
         wall = "no-slip" if conf["no-slip"] > conf["natural"] else "natural"
-        bodies.append({"pixels": int(np.sum(labels == k)), "band_confidence": conf,
-                       "chosen": wall})
+        bodies.append({"pixels": int(pixels[k]), "band_confidence": conf, "chosen": wall})
         if wall == "no-slip":
-            rest |= labels == k
+            held_ids.append(k)
+    rest = np.isin(labels, held_ids)
     held = [b for b in bodies if b["chosen"] == "no-slip"]
     if not held:
         res, chosen = nat, "natural"
