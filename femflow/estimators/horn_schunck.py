@@ -336,8 +336,8 @@ class HornSchunckSolver:
 
 
 def _body_bands(fluid: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Body labels (1…n) and, per fluid pixel within :data:`BOUNDARY_BAND` px of a body,
-    the label of the nearest one (0 elsewhere)."""
+    """``(labels, near, n)``: the bodies labelled 1…n and, per fluid pixel within
+    :data:`BOUNDARY_BAND` px of a body, the label of the nearest one (0 elsewhere)."""
     labels, n = ndimage.label(~fluid)
     dist, (ri, ci) = ndimage.distance_transform_edt(fluid, return_indices=True)
     near = np.where(fluid & (dist <= BOUNDARY_BAND), labels[ri, ci], 0)
