@@ -92,10 +92,12 @@ def gradient_stats(u: np.ndarray, v: np.ndarray, sel: np.ndarray) -> tuple[float
 def large_motion_pairs(*, size: int = 256, data: bool = True) -> dict:
     """Name -> ``(im1, im2, u, v, selection)``: the large-motion pairs of the tables."""
     pairs = {}
-    for d, seed in ((16, 1004), (25, 1005)):
+    for d, seed in ((16, 1004), (20, 3002), (25, 1005)):
         p = rb.vortex_pair(size, d, seed)
         pairs[f"vortex drift {d} px (seed {seed})"] = (p.im1, p.im2, p.u, p.v,
                                                       rb.interior(p.u.shape, 8 + d))
+    robust = rb.robust_pairs(size=size, data=False)  # its Lamb–Oseen vortex, 179 × 299
+    pairs.update({k: v[:5] for k, v in robust.items() if k.startswith("Lamb")})
     from femflow import datasets
     if data and datasets.data_root(required=False) is not None:
         for var, k, q, ut, vt, base in rb.quenot_pairs(("perfect", "noise10")):
