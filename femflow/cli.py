@@ -93,7 +93,10 @@ def _progress_bar(quiet: bool):
         if "bar" not in state:
             state["bar"] = tqdm(total=total, desc="estimating", unit="step", file=sys.stderr,
                                 leave=False)
-        state["bar"].update(done - state["bar"].n)
+        bar = state["bar"]
+        if total != bar.total:  # more work appeared (H&S boundary="auto": extra finest levels)
+            bar.total = total
+        bar.update(done - bar.n)
 
     def close() -> None:
         if "bar" in state:

@@ -304,3 +304,15 @@ def test_auto_boundary_with_many_small_bodies():
     assert len(rec["bodies"]) == 36 and sum(b["pixels"] for b in rec["bodies"]) == 36 * 9
     assert rec["chosen"] in ("natural", "no-slip", "per body")
     assert np.all(np.isfinite(f.u)) and np.all(np.isfinite(f.v))
+
+
+def test_auto_boundary_progress_runs_on_over_the_extra_finest_level():
+    size = 64
+    flow = _Cylinder((0.45 * size, 0.5 * size), 0.15 * size, 2.0)
+    p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, seed=4)
+    fluid = _disc_fluid(p.u.shape, flow.center, flow.radius)
+    calls = []
+    hs.estimate(p.im1, p.im2, mask=fluid, progress=lambda d, t: calls.append((d, t)))
+    done, total = np.array(calls).T
+    assert np.all(np.diff(done) > 0) and np.all(np.diff(total) >= 0), calls
+    assert done[-1] == total[-1] and total[-1] > total[0], calls

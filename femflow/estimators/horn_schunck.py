@@ -335,6 +335,27 @@ class HornSchunckSolver:
         return out, rec
 
 
+class _ChainedProgress:
+    """One ``progress(done, total)`` over consecutive driver runs: each run's steps are
+    added after those of the runs before it (the total grows when a run starts)."""
+
+    def __init__(self, progress):
+        self.progress, self.offset, self.last = progress, 0, 0
+
+    def next(self):
+        """The callback of the next run (None without a progress callback)."""
+        if self.progress is None:
+            return None
+        self.offset += self.last
+        self.last, offset = 0, self.offset
+
+        def step(done: int, total: int) -> None:
+            self.last = total
+            self.progress(offset + done, offset + total)
+
+        return step
+
+
 def _body_bands(fluid: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """``(labels, near, n)``: the bodies labelled 1…n and, per fluid pixel within
     :data:`BOUNDARY_BAND` px of a body, the label of the nearest one (0 elsewhere)."""
@@ -361,15 +382,16 @@ def choose_boundary(run, solver: HornSchunckSolver, *, levels, max_displacement,
     every run.
     """
     fluid = np.asarray(mask, dtype=bool)
+    chained = _ChainedProgress(progress)
     solver.boundary = "natural"
     nat = run(solver, levels=levels, max_displacement=max_displacement, initial=initial,
-              progress=progress, keep_level=1)
+              progress=chained.next(), keep_level=1)
     if nat.kept is None:  # a single level: nothing shared, the no-slip run starts afresh
         start, finest_levels = initial, nat.info["levels"]
     else:
         start, finest_levels = prolong_state(nat.kept, fluid.shape), 1
     solver.boundary = "no-slip"
-    runs = [nat, run(solver, levels=finest_levels, initial=start)]
+    runs = [nat, run(solver, levels=finest_levels, initial=start, progress=chained.next())]
     labels, near, n = _body_bands(fluid)
     count = np.bincount(near.ravel(), minlength=n + 1)
     sums = {b: np.bincount(near.ravel(), weights=r.confidence.ravel(), minlength=n + 1)
@@ -390,7 +412,7 @@ def choose_boundary(run, solver: HornSchunckSolver, *, levels, max_displacement,
         res, chosen = runs[1], "no-slip"
     else:
         solver.rest_bodies = rest
-        runs.append(run(solver, levels=finest_levels, initial=start))
+        runs.append(run(solver, levels=finest_levels, initial=start, progress=chained.next()))
         res, chosen = runs[2], "per body"
     info = res.info
     if res is not nat and nat.kept is not None:
