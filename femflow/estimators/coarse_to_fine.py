@@ -52,7 +52,7 @@ from .quality import confidence_map, quality
 log = logging.getLogger(__name__)
 
 __all__ = ["Linearisation", "CoarseToFineResult", "coarse_to_fine", "backwarp_midpoint",
-           "prolong_state"]
+           "prolong_state", "summarise_steps"]
 
 #: default upper bound on the displacement (px) used for the automatic pyramid depth
 DEFAULT_MAX_DISPLACEMENT = 16.0
@@ -478,7 +478,6 @@ def coarse_to_fine(
     tc = time.perf_counter()
     conf = confidence_map(im1, im2, u, v, mask=mask, midpoint=not backwarp)
     t_conf = time.perf_counter() - tc
-    warnings_ = [s["warning"] for s in steps if s.get("warning")]
     info = {
         "levels": int(levels),
         "measured_displacement": measured,
@@ -486,14 +485,19 @@ def coarse_to_fine(
         "cutoffs": [float(c) for c in cutoffs],
         "warps": warps if adaptive else int(warps),
         "noise": noise,
-        "steps": steps,
-        "iterations": int(sum(s.get("iterations", 0) for s in steps)),
-        "converged": all(s.get("converged", True) for s in steps),
-        "warnings": warnings_,
+        **summarise_steps(steps),
         "timings": {"estimate": t_est, "backwarp": time.perf_counter() - t0 - t_est - t_conf,
                     "confidence": t_conf},
     }
     return CoarseToFineResult(u=u, v=v, state=state, info=info, confidence=conf, kept=kept)
+
+
+def summarise_steps(steps: list[dict]) -> dict:
+    """``info``'s ``steps`` with their totals: CG ``iterations``, ``converged``, ``warnings``."""
+    return {"steps": steps,
+            "iterations": int(sum(s.get("iterations", 0) for s in steps)),
+            "converged": all(s.get("converged", True) for s in steps),
+            "warnings": [s["warning"] for s in steps if s.get("warning")]}
 
 
 def measure_displacement(im1: np.ndarray, im2: np.ndarray, *, size: int = 128) -> float:

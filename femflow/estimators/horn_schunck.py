@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import logging
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from types import MappingProxyType
 
@@ -52,7 +52,13 @@ from ..fem import grid as fgrid
 from ..fem import multigrid, solvers
 from ..flow import Flow
 from . import smoothness as _auto
-from .coarse_to_fine import DEFAULT_NORMALISE, Linearisation, coarse_to_fine, prolong_state
+from .coarse_to_fine import (
+    DEFAULT_NORMALISE,
+    Linearisation,
+    coarse_to_fine,
+    prolong_state,
+    summarise_steps,
+)
 
 log = logging.getLogger(__name__)
 
@@ -383,51 +389,49 @@ def choose_boundary(run, solver: HornSchunckSolver, *, levels, max_displacement,
     """
     fluid = np.asarray(mask, dtype=bool)
     chained = _ChainedProgress(progress)
-    solver.boundary = "natural"
-    nat = run(solver, levels=levels, max_displacement=max_displacement, initial=initial,
-              progress=chained.next(), keep_level=1)
+    nat = run(replace(solver, boundary="natural"), levels=levels,
+              max_displacement=max_displacement, initial=initial, progress=chained.next(),
+              keep_level=1)
     if nat.kept is None:  # a single level: nothing shared, the no-slip run starts afresh
         start, finest_levels = initial, nat.info["levels"]
     else:
         start, finest_levels = prolong_state(nat.kept, fluid.shape), 1
-    solver.boundary = "no-slip"
-    runs = [nat, run(solver, levels=finest_levels, initial=start, progress=chained.next())]
+
+    def finest(rest_bodies=None):
+        return run(replace(solver, boundary="no-slip", rest_bodies=rest_bodies),
+                   levels=finest_levels, initial=start, progress=chained.next())
+
+    runs = {"natural": nat, "no-slip": finest()}
     labels, near, n = _body_bands(fluid)
     count = np.bincount(near.ravel(), minlength=n + 1)
     sums = {b: np.bincount(near.ravel(), weights=r.confidence.ravel(), minlength=n + 1)
-            for b, r in zip(BOUNDARIES[1:], runs[:2], strict=True)}
+            for b, r in runs.items()}
     pixels = np.bincount(labels.ravel(), minlength=n + 1)
-    bodies, held_ids = [], []
+    bodies, held = [], []
     for k in np.flatnonzero(count[1:]) + 1:  # bodies with fluid in their band
         conf = {b: float(sums[b][k] / count[k]) for b in sums}
         wall = "no-slip" if conf["no-slip"] > conf["natural"] else "natural"
         bodies.append({"pixels": int(pixels[k]), "band_confidence": conf, "chosen": wall})
         if wall == "no-slip":
-            held_ids.append(k)
-    rest = np.isin(labels, held_ids)
-    held = [b for b in bodies if b["chosen"] == "no-slip"]
+            held.append(k)
     if not held:
         res, chosen = nat, "natural"
     elif len(held) == len(bodies):
-        res, chosen = runs[1], "no-slip"
+        res, chosen = runs["no-slip"], "no-slip"
     else:
-        solver.rest_bodies = rest
-        runs.append(run(solver, levels=finest_levels, initial=start, progress=chained.next()))
-        res, chosen = runs[2], "per body"
+        res, chosen = finest(np.isin(labels, held)), "per body"
     info = res.info
     if res is not nat and nat.kept is not None:
         coarse = [s for s in nat.info["steps"] if s["level"] > 0]
         info = dict(info, levels=nat.info["levels"],
                     measured_displacement=nat.info["measured_displacement"],
-                    steps=coarse + info["steps"])
-        info["iterations"] = int(sum(s.get("iterations", 0) for s in info["steps"]))
-        info["converged"] = all(s.get("converged", True) for s in info["steps"])
-        info["warnings"] = [s["warning"] for s in info["steps"] if s.get("warning")]
-    info["timings"] = {k: sum(r.info["timings"][k] for r in runs) for k in nat.info["timings"]}
-    band_conf = {b: float(r.confidence[near > 0].mean()) if np.any(near) else 0.0
-                 for b, r in zip(BOUNDARIES[1:], runs[:2], strict=True)}
-    info["boundary"] = {"chosen": chosen, "band_confidence": band_conf,
-                        "band_px": BOUNDARY_BAND, "bodies": bodies}
+                    **summarise_steps(coarse + info["steps"]))
+    every = [*runs.values(), *([res] if chosen == "per body" else [])]
+    info["timings"] = {k: sum(r.info["timings"][k] for r in every) for k in nat.info["timings"]}
+    band = max(int(count[1:].sum()), 1)
+    info["boundary"] = {"chosen": chosen, "band_px": BOUNDARY_BAND, "bodies": bodies,
+                        "band_confidence": {b: float(v[1:].sum() / band)
+                                            for b, v in sums.items()}}
     res.info = info
     return res
 
@@ -607,10 +611,10 @@ def estimate(
         res = choose_boundary(run, solver, levels=levels, max_displacement=max_displacement,
                               initial=initial, progress=progress, mask=mask)
     else:
-        solver.boundary = "natural" if boundary == "auto" else boundary
-        res = run(solver, levels=levels, max_displacement=max_displacement, initial=initial,
-                  progress=progress)
-        res.info["boundary"] = {"chosen": solver.boundary, "band_confidence": None}
+        wall = "natural" if boundary == "auto" else boundary
+        res = run(replace(solver, boundary=wall), levels=levels,
+                  max_displacement=max_displacement, initial=initial, progress=progress)
+        res.info["boundary"] = {"chosen": wall, "band_confidence": None}
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
