@@ -766,6 +766,16 @@ def warps_markdown(rows: dict) -> str:
 MARK_ROBUST = "robustness-robust"
 
 
+def lamb_oseen_pair(size: int = 256) -> dict:
+    """The robust section's strong Lamb–Oseen vortex (Γ = 2500, seed 3012): name -> pair."""
+    h, w = int(0.7 * size), int(1.17 * size)
+    lo = flows.LambOseen(center=(w / 2, h / 2), circulation=2500.0, core_radius=15.0)
+    p = syn.make_pair((h, w), lo, ppp=0.04, diameter=3.0, diameter_std=0.7, noise=3.0,
+                      seed=3012)
+    return {f"Lamb–Oseen Γ = 2500 ({h}×{w}, max ≈ 16 px)": (p.im1, p.im2, p.u, p.v,
+                                                           interior(p.u.shape, 16))}
+
+
 def robust_pairs(*, size: int = 256, data: bool = True) -> dict:
     """The adaptive-warps pairs plus flows and seeds chosen after ε was (seeds 3000+).
 
@@ -785,12 +795,7 @@ def robust_pairs(*, size: int = 256, data: bool = True) -> dict:
     p = syn.make_pair((h, w), flows.Uniform(12.3, -4.7), ppp=0.05, diameter=2.5, seed=3011)
     pairs[f"uniform 12.3, −4.7 px ({h}×{w})"] = (p.im1, p.im2, p.u, p.v,
                                                  interior(p.u.shape, 20))
-    h, w = int(0.7 * size), int(1.17 * size)
-    lo = flows.LambOseen(center=(w / 2, h / 2), circulation=2500.0, core_radius=15.0)
-    p = syn.make_pair((h, w), lo, ppp=0.04, diameter=3.0, diameter_std=0.7, noise=3.0,
-                      seed=3012)
-    pairs[f"Lamb–Oseen Γ = 2500 ({h}×{w}, max ≈ 16 px)"] = (p.im1, p.im2, p.u, p.v,
-                                                           interior(p.u.shape, 16))
+    pairs.update(lamb_oseen_pair(size))
     p = syn.make_pair((size, size), heldout_flows(size)["cellular flow"], ppp=0.05,
                       diameter=3.0, diameter_std=0.5, noise=2.0, seed=3013)
     pairs["cellular flow, 2 % noise"] = (p.im1, p.im2, p.u, p.v, interior(p.u.shape, 14))

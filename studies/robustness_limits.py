@@ -96,8 +96,7 @@ def large_motion_pairs(*, size: int = 256, data: bool = True) -> dict:
         p = rb.vortex_pair(size, d, seed)
         pairs[f"vortex drift {d} px (seed {seed})"] = (p.im1, p.im2, p.u, p.v,
                                                       rb.interior(p.u.shape, 8 + d))
-    robust = rb.robust_pairs(size=size, data=False)  # its Lamb–Oseen vortex, 179 × 299
-    pairs.update({k: v[:5] for k, v in robust.items() if k.startswith("Lamb")})
+    pairs.update(rb.lamb_oseen_pair(size))
     from femflow import datasets
     if data and datasets.data_root(required=False) is not None:
         for var, k, q, ut, vt, base in rb.quenot_pairs(("perfect", "noise10")):
@@ -196,11 +195,6 @@ def floors_markdown(res: dict) -> str:
     return "\n".join(out) + "\n"
 
 
-def _rank_by(score: np.ndarray, err: np.ndarray, sel: np.ndarray) -> float:
-    """:func:`robustness._rank` with ``score`` high = confident."""
-    return rb._rank(score, err, sel)
-
-
 def confidence_oracle(*, seeds=(5001, 5002, 5003, 41), size: int = 256,
                       sigmas=ORACLE_SIGMAS) -> dict:
     """Ranking of the default map and of the true error (itself and smoothed) per pair."""
@@ -212,10 +206,10 @@ def confidence_oracle(*, seeds=(5001, 5002, 5003, 41), size: int = 256,
         err = np.hypot(f.u - t.u, f.v - t.v)
         sel = rb.interior(t.u.shape)
         row = {"epe": float(err[sel].mean()),
-               "map": _rank_by(f.fields["confidence"], err, sel),
-               "error itself": _rank_by(-err, err, sel)}
+               "map": rb._rank(f.fields["confidence"], err, sel),
+               "error itself": rb._rank(-err, err, sel)}
         for s in sigmas:
-            row[f"error, σ = {s:g} px"] = _rank_by(-ndimage.gaussian_filter(err, s), err, sel)
+            row[f"error, σ = {s:g} px"] = rb._rank(-ndimage.gaussian_filter(err, s), err, sel)
         out[name] = row
         print(name, row, flush=True)
     return out
