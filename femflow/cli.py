@@ -108,7 +108,7 @@ def _progress_bar(quiet: bool):
 def _method_options(args) -> dict:
     opts: dict = {}
     if args.method == "cross-correlation":
-        if getattr(args, "boundary", None) is not None:
+        if args.boundary is not None:
             raise ValueError("--boundary applies only to --method horn-schunck")
         if args.window:
             opts["window_sizes"] = args.window
