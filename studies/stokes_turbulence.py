@@ -13,6 +13,13 @@ wavenumber bands (Hann-windowed FFT of the error over the interior): how much of
 it is noise at the grid scale, how much lost small-scale vorticity, and how much
 of it a light Gaussian smoothing of the field would remove.
 ``python studies/stokes_turbulence.py spectrum [n] [seed ...]`` writes that table.
+
+:func:`scalar_pair` replaces the particles by a passive scalar (thesis §5.3.3, Fig.
+5.25: dye in 2-D turbulence, where "cross-correlation approaches completely fail"): a
+smooth random texture of correlation length ℓ advected by the same turbulent
+displacement, frame 2 evaluated analytically at the exact pre-image of each pixel
+(:func:`femflow.imaging.synthetic.scalar_texture_pair`), so its truth is the particle
+pair's.  ``python studies/stokes_turbulence.py scalar [n] [seed ...]`` writes that table.
 """
 
 from __future__ import annotations
@@ -31,13 +38,14 @@ THESIS_RATIO = 0.0480 / 0.0821
 
 
 def run(*, seed: int = 7, n: int = 256, pair=None, label: str | None = None,
-        others: bool = True, **options) -> dict:
+        others: bool = True, extra: dict | None = None, **options) -> dict:
     """EPE and vorticity RMS (interior, 8 px border removed) of default H&S and Stokes
     (``options``), and with ``others`` of cross-correlation (32/16/8 px windows) and
     default second order.
 
     ``pair`` (with ``.im1, .im2, .u, .v``) replaces the Cemagref-like pair of ``seed``;
     ``n`` < its size crops the centre, ``n`` > 256 generates a pair of that size.
+    ``extra`` adds runs: ``{name: (method, options)}``.
     """
     if pair is None:
         pair = T.cemagref_like_pair(seed=seed, n=max(256, n))
@@ -54,6 +62,7 @@ def run(*, seed: int = 7, n: int = 256, pair=None, label: str | None = None,
         # (docs/turbulence.md: 0.1446 px against 0.1420)
         runs += [("cc", "cross-correlation", {"window_sizes": (32, 16, 8)}),
                  ("second", "second-order", {})]
+    runs += [(name, method, opts) for name, (method, opts) in (extra or {}).items()]
     for name, method, opts in runs:
         t = time.perf_counter()
         est = ff.estimate(im1, im2, method=method, **opts)
@@ -66,6 +75,69 @@ def run(*, seed: int = 7, n: int = 256, pair=None, label: str | None = None,
     out["epe_ratio"] = out["stokes"]["epe"] / out["hs"]["epe"]
     out["vorticity_ratio"] = out["stokes"]["vorticity_rms"] / out["hs"]["vorticity_rms"]
     return out
+
+
+#: correlation lengths (px) of the passive-scalar textures of the study
+SCALAR_LENGTHS = (4.0, 8.0)
+#: image noise of the passive-scalar pairs, % of the maximum gray value
+SCALAR_NOISE = 1.0
+
+
+def scalar_pair(*, seed: int = 7, n: int = 256, correlation_length: float = 4.0,
+                noise: float = SCALAR_NOISE):
+    """A passive-scalar pair of the Cemagref-like flow of ``seed``: its truth, no particles.
+
+    The turbulent box is periodic, so the Lagrangian displacement of the frame-1
+    pixel centres is interpolated periodically (cubic spline) wherever the inverse map
+    of frame 2 needs it.
+    """
+    tp = T.cemagref_like_pair(seed=seed, n=n)
+    sampler = T._PeriodicSampler(tp.u, tp.v)
+    sp = ff.imaging.synthetic.scalar_texture_pair(tp.u.shape, sampler,
+                                                  correlation_length=correlation_length,
+                                                  noise=noise, seed=seed)
+    return T.TurbulentPair(im1=sp.im1, im2=sp.im2, u=tp.u, v=tp.v, vorticity=tp.vorticity,
+                           info={**tp.info, "scalar": {"correlation_length": correlation_length,
+                                                       "noise": noise}})
+
+
+#: the options beside the defaults on the passive-scalar pairs: a texture without particles
+#: has far less gradient energy than particle images, so the same weights smooth more
+SCALAR_EXTRA = {"hs_auto": ("horn-schunck", {"smoothness": "auto"}),
+                "hs_small": ("horn-schunck", {"smoothness": 1e-3}),
+                "stokes_small": ("stokes", {"force_penalty": 1e-2, "boundary_smoothness": 2e-2})}
+
+
+def _scalar_table(rows: list[dict]) -> str:
+    lines = ["| pair | ℓ (px) | CC EPE (px) | H&S EPE (px) | 2nd-order EPE (px) | Stokes EPE (px) | "
+             "EPE ratio Stokes / H&S | vorticity RMS ratio | Stokes / 2nd-order EPE | "
+             "H&S `smoothness=\"auto\"` / λ = 10⁻³ | Stokes α = 10⁻², γ = 2α |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def epe(r, k):
+        return f"{r[k]['epe']:.4f}" if k in r else "—"
+
+    for r in rows:
+        lines.append(f"| {r['label']} | {r['correlation_length']:g} | {epe(r, 'cc')} | "
+                     f"{epe(r, 'hs')} | {epe(r, 'second')} | {epe(r, 'stokes')} | "
+                     f"{r['epe_ratio']:.2f} | {r['vorticity_ratio']:.2f} | "
+                     f"{r['stokes']['epe'] / r['second']['epe']:.2f} | "
+                     f"{epe(r, 'hs_auto')} / {epe(r, 'hs_small')} | {epe(r, 'stokes_small')} |")
+    return "\n".join(lines) + "\n"
+
+
+def scalar_study(*, seeds=(7, 2027), n: int = 256, lengths=SCALAR_LENGTHS,
+                 extra: dict | None = SCALAR_EXTRA) -> list[dict]:
+    """:func:`run` on the passive-scalar pairs of ``seeds`` × ``lengths`` (and ``extra``)."""
+    rows = []
+    for seed in seeds:
+        for ell in lengths:
+            r = run(seed=seed, n=n, pair=scalar_pair(seed=seed, n=max(256, n),
+                                                     correlation_length=ell),
+                    label=f"passive scalar, Cemagref-like seed {seed}, {n}²", extra=extra)
+            r["correlation_length"] = ell
+            rows.append(r)
+    return rows
 
 
 BANDS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.71)  # cycles/px
@@ -149,6 +221,14 @@ if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from correlation_openpiv import write_section
 
+    if len(sys.argv) > 1 and sys.argv[1] == "scalar":
+        n = int(sys.argv[2]) if len(sys.argv) > 2 else 256
+        seeds = [int(a) for a in sys.argv[3:]] or [7, 2027]
+        rows = scalar_study(seeds=seeds, n=n)
+        for r in rows:
+            print(r)
+        write_section(DOCS, "scalar", _scalar_table(rows))
+        sys.exit(0)
     if len(sys.argv) > 1 and sys.argv[1] == "spectrum":
         n = int(sys.argv[2]) if len(sys.argv) > 2 else 128
         seeds = [int(a) for a in sys.argv[3:]] or [7]

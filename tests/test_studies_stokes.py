@@ -66,3 +66,22 @@ def test_turbulence_study_small():
     table = stokes_turbulence._table([r])
     assert "*thesis, Cemagref pair*" in table and "Cemagref-like seed 3, 96²" in table
     assert "(direct)" in table
+
+
+def test_passive_scalar_study_small():
+    """A passive-scalar pair (96² crop, ℓ = 4 px): the truth is the particle pair's, the
+    texture carries no particles, and the ranking of the full study holds — Stokes below
+    H&S, both below cross-correlation (thesis Fig. 5.25: correlation fails on dye images)."""
+    import numpy as np
+    import stokes_turbulence
+
+    pair = stokes_turbulence.scalar_pair(seed=3, correlation_length=4.0)
+    truth = stokes_turbulence.T.cemagref_like_pair(seed=3)
+    assert np.array_equal(pair.u, truth.u) and np.array_equal(pair.v, truth.v)
+    assert not np.allclose(pair.im1, truth.im1)
+    r = stokes_turbulence.run(seed=3, n=96, pair=pair, label="scalar",
+                              extra={"hs_small": ("horn-schunck", {"smoothness": 1e-3})})
+    r["correlation_length"] = 4.0
+    assert r["stokes"]["epe"] < r["hs"]["epe"] < r["cc"]["epe"], r
+    table = stokes_turbulence._scalar_table([r])
+    assert "| scalar | 4 |" in table and f"{r['hs_small']['epe']:.4f}" in table
