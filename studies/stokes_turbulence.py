@@ -108,14 +108,17 @@ SCALAR_EXTRA = {"hs_auto": ("horn-schunck", {"smoothness": "auto"}),
                 "stokes_small": ("stokes", {"force_penalty": 1e-2, "boundary_smoothness": 2e-2})}
 
 
+def _epe_cell(r: dict, k: str) -> str:
+    """Table cell: the EPE of run ``k`` of row ``r``, or a dash if it did not run."""
+    return f"{r[k]['epe']:.4f}" if k in r else "—"
+
+
 def _scalar_table(rows: list[dict]) -> str:
-    lines = ["| pair | ℓ (px) | CC EPE (px) | H&S EPE (px) | 2nd-order EPE (px) | Stokes EPE (px) | "
-             "EPE ratio Stokes / H&S | vorticity RMS ratio | Stokes / 2nd-order EPE | "
+    epe = _epe_cell
+    lines = ["| pair | ℓ (px) | CC EPE (px) | H&S EPE (px) | 2nd-order EPE (px) | "
+             "Stokes EPE (px) | EPE ratio Stokes / H&S | vorticity RMS ratio | Stokes / 2nd-order EPE | "
              "H&S `smoothness=\"auto\"` / λ = 10⁻³ | Stokes α = 10⁻², γ = 2α |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
-
-    def epe(r, k):
-        return f"{r[k]['epe']:.4f}" if k in r else "—"
 
     for r in rows:
         lines.append(f"| {r['label']} | {r['correlation_length']:g} | {epe(r, 'cc')} | "
@@ -200,14 +203,12 @@ def _spectrum_table(rows: list[dict]) -> str:
 
 
 def _table(rows: list[dict]) -> str:
+    epe = _epe_cell
     lines = ["| pair | CC EPE (px) | H&S EPE (px) | 2nd-order EPE (px) | Stokes EPE (px) | "
              "EPE ratio Stokes / H&S (thesis 0.58) | vorticity RMS ratio | Stokes time (s) |",
              "|---|---|---|---|---|---|---|---|",
              "| *thesis, Cemagref pair* | *0.1420* | *0.0821* | *0.0525* | *0.0480* | *0.58* | "
              "— | — |"]
-
-    def epe(r, k):
-        return f"{r[k]['epe']:.4f}" if k in r else "—"
 
     for r in rows:
         lines.append(f"| {r['label']} | {epe(r, 'cc')} | {epe(r, 'hs')} | {epe(r, 'second')} | "
