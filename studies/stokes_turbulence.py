@@ -116,7 +116,8 @@ def _epe_cell(r: dict, k: str) -> str:
 def _scalar_table(rows: list[dict]) -> str:
     epe = _epe_cell
     lines = ["| pair | ℓ (px) | CC EPE (px) | H&S EPE (px) | 2nd-order EPE (px) | "
-             "Stokes EPE (px) | EPE ratio Stokes / H&S | vorticity RMS ratio | Stokes / 2nd-order EPE | "
+             "Stokes EPE (px) | EPE ratio Stokes / H&S | vorticity RMS ratio | "
+             "Stokes / 2nd-order EPE | "
              "H&S `smoothness=\"auto\"` / λ = 10⁻³ | Stokes α = 10⁻², γ = 2α |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
 
