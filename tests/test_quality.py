@@ -191,3 +191,21 @@ def test_confidence_figure(good, tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 0 and "mean" in fig.axes[0].get_title()
     with pytest.raises(ValueError, match="confidence"):
         ff.plot.confidence_figure(ff.Flow(f.u, f.v))
+
+
+def test_dim_recording_with_a_hot_spot_keeps_its_accuracy(good):
+    """Particles at 3 % of a frame's brightest pixels (a small reflection sets the gray
+    scale): the normalised frames are scaled up to the contrast floor, so the default λ
+    means what it means on ordinary pairs.  Without the floor the error was 17× the
+    ordinary pair's (docs/robustness.md, "Dim recordings")."""
+    from femflow.estimators.coarse_to_fine import MIN_CONTRAST
+
+    p, f = good
+    assert f.info["contrast"]["factor"] == 1.0  # an ordinary pair is unchanged
+    a, b = 0.03 * p.im1, 0.03 * p.im2
+    a[:3, :3] = b[:3, :3] = 1.0
+    dim = ff.estimate(a, b)
+    c = dim.info["contrast"]
+    assert c["scale"] < MIN_CONTRAST and c["factor"] == pytest.approx(MIN_CONTRAST / c["scale"])
+    m = _interior(a.shape)
+    assert _epe(dim, p, m) < 1.5 * _epe(f, p, m), (_epe(dim, p, m), _epe(f, p, m))

@@ -64,6 +64,14 @@ DEFAULT_MAX_DISPLACEMENT = 16.0
 MIN_MEASURED_DISPLACEMENT = 8.0
 #: σ (px of each level) of the local contrast normalisation of both frames
 DEFAULT_NORMALISE = 4.0
+#: floor of the pair's contrast (the finest level's high-pass RMS, :func:`filters.contrast_scale`,
+#: gray values jointly scaled to [0, 1]) below which the normalised frames are scaled up to it.
+#: The default weights were chosen and checked on pairs of contrast 0.095–0.33 (benchmark,
+#: synthetic and real pairs, docs/robustness.md "Dim recordings"); a dim recording — particles
+#: far below its brightest pixel (a reflection, a hot pixel, 12-bit data) — has a data term
+#: (contrast)² times weaker, so the same λ smoothed it far more (particles at 3 % of a hot
+#: spot: 17× the error).  Pairs at or above the floor are unchanged, bit for bit.
+MIN_CONTRAST = 0.08
 #: the automatic depth covers this multiple of the measured displacement
 DEPTH_MARGIN = 1.5
 #: warp cap per scale-space step with ``warps="auto"``
@@ -338,7 +346,9 @@ def coarse_to_fine(
         (:func:`femflow.imaging.filters.local_contrast`): invariance to
         smooth additive and multiplicative illumination changes (uneven light
         sheets, a brighter second pulse, reflections).  ``None`` works on the
-        raw gray values (the thesis' setting).
+        raw gray values (the thesis' setting).  A pair whose contrast is below
+        :data:`MIN_CONTRAST` is scaled up to it (``info["contrast"]``), so the
+        weights mean what they mean on the pairs they were chosen on.
     noise_weight : bool
         Weight the data term of the finest unfiltered linearisation by
         :func:`noise_level`'s ``weight`` (image noise against the field's
@@ -399,6 +409,11 @@ def coarse_to_fine(
     state = _initial_state(initial, pyr1[-1].shape, levels)
     kept = None
     noise = None  # noise_level of the finest unfiltered linearisation (noise_weight)
+    contrast = None
+    if normalise:  # one factor for every level: the pyramid keeps its relative contrasts
+        c0 = filters.contrast_scale(pyr1[0], pyr2[0], sigma=normalise)
+        contrast = {"scale": c0, "floor": MIN_CONTRAST,
+                    "factor": MIN_CONTRAST / c0 if 0 < c0 < MIN_CONTRAST else 1.0}
     steps = []
     # progress counts warps when their number is fixed, scale-space steps with warps="auto"
     total = levels * len(cutoffs) * (1 if adaptive else max_warps)
@@ -408,7 +423,7 @@ def coarse_to_fine(
         if level + 1 < levels:
             pyr1[level + 1] = pyr2[level + 1] = None  # coarser level done (memory)
         if normalise:
-            sc = filters.contrast_scale(f1, f2, sigma=normalise)
+            sc = filters.contrast_scale(f1, f2, sigma=normalise) * contrast["factor"]
             if fluid[level] is None:
                 f1 = filters.local_contrast(f1, normalise, scale=sc)
                 f2 = filters.local_contrast(f2, normalise, scale=sc)
@@ -485,6 +500,7 @@ def coarse_to_fine(
         "cutoffs": [float(c) for c in cutoffs],
         "warps": warps if adaptive else int(warps),
         "noise": noise,
+        "contrast": contrast,
         **summarise_steps(steps),
         "timings": {"estimate": t_est, "backwarp": time.perf_counter() - t0 - t_est - t_conf,
                     "confidence": t_conf},
