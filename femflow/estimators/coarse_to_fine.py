@@ -68,7 +68,7 @@ DEFAULT_NORMALISE = 4.0
 #: gray values jointly scaled to [0, 1]) below which the normalised frames are scaled up to it.
 #: The default weights were chosen and checked on pairs of contrast 0.095–0.33 (benchmark,
 #: synthetic and real pairs, docs/robustness.md "Dim recordings"); a dim recording — particles
-#: far below its brightest pixel (a reflection, a hot pixel, 12-bit data) — has a data term
+#: far below its brightest pixels (a small reflection, a hot pixel) — has a data term
 #: (contrast)² times weaker, so the same λ smoothed it far more (particles at 3 % of a hot
 #: spot: 17× the error).  Pairs at or above the floor are unchanged, bit for bit.
 MIN_CONTRAST = 0.08
