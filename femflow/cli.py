@@ -105,11 +105,15 @@ def _progress_bar(quiet: bool):
     return progress, close
 
 
+#: the dense methods with a wall condition at the bodies of --mask (``boundary=``)
+WALL_METHODS = ("horn-schunck", "second-order", "div-curl")
+
+
 def _method_options(args) -> dict:
     opts: dict = {}
     if args.method == "cross-correlation":
         if args.boundary is not None:
-            raise ValueError("--boundary applies only to --method horn-schunck")
+            raise ValueError(f"--boundary applies only to --method {', '.join(WALL_METHODS)}")
         if args.window:
             opts["window_sizes"] = args.window
         if args.overlap:
@@ -136,8 +140,8 @@ def _method_options(args) -> dict:
             raise ValueError("--coarse-robust applies only to --method horn-schunck")
         opts["coarse_robust"] = None if args.coarse_robust == "none" else args.coarse_robust
     if args.boundary is not None:
-        if args.method != "horn-schunck":
-            raise ValueError("--boundary applies only to --method horn-schunck")
+        if args.method not in WALL_METHODS:
+            raise ValueError(f"--boundary applies only to --method {', '.join(WALL_METHODS)}")
         opts["boundary"] = args.boundary
     cc_only = (args.window, args.overlap, args.peak_fit, args.no_deformation, args.no_validation,
                args.median_threshold, args.s2n_threshold)
@@ -406,8 +410,9 @@ def _add_method_options(e) -> None:
                         "the field's RMS gradient (default 2.0), or 'none' (quadratic "
                         "everywhere, the thesis)")
     e.add_argument("--boundary", choices=("auto", "natural", "no-slip"),
-                   help="horn-schunck: wall condition at the edge of --mask (default auto: the "
-                        "frames choose between a free (slip) and an at-rest (no-slip) wall)")
+                   help="horn-schunck, second-order, div-curl: wall condition at the bodies "
+                        "of --mask (default auto: the frames choose, per body, between a free "
+                        "(slip) and an at-rest (no-slip) wall)")
     e.add_argument("--window", type=_ints, help="cross-correlation windows, e.g. 64,32,16")
     e.add_argument("--overlap", type=_ints, help="cross-correlation overlaps, e.g. 32,16,8")
     e.add_argument("--peak-fit", dest="peak_fit", choices=("gaussian", "parabolic", "centroid"),

@@ -137,6 +137,32 @@ class CylinderBoundaryLayer(CylinderPotential):
         return u * damp, v * damp
 
 
+@dataclass(frozen=True)
+class CylinderStreamLayer(CylinderPotential):
+    """A divergence-free :class:`CylinderBoundaryLayer`: the potential flow's stream function
+    ``ψ = U Y (1 − R²/r²)`` times ``g = 1 − exp(−(r − R)/δ)``, ``u = ∂ψ/∂Y, v = −∂ψ/∂X``.
+
+    Both velocity components vanish on the wall and ``div u = 0`` exactly (the
+    damped velocity of :class:`CylinderBoundaryLayer` has ``|div u|`` up to 0.06 per
+    frame beside the wall, which the incompressible priors cannot fit).
+    """
+
+    delta: float = 8.0
+
+    def velocity(self, x, y):
+        u, v = super().velocity(x, y)
+        X = np.asarray(x, float) - self.center[0]
+        Y = np.asarray(y, float) - self.center[1]
+        r = np.maximum(np.hypot(X, Y), 1e-12)
+        out = r < self.radius
+        e = np.exp(-np.maximum(r - self.radius, 0.0) / self.delta)
+        psi = self.speed * Y * (1.0 - self.radius**2 / r**2)
+        dg = e / self.delta  # g'(r)
+        uu = u * (1.0 - e) + psi * dg * Y / r
+        vv = v * (1.0 - e) - psi * dg * X / r
+        return np.where(out, 0.0, uu), np.where(out, 0.0, vv)
+
+
 def interior(shape, border: int = 8) -> np.ndarray:
     m = np.zeros(shape, bool)
     m[border:-border, border:-border] = True
@@ -384,6 +410,15 @@ MASK_METHODS = {
     "warps=1, no mask": dict(warps=1),
     "warps=1, fluid mask": dict(warps=1, mask=True),
 }
+#: the masks section for second order (its wall conditions: natural by default)
+SECOND_ORDER_MASK_METHODS = {
+    "second order, no mask": dict(method="second-order"),
+    "second order, fluid mask (natural, default)": dict(method="second-order", mask=True),
+    "second order, fluid mask, boundary=\"no-slip\"": dict(method="second-order", mask=True,
+                                                          boundary="no-slip"),
+    "second order, fluid mask, boundary=\"auto\"": dict(method="second-order", mask=True,
+                                                       boundary="auto"),
+}
 
 
 def quenot_pairs(variants):
@@ -418,7 +453,8 @@ def _mask_rows(im1, im2, fluid, ut, vt, sel, *, peers: bool, methods=None) -> di
     return out
 
 
-def masks_quenot(variants=("perfect", "noise10", "mixed10"), *, peers: bool = True) -> dict:
+def masks_quenot(variants=("perfect", "noise10", "mixed10"), *, peers: bool = True,
+                 methods=None) -> dict:
     """Quénot two-cylinder pairs at one and two frame intervals, with and without the mask.
 
     Frames 1 → 2 (Table 4.2's pair, ≈ 13.5 px) and 1 → 3 (twice the motion,
@@ -431,34 +467,39 @@ def masks_quenot(variants=("perfect", "noise10", "mixed10"), *, peers: bool = Tr
     for var, k, p, ut, vt, base in quenot_pairs(variants):
         sel = base.mask & interior(base.mask.shape)
         rows[f"{var}, frames 1→{1 + k}"] = _mask_rows(p.im1, p.im2, base.mask, ut, vt, sel,
-                                                  peers=peers)
+                                                  peers=peers, methods=methods)
     return rows
 
 
 def masks_synthetic(*, size=256, speeds=(4.0, 8.0, 12.0), seed=1600, peers: bool = True,
-                    layers=(8.0,)) -> dict:
+                    layers=(8.0,), streams=(8.0,), methods=None) -> dict:
     """Flow past a static, particle-textured cylinder: slip, and at rest on the wall.
 
     Potential flow (slip) at far-field speed U = ``speeds`` (px/frame; 2U
     beside the cylinder), radius 0.15·size, 2 % noise, seeds ``seed + k``;
     then the same flows with a boundary layer of δ = ``layers`` px
-    (:class:`CylinderBoundaryLayer`, seeds ``seed + 10 + k``).  No seed was
-    used to choose a default.
+    (:class:`CylinderBoundaryLayer`, seeds ``seed + 10 + k``) and with a
+    divergence-free one of δ = ``streams`` px (:class:`CylinderStreamLayer`,
+    seeds ``seed + 20 + k``, added after ``boundary="auto"`` was chosen).  No seed
+    was used to choose a default.
     """
     rows = {}
-    cases = [(s, None, seed + k) for k, s in enumerate(speeds)]
-    cases += [(s, d, seed + 10 + k) for d in layers for k, s in enumerate(speeds)]
-    for s, delta, sd in cases:
+    cases = [(s, None, seed + k, None) for k, s in enumerate(speeds)]
+    cases += [(s, d, seed + 10 + k, CylinderBoundaryLayer) for d in layers
+              for k, s in enumerate(speeds)]
+    cases += [(s, d, seed + 20 + k, CylinderStreamLayer) for d in streams
+              for k, s in enumerate(speeds)]
+    for s, delta, sd, kind in cases:
         geo = dict(center=(0.45 * size, 0.5 * size), radius=0.15 * size, speed=s)
-        flow = CylinderPotential(**geo) if delta is None else CylinderBoundaryLayer(**geo,
-                                                                                   delta=delta)
+        flow = CylinderPotential(**geo) if kind is None else kind(**geo, delta=delta)
         p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, diameter_std=0.5,
                           noise=2.0, seed=sd)
         fluid = flow.mask(p.u.shape)
         sel = fluid & interior(fluid.shape, 8 + int(2 * s))
-        wall = "slip" if delta is None else f"boundary layer δ = {delta:g} px"
-        rows[f"U = {s:g} px (max {2 * s:g} px), {wall}"] = _mask_rows(p.im1, p.im2, fluid, p.u,
-                                                                      p.v, sel, peers=peers)
+        wall = ("slip" if kind is None else f"boundary layer δ = {delta:g} px"
+                + (", divergence-free" if kind is CylinderStreamLayer else ""))
+        rows[f"U = {s:g} px (max {2 * s:g} px), {wall}"] = _mask_rows(
+            p.im1, p.im2, fluid, p.u, p.v, sel, peers=peers, methods=methods)
     return rows
 
 
@@ -670,11 +711,15 @@ def masks_moving(*, scale: float = 0.6, seeds=(3, 4), peers: bool = True) -> dic
 def run_masks(*, size: int = 256, peers: bool = True, quenot: bool = True) -> dict:
     """The masks section alone (``python studies/robustness.py masks``)."""
     res = {"synthetic": masks_synthetic(size=size, peers=peers),
-           "moving": masks_moving(peers=peers)}
+           "moving": masks_moving(peers=peers),
+           "second-order synthetic": masks_synthetic(size=size, peers=False,
+                                                     methods=SECOND_ORDER_MASK_METHODS)}
     if quenot:
         from femflow import datasets
         if datasets.data_root(required=False) is not None:
             res["quenot"] = masks_quenot(peers=peers)
+            res["second-order quenot"] = masks_quenot(peers=False,
+                                                      methods=SECOND_ORDER_MASK_METHODS)
     return res
 
 
@@ -685,7 +730,9 @@ def masks_markdown(res: dict) -> str:
                        ("synthetic", "Flow past a static textured cylinder (potential flow "
                                      "with slip, and at rest on the wall; 256², seeds 1600+)"),
                        ("moving", "A body that moves: the annular gap (inner cylinder turning "
-                                  "with the fluid, outer wall at rest), error over the gap")):
+                                  "with the fluid, outer wall at rest), error over the gap"),
+                       ("second-order quenot", "Second order: the Quénot pairs"),
+                       ("second-order synthetic", "Second order: the static cylinders")):
         if key not in res:
             continue
         out += [f"**{title}** — mean endpoint error (px)", ""]

@@ -201,8 +201,9 @@ def test_cli_coarse_robust(tmp_path):
 
 
 def test_cli_boundary(tmp_path):
-    """``--boundary`` reaches H&S with the mask (the choice recorded in the file); other
-    values are refused by the parser, other methods refuse the option."""
+    """``--boundary`` reaches H&S and second order with the mask (the choice recorded in
+    the file); other values are refused by the parser, the methods without a wall
+    condition refuse the option."""
     pair = tmp_path / "pair"
     assert cli.main(["synth", "--flow", "uniform", "--size", "64", "--out", str(pair)]) == 0
     a, b = str(pair / "frame1.tif"), str(pair / "frame2.tif")
@@ -219,8 +220,12 @@ def test_cli_boundary(tmp_path):
         assert info["boundary"]["chosen"] in ("natural", "no-slip")
         if arg != "auto":
             assert info["boundary"]["chosen"] == arg
+    assert cli.main(["estimate", a, b, "-o", str(out), "--mask", str(mpath), "--method",
+                     "second-order", "--boundary", "no-slip", "-q"]) == 0
+    info = io.load_flow(out).info
+    assert info["options"]["boundary"] == "no-slip" and info["boundary"]["chosen"] == "no-slip"
     with pytest.raises(SystemExit):
         cli.main(["estimate", a, b, "-o", str(out), "--boundary", "slip"])
-    for method in ("second-order", "cross-correlation"):
+    for method in ("stokes", "cross-correlation"):
         assert cli.main(["estimate", a, b, "-o", str(out), "--method", method,
                          "--boundary", "natural", "-q"]) != 0

@@ -209,7 +209,9 @@ def test_bad_cell_weights():
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 def test_masks_study_small():
     """Small version of the robustness study's masks section (docs/robustness.md)."""
-    rows = robustness.masks_synthetic(size=96, speeds=(3.0,), seed=9, peers=False, layers=(5.0,))
+    rows = robustness.masks_synthetic(size=96, speeds=(3.0,), seed=9, peers=False, layers=(5.0,),
+                                      streams=(5.0,))
+    assert "U = 3 px (max 6 px), boundary layer δ = 5 px, divergence-free" in rows
     row = rows["U = 3 px (max 6 px), slip"]
     assert row["femflow default, fluid mask"]["epe"] < row["femflow default, no mask"]["epe"]
     # at rest on the wall: the default's choice is no worse than the right condition alone
@@ -217,26 +219,38 @@ def test_masks_study_small():
     assert row["femflow default, fluid mask"]["epe"] <= \
         row["fluid mask, boundary=\"no-slip\""]["epe"] + 1e-12, row
     assert "Flow past a static" in robustness.masks_markdown({"synthetic": rows})
+    so = robustness.masks_synthetic(size=96, speeds=(3.0,), seed=9, peers=False, layers=(),
+                                    streams=(), methods=robustness.SECOND_ORDER_MASK_METHODS)
+    assert set(so["U = 3 px (max 6 px), slip"]) == set(robustness.SECOND_ORDER_MASK_METHODS)
+    assert "Second order: the static cylinders" in robustness.masks_markdown(
+        {"second-order synthetic": so})
 
 
-def test_no_slip_holds_the_body_at_rest_and_bad_boundary():
+WALL_METHODS = ["horn-schunck", "second-order", "div-curl"]
+
+
+@pytest.mark.parametrize("method", WALL_METHODS)
+def test_no_slip_holds_the_body_at_rest_and_bad_boundary(method):
     size = 64
     flow = _Cylinder((0.45 * size, 0.5 * size), 0.15 * size, 2.0)
     p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, seed=4)
     fluid = _disc_fluid(p.u.shape, flow.center, flow.radius)
-    f = ff.estimate(p.im1, p.im2, mask=fluid, boundary="no-slip")
+    f = ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary="no-slip")
     from scipy import ndimage
     deep = ndimage.binary_erosion(~fluid, iterations=3)
     assert np.abs(np.hypot(f.u, f.v)[deep]).max() < 0.05
     assert f.info["options"]["boundary"] == "no-slip"
+    # the free body is not held: the flow passes through it
+    g = ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary="natural")
+    assert np.abs(np.hypot(g.u, g.v)[deep]).max() > 0.5
     with pytest.raises(ValueError, match="boundary"):
-        ff.estimate(p.im1, p.im2, mask=fluid, boundary="slip")
+        ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary="slip")
 
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 @pytest.mark.parametrize("wall", ["natural", "no-slip"])
-def test_auto_boundary_picks_the_wall_the_flow_has(wall):
+def test_auto_boundary_picks_the_wall_the_flow_has(wall, method="horn-schunck"):
     """Ground truth: 96² pairs past a static textured cylinder, slip or with a 5-px boundary
     layer (seed 12).  ``boundary="auto"`` keeps the condition the flow has, its result is
     the one that condition gives alone (bit for bit: the coarse levels are shared), and it
@@ -250,21 +264,55 @@ def test_auto_boundary_picks_the_wall_the_flow_has(wall):
     fluid = _disc_fluid(p.u.shape, centre, radius)
     sel = fluid.copy()
     sel[:8], sel[-8:], sel[:, :8], sel[:, -8:] = False, False, False, False
-    fa = ff.estimate(p.im1, p.im2, mask=fluid)
+    fa = ff.estimate(p.im1, p.im2, method=method, mask=fluid)
     rec = fa.info["boundary"]
     assert fa.info["options"]["boundary"] == "auto" and rec["chosen"] == wall, rec
     assert rec["band_px"] == hs.BOUNDARY_BAND
     assert set(rec["band_confidence"]) == set(hs.BOUNDARIES[1:])
     other = "no-slip" if wall == "natural" else "natural"
-    fw = ff.estimate(p.im1, p.im2, mask=fluid, boundary=wall)
-    fo = ff.estimate(p.im1, p.im2, mask=fluid, boundary=other)
+    fw = ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary=wall)
+    fo = ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary=other)
     assert np.array_equal(fa.u, fw.u) and np.array_equal(fa.v, fw.v)
     assert fa.info["levels"] == fw.info["levels"] and fa.info["iterations"] == fw.info["iterations"]
     ew, eo = (np.hypot(f.u - p.u, f.v - p.v)[sel].mean() for f in (fw, fo))
     assert ew < eo, (ew, eo)
     # without bodies there is nothing to decide: the natural run, recorded as such
-    f = ff.estimate(p.im1, p.im2)
+    f = ff.estimate(p.im1, p.im2, method=method)
     assert f.info["boundary"] == {"chosen": "natural", "band_confidence": None}
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("method", ["second-order", "div-curl"])
+def test_wall_conditions_of_second_order_and_div_curl(method):
+    """Second order and div-curl: the natural wall is the default (their masked estimates
+    unchanged); for second order ``"no-slip"`` is the better condition at a static wall
+    with a resolved, divergence-free boundary layer (96², δ = 5 px, seed 12) and the worse
+    one at a slip wall (div-curl gains from it only on larger pairs, 256²:
+    docs/robustness.md); ``"auto"`` returns, bit for bit, the run of the condition it
+    records."""
+    size = 96
+    centre, radius = (0.45 * size, 0.5 * size), 0.15 * size
+    fluid = _disc_fluid((size, size), centre, radius)
+    sel = fluid & robustness.interior((size, size))
+    err = {}
+    for wall, flow in (("no-slip", robustness.CylinderStreamLayer(centre, radius, 3.0,
+                                                                   delta=5.0)),
+                       ("natural", _Cylinder(centre, radius, 3.0))):
+        p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                          noise=2.0, seed=12)
+        runs = {b: ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary=b)
+                for b in ("natural", "no-slip")}
+        err[wall] = {b: np.hypot(f.u - p.u, f.v - p.v)[sel].mean() for b, f in runs.items()}
+        other = "natural" if wall == "no-slip" else "no-slip"
+        if method == "second-order" or wall == "natural":
+            assert err[wall][wall] < err[wall][other], err
+        dflt = ff.estimate(p.im1, p.im2, method=method, mask=fluid)
+        assert np.array_equal(dflt.u, runs["natural"].u)
+        assert dflt.info["boundary"] == {"chosen": "natural", "band_confidence": None}
+        auto = ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary="auto")
+        rec = auto.info["boundary"]
+        assert rec["chosen"] in ("natural", "no-slip") and len(rec["bodies"]) == 1
+        assert np.array_equal(auto.u, runs[rec["chosen"]].u)
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")

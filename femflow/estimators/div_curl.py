@@ -44,6 +44,7 @@ from __future__ import annotations
 import logging
 import warnings
 from dataclasses import dataclass, replace
+from functools import partial
 
 import numpy as np
 import scipy.sparse as sp
@@ -56,7 +57,13 @@ from ..fem.forms.divcurl import grid_divcurl_operators
 from ..flow import Flow
 from ..imaging.warp import warp
 from .coarse_to_fine import Linearisation, coarse_to_fine
-from .horn_schunck import pointwise_data_blocks
+from .horn_schunck import (
+    check_boundary,
+    hold_at_rest,
+    pointwise_data_blocks,
+    rest_nodes,
+    solve_with_boundary,
+)
 
 log = logging.getLogger(__name__)
 
@@ -104,24 +111,32 @@ def nodal_div_curl(u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return (ops.Bd @ x / m).reshape(shape), (ops.Bc @ x / m).reshape(shape)
 
 
-def _data_blocks(lin: Linearisation, ops_m: np.ndarray):
-    """Data-term blocks ``(N, 2, 2)``, interleaved rhs and data-energy function (lumped)."""
+def _data_blocks(lin: Linearisation, ops_m: np.ndarray, at_rest: np.ndarray | None = None):
+    """Data-term blocks ``(N, 2, 2)``, interleaved rhs and data-energy function (lumped).
+
+    ``at_rest`` (flat bool, :func:`~femflow.estimators.horn_schunck.rest_nodes`): nodes
+    pulled to u = 0 (``boundary="no-slip"``); the pull is part of the data energy.
+    """
     n = lin.shape[0] * lin.shape[1]
     weight = ops_m * lin.valid.ravel()
     blocks, rhs = pointwise_data_blocks(lin, weight, False)
+    pull = None if at_rest is None else hold_at_rest(blocks, rhs, at_rest, ops_m)
     ix, iy = lin.Ix.ravel(), lin.Iy.ravel()
     r0 = (lin.Ix * lin.u0 + lin.Iy * lin.v0 - lin.It).ravel()
 
     def energy(x):
         x = x.reshape(n, 2)
-        return float(np.sum(weight * (ix * x[:, 0] + iy * x[:, 1] - r0) ** 2))
+        e = float(np.sum(weight * (ix * x[:, 0] + iy * x[:, 1] - r0) ** 2))
+        if pull is not None:
+            e += float(np.sum(pull * (x[at_rest] ** 2).sum(axis=1)))
+        return e
 
     return blocks, rhs.ravel(), energy
 
 
-def _data(lin: Linearisation, ops_m: np.ndarray):
+def _data(lin: Linearisation, ops_m: np.ndarray, at_rest: np.ndarray | None = None):
     """Interleaved data-term block matrix, rhs, and the data-energy function (lumped quadrature)."""
-    blocks, rhs, energy = _data_blocks(lin, ops_m)
+    blocks, rhs, energy = _data_blocks(lin, ops_m, at_rest)
     return multigrid.block_diagonal(blocks).tocsr(), rhs, energy
 
 
@@ -367,6 +382,8 @@ class DivCurlSolver:
     rtol: float = DEFAULT_RTOL_DIVCURL
     maxiter: int = 500
     preconditioner: str = "auto"
+    boundary: str = "natural"
+    rest_bodies: np.ndarray | None = None
 
     def resolved_preconditioner(self) -> str:
         """``"grid"`` or ``"amg"``: what ``preconditioner`` (possibly ``"auto"``) means here."""
@@ -397,7 +414,8 @@ class DivCurlSolver:
                 cache["gmg"] = multigrid.GridMultigrid(shape, [w, w])
             g = cache["gmg"]
             g.release()  # the previous blocks go before the new ones come
-            blocks, rhs, _ = _data_blocks(lin, cache["m"])
+            blocks, rhs, _ = _data_blocks(lin, cache["m"],
+                                          rest_nodes(lin, self.boundary, self.rest_bodies))
             g.update(blocks)
             Dm = multigrid.block_diagonal(blocks)
 
@@ -416,7 +434,7 @@ class DivCurlSolver:
                                      "cg+grid", info.time)
             del blocks, Dm
         else:
-            Dd, rhs, _ = _data(lin, cache["m"])
+            Dd, rhs, _ = _data(lin, cache["m"], rest_nodes(lin, self.boundary, self.rest_bodies))
             A = (R + Dd).tocsr()
             x, info = _solve(A, rhs, x0, cache, "amg", self.rtol, self.maxiter, 2)
         x = x.reshape(-1, 2)
@@ -472,6 +490,8 @@ class SecondOrderSolver:
     scheme: str = "alternating"
     preconditioner: str = "grid"
     coarse_rtol: float | None = None
+    boundary: str = "natural"
+    rest_bodies: np.ndarray | None = None
 
     def energy_parts(self, x, xi, om, ops, data_energy) -> dict:
         """Terms of E (5.6) at interleaved ``x`` and nodal ``ξ``, ``ω``."""
@@ -511,12 +531,13 @@ class SecondOrderSolver:
         xi = state.get("divergence", np.zeros(shape)).ravel().copy()
         om = state.get("vorticity", np.zeros(shape)).ravel().copy()
         grid = self.scheme == "coupled" and self.preconditioner == "grid"
-        if grid:  # the data term stays a block diagonal: no assembled (u, v) matrix
-            if "gmg_u" in cache:
-                cache["gmg_u"].release()  # the previous blocks go before the new ones come
-            blocks, rhs_data, data_energy = _data_blocks(lin, ops["m"])
+        if grid and "gmg_u" in cache:  # the data term stays a block diagonal (no (u, v) matrix)
+            cache["gmg_u"].release()  # the previous blocks go before the new ones come
+        at_rest = rest_nodes(lin, self.boundary, self.rest_bodies)
+        if grid:
+            blocks, rhs_data, data_energy = _data_blocks(lin, ops["m"], at_rest)
         else:
-            Dd, rhs_data, data_energy = _data(lin, ops["m"])
+            Dd, rhs_data, data_energy = _data(lin, ops["m"], at_rest)
             A = (_ru_matrix(ops) + Dd).tocsr()
         iters, converged, resid = 0, True, 0.0
         if grid and ops["n"] <= DIRECT_LEVEL_PIXELS:
@@ -810,6 +831,7 @@ def estimate_div_curl(
     maxiter: int = 500,
     preconditioner: str = "auto",
     noise_weight: bool = True,
+    boundary: str = "natural",
     initial: dict | None = None,
     progress=None,
 ) -> Flow:
@@ -844,6 +866,18 @@ def estimate_div_curl(
         as for Horn–Schunck); clean pairs are unchanged (w = 1).  At 5 / 10 %
         noise it lowered the error by 24 / 40 % (second order) and 24 / 45 %
         (div-curl) on vortex-drift pairs (docs/turbulence.md).
+    boundary : {"natural", "no-slip", "auto"}
+        Condition at the bodies of ``mask``.  ``"natural"`` (default): the bodies carry
+        no data and are not held (the regulariser is not cut at them yet, unlike
+        Horn–Schunck's); ``"no-slip"``: on the finest level the bodies are held at rest
+        (u = 0, weight :data:`~femflow.estimators.horn_schunck.NO_SLIP_WEIGHT`) — right
+        for static bodies whose boundary layer the images resolve (second order, Quénot
+        cylinders at twice their motion: 0.227 px without a mask, 0.214 natural, 0.095
+        no-slip); ``"auto"`` chooses per body from the frames, as for Horn–Schunck
+        (:func:`~femflow.estimators.horn_schunck.choose_boundary`).  For this method the
+        cue is not reliable enough to be the default: on a held-out divergence-free
+        boundary-layer cylinder it chose the free wall where the wall at rest was better
+        (docs/robustness.md, "Masks").  Without bodies in the mask nothing changes.
 
     Returns
     -------
@@ -859,18 +893,21 @@ def estimate_div_curl(
     if preconditioner not in ("auto", "grid", "amg"):
         raise ValueError(f"preconditioner must be 'auto', 'grid' or 'amg', got "
                          f"{preconditioner!r}")
+    check_boundary(boundary)
     solver = DivCurlSolver(alpha=float(alpha), beta=float(beta),
                            stabilisation=float(stabilisation), rtol=float(rtol),
                            maxiter=int(maxiter), preconditioner=preconditioner)
-    res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
-                         scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
-                         initial=initial, progress=progress, noise_weight=bool(noise_weight))
+    run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
+                  backwarp=backwarp, noise_weight=bool(noise_weight))
+    res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
+                              max_displacement=max_displacement, initial=initial,
+                              progress=progress)
     div, curl = nodal_div_curl(res.u, res.v)
     options = dict(alpha=alpha, beta=beta, stabilisation=stabilisation,
                    levels=res.info["levels"], scale_space=scale_space,
                    max_displacement=max_displacement, warps=warps, backwarp=backwarp,
                    rtol=rtol, maxiter=maxiter, preconditioner=preconditioner,
-                   noise_weight=bool(noise_weight))
+                   noise_weight=bool(noise_weight), boundary=boundary)
     flow = res.to_flow("div-curl", options, mask=mask,
                        fields={"vorticity": curl, "divergence": div})
     flow.info["preconditioner"] = solver.resolved_preconditioner()
@@ -897,6 +934,7 @@ def estimate_second_order(
     coarse_rtol: float | None = DEFAULT_COARSE_RTOL_2ND,
     maxiter: int = 500,
     noise_weight: bool = True,
+    boundary: str = "natural",
     initial: dict | None = None,
     progress=None,
 ) -> Flow:
@@ -942,7 +980,7 @@ def estimate_second_order(
         1 → 2 (docs/speed.md, "Second order to 2× H&S").
     preconditioner : {"grid", "amg"}
         Preconditioner of the coupled scheme (:class:`SecondOrderSolver`).
-    noise_weight : bool
+    noise_weight, boundary
         As for :func:`estimate_div_curl`.
 
     Returns
@@ -971,9 +1009,12 @@ def estimate_second_order(
                                stabilisation=float(stabilisation), rtol=float(rtol),
                                coarse_rtol=None if coarse_rtol is None else float(coarse_rtol),
                                maxiter=int(maxiter))
-    res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
-                         scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
-                         initial=initial, progress=progress, noise_weight=bool(noise_weight))
+    check_boundary(boundary)
+    run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
+                  backwarp=backwarp, noise_weight=bool(noise_weight))
+    res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
+                              max_displacement=max_displacement, initial=initial,
+                              progress=progress)
     if backwarp:
         om = _to_frame1(res.state["vorticity"], res.u, res.v)
         xi = _to_frame1(res.state["divergence"], res.u, res.v)
@@ -984,6 +1025,6 @@ def estimate_second_order(
                    stabilisation=stabilisation, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, rtol=rtol, coarse_rtol=coarse_rtol, maxiter=maxiter,
-                   noise_weight=bool(noise_weight))
+                   noise_weight=bool(noise_weight), boundary=boundary)
     return res.to_flow("second-order", options, mask=mask,
                        fields={"vorticity": om, "divergence": xi})

@@ -63,7 +63,9 @@ from .coarse_to_fine import (
 log = logging.getLogger(__name__)
 
 __all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "fluid_cells",
-           "nearest_fill_index", "robust_cell_weights", "DEFAULT_SMOOTHNESS",
+           "nearest_fill_index", "robust_cell_weights", "rest_nodes", "hold_at_rest",
+           "check_boundary", "solve_with_boundary",
+           "DEFAULT_SMOOTHNESS",
            "DEFAULT_BRIGHTNESS", "DEFAULT_COARSE_ROBUST", "DEFAULT_COARSE_SMOOTHNESS",
            "DEFAULT_COARSE_BRIGHTNESS", "THESIS_COARSE_LEVELS"]
 
@@ -108,6 +110,31 @@ COARSE_BRIGHTNESS_LEVEL = 2
 #: quadratic regulariser and no brightness field (the thesis-replication studies use it)
 THESIS_COARSE_LEVELS = MappingProxyType(dict(coarse_robust=None, coarse_smoothness=None,
                                              coarse_brightness=None))
+
+
+def rest_nodes(lin: Linearisation, boundary: str, rest_bodies: np.ndarray | None
+               ) -> np.ndarray | None:
+    """Flat bool of the nodes held at rest (``boundary="no-slip"``), or None.
+
+    Only on the finest level and only outside the fluid: the bodies of the mask,
+    or those of them in ``rest_bodies`` (a per-body choice of :func:`choose_boundary`).
+    """
+    if lin.fluid is None or boundary != "no-slip" or lin.level != 0:
+        return None
+    rest = ~lin.fluid if rest_bodies is None else rest_bodies & ~lin.fluid
+    return rest.ravel()
+
+
+def hold_at_rest(blocks: np.ndarray, rhs: np.ndarray, at_rest: np.ndarray,
+                 mass: np.ndarray) -> np.ndarray:
+    """Add the no-slip pull ``NO_SLIP_WEIGHT·m_i |u_i|²`` of the ``at_rest`` nodes to the
+    pointwise blocks ``(N, c, c)`` and zero their right-hand side ``(N, c)`` (u, v only);
+    returns the pull per held node (for the energy)."""
+    pull = NO_SLIP_WEIGHT * mass[at_rest]
+    blocks[at_rest, 0, 0] += pull
+    blocks[at_rest, 1, 1] += pull
+    rhs[at_rest, :2] = 0.0
+    return pull
 
 
 def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
@@ -254,13 +281,12 @@ class HornSchunckSolver:
         shape = lin.shape
         weights = self.level_weights(lin.level)
         c = len(weights)
-        at_rest = None  # no-slip: the bodies of the finest level are held at u = 0
-        if lin.fluid is not None and self.boundary == "no-slip" and lin.level == 0:
-            rest = ~lin.fluid if self.rest_bodies is None else self.rest_bodies & ~lin.fluid
-            at_rest = rest.ravel()
+        # no-slip: the bodies of the finest level are held at u = 0
+        at_rest = rest_nodes(lin, self.boundary, self.rest_bodies)
         if "mg" not in cache:
             # no-slip bodies join the uncut regulariser, the others stay cut off
-            cells = fluid_cells(lin.fluid if at_rest is None else lin.fluid | rest)
+            cells = fluid_cells(lin.fluid if at_rest is None
+                                else lin.fluid | at_rest.reshape(shape))
             cache["mg"] = multigrid.GridMultigrid(shape, weights, cell_weights=cells)
             cache["cells"] = cells
             cache["fill"] = None if cells is None else \
@@ -280,10 +306,7 @@ class HornSchunckSolver:
         blocks, rhs = pointwise_data_blocks(lin, weight, c == 3, self.integration)
         del weight
         if at_rest is not None:
-            pull = NO_SLIP_WEIGHT * fgrid.lumped_mass(shape)[at_rest]
-            blocks[at_rest, 0, 0] += pull
-            blocks[at_rest, 1, 1] += pull
-            rhs[at_rest, :2] = 0.0
+            hold_at_rest(blocks, rhs, at_rest, fgrid.lumped_mass(shape))
         select = (self.auto and lin.level == 0 and lin.unfiltered
                   and "auto" not in cache)
         if not select:
@@ -371,8 +394,8 @@ def _body_bands(fluid: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     return labels, near, n
 
 
-def choose_boundary(run, solver: HornSchunckSolver, *, levels, max_displacement, initial,
-                    progress, mask: np.ndarray):
+def choose_boundary(run, solver, *, levels, max_displacement, initial, progress,
+                    mask: np.ndarray):
     """``boundary="auto"``: a free or an at-rest wall per body, from one coarse run.
 
     ``run(solver, **kw)`` is :func:`coarse_to_fine` bound to the pair and the
@@ -433,6 +456,32 @@ def choose_boundary(run, solver: HornSchunckSolver, *, levels, max_displacement,
                         "band_confidence": {b: float(v[1:].sum() / band)
                                             for b, v in sums.items()}}
     res.info = info
+    return res
+
+
+def check_boundary(boundary) -> str:
+    """``boundary`` if it is one of :data:`BOUNDARIES`, else a ``ValueError`` naming them."""
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+    return boundary
+
+
+def solve_with_boundary(run, solver, boundary: str, mask: np.ndarray | None, *, levels,
+                        max_displacement, initial, progress):
+    """Run the coarse-to-fine ``run(solver, **kw)`` with the wall condition ``boundary``.
+
+    ``"auto"`` with bodies in the mask is :func:`choose_boundary`; otherwise one run
+    with that condition (``"auto"`` without bodies: ``"natural"``).  ``solver`` is any
+    per-level solver with ``boundary`` and ``rest_bodies`` fields (Horn–Schunck,
+    div-curl, second order); ``info["boundary"]`` records the choice.
+    """
+    if boundary == "auto" and mask is not None and not np.all(mask):
+        return choose_boundary(run, solver, levels=levels, max_displacement=max_displacement,
+                               initial=initial, progress=progress, mask=mask)
+    wall = "natural" if boundary == "auto" else boundary
+    res = run(replace(solver, boundary=wall), levels=levels,
+              max_displacement=max_displacement, initial=initial, progress=progress)
+    res.info["boundary"] = {"chosen": wall, "band_confidence": None}
     return res
 
 
@@ -586,8 +635,7 @@ def estimate(
     check_positive(rtol, "rtol")
     if max_displacement is not None:
         check_positive(max_displacement, "max_displacement")
-    if boundary not in BOUNDARIES:
-        raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
+    check_boundary(boundary)
     coarse_robust = check_positive(coarse_robust, "coarse_robust", allow_none=True)
     if coarse_smoothness == "auto":
         coarse_smoothness = DEFAULT_COARSE_SMOOTHNESS if normalise else None
@@ -606,15 +654,9 @@ def estimate(
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
                   backwarp=backwarp, order=interpolation_order, normalise=normalise,
                   noise_weight=bool(noise_weight) and not auto)
-    bodies = mask is not None and not np.all(mask)
-    if boundary == "auto" and bodies:
-        res = choose_boundary(run, solver, levels=levels, max_displacement=max_displacement,
-                              initial=initial, progress=progress, mask=mask)
-    else:
-        wall = "natural" if boundary == "auto" else boundary
-        res = run(replace(solver, boundary=wall), levels=levels,
-                  max_displacement=max_displacement, initial=initial, progress=progress)
-        res.info["boundary"] = {"chosen": wall, "band_confidence": None}
+    res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
+                              max_displacement=max_displacement, initial=initial,
+                              progress=progress)
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
