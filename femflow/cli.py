@@ -411,8 +411,9 @@ def _add_method_options(e) -> None:
                         "everywhere, the thesis)")
     e.add_argument("--boundary", choices=("auto", "natural", "no-slip"),
                    help="horn-schunck, second-order, div-curl: wall condition at the bodies "
-                        "of --mask (default auto: the frames choose, per body, between a free "
-                        "(slip) and an at-rest (no-slip) wall)")
+                        "of --mask: a free (natural) or an at-rest (no-slip) wall, or auto "
+                        "(the frames choose per body; the default for horn-schunck, natural "
+                        "for the others)")
     e.add_argument("--window", type=_ints, help="cross-correlation windows, e.g. 64,32,16")
     e.add_argument("--overlap", type=_ints, help="cross-correlation overlaps, e.g. 32,16,8")
     e.add_argument("--peak-fit", dest="peak_fit", choices=("gaussian", "parabolic", "centroid"),

@@ -374,6 +374,10 @@ class DivCurlSolver:
         down the levels.  ``"amg"``: smoothed-aggregation
         AMG on the assembled matrix (hierarchy cached per level, rebuilt when it
         degrades).
+    boundary, rest_bodies
+        Wall condition at the bodies of the driver's mask, as for
+        :class:`~femflow.estimators.horn_schunck.HornSchunckSolver`: ``"no-slip"`` holds
+        the bodies (or those in ``rest_bodies``) at rest on the finest level.
     """
 
     alpha: float = DEFAULT_ALPHA
@@ -479,6 +483,9 @@ class SecondOrderSolver:
         (:mod:`femflow.fem.multigrid`); ``"amg"``: the earlier block-diagonal
         preconditioner (smoothed-aggregation AMG on the assembled u-block, grid
         multigrid on the (ξ, ω) block) — same system, 3–6× slower.
+    boundary, rest_bodies
+        Wall condition at the bodies of the driver's mask, as for
+        :class:`DivCurlSolver`.
     """
 
     coupling: float = DEFAULT_COUPLING
