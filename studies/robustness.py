@@ -1109,7 +1109,6 @@ def auto_markdown(res: dict) -> str:
     return "\n".join(out)
 
 
-#: sections run by ``python studies/robustness.py NAME``: (run, docs marker, table)
 MARK_TVL1 = "robustness-tvl1"
 #: scikit-image TV-L1 runs of the comparison (defaults, and the data weight the
 #: thesis-replication tables also use)
@@ -1180,6 +1179,7 @@ def tvl1_markdown(rows: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+#: sections run by ``python studies/robustness.py NAME``: (run, docs marker, table)
 SECTIONS = {
     "auto": (run_auto, MARK_AUTO, auto_markdown),
     "noise": (noise_heldout, MARK_NOISE, noise_markdown),

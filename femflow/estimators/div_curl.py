@@ -57,13 +57,7 @@ from ..fem.forms.divcurl import grid_divcurl_operators
 from ..flow import Flow
 from ..imaging.warp import warp
 from .coarse_to_fine import Linearisation, coarse_to_fine
-from .horn_schunck import (
-    check_boundary,
-    hold_at_rest,
-    pointwise_data_blocks,
-    rest_nodes,
-    solve_with_boundary,
-)
+from .horn_schunck import hold_at_rest, pointwise_data_blocks, rest_nodes, solve_with_boundary
 
 log = logging.getLogger(__name__)
 
@@ -412,14 +406,14 @@ class DivCurlSolver:
         shape = lin.shape
         R = self._regulariser(shape, cache)
         x0 = np.stack([state["u"].ravel(), state["v"].ravel()], axis=1).ravel()
+        at_rest = rest_nodes(lin, self.boundary, self.rest_bodies)
         if self.resolved_preconditioner() == "grid":
             if "gmg" not in cache:
                 w = divcurl_weight(self.alpha, self.beta) + self.stabilisation
                 cache["gmg"] = multigrid.GridMultigrid(shape, [w, w])
             g = cache["gmg"]
             g.release()  # the previous blocks go before the new ones come
-            blocks, rhs, _ = _data_blocks(lin, cache["m"],
-                                          rest_nodes(lin, self.boundary, self.rest_bodies))
+            blocks, rhs, _ = _data_blocks(lin, cache["m"], at_rest)
             g.update(blocks)
             Dm = multigrid.block_diagonal(blocks)
 
@@ -438,7 +432,7 @@ class DivCurlSolver:
                                      "cg+grid", info.time)
             del blocks, Dm
         else:
-            Dd, rhs, _ = _data(lin, cache["m"], rest_nodes(lin, self.boundary, self.rest_bodies))
+            Dd, rhs, _ = _data(lin, cache["m"], at_rest)
             A = (R + Dd).tocsr()
             x, info = _solve(A, rhs, x0, cache, "amg", self.rtol, self.maxiter, 2)
         x = x.reshape(-1, 2)
@@ -900,7 +894,6 @@ def estimate_div_curl(
     if preconditioner not in ("auto", "grid", "amg"):
         raise ValueError(f"preconditioner must be 'auto', 'grid' or 'amg', got "
                          f"{preconditioner!r}")
-    check_boundary(boundary)
     solver = DivCurlSolver(alpha=float(alpha), beta=float(beta),
                            stabilisation=float(stabilisation), rtol=float(rtol),
                            maxiter=int(maxiter), preconditioner=preconditioner)
@@ -1016,7 +1009,6 @@ def estimate_second_order(
                                stabilisation=float(stabilisation), rtol=float(rtol),
                                coarse_rtol=None if coarse_rtol is None else float(coarse_rtol),
                                maxiter=int(maxiter))
-    check_boundary(boundary)
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
                   backwarp=backwarp, noise_weight=bool(noise_weight))
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,

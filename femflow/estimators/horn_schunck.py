@@ -64,7 +64,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "fluid_cells",
            "nearest_fill_index", "robust_cell_weights", "rest_nodes", "hold_at_rest",
-           "check_boundary", "solve_with_boundary",
+           "solve_with_boundary",
            "DEFAULT_SMOOTHNESS",
            "DEFAULT_BRIGHTNESS", "DEFAULT_COARSE_ROBUST", "DEFAULT_COARSE_SMOOTHNESS",
            "DEFAULT_COARSE_BRIGHTNESS", "THESIS_COARSE_LEVELS"]
@@ -80,9 +80,11 @@ NO_SLIP_WEIGHT = 1.0
 BOUNDARIES = ("auto", "natural", "no-slip")
 #: ``boundary="auto"`` compares the mean confidence of the two wall conditions over the
 #: fluid within this many px of a body, the contrast window's reach (docs/robustness.md,
-#: "Masks": it picked the right wall on all twelve pairs measured — the Quénot cylinders at
-#: rest, slip potential flow, and a boundary-layer cylinder added as a held-out check — and
-#: per body on the annular gap, a turning cylinder inside a wall at rest)
+#: "Masks": for H&S it picked the right wall on all fifteen pairs of the masks table — the
+#: Quénot cylinders at rest, slip potential flow, two boundary-layer cylinders added as
+#: held-out checks — and per body on the annular gap, a turning cylinder inside a wall at
+#: rest; it missed once on a further divergence-free boundary-layer pair, and it is not
+#: reliable for second order and div-curl, whose default stays "natural")
 BOUNDARY_BAND = 8.0
 #: ε of the coarse levels' robust regulariser, relative to the field's RMS gradient
 #: (docs/robustness.md, "Robust coarse levels": 0.75 and 0.85 made a 16-px vortex drift
@@ -459,13 +461,6 @@ def choose_boundary(run, solver, *, levels, max_displacement, initial, progress,
     return res
 
 
-def check_boundary(boundary) -> str:
-    """``boundary`` if it is one of :data:`BOUNDARIES`, else a ``ValueError`` naming them."""
-    if boundary not in BOUNDARIES:
-        raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
-    return boundary
-
-
 def solve_with_boundary(run, solver, boundary: str, mask: np.ndarray | None, *, levels,
                         max_displacement, initial, progress):
     """Run the coarse-to-fine ``run(solver, **kw)`` with the wall condition ``boundary``.
@@ -473,8 +468,11 @@ def solve_with_boundary(run, solver, boundary: str, mask: np.ndarray | None, *, 
     ``"auto"`` with bodies in the mask is :func:`choose_boundary`; otherwise one run
     with that condition (``"auto"`` without bodies: ``"natural"``).  ``solver`` is any
     per-level solver with ``boundary`` and ``rest_bodies`` fields (Horn–Schunck,
-    div-curl, second order); ``info["boundary"]`` records the choice.
+    div-curl, second order); ``info["boundary"]`` records the choice.  A value not in
+    :data:`BOUNDARIES` raises a ``ValueError`` naming them, before any work.
     """
+    if boundary not in BOUNDARIES:
+        raise ValueError(f"boundary must be one of {BOUNDARIES}, got {boundary!r}")
     if boundary == "auto" and mask is not None and not np.all(mask):
         return choose_boundary(run, solver, levels=levels, max_displacement=max_displacement,
                                initial=initial, progress=progress, mask=mask)
@@ -635,7 +633,6 @@ def estimate(
     check_positive(rtol, "rtol")
     if max_displacement is not None:
         check_positive(max_displacement, "max_displacement")
-    check_boundary(boundary)
     coarse_robust = check_positive(coarse_robust, "coarse_robust", allow_none=True)
     if coarse_smoothness == "auto":
         coarse_smoothness = DEFAULT_COARSE_SMOOTHNESS if normalise else None
