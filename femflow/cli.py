@@ -106,7 +106,7 @@ def _progress_bar(quiet: bool):
 
 
 #: the dense methods with a wall condition at the bodies of --mask (``boundary=``)
-WALL_METHODS = ("horn-schunck", "second-order", "div-curl")
+WALL_METHODS = ("horn-schunck", "second-order", "div-curl", "stokes")
 
 
 def _method_options(args) -> dict:
@@ -410,8 +410,8 @@ def _add_method_options(e) -> None:
                         "the field's RMS gradient (default 2.0), or 'none' (quadratic "
                         "everywhere, the thesis)")
     e.add_argument("--boundary", choices=("auto", "natural", "no-slip"),
-                   help="horn-schunck, second-order, div-curl: wall condition at the bodies "
-                        "of --mask: a free (natural) or an at-rest (no-slip) wall, or auto "
+                   help="horn-schunck, second-order, div-curl, stokes: wall condition at the "
+                        "bodies of --mask: a free (natural) or an at-rest (no-slip) wall, or auto "
                         "(the frames choose per body; the default for horn-schunck, natural "
                         "for the others)")
     e.add_argument("--window", type=_ints, help="cross-correlation windows, e.g. 64,32,16")

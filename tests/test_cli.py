@@ -201,7 +201,7 @@ def test_cli_coarse_robust(tmp_path):
 
 
 def test_cli_boundary(tmp_path):
-    """``--boundary`` reaches H&S and second order with the mask (the choice recorded in
+    """``--boundary`` reaches H&S, second order and Stokes with the mask (the choice recorded in
     the file); other values are refused by the parser, the methods without a wall
     condition refuse the option."""
     pair = tmp_path / "pair"
@@ -220,12 +220,14 @@ def test_cli_boundary(tmp_path):
         assert info["boundary"]["chosen"] in ("natural", "no-slip")
         if arg != "auto":
             assert info["boundary"]["chosen"] == arg
-    assert cli.main(["estimate", a, b, "-o", str(out), "--mask", str(mpath), "--method",
-                     "second-order", "--boundary", "no-slip", "-q"]) == 0
-    info = io.load_flow(out).info
-    assert info["options"]["boundary"] == "no-slip" and info["boundary"]["chosen"] == "no-slip"
+    for method in ("second-order", "stokes"):
+        assert cli.main(["estimate", a, b, "-o", str(out), "--mask", str(mpath), "--method",
+                         method, "--boundary", "no-slip", "-q"]) == 0
+        info = io.load_flow(out).info
+        assert info["options"]["boundary"] == "no-slip"
+        assert info["boundary"]["chosen"] == "no-slip"
     with pytest.raises(SystemExit):
         cli.main(["estimate", a, b, "-o", str(out), "--boundary", "slip"])
-    for method in ("stokes", "cross-correlation"):
+    for method in ("cross-correlation",):
         assert cli.main(["estimate", a, b, "-o", str(out), "--method", method,
                          "--boundary", "natural", "-q"]) != 0

@@ -226,7 +226,7 @@ def test_masks_study_small():
         {"second-order synthetic": so})
 
 
-WALL_METHODS = ["horn-schunck", "second-order", "div-curl"]
+WALL_METHODS = ["horn-schunck", "second-order", "div-curl", "stokes"]
 
 
 @pytest.mark.parametrize("method", WALL_METHODS)
@@ -246,6 +246,35 @@ def test_no_slip_holds_the_body_at_rest_and_bad_boundary(method):
     with pytest.raises(ValueError, match="boundary"):
         ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary="slip")
 
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+@pytest.mark.parametrize("optimizer", ["tiled", "lbfgs", "gradient"])
+def test_stokes_no_slip_in_every_optimiser(optimizer, monkeypatch):
+    """Optical Stokes Flow's no-slip pull is a part of the data term that every optimiser
+    minimises: the tiles of the tiled minimiser (40 px, overlap 16, so that the 64² pair
+    has four) and the iterative L-BFGS and gradient methods hold the body at rest as the
+    direct minimiser does (the 64² slip-cylinder pair of the test above)."""
+    from scipy import ndimage
+
+    from femflow.estimators import stokes
+
+    monkeypatch.setattr(stokes, "TILE_SIZE", 40)
+    monkeypatch.setattr(stokes, "TILE_OVERLAP", 16)
+    size = 64
+    flow = _Cylinder((0.45 * size, 0.5 * size), 0.15 * size, 2.0)
+    p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, seed=4)
+    fluid = _disc_fluid(p.u.shape, flow.center, flow.radius)
+    deep = ndimage.binary_erosion(~fluid, iterations=3)
+    speed = {}
+    for wall in ("natural", "no-slip"):
+        f = ff.estimate(p.im1, p.im2, method="stokes", mask=fluid, boundary=wall,
+                        optimizer=optimizer)
+        assert f.info["stokes"]["optimizer"] == [optimizer]
+        if optimizer == "tiled":
+            assert f.info["steps"][-1]["tiles"] == 4
+        speed[wall] = np.hypot(f.u, f.v)[deep].max()
+    assert speed["no-slip"] < 0.05 and speed["natural"] > 0.5, speed
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")

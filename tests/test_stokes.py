@@ -39,25 +39,33 @@ def _random_controls(lev, rng):
     return x
 
 
-@pytest.mark.parametrize("shape, beta, kappa", [((13, 17), None, 0.0), ((12, 16), 0.05, 0.0),
-                                                ((13, 17), None, 2.0), ((12, 16), 0.05, 2.0)])
-def test_taylor_reduced_gradient(shape, beta, kappa):
+def _rest_disc(shape):
+    """A disc of pixels held at rest (the no-slip pull of ``boundary="no-slip"``)."""
+    yy, xx = np.mgrid[0:shape[0], 0:shape[1]]
+    return np.hypot(yy - shape[0] / 2, xx - shape[1] / 2) < 3.5
+
+
+@pytest.mark.parametrize("shape, beta, kappa, rest", [
+    ((13, 17), None, 0.0, False), ((12, 16), 0.05, 0.0, False), ((13, 17), None, 2.0, False),
+    ((12, 16), 0.05, 2.0, False), ((13, 17), None, 0.0, True), ((12, 16), 0.05, 2.0, True)])
+def test_taylor_reduced_gradient(shape, beta, kappa, rest):
     """Taylor test of the reduced gradient in f, g (flux projection, tangential smoothness)
     and d, perturbed separately; odd and (padded) even image sizes; with the force's
-    smoothness κ in Ω₀."""
+    smoothness κ in Ω₀; with a body held at rest (the no-slip pull in the data term)."""
     rng = np.random.default_rng(3)
     lev = _level(shape, beta, kappa=kappa)
     assert (lev.band.size > 0) == bool(kappa)
     lin = _random_lin(shape, rng)
     x = _random_controls(lev, rng)
-    J0 = reduced_functional(lev, lin, x)
-    G = reduced_gradient(lev, lin, x)
+    held = _rest_disc(shape) if rest else None
+    J0 = reduced_functional(lev, lin, x, held)
+    G = reduced_gradient(lev, lin, x, held)
     hs = 1e-3 * 0.5 ** np.arange(4)
     for block in ["f", "g"] + ([] if beta is None else ["d"]):
         dx = lev.zero_controls()
         setattr(dx, block, getattr(_random_controls(lev, rng), block))
         slope = float(getattr(G, block) @ getattr(dx, block))
-        J = np.array([reduced_functional(lev, lin, x.axpy(h, dx)) for h in hs])
+        J = np.array([reduced_functional(lev, lin, x.axpy(h, dx), held) for h in hs])
         r1 = np.abs(J - J0)
         r2 = np.abs(J - J0 - hs * slope)
         rate0 = np.polyfit(np.log(hs), np.log(r1), 1)[0]
@@ -319,15 +327,18 @@ def test_relaxed_model_outputs_divergence_control():
 # ---------------------------------------------------------------- the exact minimiser
 
 
-@pytest.mark.parametrize("shape, beta, omega0, kappa",
-                         [((13, 17), None, False, None), ((12, 16), None, True, 0.0),
-                          ((13, 16), 0.05, True, 0.0), ((13, 17), None, True, 4.0),
-                          ((12, 16), 0.05, True, 4.0), ((13, 17), None, True, "tangential")])
-def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0, kappa):
+@pytest.mark.parametrize("shape, beta, omega0, kappa, rest",
+                         [((13, 17), None, False, None, False), ((12, 16), None, True, 0.0, False),
+                          ((13, 16), 0.05, True, 0.0, False), ((13, 17), None, True, 4.0, False),
+                          ((12, 16), 0.05, True, 4.0, False),
+                          ((13, 17), None, True, "tangential", False),
+                          ((13, 17), None, False, None, True), ((12, 16), 0.05, True, 4.0, True)])
+def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0, kappa, rest):
     """The optimality system solved at once (``optimizer="direct"``): its controls reproduce
     its velocity through a state solve, the adjoint-based reduced gradient vanishes there,
     and every perturbation of the controls raises J (odd and padded sizes, Ω₀, β, the
-    force's smoothness κ in Ω₀ with the band forces as extra unknowns)."""
+    force's smoothness κ in Ω₀ with the band forces as extra unknowns, a body held at
+    rest by the no-slip pull)."""
     rng = np.random.default_rng(31)
     npm = None
     if omega0:
@@ -343,20 +354,21 @@ def test_direct_minimiser_is_the_stationary_point(shape, beta, omega0, kappa):
     lin = _random_lin(shape, rng)
     from femflow.estimators.stokes import _Data
 
-    data = _Data.from_lin(lin, lev)
+    held = _rest_disc(shape) if rest else None
+    data = _Data.from_lin(lin, lev, held)
     x, u, p = lev.minimise(data)
     us, ps = lev.state(x)
     assert np.abs(us - u).max() < 1e-7 * np.abs(u).max()
     assert np.abs(ps - p).max() < 1e-6 * np.abs(p).max()
-    G = reduced_gradient(lev, lin, x)
-    G0 = reduced_gradient(lev, lin, lev.zero_controls())
+    G = reduced_gradient(lev, lin, x, held)
+    G0 = reduced_gradient(lev, lin, lev.zero_controls(), held)
     for block in ["f", "g"] + ([] if beta is None else ["d"]):
         assert (np.abs(getattr(G, block)).max()
                 < 1e-6 * np.abs(getattr(G0, block)).max()), block
-    J = reduced_functional(lev, lin, x)
+    J = reduced_functional(lev, lin, x, held)
     for _ in range(3):
         dx = _random_controls(lev, rng)
-        assert reduced_functional(lev, lin, x.axpy(1e-3, dx)) > J
+        assert reduced_functional(lev, lin, x.axpy(1e-3, dx), held) > J
 
 
 @pytest.mark.parametrize("omega0", [False, True])

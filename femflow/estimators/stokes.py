@@ -67,6 +67,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import scipy.sparse as sp
@@ -80,7 +81,7 @@ from ..fem.forms.stokes import force_smoothness, force_tangential_smoothness
 from ..flow import Flow
 from ..imaging import pyramid
 from .coarse_to_fine import Linearisation, coarse_to_fine
-from .horn_schunck import HornSchunckSolver
+from .horn_schunck import NO_SLIP_WEIGHT, HornSchunckSolver, rest_nodes, solve_with_boundary
 
 log = logging.getLogger(__name__)
 
@@ -540,7 +541,7 @@ class StokesLevel:
         from skfem import asm
 
         nu, n_p, D = self.nu, self.np_, self.D
-        dx, dy = self.dof_x, self.dof_y
+        dx, dy = data.dx, data.dy
         w, ix, iy = data.w, data.ix, data.iy
         rows = np.concatenate([dx, dx, dy, dy])
         cols = np.concatenate([dx, dy, dx, dy])
@@ -586,7 +587,7 @@ class StokesLevel:
         b = np.zeros(K.shape[0])
         b[:nu] = -data.load(self, data.r0)  # −∂ data/∂u at u = 0
         if not hasattr(self, "_perm"):
-            ux, uy = fgrid.velocity_dof_coordinates(dx, dy, self.padded)
+            ux, uy = fgrid.velocity_dof_coordinates(self.dof_x, self.dof_y, self.padded)
             px, py = self.solver.basis_p.doflocs[:2]
             X = np.concatenate([ux, px, ux[band], ux[rows_m], px])
             Y = np.concatenate([uy, py, uy[band], uy[rows_m], py])
@@ -637,51 +638,72 @@ def _band_tangent(band: np.ndarray, sigma: float = 1.0, rho: float = 4.0) -> np.
 
 @dataclass
 class _Data:
-    """Pixel-quadrature data term of one linearisation on the padded grid."""
+    """Pixel-quadrature data term of one linearisation on the padded grid.
+
+    One row per pixel, ``ρ = ix·u[dx] + iy·v[dy] + r0`` weighted by ``w``; with bodies held
+    at rest (``boundary="no-slip"``) two more rows per held pixel, ``u = 0`` and ``v = 0``
+    weighted by the no-slip pull (:func:`~femflow.estimators.horn_schunck.hold_at_rest`'s
+    weight), so every optimiser sees the pull as part of the data energy.
+    """
 
     ix: np.ndarray
     iy: np.ndarray
     r0: np.ndarray  # residual at u = 0: It − Ix u0 − Iy v0
     w: np.ndarray   # pixel weight × valid
+    dx: np.ndarray  # velocity dof of each row's u
+    dy: np.ndarray  # and of its v
 
     @classmethod
-    def from_lin(cls, lin: Linearisation, level: StokesLevel) -> _Data:
-        hp, wp = level.padded
+    def from_lin(cls, lin: Linearisation, level: StokesLevel,
+                 rest: np.ndarray | None = None) -> _Data:
+        """The data rows of ``lin``; ``rest`` (bool, ``lin.shape``): pixels held at u = 0."""
         valid = np.zeros(level.padded, dtype=bool)
         valid[: lin.shape[0], : lin.shape[1]] = lin.valid
         ix, iy = level.pad(lin.Ix).ravel(), level.pad(lin.Iy).ravel()
         r0 = level.pad(lin.It - lin.Ix * lin.u0 - lin.Iy * lin.v0).ravel()
-        return cls(ix, iy, r0, level.m_pix * valid.ravel())
+        data = cls(ix, iy, r0, level.m_pix * valid.ravel(), level.dof_x, level.dof_y)
+        if rest is None or not rest.any():
+            return data
+        held = np.zeros(level.padded, dtype=bool)
+        held[: lin.shape[0], : lin.shape[1]] = rest
+        k = np.flatnonzero(held)
+        one, zero = np.ones(k.size), np.zeros(k.size)
+        pull = NO_SLIP_WEIGHT * level.m_pix[k]
+        return cls(np.concatenate([ix, one, zero]), np.concatenate([iy, zero, one]),
+                   np.concatenate([r0, zero, zero]), np.concatenate([data.w, pull, pull]),
+                   np.concatenate([data.dx, level.dof_x[k], level.dof_x[k]]),
+                   np.concatenate([data.dy, level.dof_y[k], level.dof_y[k]]))
 
     def rho(self, level: StokesLevel, u: np.ndarray) -> np.ndarray:
-        return self.ix * u[level.dof_x] + self.iy * u[level.dof_y] + self.r0
+        return self.ix * u[self.dx] + self.iy * u[self.dy] + self.r0
 
     def drho(self, level: StokesLevel, du: np.ndarray) -> np.ndarray:
-        return self.ix * du[level.dof_x] + self.iy * du[level.dof_y]
+        return self.ix * du[self.dx] + self.iy * du[self.dy]
 
     def energy(self, rho: np.ndarray) -> float:
         return 0.5 * float(np.sum(self.w * rho * rho))
 
     def load(self, level: StokesLevel, rho: np.ndarray) -> np.ndarray:
         """``∂J_data/∂u`` as a velocity dual vector (adjoint right-hand side, 5.17b)."""
-        e = np.zeros(level.nu)
         wr = self.w * rho
-        e[level.dof_x] = wr * self.ix
-        e[level.dof_y] = wr * self.iy
-        return e
+        return (np.bincount(self.dx, wr * self.ix, minlength=level.nu)
+                + np.bincount(self.dy, wr * self.iy, minlength=level.nu))
 
 
-def reduced_functional(level: StokesLevel, lin: Linearisation, x: Controls) -> float:
-    """``J(P x)`` at one linearisation (one state solve); for checks such as Taylor tests."""
-    data = _Data.from_lin(lin, level)
+def reduced_functional(level: StokesLevel, lin: Linearisation, x: Controls,
+                       rest: np.ndarray | None = None) -> float:
+    """``J(P x)`` at one linearisation (one state solve); for checks such as Taylor tests.
+    ``rest``: pixels held at u = 0 (the no-slip pull, :meth:`_Data.from_lin`)."""
+    data = _Data.from_lin(lin, level, rest)
     x = level.project(x)
     u, _ = level.state(x)
     return data.energy(data.rho(level, u)) + level.penalty(x)
 
 
-def reduced_gradient(level: StokesLevel, lin: Linearisation, x: Controls) -> Controls:
+def reduced_gradient(level: StokesLevel, lin: Linearisation, x: Controls,
+                     rest: np.ndarray | None = None) -> Controls:
     """Dual gradient of ``x ↦ J(P x)`` (one state and one adjoint solve)."""
-    data = _Data.from_lin(lin, level)
+    data = _Data.from_lin(lin, level, rest)
     x = level.project(x)
     u, _ = level.state(x)
     lu, lp = level.adjoint(data.load(level, data.rho(level, u)))
@@ -711,7 +733,13 @@ class StokesControlSolver:
     memory : int
         L-BFGS memory (pairs).
     hs : HornSchunckSolver
-        Solver of the coarse levels.
+        Solver of the coarse levels (it gets this solver's ``boundary`` and
+        ``rest_bodies``).
+    boundary, rest_bodies
+        Wall condition at the bodies of the fluid mask, as for Horn–Schunck
+        (:func:`~femflow.estimators.horn_schunck.rest_nodes`): ``"no-slip"`` pulls
+        the bodies (or those in ``rest_bodies``) to u = 0 on the finest level, the
+        pull a part of the data term of every optimiser.
     """
 
     viscosity: float = DEFAULT_VISCOSITY
@@ -731,6 +759,18 @@ class StokesControlSolver:
     lumped: bool = True
     tile_size: int | None = None  # None: TILE_SIZE at call time
     tile_overlap: int | None = None  # None: TILE_OVERLAP
+    boundary: str = "natural"
+    rest_bodies: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        # the Horn–Schunck steps before the Stokes one hold the same walls
+        self.hs = dataclasses.replace(self.hs, boundary=self.boundary,
+                                      rest_bodies=self.rest_bodies)
+
+    def _rest(self, lin: Linearisation) -> np.ndarray | None:
+        """Pixels held at rest on this linearisation (``lin.shape``), or None."""
+        at_rest = rest_nodes(lin, self.boundary, self.rest_bodies)
+        return None if at_rest is None else at_rest.reshape(lin.shape)
 
     def _resolve(self, shape) -> str:
         if self.optimizer != "auto":
@@ -769,7 +809,7 @@ class StokesControlSolver:
                 u, p = lev.state(x)
                 cache.update(x=lev.project(x), u=u, p=p)
         lev: StokesLevel = cache["level"]
-        data = _Data.from_lin(lin, lev)
+        data = _Data.from_lin(lin, lev, self._rest(lin))
         maxit = self.max_iterations
         run = {"lbfgs": self._lbfgs, "gradient": self._gradient, "direct": self._direct}[opt]
         rec = run(lev, data, cache, maxit)
@@ -831,6 +871,7 @@ class StokesControlSolver:
         if not 0 <= overlap < size:
             raise ValueError(f"tile_overlap must be in [0, tile_size), got {overlap}, {size}")
         npm = self._no_penalty(lin.level, lin.shape)
+        rest = self._rest(lin)
         keys = ["u", "v", "force_x", "force_y", "pressure"]  # a single tile keeps its own p
         if self.divergence_penalty is not None:
             keys.append("divergence_control")
@@ -850,7 +891,7 @@ class StokesControlSolver:
                     fluid=None if lin.fluid is None else lin.fluid[sl])
                 # the exact minimiser needs the pixel-quadrature masses (lumped)
                 lev = self._new_level(sub.shape, None if npm is None else npm[sl], True)
-                data = _Data.from_lin(sub, lev)
+                data = _Data.from_lin(sub, lev, None if rest is None else rest[sl])
                 J0 += data.energy(data.rho(lev, np.zeros(lev.nu)))
                 x, u, p = lev.minimise(data)
                 J += data.energy(data.rho(lev, u)) + lev.penalty(x)
@@ -1092,6 +1133,7 @@ def estimate(
     interpolation_order: int = 3,
     initial: dict | None = None,
     noise_weight: bool = True,
+    boundary: str = "natural",
     progress=None,
 ) -> Flow:
     """Optical Stokes Flow estimate (thesis §5.3): the flow is a Stokes flow driven by
@@ -1154,6 +1196,13 @@ def estimate(
         Horn–Schunck does by default; clean pairs are unchanged (weight 1).  That
         linearisation is the Stokes step.  Poiseuille 129² (tuning seed 305) at
         10 / 25 / 50 % noise: RMS 0.184 / 0.354 / 0.799 → 0.132 / 0.223 / 0.547 px.
+    boundary : {"natural", "no-slip", "auto"}
+        Wall condition at the bodies of ``mask`` (default ``"natural"``: no data in the
+        bodies, nothing holds them).  ``"no-slip"`` pulls the bodies to u = 0 on the
+        finest level (the Horn–Schunck steps before the Stokes step included), as for
+        Horn–Schunck; ``"auto"`` chooses per body from the frames
+        (:func:`~femflow.estimators.horn_schunck.choose_boundary`).  For bodies known to
+        be at rest say ``"no-slip"`` (docs/robustness.md, "The other dense methods").
     levels, scale_space, max_displacement, warps, backwarp, interpolation_order, initial, progress
         Coarse-to-fine options as for Horn–Schunck
         (:func:`femflow.estimators.horn_schunck.estimate`).
@@ -1196,10 +1245,11 @@ def estimate(
                                  optimizer=optimizer, stokes_levels=int(stokes_levels),
                                  max_iterations=int(max_iterations), tol=float(tol),
                                  rtol=float(rtol))
-    res = coarse_to_fine(im1, im2, solver, levels=levels, max_displacement=max_displacement,
-                         scale_space=scale_space, warps=warps, mask=mask, backwarp=backwarp,
-                         order=interpolation_order, initial=initial,
-                         noise_weight=bool(noise_weight), progress=progress)
+    run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
+                  backwarp=backwarp, order=interpolation_order, noise_weight=bool(noise_weight))
+    res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
+                              max_displacement=max_displacement, initial=initial,
+                              progress=progress)
     st = res.state
     fields = {k: st[k] for k in ("pressure", "force_x", "force_y", "divergence_control")
               if k in st}
@@ -1234,7 +1284,7 @@ def estimate(
                    no_penalty_mask=None if omega0 is None else "given",
                    divergence_penalty=beta, optimizer=optimizer, stokes_levels=stokes_levels,
                    max_iterations=max_iterations, tol=tol, rtol=rtol, levels=info["levels"],
-                   noise_weight=bool(noise_weight),
+                   noise_weight=bool(noise_weight), boundary=boundary,
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order)
     return res.to_flow("stokes", options, mask=mask, fields=fields)
