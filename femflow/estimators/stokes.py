@@ -1201,8 +1201,10 @@ def estimate(
         bodies, nothing holds them).  ``"no-slip"`` pulls the bodies to u = 0 on the
         finest level (the Horn–Schunck steps before the Stokes step included), as for
         Horn–Schunck; ``"auto"`` chooses per body from the frames
-        (:func:`~femflow.estimators.horn_schunck.choose_boundary`).  For bodies known to
-        be at rest say ``"no-slip"`` (docs/robustness.md, "The other dense methods").
+        (:func:`~femflow.estimators.horn_schunck.choose_boundary`; ``info["stokes"]``
+        then counts the solves of both finest levels).  For bodies known to be at rest
+        say ``"no-slip"``; with a mask Stokes gained only at slip walls in the measured
+        cases (docs/robustness.md, "The other dense methods").
     levels, scale_space, max_displacement, warps, backwarp, interpolation_order, initial, progress
         Coarse-to-fine options as for Horn–Schunck
         (:func:`femflow.estimators.horn_schunck.estimate`).
