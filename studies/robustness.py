@@ -420,6 +420,15 @@ SECOND_ORDER_MASK_METHODS = {
                                                        boundary="auto"),
 }
 
+#: the masks section for Optical Stokes Flow (its wall conditions: natural by default)
+STOKES_MASK_METHODS = {
+    "Stokes, no mask": dict(method="stokes"),
+    "Stokes, fluid mask (natural, default)": dict(method="stokes", mask=True),
+    "Stokes, fluid mask, boundary=\"no-slip\"": dict(method="stokes", mask=True,
+                                                    boundary="no-slip"),
+    "Stokes, fluid mask, boundary=\"auto\"": dict(method="stokes", mask=True, boundary="auto"),
+}
+
 
 def quenot_pairs(variants):
     """Quénot cyl10 pairs at one and two frame intervals.
@@ -737,6 +746,37 @@ def masks_markdown(res: dict) -> str:
             continue
         out += [f"**{title}** — mean endpoint error (px)", ""]
         out += _table(res[key], "pair") + [""]
+    return "\n".join(out)
+
+
+MARK_STOKES_MASKS = "robustness-stokes-masks"
+
+
+def run_stokes_masks(*, size: int = 256, speeds=(4.0, 8.0), quenot=("perfect",)) -> dict:
+    """Optical Stokes Flow with and without the mask and its wall conditions
+    (``python studies/robustness.py stokes-masks``): the slip cylinders and the
+    divergence-free boundary layers of :func:`masks_synthetic` (seeds 1600+ and 1620+) and
+    the Quénot pairs of ``quenot`` at one and two frame intervals (Stokes takes 2–4 min
+    per Quénot estimate, so only ``perfect`` by default)."""
+    res = {"stokes synthetic": masks_synthetic(size=size, speeds=speeds, peers=False,
+                                               layers=(), streams=(8.0,),
+                                               methods=STOKES_MASK_METHODS)}
+    from femflow import datasets
+    if quenot and datasets.data_root(required=False) is not None:
+        res["stokes quenot"] = masks_quenot(quenot, peers=False, methods=STOKES_MASK_METHODS)
+    return res
+
+
+def stokes_masks_markdown(res: dict) -> str:
+    out = []
+    for key, title in (("stokes quenot", "Optical Stokes Flow: the Quénot pairs (cyl10), "
+                                         "frame-1 grid, fluid minus an 8-px border"),
+                       ("stokes synthetic", "Optical Stokes Flow: the static cylinders "
+                                            "(slip, seeds 1600+; divergence-free boundary "
+                                            "layer δ = 8 px, seeds 1620+)")):
+        if key in res:
+            out += [f"**{title}** — mean endpoint error (px)", ""]
+            out += _table(res[key], "pair") + [""]
     return "\n".join(out)
 
 
@@ -1188,6 +1228,7 @@ SECTIONS = {
     "coarse": (coarse_comparison, MARK_COARSE, coarse_markdown),
     "motion": (quenot_motion_check, MARK_MOTION, motion_markdown),
     "masks": (run_masks, MARK_MASKS, masks_markdown),
+    "stokes-masks": (run_stokes_masks, MARK_STOKES_MASKS, stokes_masks_markdown),
     "tvl1": (tvl1_comparison, MARK_TVL1, tvl1_markdown),
 }
 

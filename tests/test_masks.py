@@ -224,6 +224,19 @@ def test_masks_study_small():
     assert set(so["U = 3 px (max 6 px), slip"]) == set(robustness.SECOND_ORDER_MASK_METHODS)
     assert "Second order: the static cylinders" in robustness.masks_markdown(
         {"second-order synthetic": so})
+    # Optical Stokes Flow (96², U = 3 px): at the slip wall the mask with its natural
+    # default beats no mask and the wrong (no-slip) wall, and "auto" keeps the natural run
+    st = robustness.run_stokes_masks(size=96, speeds=(3.0,), quenot=())
+    rows = st["stokes synthetic"]
+    assert set(rows) == {"U = 3 px (max 6 px), slip",
+                         "U = 3 px (max 6 px), boundary layer δ = 8 px, divergence-free"}
+    assert all(set(r) == set(robustness.STOKES_MASK_METHODS) for r in rows.values())
+    e = {k: v["epe"] for k, v in rows["U = 3 px (max 6 px), slip"].items()}
+    natural = e["Stokes, fluid mask (natural, default)"]
+    assert natural < e["Stokes, no mask"]
+    assert natural < e["Stokes, fluid mask, boundary=\"no-slip\""]
+    assert e["Stokes, fluid mask, boundary=\"auto\""] == natural
+    assert "Optical Stokes Flow: the static cylinders" in robustness.stokes_masks_markdown(st)
 
 
 WALL_METHODS = ["horn-schunck", "second-order", "div-curl", "stokes"]
