@@ -732,21 +732,26 @@ def run_masks(*, size: int = 256, peers: bool = True, quenot: bool = True) -> di
     return res
 
 
-def masks_markdown(res: dict) -> str:
+def _epe_tables(res: dict, titles) -> str:
+    """One titled mean-EPE table per ``(key, title)`` of ``titles`` present in ``res``."""
     out = []
-    for key, title in (("quenot", "Quénot two-cylinder pairs (cyl10), frame-1 grid, fluid minus "
-                                  "an 8-px border"),
-                       ("synthetic", "Flow past a static textured cylinder (potential flow "
-                                     "with slip, and at rest on the wall; 256², seeds 1600+)"),
-                       ("moving", "A body that moves: the annular gap (inner cylinder turning "
-                                  "with the fluid, outer wall at rest), error over the gap"),
-                       ("second-order quenot", "Second order: the Quénot pairs"),
-                       ("second-order synthetic", "Second order: the static cylinders")):
-        if key not in res:
-            continue
-        out += [f"**{title}** — mean endpoint error (px)", ""]
-        out += _table(res[key], "pair") + [""]
+    for key, title in titles:
+        if key in res:
+            out += [f"**{title}** — mean endpoint error (px)", ""]
+            out += _table(res[key], "pair") + [""]
     return "\n".join(out)
+
+
+def masks_markdown(res: dict) -> str:
+    return _epe_tables(res, (
+        ("quenot", "Quénot two-cylinder pairs (cyl10), frame-1 grid, fluid minus an 8-px "
+                   "border"),
+        ("synthetic", "Flow past a static textured cylinder (potential flow with slip, and at "
+                      "rest on the wall; 256², seeds 1600+)"),
+        ("moving", "A body that moves: the annular gap (inner cylinder turning with the "
+                   "fluid, outer wall at rest), error over the gap"),
+        ("second-order quenot", "Second order: the Quénot pairs"),
+        ("second-order synthetic", "Second order: the static cylinders")))
 
 
 MARK_STOKES_MASKS = "robustness-stokes-masks"
@@ -768,16 +773,11 @@ def run_stokes_masks(*, size: int = 256, speeds=(4.0, 8.0), quenot=("perfect",))
 
 
 def stokes_masks_markdown(res: dict) -> str:
-    out = []
-    for key, title in (("stokes quenot", "Optical Stokes Flow: the Quénot pairs (cyl10), "
-                                         "frame-1 grid, fluid minus an 8-px border"),
-                       ("stokes synthetic", "Optical Stokes Flow: the static cylinders "
-                                            "(slip, seeds 1600+; divergence-free boundary "
-                                            "layer δ = 8 px, seeds 1620+)")):
-        if key in res:
-            out += [f"**{title}** — mean endpoint error (px)", ""]
-            out += _table(res[key], "pair") + [""]
-    return "\n".join(out)
+    return _epe_tables(res, (
+        ("stokes quenot", "Optical Stokes Flow: the Quénot pairs (cyl10), frame-1 grid, fluid "
+                          "minus an 8-px border"),
+        ("stokes synthetic", "Optical Stokes Flow: the static cylinders (slip, seeds 1600+; "
+                             "divergence-free boundary layer δ = 8 px, seeds 1620+)")))
 
 
 MARK_WARPS = "robustness-warps"
