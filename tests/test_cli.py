@@ -201,9 +201,9 @@ def test_cli_coarse_robust(tmp_path):
 
 
 def test_cli_boundary(tmp_path):
-    """``--boundary`` reaches H&S, second order and Stokes with the mask (the choice recorded in
-    the file); other values are refused by the parser, the methods without a wall
-    condition refuse the option."""
+    """``--boundary`` reaches H&S, second order and Stokes with the mask (the choice
+    recorded in the file); other values are refused by the parser, the method without a
+    wall condition (cross-correlation) refuses the option."""
     pair = tmp_path / "pair"
     assert cli.main(["synth", "--flow", "uniform", "--size", "64", "--out", str(pair)]) == 0
     a, b = str(pair / "frame1.tif"), str(pair / "frame2.tif")
@@ -228,6 +228,5 @@ def test_cli_boundary(tmp_path):
         assert info["boundary"]["chosen"] == "no-slip"
     with pytest.raises(SystemExit):
         cli.main(["estimate", a, b, "-o", str(out), "--boundary", "slip"])
-    for method in ("cross-correlation",):
-        assert cli.main(["estimate", a, b, "-o", str(out), "--method", method,
-                         "--boundary", "natural", "-q"]) != 0
+    assert cli.main(["estimate", a, b, "-o", str(out), "--method", "cross-correlation",
+                     "--boundary", "natural", "-q"]) != 0

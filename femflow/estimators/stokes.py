@@ -657,16 +657,17 @@ class _Data:
     def from_lin(cls, lin: Linearisation, level: StokesLevel,
                  rest: np.ndarray | None = None) -> _Data:
         """The data rows of ``lin``; ``rest`` (bool, ``lin.shape``): pixels held at u = 0."""
-        valid = np.zeros(level.padded, dtype=bool)
-        valid[: lin.shape[0], : lin.shape[1]] = lin.valid
+        def embed(a):  # a pixel mask on the padded grid: the padding is neither valid nor held
+            out = np.zeros(level.padded, dtype=bool)
+            out[: a.shape[0], : a.shape[1]] = a
+            return out.ravel()
+
         ix, iy = level.pad(lin.Ix).ravel(), level.pad(lin.Iy).ravel()
         r0 = level.pad(lin.It - lin.Ix * lin.u0 - lin.Iy * lin.v0).ravel()
-        data = cls(ix, iy, r0, level.m_pix * valid.ravel(), level.dof_x, level.dof_y)
+        data = cls(ix, iy, r0, level.m_pix * embed(lin.valid), level.dof_x, level.dof_y)
         if rest is None or not rest.any():
             return data
-        held = np.zeros(level.padded, dtype=bool)
-        held[: lin.shape[0], : lin.shape[1]] = rest
-        k = np.flatnonzero(held)
+        k = np.flatnonzero(embed(rest))
         one, zero = np.ones(k.size), np.zeros(k.size)
         pull = NO_SLIP_WEIGHT * level.m_pix[k]
         return cls(np.concatenate([ix, one, zero]), np.concatenate([iy, zero, one]),
@@ -1260,6 +1261,8 @@ def estimate(
         border = np.zeros(im1.shape, dtype=bool)
         border[[0, -1], :] = True
         border[:, [0, -1]] = True
+        # the runs of solve_with_boundary are dataclasses.replace copies of ``solver``: they
+        # share its ``levels`` list, so the last run's finest level is its last entry
         fin = solver.levels[-1]
         hp, wp = fin.padded
         border[-1, :] &= hp == im1.shape[0]  # a padded side has its Γ outside the image
