@@ -394,15 +394,27 @@ def confidence_figure(flow: Flow, path: str | Path | None = None, *, ax=None,
                       figsize: tuple[float, float] | None = None, dpi: int = 120) -> Figure:
     """Draw ``flow.fields["confidence"]`` (0 = untrustworthy … 1) with its mean in the title.
 
+    The regions where the estimate fails locally
+    (:func:`femflow.estimators.quality.unreliable_mask`) are outlined in red.
     See :mod:`femflow.estimators.quality` for what the map measures.
     """
     flow = _check_flow(flow)
     if "confidence" not in flow.fields:
         raise ValueError("this flow has no 'confidence' field (estimate it with ff.estimate)")
+    from .estimators.quality import unreliable_mask
+
     q = flow.info.get("quality", {})
     title = "confidence"
     if "mean_confidence" in q:
         title += f" (mean {q['mean_confidence']:.2f}" + ("" if q.get("plausible", True)
                                                          else ", implausible") + ")"
-    return error_map(flow.fields["confidence"], path, ax=ax, title=title, vmax=1.0,
-                     cmap="viridis", label="confidence", figsize=figsize, dpi=dpi)
+    conf = flow.fields["confidence"]
+    bad = unreliable_mask(conf, flow.u, flow.v, mask=flow.mask)
+    if bad.any():  # the regions the quality check reports, outlined
+        title += ", unreliable regions outlined"
+    fig = error_map(conf, None, ax=ax, title=title, vmax=1.0, cmap="viridis",
+                    label="confidence", figsize=figsize, dpi=dpi)
+    if bad.any():
+        fig.axes[0].contour(bad.astype(float), levels=[0.5], colors="red", linewidths=1.0)
+    _save(fig, path, dpi)
+    return fig

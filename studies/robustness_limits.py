@@ -31,8 +31,23 @@ smoothed with Gaussians of σ = 1…8 px (what a map that knows the error
 perfectly but resolves only σ can do).  A map built from image windows of
 σ = 4 px cannot rank better than the σ = 4 px oracle.
 
-Run ``python studies/robustness_limits.py floors|oracle`` (tables into
-docs/robustness.md); a small version of each runs in the test suite.
+``regions`` — local failures.  What :func:`femflow.estimators.quality.unreliable_mask`
+flags (connected regions of confidence < 0.05 and ≥ 256 px, off the image
+border, reported in ``info["quality"]["unreliable_regions"]`` with a
+warning): on pairs with truth the mean error inside the flagged regions and
+outside them; on the real recordings (no truth) the median difference to
+femflow's cross-correlation inside and outside.
+
+``gradient`` — displacement or gradient?  The large-motion pairs above grow
+their displacement *and* their displacement gradient together (the vortex
+drift is the vortex pair scaled).  This sweep separates them: a uniform drift
+of 0–30 px plus the vortex pair scaled to a peak of 4 or 8 px of its own
+(:func:`drift_plus_vortices`, seeds 7000+), default and second order against
+OpenPIV windef and femflow's correlation in the same run.
+
+Run ``python studies/robustness_limits.py floors|oracle|regions|gradient``
+(tables into docs/robustness.md); a small version of each runs in the test
+suite.
 """
 
 from __future__ import annotations
@@ -54,6 +69,8 @@ from correlation_openpiv import write_section  # noqa: E402
 
 MARK_FLOORS = "robustness-limits-floors"
 MARK_ORACLE = "robustness-limits-oracle"
+MARK_REGIONS = "robustness-limits-regions"
+MARK_GRADIENT = "robustness-limits-gradient"
 #: coarse_robust values compared with the default (2.0)
 ROBUST_VALUES = (1.0, 0.5)
 #: a patch pair counts as broken above this multiple of its error without the patch
@@ -228,9 +245,139 @@ def oracle_markdown(rows: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def region_pairs(*, size: int = 256, data: bool = True) -> dict:
+    """Name -> ``(im1, im2, u, v)`` (truth None for real recordings): the regions' pairs."""
+    from femflow.imaging import synthetic as syn
+
+    pairs = {k: v[:4] for k, v in large_motion_pairs(size=size, data=data).items()}
+    for s in (7, 2027):
+        t = flows.turbulence.cemagref_like_pair(seed=s, n=size)
+        pairs[f"own turbulence, seed {s}"] = (t.im1, t.im2, t.u, t.v)
+    for k, (name, fl) in enumerate(rb.heldout_flows(size).items()):
+        p = syn.make_pair((size, size), fl, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                          noise=5.0, seed=9990 + k)
+        pairs[f"{name}, 5 % noise (seed {9990 + k})"] = (p.im1, p.im2, p.u, p.v)
+    for (seed, a), p in rb.patch_pairs(size=size, seeds=(1111,), amplitudes=(0.35, 0.5)).items():
+        pairs[f"rotation, {100 * a:.0f} % patch (seed {seed})"] = (p.im1, p.im2, p.u, p.v)
+    for d, seed in ((0.01, 9995), (0.02, 9996)):
+        p = syn.make_pair((size, size), rb.vortex_drift(size, 4.0), ppp=d, diameter=3.0,
+                          diameter_std=0.5, noise=2.0, seed=seed)
+        pairs[f"vortex drift 4 px, {d:g} ppp (seed {seed})"] = (p.im1, p.im2, p.u, p.v)
+    from femflow import datasets
+    if data and datasets.data_root(required=False) is not None:
+        for var, k, q, ut, vt, _base in rb.quenot_pairs(("perfect", "noise10")):
+            if k == 1:
+                pairs[f"Quénot cyl10 {var} 1→2"] = (q.im1, q.im2, ut, vt)
+        for label, a, b, _cc, _sel in rb.real_crops():
+            pairs[f"real: {label}"] = (a, b, None, None)
+    return pairs
+
+
+def local_failures(pairs: dict | None = None) -> dict:
+    """Flagged regions of the default estimate per pair, and the error inside / outside."""
+    from femflow.estimators import quality as Q
+
+    pairs = region_pairs() if pairs is None else pairs
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for name, (im1, im2, ut, vt) in pairs.items():
+            f = ff.estimate(im1, im2)
+            q = f.info["quality"]
+            bad = Q.unreliable_mask(f.fields["confidence"], f.u, f.v)
+            if ut is None:  # no truth: femflow's correlation is the reference
+                ref = ff.estimate(im1, im2, method="cross-correlation")
+                err, stat = np.hypot(f.u - ref.u, f.v - ref.v), np.median
+            else:
+                err, stat = np.hypot(f.u - ut, f.v - vt), np.mean
+            row = {"mean_confidence": q["mean_confidence"],
+                   "regions": len(q["unreliable_regions"]),
+                   "fraction": q["unreliable_fraction"], "truth": ut is not None,
+                   "inside": float(stat(err[bad])) if bad.any() else None,
+                   "outside": float(stat(err[~bad]))}
+            out[name] = row
+            print(name, row, flush=True)
+    return out
+
+
+def regions_markdown(rows: dict) -> str:
+    out = ["Default estimate; flagged = connected regions of confidence < 0.05 and ≥ 256 px off "
+           "the image border (`info[\"quality\"][\"unreliable_regions\"]`, with a "
+           "`RuntimeWarning`).  Error: mean endpoint error against the truth; on the real "
+           "recordings (*) the median difference to femflow's cross-correlation.", "",
+           "| pair | mean confidence | flagged regions | flagged area | error inside (px) | "
+           "error outside (px) |", "|---|---|---|---|---|---|"]
+    for name, r in rows.items():
+        star = "" if r["truth"] else " *"
+        inside = "—" if r["inside"] is None else f"{r['inside']:.3f}{star}"
+        out.append(f"| {name} | {r['mean_confidence']:.2f} | {r['regions']} | "
+                   f"{100 * r['fraction']:.1f} % | {inside} | {r['outside']:.3f}{star} |")
+    return "\n".join(out) + "\n"
+
+
+def drift_plus_vortices(size: int, drift: float, peak: float):
+    """A uniform drift along x plus :func:`robustness.vortex_drift`'s field scaled to ``peak``.
+
+    The vortex part (with its own 30 % drift) has its largest displacement
+    ``peak`` px, so its gradient is that of ``vortex_drift(size, peak)``
+    whatever the drift.
+    """
+    base = rb.vortex_drift(size, float(peak))
+
+    def disp(x, y):
+        u, v = base(x, y)
+        return u + drift, v
+
+    return disp
+
+
+def gradient_sweep(*, size: int = 256, drifts=(0.0, 10.0, 20.0, 25.0, 30.0), peaks=(4.0, 8.0),
+                   seed: int = 7000, peers: bool = True) -> dict:
+    """Default and second order on drift × vortex-strength pairs, beside the peers."""
+    from femflow.imaging import synthetic as syn
+
+    methods = {"femflow default": {}, "second order": dict(method="second-order")}
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for peak in peaks:
+            for drift in drifts:
+                p = syn.make_pair((size, size), drift_plus_vortices(size, drift, peak),
+                                  ppp=0.05, diameter=3.0, diameter_std=0.5, noise=2.0,
+                                  seed=seed)
+                seed += 1
+                dmax = float(np.hypot(p.u, p.v).max())
+                sel = rb.interior(p.u.shape, 8 + int(np.ceil(np.abs(p.u).max())))
+                row = rb.evaluate(p, sel, peers=peers, methods=methods)
+                row["max"] = dmax
+                row["gradient"] = gradient_stats(p.u, p.v, sel)
+                name = f"drift {drift:g} px + vortices {peak:g} px"
+                out[name] = row
+                print(name, row, flush=True)
+    return out
+
+
+def gradient_markdown(rows: dict) -> str:
+    cols = [k for k in ("femflow default", "second order", "femflow CC", "OpenPIV windef")
+            if k in next(iter(rows.values()))]
+    out = ["Mean endpoint error (px), interior (8 px + the drift removed); 256², 0.05 ppp, "
+           "3 ± 0.5 px particles, 2 % noise.  \\|∇u\\|: 99th percentile / maximum of the "
+           "truth's displacement gradient (px/px).", "",
+           "| pair | max (px) | \\|∇u\\| | " + " | ".join(cols) + " | default / windef |",
+           "|---" * (len(cols) + 4) + "|"]
+    for name, r in rows.items():
+        ratio = (f"{r['femflow default']['epe'] / r['OpenPIV windef']['epe']:.2g}"
+                 if "OpenPIV windef" in r else "—")
+        out.append(f"| {name} | {r['max']:.1f} | {r['gradient'][0]:.2f} / {r['gradient'][1]:.2f} | "
+                   + " | ".join(f"{r[c]['epe']:.4f}" for c in cols) + f" | {ratio} |")
+    return "\n".join(out) + "\n"
+
+
 SECTIONS = {
     "floors": (run_floors, MARK_FLOORS, floors_markdown),
     "oracle": (confidence_oracle, MARK_ORACLE, oracle_markdown),
+    "regions": (local_failures, MARK_REGIONS, regions_markdown),
+    "gradient": (gradient_sweep, MARK_GRADIENT, gradient_markdown),
 }
 
 if __name__ == "__main__":

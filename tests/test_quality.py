@@ -90,13 +90,74 @@ def test_confidence_ranks_errors_around_a_seeding_hole():
     im1, im2 = p.im1.copy(), p.im2.copy()
     im1[hole] = 0.0
     im2[hole] = 0.0
-    f = ff.estimate(im1, im2)
+    with pytest.warns(RuntimeWarning, match="unreliable estimate in 1 region"):
+        f = ff.estimate(im1, im2)
     m = _interior(im1.shape)
     c, e = f.fields["confidence"][m], np.hypot(f.u - p.u, f.v - p.v)[m]
     low = c <= np.quantile(c, 0.2)
     high = c >= np.quantile(c, 0.5)
     assert e[low].mean() >= 10 * e[high].mean(), (e[low].mean(), e[high].mean())
     assert f.fields["confidence"][hole].mean() < 0.5 * c.mean()
+    # the hole is the one unreliable region, found where it is
+    q = f.info["quality"]
+    assert q["plausible"] and len(q["unreliable_regions"]) == 1, q
+    (r,) = q["unreliable_regions"]
+    assert np.hypot(r["center"][0] - 60, r["center"][1] - 95) < 8, r
+    assert 0.5 * hole.sum() <= r["area"] <= 1.5 * hole.sum(), r  # the hole and its rim
+    assert q["unreliable_fraction"] == pytest.approx(r["area"] / hole.size)
+
+
+def test_good_pair_has_no_unreliable_region(good):
+    _, f = good  # the fixture asserts that no warning was raised
+    q = f.info["quality"]
+    assert q["unreliable_regions"] == [] and q["unreliable_fraction"] == 0.0
+
+
+def test_unreliable_regions_need_size_and_stay_off_the_border_and_the_bodies():
+    c = np.ones((120, 160))
+    u = np.zeros_like(c)
+    c[40:60, 50:70] = 0.0      # 400 px: a region
+    c[80:90, 100:110] = 0.01   # 100 px: too small
+    c[:, :3] = 0.0             # the border strip: left out
+    regions = Q.unreliable_regions(c, u, u)
+    assert len(regions) == 1 and regions[0]["area"] == 400
+    assert regions[0]["center"] == pytest.approx((59.5, 49.5))
+    fluid = np.ones(c.shape, bool)
+    fluid[30:70, 40:80] = False  # a body there: not the estimate's failure
+    assert Q.unreliable_regions(c, u, u, mask=fluid) == []
+    # a large displacement widens the border strip (particles leave the image)
+    c2 = np.ones_like(c)
+    c2[20:40, 10:30] = 0.0
+    assert len(Q.unreliable_regions(c2, u, u)) == 1
+    assert Q.unreliable_regions(c2, u + 20.0, u) == []
+    q, w = Q.quality(u, u, c)
+    assert q["plausible"] and len(w) == 1 and "1 region(s)" in w[0] and "x = 60" in w[0]
+
+
+def test_a_vortex_core_lost_to_large_motion_is_flagged(tmp_path):
+    # vortex drift 20 px (seed 3002, docs/robustness.md "What limits the targets"): the core
+    # turns by ≈ 1 rad between the frames and the estimate locks there (> 2 px error)
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
+    import robustness as rb
+
+    p = rb.vortex_pair(256, 20.0, 3002)
+    with pytest.warns(RuntimeWarning, match="unreliable estimate"):
+        f = ff.estimate(p.im1, p.im2)
+    q = f.info["quality"]
+    assert q["plausible"] and q["unreliable_regions"], q
+    e = np.hypot(f.u - p.u, f.v - p.v)
+    lab = Q.unreliable_mask(f.fields["confidence"], f.u, f.v)
+    assert e[lab].mean() > 10 * e[~lab].mean(), (e[lab].mean(), e[~lab].mean())
+    assert e[lab].mean() > 2.0
+    # the regions travel with the result's metadata
+    back = ff.io.load_flow(f.save(tmp_path / "r.nc"))
+    (r, *_) = back.info["quality"]["unreliable_regions"]
+    assert r["area"] == q["unreliable_regions"][0]["area"]
+    fig = ff.plot.confidence_figure(f, tmp_path / "c.png")  # outlined in the figure
+    assert "unreliable regions outlined" in fig.axes[0].get_title()
+    assert (tmp_path / "c.png").stat().st_size > 0
 
 
 def test_confidence_ranks_turbulence_errors():

@@ -56,3 +56,41 @@ def test_confidence_oracle_small():
         > row["error, σ = 8 px"] > 1.0, row
     assert 1.0 < row["map"] < row["error itself"], row
     assert "error, σ = 4 px" in rl.oracle_markdown(res)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_local_failures_small():
+    # a seeding hole (a flagged region with a large error) beside a clean pair (nothing)
+    from femflow.imaging import synthetic as syn
+
+    p = syn.make_pair((128, 128), robustness.vortex_drift(128, 3.0), ppp=0.05, diameter=3.0,
+                      diameter_std=0.5, noise=2.0, seed=78)
+    yy, xx = np.mgrid[:128, :128]
+    hole = np.hypot(xx - 64, yy - 60) < 18
+    a, b = p.im1.copy(), p.im2.copy()
+    a[hole] = b[hole] = 0.0
+    res = rl.local_failures({"clean": (p.im1, p.im2, p.u, p.v), "hole": (a, b, p.u, p.v),
+                             "no truth": (a, b, None, None)})
+    assert res["clean"]["regions"] == 0 and res["clean"]["inside"] is None, res
+    assert res["hole"]["regions"] == 1 and res["hole"]["truth"], res
+    assert res["hole"]["inside"] > 5 * res["hole"]["outside"], res
+    assert 0.5 * hole.mean() < res["hole"]["fraction"] < 1.5 * hole.mean(), res
+    assert not res["no truth"]["truth"] and res["no truth"]["regions"] == 1
+    text = rl.regions_markdown(res)
+    assert "| hole |" in text and " * |" in text
+
+
+def test_gradient_sweep_small():
+    # the drift is added, not scaled: the gradient is the vortex part's
+    d0 = rl.drift_plus_vortices(96, 0.0, 4.0)
+    d1 = rl.drift_plus_vortices(96, 20.0, 4.0)
+    yy, xx = np.mgrid[0:96, 0:96].astype(float)
+    (u0, v0), (u1, v1) = d0(xx, yy), d1(xx, yy)
+    assert np.allclose(u1 - u0, 20.0) and np.allclose(v1, v0)
+    assert np.hypot(u0, v0).max() == pytest.approx(4.0)
+    res = rl.gradient_sweep(size=96, drifts=(0.0, 12.0), peaks=(3.0,), peers=False)
+    assert len(res) == 2
+    assert all(0 < r["gradient"][0] <= r["gradient"][1] for r in res.values())
+    for r in res.values():  # a moderate gradient: the large drift is followed
+        assert r["femflow default"]["epe"] < 0.15 and r["second order"]["epe"] < 0.15, r
+    assert "| drift 12 px + vortices 3 px |" in rl.gradient_markdown(res)

@@ -52,7 +52,8 @@ from ..imaging import filters
 from ..imaging.warp import warp
 
 __all__ = ["confidence_map", "quality", "CONFIDENCE_SIGMA", "FIELD_SIGMA", "TEXTURE_FLOOR",
-           "LOW_CONFIDENCE", "WARN_MEAN_CONFIDENCE"]
+           "LOW_CONFIDENCE", "WARN_MEAN_CONFIDENCE", "REGION_CONFIDENCE", "REGION_AREA",
+           "unreliable_mask", "unreliable_regions"]
 
 #: Gaussian window σ (px) of the local correlation and texture
 CONFIDENCE_SIGMA = 4.0
@@ -70,6 +71,12 @@ TEXTURE_FLOOR = 0.3
 LOW_CONFIDENCE = 0.5
 #: a mean confidence below this raises a RuntimeWarning (good pairs: 0.7–0.95)
 WARN_MEAN_CONFIDENCE = 0.15
+#: a connected region below this confidence ...
+REGION_CONFIDENCE = 0.05
+#: ... of at least this many pixels (a 16 × 16 correlation window) is reported as unreliable
+REGION_AREA = 256
+#: at most this many unreliable regions are listed in ``info["quality"]``
+REGION_LIST = 5
 
 
 def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarray, *,
@@ -174,6 +181,64 @@ def _relative_penalty(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return np.minimum(1.0, 2.0 / (1.0 + x / m))
 
 
+def unreliable_mask(confidence: np.ndarray, u: np.ndarray, v: np.ndarray, *,
+                    mask: np.ndarray | None = None) -> np.ndarray:
+    """Pixels of the regions where the warped frames do not match: a local failure.
+
+    A region is a connected set of pixels with confidence below
+    :data:`REGION_CONFIDENCE` and an area of at least :data:`REGION_AREA`
+    px, inside the fluid ``mask`` and away from the image border.  The border
+    strip (half the largest displacement plus 2 σ of the confidence window)
+    is left out: particles enter and leave the image there on every pair.
+
+    Measured (docs/robustness.md, "Local failures"): on the large-motion pairs
+    whose vortex cores turn by ≈ 1 rad between the frames, the flagged region
+    carries a mean error of 5–6 px against 0.3 px over the image; on the
+    turbulence, noisy held-out and illumination-patch pairs nothing is
+    flagged.
+    """
+    c = np.asarray(confidence, float)
+    low = c < REGION_CONFIDENCE
+    if mask is not None:
+        low &= np.asarray(mask, bool)
+    mag = np.hypot(u, v)
+    dmax = float(np.nanmax(mag)) if np.isfinite(mag).any() else 0.0
+    b = int(np.ceil(0.5 * dmax + 2 * CONFIDENCE_SIGMA))
+    if 2 * b >= min(c.shape):
+        return np.zeros(c.shape, bool)
+    low[:b] = low[-b:] = False
+    low[:, :b] = low[:, -b:] = False
+    lab, n = ndimage.label(low)
+    if n == 0:
+        return low
+    area = np.bincount(lab.ravel(), minlength=n + 1)
+    big = area >= REGION_AREA
+    big[0] = False
+    return big[lab]
+
+
+def unreliable_regions(confidence: np.ndarray, u: np.ndarray, v: np.ndarray, *,
+                       mask: np.ndarray | None = None) -> list[dict]:
+    """The regions of :func:`unreliable_mask`, largest first.
+
+    Returns
+    -------
+    list of dict
+        ``area`` (px), ``center`` (x, y) in px (the centroid), ``mean_confidence``.
+    """
+    bad = unreliable_mask(confidence, u, v, mask=mask)
+    lab, n = ndimage.label(bad)
+    if n == 0:
+        return []
+    idx = np.arange(1, n + 1)
+    area = ndimage.sum(bad, lab, idx)
+    centres = ndimage.center_of_mass(bad, lab, idx)
+    means = ndimage.mean(np.asarray(confidence, float), lab, idx)
+    out = [{"area": int(a), "center": (float(cx), float(cy)), "mean_confidence": float(m)}
+           for a, (cy, cx), m in zip(area, centres, means, strict=True)]
+    return sorted(out, key=lambda r: -r["area"])
+
+
 def quality(u: np.ndarray, v: np.ndarray, confidence: np.ndarray, *,
             mask: np.ndarray | None = None, reach: float | None = None
             ) -> tuple[dict, list[str]]:
@@ -196,9 +261,13 @@ def quality(u: np.ndarray, v: np.ndarray, confidence: np.ndarray, *,
     quality : dict
         ``mean_confidence``, ``low_confidence_fraction`` (c < 0.5),
         ``max_displacement`` (px), ``max_displacement_fraction`` (of the
-        shorter image side), ``reach`` (px or None), ``plausible`` (bool).
+        shorter image side), ``reach`` (px or None), ``plausible`` (bool:
+        the estimate as a whole), ``unreliable_regions`` (the
+        :data:`REGION_LIST` largest of :func:`unreliable_regions`) and
+        ``unreliable_fraction`` (their total area over the image's).
     warnings : list of str
-        One sentence per failed check (empty when plausible).
+        One sentence per failed check (empty when plausible and without
+        unreliable regions).
     """
     sel = np.ones(np.shape(u), bool) if mask is None else np.asarray(mask, bool)
     if not sel.any():
@@ -229,4 +298,18 @@ def quality(u: np.ndarray, v: np.ndarray, confidence: np.ndarray, *,
         warns.append(f"implausible estimate: displacements up to {dmax:.1f} px on a {side} px "
                      "image")
     q["plausible"] = not warns
+    regions = unreliable_regions(confidence, u, v, mask=mask)
+    q["unreliable_regions"] = regions[:REGION_LIST]
+    q["unreliable_fraction"] = float(sum(r["area"] for r in regions) / np.size(u))
+    if regions and q["plausible"]:
+        big, share = regions[0], 100 * q["unreliable_fraction"]
+        warns.append(
+            f"unreliable estimate in {len(regions)} region(s), {share:.1f} % "
+            f"of the image (largest {big['area']} px around x = {big['center'][0]:.0f}, "
+            f"y = {big['center'][1]:.0f}): the warped frames do not match there "
+            f"(confidence < {REGION_CONFIDENCE:g}).  Causes seen: a displacement gradient "
+            "beyond ≈ 1 px/px (a vortex core turning ≳ 1 rad between the frames: shorten the "
+            "pulse separation), no particles, bodies or reflections (pass mask=), "
+            "out-of-plane loss; see flow.fields['confidence'] and "
+            "flow.info['quality']['unreliable_regions']")
     return q, warns
