@@ -229,6 +229,13 @@ def cmd_estimate(args) -> int:
     print(f"{args.method}: {flow.shape[1]}x{flow.shape[0]} px in {dt:.2f} s, "
           f"mean |u| = {flow.magnitude.mean():.4f} px/frame, "
           f"converged = {flow.info.get('converged', True)}")
+    q = flow.info.get("quality")
+    if q:  # where the field can be trusted, in one line (the details: flow.info["quality"])
+        regions = q.get("unreliable_regions", [])
+        print(f"confidence: mean {q['mean_confidence']:.2f}, "
+              f"{100 * q['low_confidence_fraction']:.0f} % of the pixels below 0.5, "
+              f"{len(regions)} unreliable region(s)"
+              + (f" ({100 * q['unreliable_fraction']:.1f} % of the image)" if regions else ""))
     for p in written:
         print(f"wrote {p}")
     return 0

@@ -20,7 +20,9 @@ def test_synth_then_estimate_writes_readable_results(tmp_path, capsys):
     inner = (slice(8, -8), slice(8, -8))
     assert np.abs(flow.u[inner] - truth["u"][inner]).mean() < 0.05
     assert np.abs(flow.v[inner] - truth["v"][inner]).mean() < 0.05
-    assert "horn-schunck" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "horn-schunck" in text and "confidence: mean" in text
+    assert "0 unreliable region(s)" in text
 
 
 def test_cross_correlation_options(tmp_path):
