@@ -62,6 +62,7 @@ from scipy import ndimage
 
 import femflow as ff
 from femflow import flows
+from femflow.estimators.coarse_to_fine import midpoint_from_frame1 as frame1_to_midpoint
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import robustness as rb  # noqa: E402
@@ -77,23 +78,6 @@ ROBUST_VALUES = (1.0, 0.5)
 BROKEN_RATIO = 3.0
 #: σ (px) of the smoothed-error oracles
 ORACLE_SIGMAS = (1.0, 2.0, 4.0, 8.0)
-
-
-def frame1_to_midpoint(u: np.ndarray, v: np.ndarray, *, iterations: int = 60):
-    """The midpoint field of a frame-1 displacement field on the pixel grid.
-
-    A particle at ``x`` in frame 1 is at ``x + d(x)/2`` half-way; the midpoint
-    field solves ``d_m(m) = d(m − d_m(m)/2)`` (fixed point, bilinear sampling).
-    The iteration contracts by ≈ |∇d|/2, so it converges where |∇d| < 2.
-    """
-    h, w = u.shape
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    um, vm = u.copy(), v.copy()
-    for _ in range(iterations):
-        c = np.array([yy - 0.5 * vm, xx - 0.5 * um])
-        um = ndimage.map_coordinates(u, c, order=1, mode="nearest")
-        vm = ndimage.map_coordinates(v, c, order=1, mode="nearest")
-    return um, vm
 
 
 def gradient_stats(u: np.ndarray, v: np.ndarray, sel: np.ndarray) -> tuple[float, float]:
@@ -274,7 +258,8 @@ def region_pairs(*, size: int = 256, data: bool = True) -> dict:
 
 
 def local_failures(pairs: dict | None = None) -> dict:
-    """Flagged regions of the default estimate per pair, and the error inside / outside."""
+    """Flagged regions of the plain estimate (``repair=False``) per pair, the error inside
+    and outside them, and the same for the default (which repairs them)."""
     from femflow.estimators import quality as Q
 
     pairs = region_pairs() if pairs is None else pairs
@@ -282,36 +267,59 @@ def local_failures(pairs: dict | None = None) -> dict:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         for name, (im1, im2, ut, vt) in pairs.items():
+            t = time.perf_counter()
+            f0 = ff.estimate(im1, im2, repair=False)
+            t0 = time.perf_counter() - t
+            t = time.perf_counter()
             f = ff.estimate(im1, im2)
-            q = f.info["quality"]
-            bad = Q.unreliable_mask(f.fields["confidence"], f.u, f.v)
+            t1 = time.perf_counter() - t
+            q = f0.info["quality"]
+            bad = Q.unreliable_mask(f0.fields["confidence"], f0.u, f0.v)
             if ut is None:  # no truth: femflow's correlation is the reference
                 ref = ff.estimate(im1, im2, method="cross-correlation")
-                err, stat = np.hypot(f.u - ref.u, f.v - ref.v), np.median
+                ut, vt, stat, truth = ref.u, ref.v, np.median, False
             else:
-                err, stat = np.hypot(f.u - ut, f.v - vt), np.mean
+                stat, truth = np.mean, True
             row = {"mean_confidence": q["mean_confidence"],
                    "regions": len(q["unreliable_regions"]),
-                   "fraction": q["unreliable_fraction"], "truth": ut is not None,
-                   "inside": float(stat(err[bad])) if bad.any() else None,
-                   "outside": float(stat(err[~bad]))}
+                   "fraction": q["unreliable_fraction"], "truth": truth,
+                   "seconds": (t0, t1), "repair": f.info.get("repair"),
+                   "regions_after": len(f.info["quality"]["unreliable_regions"])}
+            for lab, g in (("plain", f0), ("default", f)):
+                err = np.hypot(g.u - ut, g.v - vt)
+                row[lab] = {"inside": float(stat(err[bad])) if bad.any() else None,
+                            "outside": float(stat(err[~bad])), "all": float(stat(err))}
             out[name] = row
             print(name, row, flush=True)
     return out
 
 
 def regions_markdown(rows: dict) -> str:
-    out = ["Default estimate; flagged = connected regions of confidence < 0.05 and ≥ 256 px off "
-           "the image border (`info[\"quality\"][\"unreliable_regions\"]`, with a "
-           "`RuntimeWarning`).  Error: mean endpoint error against the truth; on the real "
-           "recordings (*) the median difference to femflow's cross-correlation.", "",
-           "| pair | mean confidence | flagged regions | flagged area | error inside (px) | "
-           "error outside (px) |", "|---|---|---|---|---|---|"]
+    out = ["Flagged = connected regions of confidence < 0.05 and ≥ 256 px off the image border "
+           "in the plain coarse-to-fine estimate (`repair=False`; `info[\"quality\"]"
+           "[\"unreliable_regions\"]`, with a `RuntimeWarning`).  The default re-starts them "
+           "from the second-order or div-curl estimate where that is more confident "
+           "(`info[\"repair\"]`).  Error: mean endpoint error against the truth over the "
+           "flagged regions / the rest / the whole image; on the real recordings (*) the "
+           "median difference to femflow's cross-correlation.  Times: plain / default (s).", "",
+           "| pair | mean confidence | flagged regions | flagged area | plain: inside / outside "
+           "/ all (px) | default: inside / outside / all (px) | taken from | regions left | "
+           "time (s) |", "|---|---|---|---|---|---|---|---|---|"]
+
+    def fmt(d, star):
+        inside = "—" if d["inside"] is None else f"{d['inside']:.3f}"
+        return f"{inside} / {d['outside']:.3f} / {d['all']:.3f}{star}"
+
     for name, r in rows.items():
         star = "" if r["truth"] else " *"
-        inside = "—" if r["inside"] is None else f"{r['inside']:.3f}{star}"
+        rep = r["repair"] or {}
+        chosen = [c for c in rep.get("chosen", []) if c]
+        taken = "—" if not chosen else ", ".join(sorted(set(chosen))) + (
+            "" if rep.get("kept") else " (re-run not kept)")
         out.append(f"| {name} | {r['mean_confidence']:.2f} | {r['regions']} | "
-                   f"{100 * r['fraction']:.1f} % | {inside} | {r['outside']:.3f}{star} |")
+                   f"{100 * r['fraction']:.1f} % | {fmt(r['plain'], star)} | "
+                   f"{fmt(r['default'], star)} | {taken} | {r['regions_after']} | "
+                   f"{r['seconds'][0]:.0f} / {r['seconds'][1]:.0f} |")
     return "\n".join(out) + "\n"
 
 

@@ -134,32 +134,6 @@ def test_unreliable_regions_need_size_and_stay_off_the_border_and_the_bodies():
     assert q["plausible"] and len(w) == 1 and "1 region(s)" in w[0] and "x = 60" in w[0]
 
 
-def test_a_vortex_core_lost_to_large_motion_is_flagged(tmp_path):
-    # vortex drift 20 px (seed 3002, docs/robustness.md "What limits the targets"): the core
-    # turns by ≈ 1 rad between the frames and the estimate locks there (> 2 px error)
-    import sys
-    from pathlib import Path
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
-    import robustness as rb
-
-    p = rb.vortex_pair(256, 20.0, 3002)
-    with pytest.warns(RuntimeWarning, match="unreliable estimate"):
-        f = ff.estimate(p.im1, p.im2)
-    q = f.info["quality"]
-    assert q["plausible"] and q["unreliable_regions"], q
-    e = np.hypot(f.u - p.u, f.v - p.v)
-    lab = Q.unreliable_mask(f.fields["confidence"], f.u, f.v)
-    assert e[lab].mean() > 10 * e[~lab].mean(), (e[lab].mean(), e[~lab].mean())
-    assert e[lab].mean() > 2.0
-    # the regions travel with the result's metadata
-    back = ff.io.load_flow(f.save(tmp_path / "r.nc"))
-    (r, *_) = back.info["quality"]["unreliable_regions"]
-    assert r["area"] == q["unreliable_regions"][0]["area"]
-    fig = ff.plot.confidence_figure(f, tmp_path / "c.png")  # outlined in the figure
-    assert "unreliable regions outlined" in fig.axes[0].get_title()
-    assert (tmp_path / "c.png").stat().st_size > 0
-
-
 def test_confidence_ranks_turbulence_errors():
     # an ordinary 256² turbulence pair (seed 41, not used to build the map): errors are
     # spread (smoothed small eddies); the residual and structure factors lift the ranking
@@ -270,3 +244,104 @@ def test_dim_recording_with_a_hot_spot_keeps_its_accuracy(good):
     assert c["scale"] < MIN_CONTRAST and c["factor"] == pytest.approx(MIN_CONTRAST / c["scale"])
     m = _interior(a.shape)
     assert _epe(dim, p, m) < 1.5 * _epe(f, p, m), (_epe(dim, p, m), _epe(f, p, m))
+
+
+def test_a_vortex_core_lost_to_large_motion_is_flagged_and_repaired(tmp_path):
+    # vortex drift 20 px (seed 3002, docs/robustness.md "What limits the targets"): the core
+    # turns by ≈ 1 rad between the frames and the plain estimate locks there (> 2 px error)
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
+    import robustness as rb
+
+    p = rb.vortex_pair(256, 20.0, 3002)
+    sel = _interior(p.u.shape, 28)
+    with pytest.warns(RuntimeWarning, match="unreliable estimate"):
+        f = ff.estimate(p.im1, p.im2, repair=False)
+    q = f.info["quality"]
+    assert q["plausible"] and q["unreliable_regions"], q
+    assert "repair" not in f.info
+    e = np.hypot(f.u - p.u, f.v - p.v)
+    lab = Q.unreliable_mask(f.fields["confidence"], f.u, f.v)
+    assert e[lab].mean() > 10 * e[~lab].mean(), (e[lab].mean(), e[~lab].mean())
+    assert e[lab].mean() > 2.0
+    # the regions travel with the result's metadata
+    back = ff.io.load_flow(f.save(tmp_path / "r.nc"))
+    (r, *_) = back.info["quality"]["unreliable_regions"]
+    assert r["area"] == q["unreliable_regions"][0]["area"]
+    fig = ff.plot.confidence_figure(f, tmp_path / "c.png")  # outlined in the figure
+    assert "unreliable regions outlined" in fig.axes[0].get_title()
+    assert (tmp_path / "c.png").stat().st_size > 0
+    # the default re-starts the core from a more confident hypothesis: no region is left
+    # and the error there falls to the energy's floor (0.142 px from the truth)
+    g = ff.estimate(p.im1, p.im2)
+    rec = g.info["repair"]
+    assert rec["regions"] == 1 and rec["chosen"] == ["second-order"] and rec["kept"], rec
+    assert rec["confidence_after"] > 5 * rec["confidence_before"], rec
+    assert g.info["quality"]["unreliable_regions"] == []
+    eg = np.hypot(g.u - p.u, g.v - p.v)
+    assert eg[lab].mean() < 0.1 * e[lab].mean(), (eg[lab].mean(), e[lab].mean())
+    assert eg[sel].mean() < 0.16 < e[sel].mean(), (eg[sel].mean(), e[sel].mean())
+    # and is no worse elsewhere
+    assert eg[~lab & sel].mean() < 1.1 * e[~lab & sel].mean()
+    assert g.info["levels"] == f.info["levels"] and g.info["options"]["repair"]
+
+
+def test_repair_regions_takes_the_more_confident_hypothesis_only():
+    from femflow.estimators.coarse_to_fine import CoarseToFineResult, repair_regions
+
+    shape = (96, 96)
+    conf = np.full(shape, 0.8)
+    conf[30:60, 30:60] = 0.01  # one failed region of 900 px
+    u = np.zeros(shape)
+
+    def result(c, value=0.0):
+        return CoarseToFineResult(u=u + value, v=u.copy(), state={}, confidence=c,
+                                  info={"levels": 3, "steps": [{"iterations": 1}]})
+
+    calls = []
+
+    def rerun(initial, levels):
+        calls.append((initial, levels))
+        return result(np.full(shape, 0.7), value=initial["u"].mean())
+
+    res = result(conf)
+    def hyp(value, c):
+        def make(box):
+            boxes.append(box)
+            return ff.Flow(u=(u + value)[box], v=u[box], fields={"confidence": c[box]})
+        return make
+
+    boxes = []
+    weak = {"weak": hyp(5.0, conf * 0.5)}
+    out = repair_regions(res, weak, rerun)
+    assert out is res and not calls  # no better hypothesis: nothing re-run
+    assert out.info["repair"]["chosen"] == [None] and not out.info["repair"]["kept"]
+    # the hypotheses see the region's box padded by 64 px (here: clipped to the image)
+    assert boxes == [(slice(0, 96), slice(0, 96))]
+    out = repair_regions(result(conf), dict(weak, strong=hyp(5.0, np.full(shape, 0.6))),
+                         rerun)
+    (init, levels), = calls
+    assert levels == 2 and out.info["repair"]["chosen"] == ["strong"]
+    assert out.info["repair"]["kept"] and out.info["levels"] == 3
+    assert len(out.info["steps"]) == 2  # both runs' steps
+    # the hypothesis replaced the region (midpoint of a uniform 5 px field: 5 px) and is
+    # blended out over REPAIR_BLEND px; far from the region the field is the estimate's
+    assert init["u"][45, 45] == pytest.approx(5.0)
+    assert init["u"][5, 5] == pytest.approx(0.0)
+    assert 0 < init["u"][45, 64] < 5.0
+    # a pair without regions is returned as it is, hypotheses not computed
+    never = {"x": lambda box: pytest.fail("computed without a region")}
+    clean = result(np.full(shape, 0.8))
+    assert repair_regions(clean, never, rerun) is clean and "repair" not in clean.info
+
+
+def test_repair_box_pads_the_regions_and_falls_back_to_the_image():
+    from femflow.estimators.coarse_to_fine import _repair_box
+
+    bad = np.zeros((400, 600), bool)
+    bad[150:170, 300:330] = True
+    assert _repair_box(bad, 3.0) == (slice(86, 234), slice(236, 394))
+    assert _repair_box(bad, 20.0) == (slice(70, 250), slice(220, 410))  # 4 × 20 px
+    bad[10, 10] = bad[390, 590] = True  # regions far apart: the box is most of the image
+    assert _repair_box(bad, 3.0) == (slice(0, 400), slice(0, 600))

@@ -47,11 +47,12 @@ from ..fem import solvers
 from ..flow import Flow
 from ..imaging import filters, pyramid
 from ..imaging.warp import SplineWarper, warp
-from .quality import confidence_map, quality
+from .quality import confidence_map, quality, unreliable_mask
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Linearisation", "CoarseToFineResult", "coarse_to_fine", "backwarp_midpoint",
+           "midpoint_from_frame1", "repair_regions",
            "prolong_state", "summarise_steps"]
 
 #: default upper bound on the displacement (px) used for the automatic pyramid depth
@@ -831,3 +832,150 @@ def _fixed_point_backwarp(u_mid, v_mid, *, where=None, iterations: int = 30):
         if change < 1e-10:
             break
     return u, v
+
+
+def midpoint_from_frame1(u: np.ndarray, v: np.ndarray, *, iterations: int = 60
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """The midpoint field of a frame-1 displacement field (the inverse of the back-warp).
+
+    A particle at ``x`` in frame 1 is at ``x + d(x)/2`` half-way; the midpoint
+    field solves ``d_m(m) = d(m − d_m(m)/2)`` (fixed point, bilinear sampling).
+    The iteration contracts by ≈ |∇d|/2, so it converges where |∇d| < 2.
+    """
+    h, w = u.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    um, vm = np.array(u, np.float64), np.array(v, np.float64)
+    for _ in range(iterations):
+        c = np.array([yy - 0.5 * vm, xx - 0.5 * um])
+        um = ndimage.map_coordinates(u, c, order=1, mode="nearest")
+        vm = ndimage.map_coordinates(v, c, order=1, mode="nearest")
+    return um, vm
+
+
+#: px over which a repaired region's hypothesis is blended into the field around it
+REPAIR_BLEND = 8.0
+#: a hypothesis replaces a region only if its mean confidence there is higher by this
+REPAIR_MARGIN = 0.02
+#: finest pyramid levels re-run from the repaired field
+REPAIR_LEVELS = 2
+#: the hypotheses are estimated on the regions' bounding box padded by this many px, at
+#: least REPAIR_PAD_DISPLACEMENT × the largest displacement (the crop must hold the particles
+#: that cross the regions and context for the coarse levels); a box above half the image is
+#: the whole image
+REPAIR_PAD = 64
+REPAIR_PAD_DISPLACEMENT = 4.0
+
+
+def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *,
+                   mask: np.ndarray | None = None) -> CoarseToFineResult:
+    """Re-start the regions where an estimate failed from a better hypothesis.
+
+    A coarse-to-fine estimate can lock into a wrong minimum in one region
+    (a vortex core that turns by ≈ 1 rad between the frames: > 2 px off
+    there, right elsewhere), which :func:`~femflow.estimators.quality.unreliable_mask`
+    finds.  For each such region the hypothesis (another method's estimate of
+    the same pair) with the highest mean confidence there replaces the field,
+    if that is higher than the estimate's own by :data:`REPAIR_MARGIN`,
+    blended over :data:`REPAIR_BLEND` px.  The finest :data:`REPAIR_LEVELS`
+    levels are then re-run from that field, and the re-run is kept if the
+    mean confidence over the regions rose.  A pair without unreliable regions
+    is returned unchanged (no cost).
+
+    Parameters
+    ----------
+    res : CoarseToFineResult
+        The estimate, with its confidence.
+    hypotheses : dict
+        name -> callable ``(box) -> Flow``: the candidate estimate of the crop
+        ``box`` (a pair of slices: the regions' bounding box padded by
+        :data:`REPAIR_PAD` px or 4× the largest displacement, or the whole
+        image when that box is more than half of it), computed only when a
+        region needs it.
+    rerun : callable
+        ``rerun(initial, levels) -> CoarseToFineResult``: the same method,
+        started from the midpoint state ``initial`` on ``levels`` levels.
+    mask : (H, W) bool, optional
+        Fluid mask (regions are looked for in the fluid).
+
+    Returns
+    -------
+    CoarseToFineResult
+        The repaired estimate (or ``res``); ``info["repair"]`` records the
+        regions, each hypothesis' confidence there, the choices and whether
+        the re-run was kept.
+    """
+    if res.confidence is None:
+        return res
+    bad = unreliable_mask(res.confidence, res.u, res.v, mask=mask)
+    if not bad.any():
+        return res
+    lab, n = ndimage.label(bad)
+    idx = np.arange(1, n + 1)
+    own = ndimage.mean(res.confidence, lab, idx)
+    record = {"regions": int(n), "confidence": [float(c) for c in own], "hypotheses": {},
+              "chosen": [None] * n, "kept": False}
+    box = _repair_box(bad, float(np.nanmax(np.hypot(res.u, res.v))))
+    record["box"] = [[box[0].start, box[0].stop], [box[1].start, box[1].stop]]
+    flows = {}
+    for name, make in hypotheses.items():
+        with warnings.catch_warnings():  # the candidates' own quality warnings
+            warnings.simplefilter("ignore", RuntimeWarning)
+            f = make(box)
+        if "confidence" not in f.fields:
+            continue
+        # embedded in the image: the regions lie inside the box with their blend ramps
+        g = {k: np.full(res.u.shape, np.nan) for k in ("u", "v", "confidence")}
+        for k, a in (("u", f.u), ("v", f.v), ("confidence", f.fields["confidence"])):
+            g[k][box] = a
+        flows[name] = g
+        record["hypotheses"][name] = [float(c) for c in
+                                      ndimage.mean(g["confidence"], lab, idx)]
+    u0, v0 = np.array(res.u), np.array(res.v)
+    weight_total = np.zeros(res.u.shape)
+    for k in range(n):
+        best, conf = None, own[k] + REPAIR_MARGIN
+        for name, c in record["hypotheses"].items():
+            if c[k] > conf:
+                best, conf = name, c[k]
+        if best is None:
+            continue
+        record["chosen"][k] = best
+        d = ndimage.distance_transform_edt(lab != k + 1)
+        wgt = np.clip(1.0 - d / REPAIR_BLEND, 0.0, 1.0)
+        wgt = np.minimum(wgt, 1.0 - weight_total)  # regions closer than the ramp: no overlap
+        sel = wgt > 0
+        u0[sel] += wgt[sel] * (flows[best]["u"][sel] - res.u[sel])
+        v0[sel] += wgt[sel] * (flows[best]["v"][sel] - res.v[sel])
+        weight_total += wgt
+    if not any(record["chosen"]):
+        res.info["repair"] = record
+        return res
+    um, vm = midpoint_from_frame1(u0, v0)
+    levels = min(REPAIR_LEVELS, int(res.info["levels"]))
+    new = rerun({"u": um, "v": vm}, levels)
+    after = float(new.confidence[bad].mean()) if new.confidence is not None else -1.0
+    before = float(res.confidence[bad].mean())
+    record.update(confidence_before=before, confidence_after=after, kept=after > before,
+                  levels=levels)
+    if not after > before:
+        res.info["repair"] = record
+        return res
+    # the re-run's result with the whole run's record: the full pyramid's depth and
+    # measured displacement, the steps of both runs
+    new.info = dict(new.info, levels=res.info["levels"],
+                    measured_displacement=res.info.get("measured_displacement"),
+                    **summarise_steps(res.info["steps"] + new.info["steps"]), repair=record)
+    return new
+
+
+def _repair_box(bad: np.ndarray, dmax: float) -> tuple[slice, slice]:
+    """Bounding box of ``bad`` padded by max(REPAIR_PAD, 4 dmax); the image if that is most."""
+    h, w = bad.shape
+    rows, cols = np.nonzero(bad.any(axis=1))[0], np.nonzero(bad.any(axis=0))[0]
+    pad = int(np.ceil(max(REPAIR_PAD,
+                          REPAIR_PAD_DISPLACEMENT * dmax if np.isfinite(dmax) else 0.0)))
+    box = (slice(max(0, rows[0] - pad), min(h, rows[-1] + 1 + pad)),
+           slice(max(0, cols[0] - pad), min(w, cols[-1] + 1 + pad)))
+    if (box[0].stop - box[0].start) * (box[1].stop - box[1].start) > 0.5 * h * w:
+        return slice(0, h), slice(0, w)
+    return box

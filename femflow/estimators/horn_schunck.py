@@ -57,6 +57,7 @@ from .coarse_to_fine import (
     Linearisation,
     coarse_to_fine,
     prolong_state,
+    repair_regions,
     summarise_steps,
 )
 
@@ -506,6 +507,7 @@ def estimate(
     coarse_robust: float | None = DEFAULT_COARSE_ROBUST,
     coarse_smoothness: float | str | None = "auto",
     coarse_brightness: float | None = DEFAULT_COARSE_BRIGHTNESS,
+    repair: bool = True,
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -613,6 +615,16 @@ def estimate(
         ``None`` = no b on any level (the thesis).  Both measured in
         docs/robustness.md ("Coarse levels: less smoothing and a brightness
         field").
+    repair : bool
+        Where the estimate fails locally (an unreliable region of
+        :func:`~femflow.estimators.quality.unreliable_mask`: a vortex core
+        that turns by ≈ 1 rad between the frames locks to a wrong minimum),
+        take the second-order or div-curl estimate of the same pair there if
+        its confidence is higher, and re-run the finest two levels from it
+        (:func:`~femflow.estimators.coarse_to_fine.repair_regions`;
+        ``flow.info["repair"]``).  Costs nothing on a pair without such
+        regions; measured in docs/robustness.md ("Local failures").
+        ``False``: the plain coarse-to-fine estimate.
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -654,6 +666,14 @@ def estimate(
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
                               progress=progress)
+    if repair:  # one pass: a second one was measured and never kept (docs/robustness.md)
+        res = repair_regions(
+            res, _repair_hypotheses(im1, im2, mask=mask, levels=levels,
+                                    max_displacement=max_displacement),
+            lambda init, lv: solve_with_boundary(run, solver, boundary, mask, levels=lv,
+                                                 max_displacement=None, initial=init,
+                                                 progress=None),
+            mask=mask)
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
@@ -663,7 +683,7 @@ def estimate(
                    maxiter=maxiter, normalise=normalise, integration=integration,
                    boundary=boundary, noise_weight=bool(noise_weight),
                    coarse_robust=coarse_robust, coarse_smoothness=coarse_smoothness,
-                   coarse_brightness=coarse_brightness)
+                   coarse_brightness=coarse_brightness, repair=bool(repair))
     if auto:
         rec = next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
                    None)
@@ -672,3 +692,26 @@ def estimate(
     else:
         res.info["smoothness"] = float(smoothness)
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
+
+
+def _repair_hypotheses(im1, im2, *, mask=None, levels=None, max_displacement=None) -> dict:
+    """The candidate estimates :func:`repair_regions` may take a failed region from.
+
+    Second order and div-curl extend a field affinely where the data are
+    ambiguous (their regularisers do not penalise a rotation), which is what
+    a rapidly turning vortex core needs; measured in docs/robustness.md
+    ("Local failures").  Each is computed on the crop ``box`` it is asked for,
+    with the pyramid depth the crop allows.
+    """
+    from .div_curl import estimate_div_curl, estimate_second_order
+
+    def run(fn, box):
+        a, b = im1[box], im2[box]
+        lv = levels
+        if lv is not None:  # as deep as asked, as far as the crop allows (coarsest ≥ 4 px)
+            lv = max(1, min(int(lv), int(np.log2(min(a.shape) / 4.0)) + 1))
+        return fn(a, b, mask=None if mask is None else np.asarray(mask)[box], levels=lv,
+                  max_displacement=max_displacement)
+
+    return {"second-order": partial(run, estimate_second_order),
+            "div-curl": partial(run, estimate_div_curl)}
