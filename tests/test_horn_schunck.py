@@ -186,7 +186,8 @@ def test_auto_warps_settle_the_linearisation():
     m = _interior(p.u.shape, 8)
     # the thesis' coarse levels (the robust coarse levels and the coarse levels' smaller λ,
     # tested below, also fix this pair with one warp: 0.101 -> 0.088 px)
-    kw = dict(scale_space=0, max_displacement=14, **THESIS_COARSE_LEVELS)
+    # (repair=False: the region the one-warp estimate loses in the core would be repaired)
+    kw = dict(scale_space=0, max_displacement=14, repair=False, **THESIS_COARSE_LEVELS)
     f1 = ff.estimate(p.im1, p.im2, warps=1, **kw)
     fa = ff.estimate(p.im1, p.im2, warps="auto", **kw)
     e1 = np.hypot(f1.u - p.u, f1.v - p.v)[m].mean()
@@ -207,7 +208,8 @@ def test_quenot_variant_r_needs_auto_warps():
     except datasets.DataUnavailable as exc:
         pytest.skip(str(exc))
     # variant R: no scale space, the thesis' quadratic regulariser on every level
-    kw = dict(scale_space=0, max_displacement=14, backwarp=False, mask=None,
+    # (repair=False: this tests the warps; the repair alone takes e1 below 1 px)
+    kw = dict(scale_space=0, max_displacement=14, backwarp=False, mask=None, repair=False,
               **THESIS_COARSE_LEVELS)
     f1 = ff.estimate(pair.im1, pair.im2, normalise=None, warps=1, **kw)  # thesis' gray values
     fa = ff.estimate(pair.im1, pair.im2, warps="auto", normalise=None, **kw)
@@ -364,8 +366,10 @@ def test_robust_coarse_levels_catch_a_strong_vortex():
     level: identical results)."""
     p = _strong_vortex()
     m = _interior(p.u.shape, 16)
-    er, fr = _mean_epe(p, m)
-    eq, fq = _mean_epe(p, m, coarse_robust=None)
+    # repair=False: the coarse levels' own effect (the repair of the core takes both to
+    # 0.33 px; test_quality)
+    er, fr = _mean_epe(p, m, repair=False)
+    eq, fq = _mean_epe(p, m, coarse_robust=None, repair=False)
     assert er < 0.8 * eq, (er, eq)  # measured 0.70 against 0.98 px
     assert fr.info["options"]["coarse_robust"] == 2.0
     assert fq.info["options"]["coarse_robust"] is None
@@ -398,8 +402,8 @@ def test_coarse_levels_smooth_less_and_carry_a_brightness_field():
     (measured 0.56 px against 0.0145 px with b); one level: identical results."""
     p = _strong_vortex()
     m = _interior(p.u.shape, 16)
-    ef, f = _mean_epe(p, m)
-    eg, _ = _mean_epe(p, m, coarse_smoothness=None, coarse_brightness=None)
+    ef, f = _mean_epe(p, m, repair=False)  # the coarse levels' own effect, as above
+    eg, _ = _mean_epe(p, m, coarse_smoothness=None, coarse_brightness=None, repair=False)
     assert ef < 0.8 * eg, (ef, eg)
     assert f.info["options"]["coarse_smoothness"] == 0.4  # "auto" on normalised frames
     raw = ff.estimate(p.im1, p.im2, normalise=None, levels=1)
@@ -408,9 +412,12 @@ def test_coarse_levels_smooth_less_and_carry_a_brightness_field():
     assert "brightness" not in f.fields  # b lives on the coarse levels only
     q = _patch_pair(0.6)
     mq = _interior(q.u.shape, 8)
-    ea, _ = _mean_epe(q, mq)
-    eb, _ = _mean_epe(q, mq, coarse_brightness=None)
+    ea, _ = _mean_epe(q, mq, repair=False)
+    eb, _ = _mean_epe(q, mq, coarse_brightness=None, repair=False)
     assert ea < 0.02 and eb > 5 * ea, (ea, eb)
+    # the patch matched as motion is an unreliable region, and the repair mends it too
+    ec, fc = _mean_epe(q, mq, coarse_brightness=None)
+    assert ec < 2 * ea and fc.info["repair"]["kept"], (ec, ea)
     small = synthetic.make_pair((48, 48), flows.Uniform(0.6, -0.3), ppp=0.06, seed=5)
     x = ff.estimate(small.im1, small.im2, levels=1, scale_space=2)
     y = ff.estimate(small.im1, small.im2, levels=1, scale_space=2, coarse_smoothness=None,

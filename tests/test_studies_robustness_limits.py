@@ -71,10 +71,15 @@ def test_local_failures_small():
     a[hole] = b[hole] = 0.0
     res = rl.local_failures({"clean": (p.im1, p.im2, p.u, p.v), "hole": (a, b, p.u, p.v),
                              "no truth": (a, b, None, None)})
-    assert res["clean"]["regions"] == 0 and res["clean"]["inside"] is None, res
-    assert res["hole"]["regions"] == 1 and res["hole"]["truth"], res
-    assert res["hole"]["inside"] > 5 * res["hole"]["outside"], res
-    assert 0.5 * hole.mean() < res["hole"]["fraction"] < 1.5 * hole.mean(), res
+    assert res["clean"]["regions"] == 0 and res["clean"]["plain"]["inside"] is None, res
+    assert res["clean"]["repair"] is None and res["clean"]["default"] == res["clean"]["plain"]
+    hole_row = res["hole"]
+    assert hole_row["regions"] == 1 and hole_row["truth"], res
+    assert hole_row["plain"]["inside"] > 5 * hole_row["plain"]["outside"], res
+    assert 0.5 * hole.mean() < hole_row["fraction"] < 1.5 * hole.mean(), res
+    # nothing can be more confident in a hole without particles: the default leaves it
+    assert hole_row["repair"]["chosen"] == [None] and hole_row["regions_after"] == 1
+    assert hole_row["default"] == hole_row["plain"]
     assert not res["no truth"]["truth"] and res["no truth"]["regions"] == 1
     text = rl.regions_markdown(res)
     assert "| hole |" in text and " * |" in text

@@ -867,7 +867,8 @@ REPAIR_PAD_DISPLACEMENT = 4.0
 
 
 def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *,
-                   mask: np.ndarray | None = None) -> CoarseToFineResult:
+                   mask: np.ndarray | None = None, midpoint: bool = False
+                   ) -> CoarseToFineResult:
     """Re-start the regions where an estimate failed from a better hypothesis.
 
     A coarse-to-fine estimate can lock into a wrong minimum in one region
@@ -896,6 +897,9 @@ def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *
         started from the midpoint state ``initial`` on ``levels`` levels.
     mask : (H, W) bool, optional
         Fluid mask (regions are looked for in the fluid).
+    midpoint : bool
+        ``res`` and the hypotheses are midpoint fields (``backwarp=False``),
+        not frame-1 fields.
 
     Returns
     -------
@@ -950,7 +954,7 @@ def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *
     if not any(record["chosen"]):
         res.info["repair"] = record
         return res
-    um, vm = midpoint_from_frame1(u0, v0)
+    um, vm = (u0, v0) if midpoint else midpoint_from_frame1(u0, v0)
     levels = min(REPAIR_LEVELS, int(res.info["levels"]))
     new = rerun({"u": um, "v": vm}, levels)
     after = float(new.confidence[bad].mean()) if new.confidence is not None else -1.0

@@ -669,11 +669,11 @@ def estimate(
     if repair:  # one pass: a second one was measured and never kept (docs/robustness.md)
         res = repair_regions(
             res, _repair_hypotheses(im1, im2, mask=mask, levels=levels,
-                                    max_displacement=max_displacement),
+                                    max_displacement=max_displacement, backwarp=backwarp),
             lambda init, lv: solve_with_boundary(run, solver, boundary, mask, levels=lv,
                                                  max_displacement=None, initial=init,
                                                  progress=None),
-            mask=mask)
+            mask=mask, midpoint=not backwarp)
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
@@ -694,7 +694,8 @@ def estimate(
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
 
 
-def _repair_hypotheses(im1, im2, *, mask=None, levels=None, max_displacement=None) -> dict:
+def _repair_hypotheses(im1, im2, *, mask=None, levels=None, max_displacement=None,
+                       backwarp=True) -> dict:
     """The candidate estimates :func:`repair_regions` may take a failed region from.
 
     Second order and div-curl extend a field affinely where the data are
@@ -711,7 +712,7 @@ def _repair_hypotheses(im1, im2, *, mask=None, levels=None, max_displacement=Non
         if lv is not None:  # as deep as asked, as far as the crop allows (coarsest ≥ 4 px)
             lv = max(1, min(int(lv), int(np.log2(min(a.shape) / 4.0)) + 1))
         return fn(a, b, mask=None if mask is None else np.asarray(mask)[box], levels=lv,
-                  max_displacement=max_displacement)
+                  max_displacement=max_displacement, backwarp=backwarp)
 
     return {"second-order": partial(run, estimate_second_order),
             "div-curl": partial(run, estimate_div_curl)}
