@@ -126,7 +126,8 @@ def energy_floors(pairs: dict | None = None, *, start_levels=(1, 2, 3),
                    "gradient": gradient_stats(ut, vt, sel)}
             um, vm = frame1_to_midpoint(ut, vt)
             for n in start_levels:
-                g = ff.estimate(im1, im2, initial={"u": um, "v": vm}, levels=n)
+                # the energy's own floor: no repair (it would start from other methods)
+                g = ff.estimate(im1, im2, initial={"u": um, "v": vm}, levels=n, repair=False)
                 row[f"from truth, {n} level{'s' if n > 1 else ''}"] = _epe(g, ut, vt, sel)
             for eps in robust:
                 g = ff.estimate(im1, im2, coarse_robust=eps)

@@ -303,7 +303,7 @@ def test_repair_regions_takes_the_more_confident_hypothesis_only():
 
     def rerun(initial, levels):
         calls.append((initial, levels))
-        return result(np.full(shape, 0.7), value=initial["u"].mean())
+        return result(np.full(shape, 0.8), value=initial["u"].mean())
 
     res = result(conf)
     def hyp(value, c):
@@ -330,6 +330,14 @@ def test_repair_regions_takes_the_more_confident_hypothesis_only():
     assert init["u"][45, 45] == pytest.approx(5.0)
     assert init["u"][5, 5] == pytest.approx(0.0)
     assert 0 < init["u"][45, 64] < 5.0
+    # a re-run that gains in the region but loses over the image is not kept
+    def worse(initial, levels):
+        return result(np.full(shape, 0.5), value=1.0)
+
+    out = repair_regions(result(conf), dict(strong=hyp(5.0, np.full(shape, 0.6))), worse)
+    assert out.u.max() == 0.0 and not out.info["repair"]["kept"]
+    rec = out.info["repair"]
+    assert rec["mean_confidence_after"] < rec["mean_confidence_before"]
     # a pair without regions is returned as it is, hypotheses not computed
     never = {"x": lambda box: pytest.fail("computed without a region")}
     clean = result(np.full(shape, 0.8))

@@ -879,7 +879,8 @@ def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *
     if that is higher than the estimate's own by :data:`REPAIR_MARGIN`,
     blended over :data:`REPAIR_BLEND` px.  The finest :data:`REPAIR_LEVELS`
     levels are then re-run from that field, and the re-run is kept if the
-    mean confidence over the regions rose.  A pair without unreliable regions
+    mean confidence over the regions rose and that over the whole image (the
+    fluid) did not fall.  A pair without unreliable regions
     is returned unchanged (no cost).
 
     Parameters
@@ -957,11 +958,17 @@ def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *
     um, vm = (u0, v0) if midpoint else midpoint_from_frame1(u0, v0)
     levels = min(REPAIR_LEVELS, int(res.info["levels"]))
     new = rerun({"u": um, "v": vm}, levels)
-    after = float(new.confidence[bad].mean()) if new.confidence is not None else -1.0
-    before = float(res.confidence[bad].mean())
-    record.update(confidence_before=before, confidence_after=after, kept=after > before,
-                  levels=levels)
-    if not after > before:
+    fluid = np.ones(bad.shape, bool) if mask is None else np.asarray(mask, bool)
+    before, before_all = float(res.confidence[bad].mean()), float(res.confidence[fluid].mean())
+    after, after_all = ((float(new.confidence[bad].mean()), float(new.confidence[fluid].mean()))
+                        if new.confidence is not None else (-1.0, -1.0))
+    # kept if the regions gained and the image as a whole did not lose: a re-run that buys
+    # a little confidence in the regions with errors elsewhere is not a repair
+    kept = after > before and after_all >= before_all
+    record.update(confidence_before=before, confidence_after=after,
+                  mean_confidence_before=before_all, mean_confidence_after=after_all,
+                  kept=kept, levels=levels)
+    if not kept:
         res.info["repair"] = record
         return res
     # the re-run's result with the whole run's record: the full pyramid's depth and

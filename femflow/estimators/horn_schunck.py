@@ -668,8 +668,8 @@ def estimate(
                               progress=progress)
     if repair:  # one pass: a second one was measured and never kept (docs/robustness.md)
         res = repair_regions(
-            res, _repair_hypotheses(im1, im2, mask=mask, levels=levels,
-                                    max_displacement=max_displacement, backwarp=backwarp),
+            res, _repair_hypotheses(im1, im2, mask=mask, max_displacement=max_displacement,
+                                    backwarp=backwarp),
             lambda init, lv: solve_with_boundary(run, solver, boundary, mask, levels=lv,
                                                  max_displacement=None, initial=init,
                                                  progress=None),
@@ -694,24 +694,20 @@ def estimate(
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
 
 
-def _repair_hypotheses(im1, im2, *, mask=None, levels=None, max_displacement=None,
-                       backwarp=True) -> dict:
+def _repair_hypotheses(im1, im2, *, mask=None, max_displacement=None, backwarp=True) -> dict:
     """The candidate estimates :func:`repair_regions` may take a failed region from.
 
     Second order and div-curl extend a field affinely where the data are
     ambiguous (their regularisers do not penalise a rotation), which is what
     a rapidly turning vortex core needs; measured in docs/robustness.md
     ("Local failures").  Each is computed on the crop ``box`` it is asked for,
-    with the pyramid depth the crop allows.
+    with the automatic pyramid depth (``max_displacement`` as given): a
+    candidate is a fresh estimate, not one from the caller's start or depth.
     """
     from .div_curl import estimate_div_curl, estimate_second_order
 
     def run(fn, box):
-        a, b = im1[box], im2[box]
-        lv = levels
-        if lv is not None:  # as deep as asked, as far as the crop allows (coarsest ≥ 4 px)
-            lv = max(1, min(int(lv), int(np.log2(min(a.shape) / 4.0)) + 1))
-        return fn(a, b, mask=None if mask is None else np.asarray(mask)[box], levels=lv,
+        return fn(im1[box], im2[box], mask=None if mask is None else np.asarray(mask)[box],
                   max_displacement=max_displacement, backwarp=backwarp)
 
     return {"second-order": partial(run, estimate_second_order),
