@@ -69,8 +69,11 @@ def test_large_displacement_through_pyramid():
     f = ff.estimate(p.im1, p.im2, max_displacement=16)
     m = _interior(f.shape, 20)
     assert np.hypot(f.u - 14.0, f.v + 5.0)[m].mean() < 0.02
-    f1 = ff.estimate(p.im1, p.im2, levels=1, scale_space=0)
+    f1 = ff.estimate(p.im1, p.im2, levels=1, scale_space=0, repair=False)
     assert np.hypot(f1.u - 14.0, f1.v + 5.0)[m].mean() > 5.0
+    # the default repairs what the one level loses from candidates with the automatic depth
+    f2 = ff.estimate(p.im1, p.im2, levels=1, scale_space=0)
+    assert f2.info["repair"]["kept"] and np.hypot(f2.u - 14.0, f2.v + 5.0)[m].mean() < 0.5
 
 
 def test_swapping_frames_negates_the_field():
