@@ -375,8 +375,10 @@ def gradient_markdown(rows: dict) -> str:
            "| pair | max (px) | \\|∇u\\| | " + " | ".join(cols) + " | default / windef |",
            "|---" * (len(cols) + 4) + "|"]
     for name, r in rows.items():
-        ratio = (f"{r['femflow default']['epe'] / r['OpenPIV windef']['epe']:.2g}"
-                 if "OpenPIV windef" in r else "—")
+        ratio = "—"
+        if "OpenPIV windef" in r:
+            x = r["femflow default"]["epe"] / r["OpenPIV windef"]["epe"]
+            ratio = f"{x:.2f}" if x >= 0.01 else f"{x:.1g}"
         out.append(f"| {name} | {r['max']:.1f} | {r['gradient'][0]:.2f} / {r['gradient'][1]:.2f} | "
                    + " | ".join(f"{r[c]['epe']:.4f}" for c in cols) + f" | {ratio} |")
     return "\n".join(out) + "\n"
