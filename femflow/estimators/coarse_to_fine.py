@@ -813,18 +813,21 @@ def _backwarp_triangles(u_mid, v_mid, tri, r0: int, r1: int, out_u, out_v) -> No
             out_v[r, c] = l0 * V[0][idx] + l1 * V[1][idx] + l2 * V[2][idx]
 
 
-def _fixed_point_backwarp(u_mid, v_mid, *, where=None, iterations: int = 30):
-    """Solve ``u₁(x) = u_mid(x + u₁(x)/2)`` by fixed-point iteration (bilinear).
+def _fixed_point_backwarp(u_mid, v_mid, *, where=None, iterations: int = 30,
+                          half: float = 0.5):
+    """Solve ``u₁(x) = u_mid(x + half·u₁(x))`` by fixed-point iteration (bilinear).
 
-    Returns the values at the pixels selected by the boolean ``where``
-    (all pixels, flattened, when None).
+    ``half = 0.5`` moves a midpoint field to the frame-1 grid; ``half = -0.5``
+    is the inverse, a frame-1 field to the midpoint grid
+    (:func:`midpoint_from_frame1`).  Returns the values at the pixels selected
+    by the boolean ``where`` (all pixels, flattened, when None).
     """
     h, w = u_mid.shape
     sel = np.ones((h, w), bool) if where is None else where
     yy, xx = (a.astype(np.float64) for a in np.nonzero(sel))
     u, v = u_mid[sel], v_mid[sel]
     for _ in range(iterations):
-        coords = np.array([yy + 0.5 * v, xx + 0.5 * u])
+        coords = np.array([yy + half * v, xx + half * u])
         u_new = ndimage.map_coordinates(u_mid, coords, order=1, mode="nearest")
         v_new = ndimage.map_coordinates(v_mid, coords, order=1, mode="nearest")
         change = max(np.abs(u_new - u).max(), np.abs(v_new - v).max())
@@ -842,14 +845,9 @@ def midpoint_from_frame1(u: np.ndarray, v: np.ndarray, *, iterations: int = 60
     field solves ``d_m(m) = d(m − d_m(m)/2)`` (fixed point, bilinear sampling).
     The iteration contracts by ≈ |∇d|/2, so it converges where |∇d| < 2.
     """
-    h, w = u.shape
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    um, vm = np.array(u, np.float64), np.array(v, np.float64)
-    for _ in range(iterations):
-        c = np.array([yy - 0.5 * vm, xx - 0.5 * um])
-        um = ndimage.map_coordinates(u, c, order=1, mode="nearest")
-        vm = ndimage.map_coordinates(v, c, order=1, mode="nearest")
-    return um, vm
+    u, v = np.asarray(u, np.float64), np.asarray(v, np.float64)
+    um, vm = _fixed_point_backwarp(u, v, iterations=iterations, half=-0.5)
+    return um.reshape(u.shape), vm.reshape(v.shape)
 
 
 #: px over which a repaired region's hypothesis is blended into the field around it
