@@ -45,7 +45,17 @@ of 0–30 px plus the vortex pair scaled to a peak of 4 or 8 px of its own
 (:func:`drift_plus_vortices`, seeds 7000+), default and second order against
 OpenPIV windef and femflow's correlation in the same run.
 
-Run ``python studies/robustness_limits.py floors|oracle|regions|gradient``
+``border`` — the image border.  Every filter of the data term (contrast
+normalisation, scale-space pre-filter, derivatives, spline) needs content
+beyond the image; mirrored content does not move with the flow, so the
+filtered frames disagree near the edges even at the true field.  The driver
+now extends both frames with content consistent with the current field
+(:func:`femflow.estimators.coarse_to_fine.extend_pair`).  This section runs
+each pair with the extension and with the old mirror
+(``coarse_to_fine.BORDER_REACH = 0``) and reports the error over the whole
+image, over its outer :data:`BORDER_STRIP` px and over the rest.
+
+Run ``python studies/robustness_limits.py floors|oracle|regions|gradient|border``
 (tables into docs/robustness.md); a small version of each runs in the test
 suite.
 """
@@ -72,6 +82,9 @@ MARK_FLOORS = "robustness-limits-floors"
 MARK_ORACLE = "robustness-limits-oracle"
 MARK_REGIONS = "robustness-limits-regions"
 MARK_GRADIENT = "robustness-limits-gradient"
+MARK_BORDER = "robustness-limits-border"
+#: width (px) of the image border strip of the ``border`` section
+BORDER_STRIP = 16
 #: coarse_robust values compared with the default (2.0)
 ROBUST_VALUES = (1.0, 0.5)
 #: a patch pair counts as broken above this multiple of its error without the patch
@@ -384,11 +397,88 @@ def gradient_markdown(rows: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def border_pairs(*, data: bool = True) -> dict:
+    """Name -> ``(im1, im2, u, v, runs)``; ``runs`` = ``[(label, method, options)]``."""
+    import hs_rotation
+    import stokes_analytic
+
+    from femflow.flows import turbulence as T
+    pairs = {}
+    for seed in (101, 4242):
+        p, _, omega0, _ = stokes_analytic.poiseuille_case(1.0, seed=seed)
+        pairs[f"Poiseuille 257² (seed {seed})"] = (
+            p.im1, p.im2, p.u, p.v,
+            [("H&S", "horn-schunck", {}), ("Stokes, Ω₀ at the plates", "stokes",
+                                           {"no_penalty_mask": omega0})])
+    p = T.cemagref_like_pair(seed=7, n=256)
+    pairs["Cemagref-like turbulence 256² (seed 7)"] = (
+        p.im1, p.im2, p.u, p.v, [("H&S", "horn-schunck", {}),
+                                  ("second order", "second-order", {}),
+                                  ("Stokes", "stokes", {})])
+    p, _ = hs_rotation.rotation_pair(257)
+    pairs["rotation, case A 257² (the demo)"] = (p.im1, p.im2, p.u, p.v,
+                                                [("H&S", "horn-schunck", {})])
+    p = rb.vortex_pair(256, 20, 3002)
+    pairs["vortex drift 20 px (seed 3002)"] = (p.im1, p.im2, p.u, p.v,
+                                               [("H&S", "horn-schunck", {})])
+    from femflow import datasets
+    if data and datasets.data_root(required=False) is not None:
+        d = datasets.fluid_dns_pair()
+        pairs["FLUID DNS pair 256²"] = (d.im1, d.im2, d.u, d.v,
+                                        [("H&S", "horn-schunck", {}),
+                                         ("Stokes", "stokes", {})])
+    return pairs
+
+
+def border_effect(pairs: dict | None = None, *, strip: int = BORDER_STRIP) -> dict:
+    """Each run with the frames mirrored at the edges and extended (the default)."""
+    from femflow.estimators import coarse_to_fine as C
+    pairs = border_pairs() if pairs is None else pairs
+    out = {}
+    default = C.BORDER_REACH
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for name, (im1, im2, ut, vt, runs) in pairs.items():
+            core = rb.interior(ut.shape, strip)
+            for label, method, opts in runs:
+                row = {}
+                for border, reach in (("mirror", 0.0), ("extended", default)):
+                    C.BORDER_REACH = reach
+                    try:
+                        f = ff.estimate(im1, im2, method=method, **opts)
+                    finally:
+                        C.BORDER_REACH = default
+                    e2 = (f.u - ut) ** 2 + (f.v - vt) ** 2
+                    e = np.sqrt(e2)
+                    row[border] = {"epe": float(e.mean()), "strip": float(e[~core].mean()),
+                                   "interior": float(e[core].mean()),
+                                   "rms": float(np.sqrt(e2.mean()))}
+                out[name, label] = row
+                print(name, label, row, flush=True)
+    return out
+
+
+def border_markdown(res: dict) -> str:
+    out = [f"Mean endpoint error (px) with the frames mirrored at their edges → extended "
+           f"(the default); strip = the outer {BORDER_STRIP} px, interior = the rest; RMS = "
+           "root mean square endpoint error over the whole image (the analytic flows' "
+           "measure, docs/stokes.md).", "",
+           "| pair | method | whole image | strip | interior | whole-image RMS |",
+           "|---|---|---|---|---|---|"]
+    for (name, label), r in res.items():
+        a, b = r["mirror"], r["extended"]
+        out.append(f"| {name} | {label} | "
+                   + " | ".join(f"{a[k]:.4f} → **{b[k]:.4f}**"
+                                for k in ("epe", "strip", "interior", "rms")) + " |")
+    return "\n".join(out) + "\n"
+
+
 SECTIONS = {
     "floors": (run_floors, MARK_FLOORS, floors_markdown),
     "oracle": (confidence_oracle, MARK_ORACLE, oracle_markdown),
     "regions": (local_failures, MARK_REGIONS, regions_markdown),
     "gradient": (gradient_sweep, MARK_GRADIENT, gradient_markdown),
+    "border": (border_effect, MARK_BORDER, border_markdown),
 }
 
 if __name__ == "__main__":

@@ -432,3 +432,63 @@ def test_coarse_levels_smooth_less_and_carry_a_brightness_field():
         for bad in (0.0, -1.0, float("nan")):
             with pytest.raises(ValueError, match=name):
                 ff.estimate(small.im1, small.im2, **{name: bad})
+
+
+def test_extend_pair_moves_the_extension_with_the_field_and_is_symmetric():
+    """Outside the image frame 2's extension is frame 1's moved by the field (an integer
+    shift: exact), frame 1's inflow side is what frame 2 shows, and swapping the frames
+    (and the field's sign) swaps the extensions."""
+    from femflow.estimators.coarse_to_fine import extend_pair
+
+    rng = np.random.default_rng(5)
+    canvas = rng.random((60, 80))
+    d = 3  # frame 2 = frame 1 moved 3 px to the right
+    f1 = canvas[10:50, 10:70]
+    f2 = canvas[10:50, 7:67]
+    u = np.full(f1.shape, float(d))
+    v = np.zeros(f1.shape)
+    m = 8
+    e1, e2 = extend_pair(f1, f2, u, v, m)
+    assert e1.shape == e2.shape == (40 + 2 * m, 60 + 2 * m)
+    np.testing.assert_array_equal(e1[m:-m, m:-m], f1)
+    np.testing.assert_array_equal(e2[m:-m, m:-m], f2)
+    # left of the image (inflow) frame 1 holds the true content that frame 2 shows
+    np.testing.assert_allclose(e1[m:-m, m - d:m], canvas[10:50, 10 - d:10], atol=1e-9)
+    # everywhere in the ring frame 2's extension is frame 1's moved by d
+    ring = np.ones(e1.shape, bool)
+    ring[m:-m, m:-m] = False
+    ring[:, :d] = False  # moved in from beyond the extension
+    r, c = np.nonzero(ring)
+    np.testing.assert_allclose(e2[r, c], e1[r, c - d], atol=1e-9)
+    s2, s1 = extend_pair(f2, f1, -u, -v, m)
+    np.testing.assert_allclose(s1, e1, atol=1e-12)
+    np.testing.assert_allclose(s2, e2, atol=1e-12)
+    assert extend_pair(f1, f2, u, v, 0) == (f1, f2)
+
+
+def test_extended_borders_lower_the_border_error():
+    """A shear-free channel flow through the left and right edges (Poiseuille, max 3 px):
+    mirrored frame borders bias the data there; the extension takes the border strip's
+    error down (measured 0.099 → 0.045 px) and leaves the interior (0.040 px)."""
+    import femflow as ff
+    from femflow.estimators import coarse_to_fine as C
+
+    flow = ff.flows.Poiseuille(height=97.0, dpdx=-8 * 3.0 / 97.0 ** 2)
+    pair = ff.imaging.synthetic.make_pair((97, 96), flow, ppp=0.05, diameter=3.0, seed=12)
+    core = np.zeros(pair.u.shape, bool)
+    core[:, 12:-12] = True
+
+    def errors():
+        f = ff.estimate(pair.im1, pair.im2)
+        e = np.hypot(f.u - pair.u, f.v - pair.v)
+        return e[~core].mean(), e[core].mean()
+
+    strip, inner = errors()
+    default = C.BORDER_REACH
+    C.BORDER_REACH = 0.0
+    try:
+        strip0, inner0 = errors()
+    finally:
+        C.BORDER_REACH = default
+    assert strip < 0.8 * strip0, (strip, strip0)
+    assert inner < 1.05 * inner0 + 1e-3, (inner, inner0)

@@ -70,9 +70,13 @@ def test_vsj_like_jet_small():
 
 
 def test_lambda_flat_around_default_small():
-    # full study: rotation A 0.016 / 0.012 / 0.013 px at λ = 1e-3 / 5e-3 / 1e-2
+    # full study: rotation A 0.016 / 0.012 / 0.013 px at λ = 1e-3 / 5e-3 / 1e-2.  Here the
+    # corners move 14 px on 129²: a 12-px border leaves out where their samples leave the
+    # frames (measured 0.0168 / 0.0129 / 0.0138 px; with 6 px 0.031 / 0.036 / 0.046, the
+    # extrapolated corners, where λ matters; both lower than with mirrored frame borders,
+    # 0.021 / 0.016 / 0.015 and 0.058 / 0.049 / 0.053)
     res = hs_lambda.run(lambdas=(1e-3, 5e-3, 1e-2), size=129, quenot=False, scale_space=2,
-                        border=6)
+                        border=12)
     e = [r["endpoint_mean"] for r in res["rotation"]]
     speed = 10.0 * np.sqrt(2.0)
     assert max(e) < 0.01 * speed and max(e) < 1.5 * min(e), e

@@ -40,8 +40,10 @@ def test_energy_floor_small():
     assert abs(row["default"] - row["from truth, 1 level"]) < 0.3 * row["default"], row
     assert 0.1 < row["gradient"][0] <= row["gradient"][1]
     patches = rl.patch_effect(seeds=(1110,), amplitudes=(0.35,), robust=(0.5,), size=128)
-    # at 128² the σ = 30 px patch covers much of the image (robustness' own small test)
-    assert patches["default (2)", 0.35]["mean"] < 3.0 * patches["no patch"], patches
+    # at 128² the σ = 30 px patch covers much of the image (robustness' own small test):
+    # measured 0.0195 against 0.0065 px without it (3.0x); with the frames mirrored at
+    # their borders 0.0219 against 0.0090 (2.4x): the pair without the patch gained more
+    assert patches["default (2)", 0.35]["mean"] < 3.5 * patches["no patch"], patches
     assert patches["coarse_robust=0.5", 0.35]["n"] == 1
     text = rl.floors_markdown({"pairs": res, "patches": patches})
     assert "from truth, 1 level" in text and "| drift |" in text

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from femflow.imaging.warp import symmetric_warp, warp
 
@@ -83,3 +84,23 @@ def test_bad_inputs():
         warp(im, np.full((10, 10), np.nan), 0.0)
     with pytest.raises(ValueError, match="differ in shape"):
         symmetric_warp(im, np.zeros((10, 11)), 0.0, 0.0)
+
+
+def test_spline_warper_margin_is_an_offset_and_keeps_the_inner_valid_mask():
+    from femflow.imaging.warp import SplineWarper
+
+    rng = np.random.default_rng(3)
+    big = rng.random((40, 44))
+    m = 6
+    dx = rng.uniform(-3, 3, (28, 32))
+    dy = rng.uniform(-3, 3, (28, 32))
+    (a,), ok = SplineWarper([big], order=3, margin=m).warp(dx, dy)
+    rows, cols = np.mgrid[0:28, 0:32].astype(float)
+    ref = ndimage.map_coordinates(ndimage.spline_filter(big, order=3, mode="nearest"),
+                                  [rows + dy + m, cols + dx + m], order=3, mode="nearest",
+                                  prefilter=False)
+    np.testing.assert_allclose(a, ref, atol=1e-12)
+    x, y = cols + dx, rows + dy
+    np.testing.assert_array_equal(ok, (x >= 0) & (x <= 31) & (y >= 0) & (y <= 27))
+    with pytest.raises(ValueError, match="margin"):
+        SplineWarper([big], margin=20)

@@ -97,6 +97,16 @@ NOISE_RATIO_REF = 5e-3
 NOISE_GAIN = 1.0
 #: σ (px) of the local motion fit that separates noise from misfit in :func:`noise_level`
 NOISE_WINDOW = 2.0
+#: extension of both frames beyond the image (:func:`extend_pair`) in units of the
+#: contrast normalisation's σ; 0 = the frames mirrored at their edges (before)
+BORDER_REACH = 3.0
+#: least extension (px): the derivative, scale-space and spline taps' reach
+BORDER_MIN = 8
+#: pyramid levels extended, from the finest (coarser ones mirror their frames: there the
+#: field the extension follows is still rough, and a wrong one confirmed itself — a
+#: 16-px pair with one warp per step: 0.107 px with the finest level only, 0.138 with all)
+BORDER_LEVELS = 1
+
 #: σ (px) over which the field is smoothed before its roughness is measured
 ROUGHNESS_WINDOW = 4.0
 
@@ -420,29 +430,39 @@ def coarse_to_fine(
     total = levels * len(cutoffs) * (1 if adaptive else max_warps)
     done = 0
     for level in range(levels - 1, -1, -1):
-        f1, f2 = pyr1[level], pyr2[level]
+        r1, r2 = pyr1[level], pyr2[level]
         if level + 1 < levels:
             pyr1[level + 1] = pyr2[level + 1] = None  # coarser level done (memory)
-        if normalise:
-            sc = filters.contrast_scale(f1, f2, sigma=normalise) * contrast["factor"]
-            if fluid[level] is None:
-                f1 = filters.local_contrast(f1, normalise, scale=sc)
-                f2 = filters.local_contrast(f2, normalise, scale=sc)
-            else:
-                f1 = masked_contrast(f1, fluid[level], normalise, scale=sc)
-                f2 = masked_contrast(f2, fluid[level], normalise, scale=sc)
-        if state["u"].shape != f1.shape:
-            state = prolong_state(state, f1.shape)
+        sc = (filters.contrast_scale(r1, r2, sigma=normalise) * contrast["factor"]
+              if normalise else None)
+        if state["u"].shape != r1.shape:
+            state = prolong_state(state, r1.shape)
         cache: dict = {}
         # warps per step on this level: with warps="auto" and scale space the finest level
         # does not re-warp (its scale-space steps are its re-linearisations, AUTO_WARP_TOL)
         step_warps = 1 if adaptive and level == 0 and len(cutoffs) > 1 else max_warps
+        margin = border_margin(normalise, r1.shape, level)
+        fl = None if fluid[level] is None else np.pad(fluid[level], margin, mode="edge")
         for cutoff in cutoffs:
+            # both frames extended beyond the image with content consistent with the
+            # current field (extend_pair), then filtered: the filters' border handling
+            # no longer biases the data term near the image edges
+            f1, f2 = extend_pair(r1, r2, state["u"], state["v"], margin)
+            if normalise:
+                if fl is None:
+                    f1 = filters.local_contrast(f1, normalise, scale=sc)
+                    f2 = filters.local_contrast(f2, normalise, scale=sc)
+                else:
+                    f1 = masked_contrast(f1, fl, normalise, scale=sc)
+                    f2 = masked_contrast(f2, fl, normalise, scale=sc)
             g1 = filters.prefilter(f1, cutoff)
             g2 = filters.prefilter(f2, cutoff)
-            d1 = SplineWarper([_match_smoothing(g1), *filters.gradient(g1)], order=order)
+            del f1, f2
+            d1 = SplineWarper([_match_smoothing(g1), *filters.gradient(g1)], order=order,
+                              margin=margin)
             del g1
-            d2 = SplineWarper([_match_smoothing(g2), *filters.gradient(g2)], order=order)
+            d2 = SplineWarper([_match_smoothing(g2), *filters.gradient(g2)], order=order,
+                              margin=margin)
             del g2
             for k in range(step_warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr1[level], mpyr2[level],
@@ -646,6 +666,72 @@ def _match_smoothing(image: np.ndarray) -> np.ndarray:
     g = filters.smoothing_taps()
     out = ndimage.correlate1d(image, g, axis=0, mode="mirror")
     return ndimage.correlate1d(out, g, axis=1, mode="mirror")
+
+
+def border_margin(normalise: float | None, shape: tuple[int, int], level: int = 0) -> int:
+    """Width (px) of :func:`extend_pair`'s extension at a level of ``shape``.
+
+    :data:`BORDER_REACH` × the contrast normalisation's σ (its local mean and
+    deviation reach furthest), at least :data:`BORDER_MIN` px for the
+    derivative, pre-filter and spline taps, at most a third of the level;
+    0 with ``BORDER_REACH = 0`` (the frames mirrored at their edges).
+    """
+    if not BORDER_REACH or level >= BORDER_LEVELS:
+        return 0
+    m = max(BORDER_MIN, int(math.ceil(BORDER_REACH * (normalise or 0.0))))
+    return int(min(m, (min(shape) - 1) // 3))
+
+
+def extend_pair(f1: np.ndarray, f2: np.ndarray, u: np.ndarray, v: np.ndarray,
+                margin: int) -> tuple[np.ndarray, np.ndarray]:
+    """Both frames extended by ``margin`` px with content consistent with the motion.
+
+    A filter near the image border sees mirrored content, and the mirror
+    image does not move with the flow, so filtered frames disagree there
+    even at the true field: on the 257² Poiseuille pair of docs/stokes.md the
+    truth's data residual is 7–27× the bulk's in the first and last 7 columns
+    and 2–4× up to the 10th; with this extension ≈ 1× but for 2.5–3.7× in the
+    last 3 columns.  Outside the image, frame 1 takes what frame 2 shows where that
+    content moved to (``I₂(x + u)``: the inflow side) and its own mirror
+    image elsewhere, and frame 2 is that extended frame 1 moved on by the
+    field (``E₁(x − u)``); the same with the frames' roles swapped (frame 2
+    filled from frame 1, frame 1 = it moved back), and the two averaged, so
+    that swapping the frames negates the estimate exactly.  Both use the
+    current midpoint field ``u, v`` (edge-extended): outside the image the
+    pair agrees with the field being solved for as the image content agrees
+    with the true one.  The data term is still only taken inside the image.
+
+    Returns
+    -------
+    E1, E2 : (h + 2 margin, w + 2 margin) float
+    """
+    if not margin:
+        return f1, f2
+    m = int(margin)
+    h, w = f1.shape
+    up = np.pad(u, m, mode="edge")
+    vp = np.pad(v, m, mode="edge")
+    ring = np.ones(up.shape, dtype=bool)
+    ring[m:m + h, m:m + w] = False
+    r, c = np.nonzero(ring)
+    du, dv = up[r, c], vp[r, c]
+
+    def extend(fa, fb, sign):
+        # fa extended (fb's view of fa's content, else fa's mirror), fb = it moved on
+        ea = np.pad(fa, m, mode="reflect")  # numpy 'reflect' = mirror at the edge pixel
+        x, y = c - m + sign * du, r - m + sign * dv
+        seen = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
+        if seen.any():
+            ea[r[seen], c[seen]] = ndimage.map_coordinates(fb, [y[seen], x[seen]], order=3,
+                                                           mode="nearest")
+        eb = np.pad(fb, m, mode="reflect")
+        eb[r, c] = ndimage.map_coordinates(ea, [r - sign * dv, c - sign * du], order=3,
+                                           mode="nearest")
+        return ea, eb
+
+    e1a, e2a = extend(f1, f2, 1.0)
+    e2b, e1b = extend(f2, f1, -1.0)
+    return 0.5 * (e1a + e1b), 0.5 * (e2a + e2b)
 
 
 def saturated(image: np.ndarray) -> np.ndarray | None:

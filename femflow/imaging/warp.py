@@ -118,9 +118,15 @@ class SplineWarper:
         E.g. a frame and its two derivatives.
     order : int
         Spline order 0–5.
+    margin : int
+        The images extend ``margin`` px beyond the grid on every side (the
+        border content a filter needs, e.g. :func:`femflow.estimators.
+        coarse_to_fine.extend_pair`): ``shape`` is the inner grid, pixel
+        ``(r, c)`` of it is ``(r + margin, c + margin)`` of the images, and
+        ``valid`` still means inside the inner grid.
     """
 
-    def __init__(self, images, *, order: int = 3) -> None:
+    def __init__(self, images, *, order: int = 3, margin: int = 0) -> None:
         if isinstance(order, bool) or not isinstance(order, (int, np.integer)) \
                 or not 0 <= order <= 5:
             raise ValueError(f"order must be an integer spline order 0..5, got {order!r}")
@@ -128,7 +134,12 @@ class SplineWarper:
         if not arrays or any(a.shape != arrays[0].shape for a in arrays):
             raise ValueError("SplineWarper needs one or more images of equal shape")
         self.order = int(order)
-        self.shape = arrays[0].shape
+        m = int(margin)
+        if m < 0 or 2 * m >= min(arrays[0].shape):
+            raise ValueError(f"margin must be ≥ 0 and leave an inner grid, got {margin!r} for "
+                             f"images of shape {arrays[0].shape}")
+        self.margin = m
+        self.shape = (arrays[0].shape[0] - 2 * m, arrays[0].shape[1] - 2 * m)
         self._coeffs = [ndimage.spline_filter(a, order=self.order, mode="nearest")
                         if self.order > 1 else a for a in arrays]
         H, W = self.shape
@@ -143,8 +154,9 @@ class SplineWarper:
         dy = _as_field(dy, self.shape, "dy")
         y = self._rows + dy
         x = self._cols + dx
-        coords = np.array([np.broadcast_to(y, self.shape).ravel(),
-                           np.broadcast_to(x, self.shape).ravel()])
+        m = self.margin
+        coords = np.array([np.broadcast_to(y + m, self.shape).ravel(),
+                           np.broadcast_to(x + m, self.shape).ravel()])
         out = [ndimage.map_coordinates(c, coords, order=self.order, mode="nearest",
                                        prefilter=False).reshape(self.shape)
                for c in self._coeffs]
