@@ -443,21 +443,14 @@ def coarse_to_fine(
         step_warps = 1 if adaptive and level == 0 and len(cutoffs) > 1 else max_warps
         margin = border_margin(normalise, r1.shape, level)
         fl = None if fluid[level] is None else np.pad(fluid[level], margin, mode="edge")
+        f1 = f2 = None
         for cutoff in cutoffs:
-            # both frames extended beyond the image with content consistent with the
-            # current field (extend_pair), then filtered: the filters' border handling
-            # no longer biases the data term near the image edges
-            f1, f2 = extend_pair(r1, r2, state["u"], state["v"], margin)
-            if normalise:
-                if fl is None:
-                    f1 = filters.local_contrast(f1, normalise, scale=sc)
-                    f2 = filters.local_contrast(f2, normalise, scale=sc)
-                else:
-                    f1 = masked_contrast(f1, fl, normalise, scale=sc)
-                    f2 = masked_contrast(f2, fl, normalise, scale=sc)
+            if f1 is None or margin:
+                # the extension follows the field: again at every scale-space step (once
+                # per level: Poiseuille Stokes RMS 0.0352 instead of 0.0325 px)
+                f1, f2 = prepare_frames(r1, r2, state, margin, normalise, sc, fl)
             g1 = filters.prefilter(f1, cutoff)
             g2 = filters.prefilter(f2, cutoff)
-            del f1, f2
             d1 = SplineWarper([_match_smoothing(g1), *filters.gradient(g1)], order=order,
                               margin=margin)
             del g1
@@ -682,6 +675,23 @@ def border_margin(normalise: float | None, shape: tuple[int, int], level: int = 
     return int(min(m, (min(shape) - 1) // 3))
 
 
+def prepare_frames(r1, r2, state: dict, margin: int, normalise: float | None, scale,
+                   fluid: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """One level's frames for the filters: extended (:func:`extend_pair`) and normalised.
+
+    ``fluid`` is the level's fluid mask padded by ``margin`` (None without a mask);
+    ``scale`` the pair's common contrast scale (with ``normalise``).
+    """
+    e1, e2 = extend_pair(r1, r2, state["u"], state["v"], margin)
+    if not normalise:
+        return e1, e2
+    if fluid is None:
+        return (filters.local_contrast(e1, normalise, scale=scale),
+                filters.local_contrast(e2, normalise, scale=scale))
+    return (masked_contrast(e1, fluid, normalise, scale=scale),
+            masked_contrast(e2, fluid, normalise, scale=scale))
+
+
 def extend_pair(f1: np.ndarray, f2: np.ndarray, u: np.ndarray, v: np.ndarray,
                 margin: int) -> tuple[np.ndarray, np.ndarray]:
     """Both frames extended by ``margin`` px with content consistent with the motion.
@@ -716,22 +726,42 @@ def extend_pair(f1: np.ndarray, f2: np.ndarray, u: np.ndarray, v: np.ndarray,
     r, c = np.nonzero(ring)
     du, dv = up[r, c], vp[r, c]
 
+    # the ring's four sides (corners with the top and bottom): each is sampled from a
+    # crop around its sample points, not from a spline of the whole frame
+    sides = [r < m, r >= m + h, (r >= m) & (r < m + h) & (c < m),
+             (r >= m) & (r < m + h) & (c >= m + w)]
+
+    def sample(a, y, x, keep):
+        out = np.empty(y.shape)
+        for side in sides:
+            sel = side & keep
+            if not sel.any():
+                continue
+            ys, xs = y[sel], x[sel]
+            # the cubic spline's prefilter decays ≈ 0.27× per px: 12 px of context
+            r0 = max(int(np.floor(ys.min())) - 12, 0)
+            r1 = min(int(np.ceil(ys.max())) + 13, a.shape[0])
+            c0 = max(int(np.floor(xs.min())) - 12, 0)
+            c1 = min(int(np.ceil(xs.max())) + 13, a.shape[1])
+            out[sel] = ndimage.map_coordinates(a[r0:r1, c0:c1], [ys - r0, xs - c0], order=3,
+                                               mode="nearest")
+        return out[keep]
+
     def extend(fa, fb, sign):
-        # fa extended (fb's view of fa's content, else fa's mirror), fb = it moved on
+        # fa extended (fb's view of fa's content, else fa's mirror) and the ring of fb
+        # (that extension moved on)
         ea = np.pad(fa, m, mode="reflect")  # numpy 'reflect' = mirror at the edge pixel
         x, y = c - m + sign * du, r - m + sign * dv
         seen = (x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)
         if seen.any():
-            ea[r[seen], c[seen]] = ndimage.map_coordinates(fb, [y[seen], x[seen]], order=3,
-                                                           mode="nearest")
-        eb = np.pad(fb, m, mode="reflect")
-        eb[r, c] = ndimage.map_coordinates(ea, [r - sign * dv, c - sign * du], order=3,
-                                           mode="nearest")
-        return ea, eb
+            ea[r[seen], c[seen]] = sample(fb, y, x, seen)
+        return ea, sample(ea, r - sign * dv, c - sign * du, np.ones(r.shape, dtype=bool))
 
-    e1a, e2a = extend(f1, f2, 1.0)
-    e2b, e1b = extend(f2, f1, -1.0)
-    return 0.5 * (e1a + e1b), 0.5 * (e2a + e2b)
+    e1, ring2 = extend(f1, f2, 1.0)
+    e2, ring1 = extend(f2, f1, -1.0)
+    # the two constructions averaged (symmetric in the frames); inside they agree
+    e1[r, c], e2[r, c] = 0.5 * (e1[r, c] + ring1), 0.5 * (ring2 + e2[r, c])
+    return e1, e2
 
 
 def saturated(image: np.ndarray) -> np.ndarray | None:
