@@ -667,11 +667,16 @@ def border_margin(normalise: float | None, shape: tuple[int, int], level: int = 
     :data:`BORDER_REACH` × the contrast normalisation's σ (its local mean and
     deviation reach furthest), at least :data:`BORDER_MIN` px for the
     derivative, pre-filter and spline taps, at most a third of the level;
-    0 with ``BORDER_REACH = 0`` (the frames mirrored at their edges).
+    0 (the frames mirrored at their edges) with ``BORDER_REACH = 0``, on the
+    coarser levels (:data:`BORDER_LEVELS`) and on raw gray values
+    (``normalise=None``): those are the thesis' setting, which its variants
+    reproduce, and a brightness field there changes frame 2 alone, which
+    copying frame 2's content into frame 1's extension does not respect
+    (case B of the rotation study, R+S+B: RMS 0.0265 → 0.0275 px with it).
     """
-    if not BORDER_REACH or level >= BORDER_LEVELS:
+    if not BORDER_REACH or not normalise or level >= BORDER_LEVELS:
         return 0
-    m = max(BORDER_MIN, int(math.ceil(BORDER_REACH * (normalise or 0.0))))
+    m = max(BORDER_MIN, int(math.ceil(BORDER_REACH * normalise)))
     return int(min(m, (min(shape) - 1) // 3))
 
 
