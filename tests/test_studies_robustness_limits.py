@@ -101,3 +101,21 @@ def test_gradient_sweep_small():
     for r in res.values():  # a moderate gradient: the large drift is followed
         assert r["femflow default"]["epe"] < 0.15 and r["second order"]["epe"] < 0.15, r
     assert "| drift 12 px + vortices 3 px |" in rl.gradient_markdown(res)
+
+
+def test_border_effect_small():
+    """The border section runs both ways, restores the driver's default and writes a row."""
+    import femflow as ff
+    from femflow.estimators import coarse_to_fine as C
+
+    flow = ff.flows.Poiseuille(height=97.0, dpdx=-8 * 3.0 / 97.0 ** 2)
+    p = ff.imaging.synthetic.make_pair((97, 96), flow, ppp=0.05, diameter=3.0, seed=12)
+    default = C.BORDER_REACH
+    res = rl.border_effect({"channel": (p.im1, p.im2, p.u, p.v,
+                                        [("H&S", "horn-schunck", {})])}, strip=12)
+    assert C.BORDER_REACH == default
+    row = res["channel", "H&S"]
+    # the strip gains, the interior does not lose (test_horn_schunck measures the same pair)
+    assert row["extended"]["strip"] < 0.8 * row["mirror"]["strip"], row
+    assert row["extended"]["interior"] < 1.05 * row["mirror"]["interior"] + 1e-3, row
+    assert "| channel | H&S |" in rl.border_markdown(res)

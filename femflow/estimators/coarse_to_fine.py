@@ -672,7 +672,7 @@ def border_margin(normalise: float | None, shape: tuple[int, int], level: int = 
     (``normalise=None``): those are the thesis' setting, which its variants
     reproduce, and a brightness field there changes frame 2 alone, which
     copying frame 2's content into frame 1's extension does not respect
-    (case B of the rotation study, R+S+B: RMS 0.0265 → 0.0275 px with it).
+    (case B of the rotation study, R+S+B: RMS 0.0261 → 0.0275 px with it).
     """
     if not BORDER_REACH or not normalise or level >= BORDER_LEVELS:
         return 0
