@@ -442,10 +442,12 @@ def coarse_to_fine(
         # does not re-warp (its scale-space steps are its re-linearisations, AUTO_WARP_TOL)
         step_warps = 1 if adaptive and level == 0 and len(cutoffs) > 1 else max_warps
         margin = border_margin(normalise, r1.shape, level)
-        fl = None if fluid[level] is None else np.pad(fluid[level], margin, mode="edge")
-        f1 = f2 = None
-        for cutoff in cutoffs:
-            if f1 is None or margin:
+        fl = fluid[level]
+        if margin and fl is not None:
+            fl = np.pad(fl, margin, mode="edge")
+        f1, f2 = prepare_frames(r1, r2, state, margin, normalise, sc, fl)
+        for step, cutoff in enumerate(cutoffs):
+            if margin and step:
                 # the extension follows the field: again at every scale-space step (once
                 # per level: Poiseuille Stokes RMS 0.0352 instead of 0.0325 px)
                 f1, f2 = prepare_frames(r1, r2, state, margin, normalise, sc, fl)
