@@ -294,6 +294,10 @@ def test_bad_options_name_the_fix():
         ff.estimate(a, b, method="stokes", viscosity=-1.0)
     with pytest.raises(ValueError, match="force_penalty"):
         ff.estimate(a, b, method="stokes", force_penalty=0.0)
+    with pytest.raises(ValueError, match="'auto'"):
+        ff.estimate(a, b, method="stokes", force_penalty="gcv")
+    with pytest.raises(ValueError, match="boundary_smoothness"):
+        ff.estimate(a, b, method="stokes", boundary_smoothness=-1.0)
     with pytest.raises(ValueError, match="no_penalty_mask"):
         ff.estimate(a, b, method="stokes", no_penalty_mask=np.ones((10, 10), bool))
     with pytest.raises(ValueError, match="thin bands"):
@@ -458,7 +462,10 @@ def test_smooth_force_in_omega0_helps_in_the_annular_gap(monkeypatch):
     gap = (r >= r1) & (r <= r2)
 
     def rms(mask):
-        est = ff.estimate(pair.im1, pair.im2, method="stokes", no_penalty_mask=mask)
+        # the force models compared at one α (with force_penalty="auto" the GCV choice
+        # tames the pointwise model: 0.219 smooth vs 0.221 pointwise, measured)
+        est = ff.estimate(pair.im1, pair.im2, method="stokes", no_penalty_mask=mask,
+                          force_penalty=stokes.DEFAULT_FORCE_PENALTY)
         return float(np.sqrt(np.mean(((est.u - pair.u) ** 2 + (est.v - pair.v) ** 2)[gap])))
 
     penalised, smooth = rms(None), rms(omega0)
@@ -589,7 +596,9 @@ def test_noise_weight_helps_stokes():
     f = ff.estimate(p.im1, p.im2, method="stokes")
     e0 = np.sqrt(np.mean((f0.u - p.u) ** 2 + (f0.v - p.v) ** 2))
     e = np.sqrt(np.mean((f.u - p.u) ** 2 + (f.v - p.v) ** 2))
-    assert e < 0.85 * e0, (e, e0)  # measured 0.413 / 0.516 (seeds 35, 36: 0.68, 0.74)
+    # measured 0.459 / 0.546 with force_penalty='auto' (α 0.03 chosen with the weight, 0.044
+    # without); 0.413 / 0.516 at the fixed α before the border extension
+    assert e < 0.85 * e0, (e, e0)
     assert f.info["options"]["noise_weight"] is True and 0 < f.info["noise"]["weight"] < 0.5
     q = ff.imaging.synthetic.make_pair((n, n), flow, seed=34, **kw)
     g0 = ff.estimate(q.im1, q.im2, method="stokes", noise_weight=False)
@@ -597,3 +606,68 @@ def test_noise_weight_helps_stokes():
     assert g.info["noise"]["weight"] == 1.0
     np.testing.assert_array_equal(g.u, g0.u)
     np.testing.assert_array_equal(g.fields["pressure"], g0.fields["pressure"])
+
+
+# ---------------------------------------------------------------- force_penalty="auto"
+
+
+def test_gcv_trace_is_the_influence_trace():
+    """The influence trace of ``force_penalty="auto"`` (one solve per probe with the
+    candidate's factorisation) equals the trace of the data-to-fit map by finite
+    differences: each datum perturbed alone, the exact minimiser solved again."""
+    from femflow.estimators.stokes import _Data, gcv_force_penalty
+
+    rng = np.random.default_rng(5)
+    shape = (9, 11)
+    lev = _level(shape, alpha=3e-2, gamma=6e-2, kappa=2.0)
+    data = _Data.from_lin(_random_lin(shape, rng), lev)
+    on = np.flatnonzero(data.w > 0)
+    unit = np.zeros((on.size, data.w.size))
+    unit[np.arange(on.size), on] = 1.0
+    _, frac = gcv_force_penalty(lev, data, unit)  # the mean over unit probes: tr H / rows
+    frac *= on.size
+    fit0 = data.rho(lev, lev.minimise(data)[1]) - data.r0
+    eps, fd = 1e-3, 0.0
+    for i in on:
+        r0 = data.r0.copy()
+        r0[i] -= eps  # the datum y = −r0 raised by ε
+        d = _Data(data.ix, data.iy, r0, data.w, data.dx, data.dy)
+        fit = d.rho(lev, lev.minimise(d)[1]) - r0
+        fd += (fit[i] - fit0[i]) / eps
+    n = data.w.sum()
+    assert 0.05 < frac < 0.95, frac
+    assert frac == pytest.approx(fd / n, rel=1e-6), (frac, fd / n)
+
+
+def test_auto_force_penalty_raises_alpha_for_creeping_flow():
+    """``force_penalty="auto"`` (the default) on a 99² Poiseuille pair (the thesis case
+    scaled by 0.38, seed 33): GCV raises α above the fixed default and the error falls;
+    on a turbulence crop it keeps the default (bit-identical to it)."""
+    from femflow.estimators import stokes
+    from femflow.flows import turbulence as T
+
+    n = 99
+    flow = ff.flows.Poiseuille(height=float(n), dpdx=-1e-3 * (257.0 / n) ** 2)
+    pair = ff.imaging.synthetic.make_pair((n, n), flow, n_particles=int(10000 * (n / 257) ** 2),
+                                          diameter=3.0, diameter_std=1.0, seed=33)
+    npm = np.zeros((n, n), dtype=bool)
+    npm[:3] = npm[-3:] = True
+    res = ff.estimate(pair.im1, pair.im2, method="stokes", no_penalty_mask=npm)
+    auto = res.info["stokes"]["auto"]
+    assert auto["force_penalty"] > 2 * stokes.DEFAULT_FORCE_PENALTY, auto  # measured 0.093
+    assert auto["candidates"][0] == pytest.approx(stokes.DEFAULT_FORCE_PENALTY)
+    assert res.info["options"]["force_penalty"] == auto["force_penalty"]
+    assert res.info["options"]["boundary_smoothness"] == pytest.approx(2 * auto["force_penalty"])
+    fixed = ff.estimate(pair.im1, pair.im2, method="stokes", no_penalty_mask=npm,
+                        force_penalty=stokes.DEFAULT_FORCE_PENALTY)
+    rms = np.sqrt(np.mean((res.u - pair.u) ** 2 + (res.v - pair.v) ** 2))
+    rms_fixed = np.sqrt(np.mean((fixed.u - pair.u) ** 2 + (fixed.v - pair.v) ** 2))
+    assert rms < 0.93 * rms_fixed, (rms, rms_fixed)  # measured 0.0865 vs 0.0978
+    assert "auto" not in fixed.info["stokes"]
+    t = T.cemagref_like_pair(seed=7, n=256)
+    sl = (slice(96, 160), slice(96, 160))
+    a = ff.estimate(t.im1[sl], t.im2[sl], method="stokes")
+    b = ff.estimate(t.im1[sl], t.im2[sl], method="stokes",
+                    force_penalty=stokes.DEFAULT_FORCE_PENALTY)
+    assert a.info["stokes"]["auto"]["force_penalty"] == stokes.DEFAULT_FORCE_PENALTY
+    np.testing.assert_array_equal(a.u, b.u)

@@ -37,7 +37,7 @@ from ..fem import multigrid
 
 log = logging.getLogger(__name__)
 
-__all__ = ["GCVResult", "choose", "gcv"]
+__all__ = ["GCVResult", "choose", "gcv", "gcv_score", "log_grid_search"]
 
 #: the search range of λ (gray values in [0, 1], contrast-normalised frames)
 LAMBDA_RANGE = (1e-3, 2e-1)
@@ -118,9 +118,47 @@ def gcv(lam: float, lin, weight: np.ndarray, blocks: np.ndarray, rhs: np.ndarray
             tr += float(np.sum(t * np.einsum("ij,ij->i", g, y)))
     tr /= len(probes)
     n = float(weight.sum())
-    frac = tr / n
-    score = rss / n / max(1.0 - gamma * frac, 1e-12) ** 2
-    return score, frac, x, ys, its, ok
+    return gcv_score(rss, n, tr, gamma), tr / n, x, ys, its, ok
+
+
+def gcv_score(rss: float, n: float, trace: float, gamma: float) -> float:
+    """The modified GCV score ``(RSS / n) / (1 − γ tr H / n)²`` (γ = 1: classical GCV)."""
+    return rss / n / max(1.0 - gamma * trace / n, 1e-12) ** 2
+
+
+def log_grid_search(evaluate, start: float, lo: float, hi: float,
+                    step: float) -> tuple[float, float]:
+    """Minimise ``evaluate(value) -> score`` over the grid ``start · step**k`` in [lo, hi].
+
+    Evaluates k = 0, 1, −1, walks downhill until the minimum is bracketed (or
+    the range ends) — 3–5 evaluations — then takes the vertex of the parabola
+    through the minimum and its two neighbours (in log value, at most half a
+    step off).  Returns ``(refined value, best grid value)``.
+    """
+    v0 = float(min(max(start, lo), hi))
+    kmin = math.ceil(math.log(lo / v0) / math.log(step) - 1e-9)
+    kmax = math.floor(math.log(hi / v0) / math.log(step) + 1e-9)
+    scores: dict = {}
+
+    def ev(k):
+        if k not in scores and kmin <= k <= kmax:
+            scores[k] = float(evaluate(v0 * step ** k))
+
+    for k in (0, 1, -1):
+        ev(k)
+    k = min(scores, key=scores.get)
+    while k in (min(scores), max(scores)) and kmin < k < kmax:  # walk downhill to a bracket
+        ev(k + (1 if k == max(scores) else -1))
+        k = min(scores, key=scores.get)
+    best = v0 * step ** k
+    out = best
+    if k - 1 in scores and k + 1 in scores:
+        ya, yb, yc = scores[k - 1], scores[k], scores[k + 1]
+        curv = ya - 2 * yb + yc
+        if curv > 0:
+            shift = 0.5 * (ya - yc) / curv  # grid steps, within ±0.5 at a bracketed minimum
+            out = float(best * step ** float(np.clip(shift, -0.5, 0.5)))
+    return out, best
 
 
 def choose(lin, weight: np.ndarray, blocks: np.ndarray, rhs: np.ndarray, *, start: float,
@@ -139,43 +177,22 @@ def choose(lin, weight: np.ndarray, blocks: np.ndarray, rhs: np.ndarray, *, star
     rng = np.random.default_rng(seed)
     probes = rng.choice([-1.0, 1.0], size=(n_probes, weight.size))
     out = GCVResult(smoothness=float("nan"), x=None)
-    lam0 = float(min(max(start, lo), hi))
-    kmin = math.ceil(math.log(lo / lam0) / math.log(step) - 1e-9)
-    kmax = math.floor(math.log(hi / lam0) / math.log(step) + 1e-9)
-    sols = {}  # grid index k (λ = lam0 · step**k) -> (score, trace fraction, x, probe solutions)
+    sols = {}  # λ -> (score, trace fraction, x, probe solutions)
 
-    def evaluate(k):
-        if k in sols or not kmin <= k <= kmax:
-            return
-        near = min(sols, key=lambda j: abs(j - k)) if sols else None
+    def evaluate(lam):
+        near = min(sols, key=lambda j: abs(math.log(j / lam))) if sols else None
         xs, ys = (x0, None) if near is None else (sols[near][2], sols[near][3])
-        s, f, x, yy, its, ok = gcv(lam0 * step ** k, lin, weight, blocks, rhs,
+        s, f, x, yy, its, ok = gcv(lam, lin, weight, blocks, rhs,
                                    extra_weights=extra_weights, cell_weights=cell_weights,
                                    x0=xs, y0=ys, probes=probes, gamma=gamma, rtol=rtol,
                                    maxiter=maxiter)
         out.iterations += its
         out.converged &= ok
-        sols[k] = (s, f, x, yy)
+        sols[lam] = (s, f, x, yy)
+        return s
 
-    def argmin():
-        return min(sols, key=lambda j: sols[j][0])
-
-    for k in (0, 1, -1):
-        evaluate(k)
-    k = argmin()
-    while k in (min(sols), max(sols)) and kmin < k < kmax:  # walk downhill to a bracket
-        evaluate(k + (1 if k == max(sols) else -1))
-        k = argmin()
-    # refine: the vertex of the parabola through the minimum and its neighbours (log λ),
-    # one more solve (no probes) there
-    best = lam0 * step ** k
-    out_lam, x_best = best, sols[k][2]
-    if k - 1 in sols and k + 1 in sols:
-        ya, yb, yc = sols[k - 1][0], sols[k][0], sols[k + 1][0]
-        curv = ya - 2 * yb + yc
-        if curv > 0:
-            shift = 0.5 * (ya - yc) / curv  # grid steps, within ±0.5 at a bracketed minimum
-            out_lam = float(best * step ** float(np.clip(shift, -0.5, 0.5)))
+    out_lam, best = log_grid_search(evaluate, start, lo, hi, step)
+    x_best = sols[best][2]
     # the candidates were solved to PROBE_RTOL only: the field of the chosen λ to rtol
     mg = multigrid.GridMultigrid(lin.shape, [out_lam, out_lam, *extra_weights],
                                  cell_weights=cell_weights)
@@ -186,7 +203,7 @@ def choose(lin, weight: np.ndarray, blocks: np.ndarray, rhs: np.ndarray, *, star
     out.iterations += info.iterations
     out.converged &= info.converged
     for j in sorted(sols):
-        out.lambdas.append(float(lam0 * step ** j))
+        out.lambdas.append(float(j))
         out.scores.append(float(sols[j][0]))
         out.traces.append(float(sols[j][1]))
     out.smoothness = float(out_lam)

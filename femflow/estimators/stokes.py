@@ -86,19 +86,39 @@ from .horn_schunck import NO_SLIP_WEIGHT, HornSchunckSolver, rest_nodes, solve_w
 log = logging.getLogger(__name__)
 
 __all__ = ["estimate", "StokesLevel", "StokesControlSolver", "Controls", "DEFAULT_VISCOSITY",
-           "DEFAULT_FORCE_PENALTY", "DEFAULT_BOUNDARY_SMOOTHNESS", "PRESSURE_UNITS", "FORCE_UNITS"]
+           "DEFAULT_FORCE_PENALTY", "DEFAULT_BOUNDARY_SMOOTHNESS", "PRESSURE_UNITS", "FORCE_UNITS",
+           "gcv_force_penalty"]
 
 #: thesis §5.3.3: μ = 1, α = 10⁻³, γ = 2·10⁻³ (gray values in [0, 1]).  femflow's default
 #: α is 30× the thesis': the thesis stopped its gradient method early, which regularises
 #: on its own; the *exact* minimiser with the thesis α over-fits (turbulence: vorticity
 #: error 1.2× H&S's).  α = 3·10⁻² (γ = 2α as in the thesis) was chosen on two 128² crops
 #: of femflow's turbulence pair (seeds 7, 11) and one small Poiseuille pair, and checked
-#: on seeds and flows not used for it (docs/stokes.md).
+#: on seeds and flows not used for it (docs/stokes.md).  It is the start of the search of
+#: ``force_penalty="auto"`` (the default), which raises α where the data support a
+#: smoother flow: creeping flows without body forces get 0.1–0.2, turbulence keeps 3·10⁻².
 THESIS_FORCE_PENALTY = 1e-3
 THESIS_BOUNDARY_SMOOTHNESS = 2e-3
 DEFAULT_VISCOSITY = 1.0
 DEFAULT_FORCE_PENALTY = 3e-2
-DEFAULT_BOUNDARY_SMOOTHNESS = 6e-2
+#: γ / α when ``boundary_smoothness`` is not given (the thesis' ratio, 2·10⁻³ / 10⁻³)
+BOUNDARY_SMOOTHNESS_RATIO = 2.0
+DEFAULT_BOUNDARY_SMOOTHNESS = BOUNDARY_SMOOTHNESS_RATIO * DEFAULT_FORCE_PENALTY
+#: ``force_penalty="auto"``: α minimising the modified GCV score (γ_GCV = AUTO_GCV_GAMMA,
+#: :func:`~femflow.estimators.smoothness.gcv_score`) of the exact minimiser on an
+#: AUTO_CROP² crop of the first Stokes linearisation (the one with the most data), on
+#: the grid DEFAULT_FORCE_PENALTY · AUTO_STEP^k within AUTO_RANGE, AUTO_PROBES
+#: Hutchinson probes per candidate.  The range starts at the default: GCV may only raise
+#: α.  GCV under-smooths where the residuals are correlated (measured: a 97² Poiseuille
+#: pair at 25 % noise, GCV's α 0.044 gives 0.546 px, α = 0.3 0.455 px; the clean FLUID
+#: DNS pair, GCV's α 3·10⁻³ lowers the EPE 9 % but raises the vorticity error 15 %),
+#: while a GCV minimum above the default is real (creeping flows without body forces:
+#: Poiseuille 257² RMS 0.0325 → 0.0244 px at α 0.125).
+AUTO_RANGE = (DEFAULT_FORCE_PENALTY, 1.0)
+AUTO_STEP = 10 ** 0.5
+AUTO_GCV_GAMMA = 1.5
+AUTO_CROP = 128
+AUTO_PROBES = 2
 #: units of the outputs (the image grid: lengths in px, time in frame intervals)
 PRESSURE_UNITS = "viscosity * (px/frame) / px"
 FORCE_UNITS = "viscosity * (px/frame) / px^2"
@@ -392,6 +412,12 @@ class StokesLevel:
         self.s = self.solver.dirichlet_scale
         self.stats = _empty_stats()
 
+    def set_weights(self, force_penalty: float, boundary_smoothness: float) -> None:
+        """New α and γ (the force penalty ``Mf`` is α times a fixed matrix)."""
+        self.Mf = (self.Mf * (float(force_penalty) / self.alpha)).tocsr()
+        self.alpha = float(force_penalty)
+        self.gamma = float(boundary_smoothness)
+
     # ------------------------------------------------------------ pixel <-> dofs
     def pad(self, a: np.ndarray) -> np.ndarray:
         """(h, w) pixel field -> (hp, wp), edge-replicated in the extra row/column."""
@@ -535,6 +561,14 @@ class StokesLevel:
         (:class:`femflow.fem.solvers.QuasiDefiniteLU`), one refinement step.
         Returns ``(controls, u, p)``; the controls reproduce ``u`` through :meth:`state`.
         """
+        lu = self.factorise(data)
+        z = lu.solve(self.rhs(data, lu.K.shape[0]))
+        self.stats["direct_residual"] = lu.residual
+        return self.unpack(z)
+
+    def factorise(self, data: _Data):
+        """The optimality system of :meth:`minimise` at this level's weights, factorised
+        (:class:`femflow.fem.solvers.QuasiDefiniteLU`; ``solve`` takes :meth:`rhs`)."""
         if not self.lumped:
             raise RuntimeError("the exact minimiser needs the pixel-quadrature masses "
                                "(StokesLevel(..., lumped=True))")
@@ -584,8 +618,6 @@ class StokesLevel:
             blocks.append([E] + [None] * (len(blocks[0]) - 2)
                           + [sp.csr_matrix(([-1e-10 / self.alpha], ([0], [0])), shape=(1, 1))])
         K = sp.bmat(blocks, format="csr")
-        b = np.zeros(K.shape[0])
-        b[:nu] = -data.load(self, data.r0)  # −∂ data/∂u at u = 0
         if not hasattr(self, "_perm"):
             ux, uy = fgrid.velocity_dof_coordinates(self.dof_x, self.dof_y, self.padded)
             px, py = self.solver.basis_p.doflocs[:2]
@@ -595,12 +627,24 @@ class StokesLevel:
             if self.beta is not None:  # the dense flux row last
                 self._perm = np.append(self._perm, X.size)
         lu = solvers.QuasiDefiniteLU(K, perm=self._perm, refine=1)
-        z = lu.solve(b)
         st = self.stats
         st["direct_solves"] += 1
         st["direct_time"] += lu.setup_time
         st["direct_fill"] = max(st["direct_fill"], lu.fill)
-        st["direct_residual"] = lu.residual
+        return lu
+
+    def rhs(self, data: _Data, size: int) -> np.ndarray:
+        """Right-hand side of the optimality system: ``−∂ data/∂u`` at u = 0."""
+        b = np.zeros(size)
+        b[:self.nu] = -data.load(self, data.r0)
+        return b
+
+    def unpack(self, z: np.ndarray) -> tuple[Controls, np.ndarray, np.ndarray]:
+        """``(controls, u, p)`` from a solution of the optimality system."""
+        nu, n_p, band, D = self.nu, self.np_, self.band, self.D
+        nb = band.size
+        rows_m = np.flatnonzero(self.keep > 0)
+        weight = self.alpha * self.pen_u[rows_m]
         u, p = z[:nu], z[nu:nu + n_p]
         p = p - (self.m_p @ p) / self.m_p.sum()
         o = nu + n_p + nb
@@ -744,8 +788,8 @@ class StokesControlSolver:
     """
 
     viscosity: float = DEFAULT_VISCOSITY
-    force_penalty: float = DEFAULT_FORCE_PENALTY
-    boundary_smoothness: float = DEFAULT_BOUNDARY_SMOOTHNESS
+    force_penalty: float | str = DEFAULT_FORCE_PENALTY
+    boundary_smoothness: float | None = None
     divergence_penalty: float | None = None
     no_penalty_mask: np.ndarray | None = None
     optimizer: str = "auto"
@@ -762,6 +806,8 @@ class StokesControlSolver:
     tile_overlap: int | None = None  # None: TILE_OVERLAP
     boundary: str = "natural"
     rest_bodies: np.ndarray | None = None
+    #: ``force_penalty="auto"``: the choice (shared by the copies of one estimate)
+    auto: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         # the Horn–Schunck steps before the Stokes one hold the same walls
@@ -795,6 +841,8 @@ class StokesControlSolver:
             # coarse levels and the scale-space steps before the last one: Horn–Schunck
             return self.hs(lin, state, cache)
         scale = 2.0 ** lin.level  # forces of level L = 2^L × finest-level units
+        if self.force_penalty == "auto" and "force_penalty" not in self.auto:
+            self.auto.update(self._choose_force_penalty(lin))
         opt = self._resolve(lin.shape)
         if opt == "tiled":
             out, rec = self._tiled(lin, state, scale)
@@ -825,12 +873,84 @@ class StokesControlSolver:
         out["pressure"] = lev.crop(lev.pressure_pixels(p))
         return out, self._finish(rec, lin, last, opt, lev)
 
-    def _new_level(self, shape, no_penalty, lumped: bool) -> StokesLevel:
+    def weights(self, force_penalty: float | None = None) -> tuple[float, float]:
+        """``(α, γ)``: the given or chosen α (or ``force_penalty``), γ = the given one or
+        :data:`BOUNDARY_SMOOTHNESS_RATIO` · α."""
+        a = force_penalty
+        if a is None:
+            a = self.auto["force_penalty"] if self.force_penalty == "auto" else self.force_penalty
+        g = self.boundary_smoothness
+        return float(a), float(BOUNDARY_SMOOTHNESS_RATIO * a if g is None else g)
+
+    def _new_level(self, shape, no_penalty, lumped: bool,
+                   force_penalty: float | None = None) -> StokesLevel:
         """A :class:`StokesLevel` with this solver's parameters."""
-        return StokesLevel(shape, viscosity=self.viscosity, force_penalty=self.force_penalty,
-                           boundary_smoothness=self.boundary_smoothness,
+        alpha, gamma = self.weights(force_penalty)
+        return StokesLevel(shape, viscosity=self.viscosity, force_penalty=alpha,
+                           boundary_smoothness=gamma,
                            divergence_penalty=self.divergence_penalty, no_penalty=no_penalty,
                            rtol=self.rtol, lumped=lumped)
+
+    def _choose_force_penalty(self, lin: Linearisation) -> dict:
+        """α for ``force_penalty="auto"``: the modified GCV score of the exact minimiser.
+
+        The score of a candidate α is ``(RSS/n) / (1 − γ_GCV tr H/n)²`` (as for
+        Horn–Schunck's ``smoothness="auto"``, :mod:`femflow.estimators.smoothness`), with
+        RSS the weighted data residual of the minimiser, n the data weight and tr H the
+        trace of the influence matrix ``W^½ G K⁻¹ Gᵀ W^½`` (Hutchinson, Rademacher probes;
+        each probe is one more solve with the candidate's factorisation).  It is taken on
+        the :data:`AUTO_CROP`² crop of this linearisation with the most data (the centre
+        on ties): one factorisation there costs ≈ 1.5 s against ≈ 12 s at 256².
+        ``γ_GCV`` > 1 charges each effective parameter more, since the residuals are
+        correlated over the derivative filters' support; :data:`AUTO_GCV_GAMMA` was chosen
+        on one turbulence and one Poiseuille pair (docs/stokes.md, "Automatic α").
+        """
+        from .smoothness import log_grid_search
+
+        t0 = time.perf_counter()
+        h, w = lin.shape
+        ch, cw = min(AUTO_CROP, h), min(AUTO_CROP, w)
+        support = np.asarray(lin.valid, dtype=np.float64)
+        c = np.pad(np.cumsum(np.cumsum(support, 0), 1), ((1, 0), (1, 0)))
+        best, r0, c0 = -1.0, 0, 0
+        for r in sorted(set(np.linspace(0, h - ch, max(1, (h - ch) // 8 + 1)).astype(int))):
+            for q in sorted(set(np.linspace(0, w - cw, max(1, (w - cw) // 8 + 1)).astype(int))):
+                tot = c[r + ch, q + cw] - c[r, q + cw] - c[r + ch, q] + c[r, q]
+                # ties: the crop nearest the centre
+                score = tot - 1e-6 * (abs(2 * r + ch - h) + abs(2 * q + cw - w))
+                if score > best:
+                    best, r0, c0 = score, r, q
+        sl = (slice(r0, r0 + ch), slice(c0, c0 + cw))
+        sub = dataclasses.replace(lin, Ix=lin.Ix[sl], Iy=lin.Iy[sl], It=lin.It[sl],
+                                  valid=lin.valid[sl], u0=lin.u0[sl], v0=lin.v0[sl],
+                                  fluid=None if lin.fluid is None else lin.fluid[sl])
+        npm = self._no_penalty(lin.level, lin.shape)
+        rest = self._rest(lin)
+        lev = self._new_level(sub.shape, None if npm is None else npm[sl], True,
+                              force_penalty=DEFAULT_FORCE_PENALTY)
+        data = _Data.from_lin(sub, lev, None if rest is None else rest[sl])
+        if float(data.w.sum()) <= 0.0:
+            raise ValueError("force_penalty='auto' needs data: the frames have no texture "
+                             "where the fluid is")
+        on = data.w > 0
+        probes = np.random.default_rng(0).choice([-1.0, 1.0], size=(AUTO_PROBES, on.size)) * on
+        curve: dict = {}
+
+        def evaluate(alpha: float) -> float:
+            lev.set_weights(*self.weights(alpha))
+            s, frac = gcv_force_penalty(lev, data, probes)
+            curve[alpha] = (s, frac)
+            return s
+
+        alpha, _ = log_grid_search(evaluate, DEFAULT_FORCE_PENALTY, *AUTO_RANGE, AUTO_STEP)
+        seconds = time.perf_counter() - t0
+        log.info("force_penalty='auto': GCV chose α = %.3g (%d candidates on a %d×%d crop, "
+                 "%.1f s)", alpha, len(curve), ch, cw, seconds)
+        keys = sorted(curve)
+        return {"force_penalty": float(alpha), "candidates": [float(a) for a in keys],
+                "gcv": [float(curve[a][0]) for a in keys],
+                "trace_fraction": [float(curve[a][1]) for a in keys],
+                "crop": [int(r0), int(c0), int(ch), int(cw)], "seconds": seconds}
 
     def _finish(self, rec: dict, lin: Linearisation, last: bool, opt: str, lev) -> dict:
         """The step record: optimiser, convergence of the finest level's last step, warnings."""
@@ -1096,6 +1216,35 @@ class StokesControlSolver:
                 "relative_decrease": float(rel), "converged": converged}
 
 
+def gcv_force_penalty(lev: StokesLevel, data: _Data, probes: np.ndarray,
+                      gamma: float = AUTO_GCV_GAMMA) -> tuple[float, float]:
+    """Modified GCV score of the exact minimiser at ``lev``'s weights, and ``tr H / n``.
+
+    ``H = W^½ G K⁻¹ Gᵀ W^½`` maps the weighted data to the weighted fitted values
+    (``G`` the data rows, ``K`` the optimality system); ``zᵀ H z`` for each row of
+    ``probes`` (zero where the weight is) is one more solve with the same factorisation:
+    the data vector ``r0 = −W^-½ z`` has the minimiser ``u = K⁻¹ Gᵀ W^½ z``.
+    """
+    from .smoothness import gcv_score
+
+    on = data.w > 0
+    sw = np.sqrt(np.where(on, data.w, 0.0))
+    lu = lev.factorise(data)
+    size = lu.K.shape[0]
+    u = lev.unpack(lu.solve(lev.rhs(data, size)))[1]
+    rho = data.rho(lev, u)
+    rss = float(np.sum(data.w * rho * rho))
+    n = float(data.w.sum())
+    tr = 0.0
+    for z in probes:
+        r0 = np.zeros(on.size)
+        r0[on] = -z[on] / sw[on]
+        dz = _Data(data.ix, data.iy, r0, data.w, data.dx, data.dy)
+        uz = lev.unpack(lu.solve(lev.rhs(dz, size)))[1]
+        tr += float(np.sum(z * sw * dz.drho(lev, uz))) / len(probes)
+    return gcv_score(rss, n, tr, gamma), tr / n
+
+
 def _wall_forces(no_penalty: np.ndarray, fx: np.ndarray, fy: np.ndarray) -> list[dict]:
     """Integrated force ``∫ f dx`` over each connected part of Ω₀ (pixel-area quadrature)."""
     labels, n = ndimage.label(no_penalty, structure=np.ones((3, 3)))
@@ -1117,8 +1266,8 @@ def estimate(
     *,
     mask: np.ndarray | None = None,
     viscosity: float = DEFAULT_VISCOSITY,
-    force_penalty: float = DEFAULT_FORCE_PENALTY,
-    boundary_smoothness: float = DEFAULT_BOUNDARY_SMOOTHNESS,
+    force_penalty: float | str = "auto",
+    boundary_smoothness: float | None = None,
     no_penalty_mask: np.ndarray | None = None,
     divergence_penalty: float | None = None,
     optimizer: str = "auto",
@@ -1149,11 +1298,19 @@ def estimate(
     viscosity : float
         μ (thesis 1).  Only the ratios α/μ², γ/μ² matter for the velocity;
         pressure and forces scale with μ.
-    force_penalty : float
-        α of ``α/2 ∫_{Ω∖Ω₀} |f|²`` (default 3·10⁻²; thesis 10⁻³, see
-        :data:`DEFAULT_FORCE_PENALTY`).
-    boundary_smoothness : float
-        γ of ``γ/2 ∫_Γ |∂_t g|²`` (default 6·10⁻², = 2α as in the thesis).
+    force_penalty : float or "auto"
+        α of ``α/2 ∫_{Ω∖Ω₀} |f|²``.  ``"auto"`` (default): chosen per pair by the
+        modified GCV score of the exact minimiser on a 128² crop of the finest
+        linearisation (:meth:`StokesControlSolver._choose_force_penalty`; 3–5
+        factorisations of the crop, ≈ 3–8 s), searched upwards from
+        :data:`DEFAULT_FORCE_PENALTY` = 3·10⁻² (the best fixed value on turbulence
+        pairs; thesis 10⁻³) within :data:`AUTO_RANGE` (GCV under-smooths on noisy pairs,
+        so it may only raise α); the choice and its GCV curve are in
+        ``info["stokes"]["auto"]``.  Creeping flows without body forces get 0.1–0.2
+        (Poiseuille RMS 0.0325 → 0.0244 px), turbulence keeps 3·10⁻²
+        (docs/stokes.md, "Automatic α").
+    boundary_smoothness : float, optional
+        γ of ``γ/2 ∫_Γ |∂_t g|²`` (default None: 2α, the thesis' ratio).
     no_penalty_mask : (H, W) bool, optional
         Ω₀: where forces are expected (thin bands along solid–fluid interfaces).
         There the force is not penalised pointwise but as a force distributed along
@@ -1223,8 +1380,15 @@ def estimate(
         MINRES iterations, optimiser iterations.
     """
     mu = check_positive(viscosity, "viscosity")
-    alpha = check_positive(force_penalty, "force_penalty")
-    gamma = check_positive(boundary_smoothness, "boundary_smoothness", allow_zero=True)
+    if isinstance(force_penalty, str):
+        if force_penalty != "auto":
+            raise ValueError(f"force_penalty must be a positive number or 'auto', "
+                             f"got {force_penalty!r}")
+        alpha = "auto"
+    else:
+        alpha = check_positive(force_penalty, "force_penalty")
+    gamma = check_positive(boundary_smoothness, "boundary_smoothness", allow_zero=True,
+                           allow_none=True)
     beta = check_positive(divergence_penalty, "divergence_penalty", allow_none=True)
     check_positive(tol, "tol")
     check_positive(rtol, "rtol")
@@ -1281,10 +1445,14 @@ def estimate(
     stats["padded"] = [lev.padded for lev in solver.levels]
     if stokes_steps:
         stats["energy"] = stokes_steps[-1]["energy"]
+    if solver.auto:
+        stats["auto"] = dict(solver.auto)
     info["stokes"] = stats
     info["units"] = {"pressure": PRESSURE_UNITS, "force": FORCE_UNITS}
     info["wall_forces"] = ([] if omega0 is None or "force_x" not in fields
                            else _wall_forces(omega0, fields["force_x"], fields["force_y"]))
+    if solver.auto or alpha != "auto":
+        alpha, gamma = solver.weights()
     options = dict(viscosity=mu, force_penalty=alpha, boundary_smoothness=gamma,
                    no_penalty_mask=None if omega0 is None else "given",
                    divergence_penalty=beta, optimizer=optimizer, stokes_levels=stokes_levels,
