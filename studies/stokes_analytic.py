@@ -91,7 +91,8 @@ def run(case: str = "poiseuille", *, scale: float = 0.5, seed: int = 0,
         rec = {"rms": _rms(est, pair, fluid), "rms_inner": _rms(est, pair, fluid & core),
                "seconds": time.perf_counter() - t,
                "solves": est.info["stokes"]["state_solves"] + est.info["stokes"]["adjoint_solves"],
-               "converged": est.info["converged"]}
+               "converged": est.info["converged"],
+               "alpha": est.info["options"]["force_penalty"]}
         p = est.fields["pressure"]
         inner = fluid & ~omega0
         if case == "poiseuille":
@@ -124,8 +125,9 @@ def _physics(case: str, rec: dict) -> str:
 def _table(results: list[dict]) -> str:
     lines = ["| case | image | seed | H&S RMS | Stokes RMS (f penalised) | Stokes RMS (Ω₀) | "
              f"H&S / Stokes Ω₀ RMS without the {BORDER} px border | "
-             "thesis (penalised → Ω₀) | physics (penalised / Ω₀) | truth | time Ω₀ (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "thesis (penalised → Ω₀) | physics (penalised / Ω₀) | truth | α (penalised / Ω₀) | "
+             "time Ω₀ (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         th = THESIS[r["case"]]
         om = r["omega0"]
@@ -137,10 +139,11 @@ def _table(results: list[dict]) -> str:
                  f"(Ω₀: {', '.join(f'{f:.3g}' for f in om['friction_per_length'])})"
                  if r["case"] == "poiseuille" else "p ≡ 0")
         pen_rms = "—" if pen is None else f"{pen['rms']:.4f}"
+        alphas = " / ".join(f"{v['alpha']:.3g}" for v in (pen, om) if v is not None)
         lines.append(f"| {r['case']} | {r['shape'][0]}² | {r['seed']} | {r['hs']['rms']:.4f} | "
                      f"{pen_rms} | {om['rms']:.4f} | "
                      f"{r['hs']['rms_inner']:.4f} / {om['rms_inner']:.4f} | "
-                     f"{th['penalised']} → {th['omega0']} | {phys} | {truth} | "
+                     f"{th['penalised']} → {th['omega0']} | {phys} | {truth} | {alphas} | "
                      f"{om['seconds']:.0f} |")
     return "\n".join(lines) + "\n"
 
