@@ -87,7 +87,7 @@ log = logging.getLogger(__name__)
 
 __all__ = ["estimate", "StokesLevel", "StokesControlSolver", "Controls", "DEFAULT_VISCOSITY",
            "DEFAULT_FORCE_PENALTY", "DEFAULT_BOUNDARY_SMOOTHNESS", "PRESSURE_UNITS", "FORCE_UNITS",
-           "gcv_force_penalty"]
+           "auto_crops", "influence_terms"]
 
 #: thesis §5.3.3: μ = 1, α = 10⁻³, γ = 2·10⁻³ (gray values in [0, 1]).  femflow's default
 #: α is 30× the thesis': the thesis stopped its gradient method early, which regularises
@@ -105,8 +105,8 @@ DEFAULT_FORCE_PENALTY = 3e-2
 BOUNDARY_SMOOTHNESS_RATIO = 2.0
 DEFAULT_BOUNDARY_SMOOTHNESS = BOUNDARY_SMOOTHNESS_RATIO * DEFAULT_FORCE_PENALTY
 #: ``force_penalty="auto"``: α minimising the modified GCV score (γ_GCV = AUTO_GCV_GAMMA,
-#: :func:`~femflow.estimators.smoothness.gcv_score`) of the exact minimiser on an
-#: AUTO_CROP² crop of the first Stokes linearisation (the one with the most data), on
+#: :func:`~femflow.estimators.smoothness.gcv_score`) of the exact minimiser on up to four
+#: AUTO_CROP² crops of the first Stokes linearisation (:func:`auto_crops`), on
 #: the grid DEFAULT_FORCE_PENALTY · AUTO_STEP^k within AUTO_RANGE, AUTO_PROBES
 #: Hutchinson probes per candidate.  The range starts at the default: GCV may only raise
 #: α.  GCV under-smooths where the residuals are correlated (measured: a 97² Poiseuille
@@ -116,8 +116,8 @@ DEFAULT_BOUNDARY_SMOOTHNESS = BOUNDARY_SMOOTHNESS_RATIO * DEFAULT_FORCE_PENALTY
 #: Poiseuille 257² RMS 0.0325 → 0.0244 px at α 0.125).
 AUTO_RANGE = (DEFAULT_FORCE_PENALTY, 1.0)
 AUTO_STEP = 10 ** 0.5
-AUTO_GCV_GAMMA = 1.5
-AUTO_CROP = 128
+AUTO_GCV_GAMMA = 2.0
+AUTO_CROP = 96
 AUTO_PROBES = 2
 #: units of the outputs (the image grid: lengths in px, time in frame intervals)
 PRESSURE_UNITS = "viscosity * (px/frame) / px"
@@ -898,59 +898,60 @@ class StokesControlSolver:
         Horn–Schunck's ``smoothness="auto"``, :mod:`femflow.estimators.smoothness`), with
         RSS the weighted data residual of the minimiser, n the data weight and tr H the
         trace of the influence matrix ``W^½ G K⁻¹ Gᵀ W^½`` (Hutchinson, Rademacher probes;
-        each probe is one more solve with the candidate's factorisation).  It is taken on
-        the :data:`AUTO_CROP`² crop of this linearisation with the most data (the centre
-        on ties): one factorisation there costs ≈ 1.5 s against ≈ 12 s at 256².
-        ``γ_GCV`` > 1 charges each effective parameter more, since the residuals are
-        correlated over the derivative filters' support; :data:`AUTO_GCV_GAMMA` was chosen
-        on one turbulence and one Poiseuille pair (docs/stokes.md, "Automatic α").
+        each probe is one more solve with the candidate's factorisation).  RSS, n and tr H
+        are summed over :func:`auto_crops` of this linearisation (up to four
+        :data:`AUTO_CROP`² crops, at the centres of the image's quadrants), each its own
+        Stokes problem with a free boundary control: a factorisation of a 96² crop costs
+        ≈ 0.5 s against ≈ 12 s for the whole 256² image.  ``γ_GCV`` > 1 charges each
+        effective parameter more, since the residuals are correlated over the derivative
+        filters' support; :data:`AUTO_GCV_GAMMA` was chosen on two turbulence pairs and
+        one Poiseuille pair (docs/stokes.md, "Automatic α").
         """
-        from .smoothness import log_grid_search
+        from .smoothness import gcv_score, log_grid_search
 
         t0 = time.perf_counter()
-        h, w = lin.shape
-        ch, cw = min(AUTO_CROP, h), min(AUTO_CROP, w)
-        support = np.asarray(lin.valid, dtype=np.float64)
-        c = np.pad(np.cumsum(np.cumsum(support, 0), 1), ((1, 0), (1, 0)))
-        best, r0, c0 = -1.0, 0, 0
-        for r in sorted(set(np.linspace(0, h - ch, max(1, (h - ch) // 8 + 1)).astype(int))):
-            for q in sorted(set(np.linspace(0, w - cw, max(1, (w - cw) // 8 + 1)).astype(int))):
-                tot = c[r + ch, q + cw] - c[r, q + cw] - c[r + ch, q] + c[r, q]
-                # ties: the crop nearest the centre
-                score = tot - 1e-6 * (abs(2 * r + ch - h) + abs(2 * q + cw - w))
-                if score > best:
-                    best, r0, c0 = score, r, q
-        sl = (slice(r0, r0 + ch), slice(c0, c0 + cw))
-        sub = dataclasses.replace(lin, Ix=lin.Ix[sl], Iy=lin.Iy[sl], It=lin.It[sl],
-                                  valid=lin.valid[sl], u0=lin.u0[sl], v0=lin.v0[sl],
-                                  fluid=None if lin.fluid is None else lin.fluid[sl])
         npm = self._no_penalty(lin.level, lin.shape)
         rest = self._rest(lin)
-        lev = self._new_level(sub.shape, None if npm is None else npm[sl], True,
-                              force_penalty=DEFAULT_FORCE_PENALTY)
-        data = _Data.from_lin(sub, lev, None if rest is None else rest[sl])
-        if float(data.w.sum()) <= 0.0:
+        rng = np.random.default_rng(0)
+        problems = []
+        crops = auto_crops(lin.shape)
+        for sl in crops:
+            sub = dataclasses.replace(lin, Ix=lin.Ix[sl], Iy=lin.Iy[sl], It=lin.It[sl],
+                                      valid=lin.valid[sl], u0=lin.u0[sl], v0=lin.v0[sl],
+                                      fluid=None if lin.fluid is None else lin.fluid[sl])
+            lev = self._new_level(sub.shape, None if npm is None else npm[sl], True,
+                                  force_penalty=DEFAULT_FORCE_PENALTY)
+            data = _Data.from_lin(sub, lev, None if rest is None else rest[sl])
+            if float(data.w.sum()) <= 0.0:
+                continue
+            on = data.w > 0
+            probes = rng.choice([-1.0, 1.0], size=(AUTO_PROBES, on.size)) * on
+            problems.append((lev, data, probes))
+        if not problems:
             raise ValueError("force_penalty='auto' needs data: the frames have no texture "
                              "where the fluid is")
-        on = data.w > 0
-        probes = np.random.default_rng(0).choice([-1.0, 1.0], size=(AUTO_PROBES, on.size)) * on
         curve: dict = {}
 
         def evaluate(alpha: float) -> float:
-            lev.set_weights(*self.weights(alpha))
-            s, frac = gcv_force_penalty(lev, data, probes)
-            curve[alpha] = (s, frac)
-            return s
+            tot = np.zeros(3)
+            for lev, data, probes in problems:
+                lev.set_weights(*self.weights(alpha))
+                tot += influence_terms(lev, data, probes)
+            rss, n, tr = tot
+            curve[alpha] = (gcv_score(rss, n, tr, AUTO_GCV_GAMMA), tr / n)
+            return curve[alpha][0]
 
         alpha, _ = log_grid_search(evaluate, DEFAULT_FORCE_PENALTY, *AUTO_RANGE, AUTO_STEP)
         seconds = time.perf_counter() - t0
-        log.info("force_penalty='auto': GCV chose α = %.3g (%d candidates on a %d×%d crop, "
-                 "%.1f s)", alpha, len(curve), ch, cw, seconds)
+        log.info("force_penalty='auto': GCV chose α = %.3g (%d candidates on %d crops, "
+                 "%.1f s)", alpha, len(curve), len(problems), seconds)
         keys = sorted(curve)
         return {"force_penalty": float(alpha), "candidates": [float(a) for a in keys],
                 "gcv": [float(curve[a][0]) for a in keys],
                 "trace_fraction": [float(curve[a][1]) for a in keys],
-                "crop": [int(r0), int(c0), int(ch), int(cw)], "seconds": seconds}
+                "crops": [[sl[0].start, sl[1].start, sl[0].stop - sl[0].start,
+                           sl[1].stop - sl[1].start] for sl in crops],
+                "seconds": seconds}
 
     def _finish(self, rec: dict, lin: Linearisation, last: bool, opt: str, lev) -> dict:
         """The step record: optimiser, convergence of the finest level's last step, warnings."""
@@ -1216,25 +1217,38 @@ class StokesControlSolver:
                 "relative_decrease": float(rel), "converged": converged}
 
 
-def gcv_force_penalty(lev: StokesLevel, data: _Data, probes: np.ndarray,
-                      gamma: float = AUTO_GCV_GAMMA) -> tuple[float, float]:
-    """Modified GCV score of the exact minimiser at ``lev``'s weights, and ``tr H / n``.
+def auto_crops(shape, size: int | None = None) -> list[tuple[slice, slice]]:
+    """The crops of ``force_penalty="auto"``: ``size`` (:data:`AUTO_CROP`) px squares at
+    the centres of the image's halves along each axis that holds two of them, else
+    centred (four crops on a 256² image, one on a 128² image; the whole of a smaller
+    side)."""
+    size = int(AUTO_CROP if size is None else size)
+    starts = []
+    for n in shape:
+        c = min(size, n)
+        if n >= 2 * c:
+            starts.append(([int(round(n / 4 - c / 2)), int(round(3 * n / 4 - c / 2))], c))
+        else:
+            starts.append(([(n - c) // 2], c))
+    (rows, ch), (cols, cw) = starts
+    return [(slice(r, r + ch), slice(q, q + cw)) for r in rows for q in cols]
+
+
+def influence_terms(lev: StokesLevel, data: _Data, probes: np.ndarray) -> np.ndarray:
+    """``(RSS, n, tr H)`` of the exact minimiser at ``lev``'s weights, for the GCV score.
 
     ``H = W^½ G K⁻¹ Gᵀ W^½`` maps the weighted data to the weighted fitted values
-    (``G`` the data rows, ``K`` the optimality system); ``zᵀ H z`` for each row of
-    ``probes`` (zero where the weight is) is one more solve with the same factorisation:
-    the data vector ``r0 = −W^-½ z`` has the minimiser ``u = K⁻¹ Gᵀ W^½ z``.
+    (``G`` the data rows, ``K`` the optimality system); tr H is the mean of ``zᵀ H z``
+    over the rows of ``probes`` (zero where the weight is), each one more solve with
+    the same factorisation: the data vector ``r0 = −W^-½ z`` has the minimiser
+    ``u = K⁻¹ Gᵀ W^½ z``.  RSS is the weighted data residual, n the data weight.
     """
-    from .smoothness import gcv_score
-
     on = data.w > 0
     sw = np.sqrt(np.where(on, data.w, 0.0))
     lu = lev.factorise(data)
     size = lu.K.shape[0]
     u = lev.unpack(lu.solve(lev.rhs(data, size)))[1]
     rho = data.rho(lev, u)
-    rss = float(np.sum(data.w * rho * rho))
-    n = float(data.w.sum())
     tr = 0.0
     for z in probes:
         r0 = np.zeros(on.size)
@@ -1242,7 +1256,7 @@ def gcv_force_penalty(lev: StokesLevel, data: _Data, probes: np.ndarray,
         dz = _Data(data.ix, data.iy, r0, data.w, data.dx, data.dy)
         uz = lev.unpack(lu.solve(lev.rhs(dz, size)))[1]
         tr += float(np.sum(z * sw * dz.drho(lev, uz))) / len(probes)
-    return gcv_score(rss, n, tr, gamma), tr / n
+    return np.array([float(np.sum(data.w * rho * rho)), float(data.w.sum()), tr])
 
 
 def _wall_forces(no_penalty: np.ndarray, fx: np.ndarray, fy: np.ndarray) -> list[dict]:
