@@ -72,6 +72,7 @@ def run(*, seed: int = 7, n: int = 256, pair=None, label: str | None = None,
                      "seconds": time.perf_counter() - t}
         if method == "stokes":
             out[name]["optimizer"] = ", ".join(est.info["stokes"]["optimizer"])
+            out[name]["alpha"] = est.info["options"]["force_penalty"]
     out["epe_ratio"] = out["stokes"]["epe"] / out["hs"]["epe"]
     out["vorticity_ratio"] = out["stokes"]["vorticity_rms"] / out["hs"]["vorticity_rms"]
     return out
@@ -206,16 +207,17 @@ def _spectrum_table(rows: list[dict]) -> str:
 def _table(rows: list[dict]) -> str:
     epe = _epe_cell
     lines = ["| pair | CC EPE (px) | H&S EPE (px) | 2nd-order EPE (px) | Stokes EPE (px) | "
-             "EPE ratio Stokes / H&S (thesis 0.58) | vorticity RMS ratio | Stokes time (s) |",
-             "|---|---|---|---|---|---|---|---|",
+             "EPE ratio Stokes / H&S (thesis 0.58) | vorticity RMS ratio | Stokes α | "
+             "Stokes time (s) |",
+             "|---|---|---|---|---|---|---|---|---|",
              "| *thesis, Cemagref pair* | *0.1420* | *0.0821* | *0.0525* | *0.0480* | *0.58* | "
-             "— | — |"]
+             "— | *10⁻³* | — |"]
 
     for r in rows:
         lines.append(f"| {r['label']} | {epe(r, 'cc')} | {epe(r, 'hs')} | {epe(r, 'second')} | "
                      f"{epe(r, 'stokes')} ({r['stokes'].get('optimizer', '')}) | "
                      f"{r['epe_ratio']:.2f} | {r['vorticity_ratio']:.2f} | "
-                     f"{r['stokes']['seconds']:.0f} |")
+                     f"{r['stokes']['alpha']:.3g} | {r['stokes']['seconds']:.0f} |")
     return "\n".join(lines) + "\n"
 
 

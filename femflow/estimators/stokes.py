@@ -902,10 +902,12 @@ class StokesControlSolver:
         are summed over :func:`auto_crops` of this linearisation (up to four
         :data:`AUTO_CROP`² crops, at the centres of the image's quadrants), each its own
         Stokes problem with a free boundary control: a factorisation of a 96² crop costs
-        ≈ 0.5 s against ≈ 12 s for the whole 256² image.  ``γ_GCV`` > 1 charges each
-        effective parameter more, since the residuals are correlated over the derivative
-        filters' support; :data:`AUTO_GCV_GAMMA` was chosen on two turbulence pairs and
-        one Poiseuille pair (docs/stokes.md, "Automatic α").
+        ≈ 1 s against ≈ 12 s for the whole 256² image.  ``γ_GCV`` = :data:`AUTO_GCV_GAMMA`
+        = 2 charges each effective parameter twice: the data residuals are correlated over
+        the derivative filters' support, and their autocorrelation sums to ≈ 2 (px²; 2.1 on
+        the 257² Poiseuille pair, 1.9–2.4 on the 256² turbulence pair, at the truth and at
+        the estimate), so n counts about twice the independent data (docs/stokes.md,
+        "Automatic α").
         """
         from .smoothness import gcv_score, log_grid_search
 
