@@ -96,7 +96,7 @@ __all__ = ["estimate", "StokesLevel", "StokesControlSolver", "Controls", "DEFAUL
 #: of femflow's turbulence pair (seeds 7, 11) and one small Poiseuille pair, and checked
 #: on seeds and flows not used for it (docs/stokes.md).  It is the start of the search of
 #: ``force_penalty="auto"`` (the default), which raises α where the data support a
-#: smoother flow: creeping flows without body forces get 0.1–0.2, turbulence keeps 3·10⁻².
+#: smoother flow: creeping flows without body forces get 0.2–0.27, turbulence keeps 3·10⁻².
 THESIS_FORCE_PENALTY = 1e-3
 THESIS_BOUNDARY_SMOOTHNESS = 2e-3
 DEFAULT_VISCOSITY = 1.0
@@ -113,7 +113,7 @@ DEFAULT_BOUNDARY_SMOOTHNESS = BOUNDARY_SMOOTHNESS_RATIO * DEFAULT_FORCE_PENALTY
 #: pair at 25 % noise, GCV's α 0.044 gives 0.546 px, α = 0.3 0.455 px; the clean FLUID
 #: DNS pair, GCV's α 3·10⁻³ lowers the EPE 9 % but raises the vorticity error 15 %),
 #: while a GCV minimum above the default is real (creeping flows without body forces:
-#: Poiseuille 257² RMS 0.0325 → 0.0244 px at α 0.125).
+#: Poiseuille 257² RMS 0.0325 → 0.0238 px at α 0.227).
 AUTO_RANGE = (DEFAULT_FORCE_PENALTY, 1.0)
 AUTO_STEP = 10 ** 0.5
 AUTO_GCV_GAMMA = 2.0
@@ -1316,15 +1316,16 @@ def estimate(
         pressure and forces scale with μ.
     force_penalty : float or "auto"
         α of ``α/2 ∫_{Ω∖Ω₀} |f|²``.  ``"auto"`` (default): chosen per pair by the
-        modified GCV score of the exact minimiser on a 128² crop of the finest
-        linearisation (:meth:`StokesControlSolver._choose_force_penalty`; 3–5
-        factorisations of the crop, ≈ 3–8 s), searched upwards from
+        modified GCV score of the exact minimiser on up to four 96² crops of the first
+        Stokes linearisation (the finest level's, with the default ``stokes_levels``;
+        :meth:`StokesControlSolver._choose_force_penalty`; 2–5 candidates, one
+        factorisation per crop each: 6–17 s at 256²), searched upwards from
         :data:`DEFAULT_FORCE_PENALTY` = 3·10⁻² (the best fixed value on turbulence
         pairs; thesis 10⁻³) within :data:`AUTO_RANGE` (GCV under-smooths on noisy pairs,
         so it may only raise α); the choice and its GCV curve are in
-        ``info["stokes"]["auto"]``.  Creeping flows without body forces get 0.1–0.2
-        (Poiseuille RMS 0.0325 → 0.0244 px), turbulence keeps 3·10⁻²
-        (docs/stokes.md, "Automatic α").
+        ``info["stokes"]["auto"]``, the α used in ``info["options"]``.  Creeping flows
+        without body forces get 0.2–0.27 (Poiseuille 257² RMS 0.0325 → 0.0238 px),
+        turbulence keeps 3·10⁻² (docs/stokes.md, "Automatic α").
     boundary_smoothness : float, optional
         γ of ``γ/2 ∫_Γ |∂_t g|²`` (default None: 2α, the thesis' ratio).
     no_penalty_mask : (H, W) bool, optional
