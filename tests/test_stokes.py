@@ -462,8 +462,9 @@ def test_smooth_force_in_omega0_helps_in_the_annular_gap(monkeypatch):
     gap = (r >= r1) & (r <= r2)
 
     def rms(mask):
-        # the force models compared at one α (with force_penalty="auto" the GCV choice
-        # tames the pointwise model: 0.219 smooth vs 0.221 pointwise, measured)
+        # the force models compared at one α (with force_penalty="auto" the models' gap
+        # nearly closes: 0.219 smooth vs 0.221 pointwise, measured with the rule's first
+        # version, one crop and γ_GCV = 1.5)
         est = ff.estimate(pair.im1, pair.im2, method="stokes", no_penalty_mask=mask,
                           force_penalty=stokes.DEFAULT_FORCE_PENALTY)
         return float(np.sqrt(np.mean(((est.u - pair.u) ** 2 + (est.v - pair.v) ** 2)[gap])))
