@@ -375,6 +375,7 @@ class StokesLevel:
         keep = np.ones(self.nu)
         keep[D] = 0.0
         self.keep = keep
+        self.momentum_rows = np.flatnonzero(keep > 0)  # interior velocity dofs
         # the force's smoothness in Ω₀ (quadrature points in Ω₀; interior dofs only, the
         # force on Γ does not enter the state): Mf = α (M_χ + κ K_Ω₀) is the whole f-penalty
         self.Mf = self.alpha * self.Malpha
@@ -588,7 +589,7 @@ class StokesLevel:
         if not hasattr(self, "_Kp"):
             self._Kp = asm(forms.laplace, self.solver.basis_p).tocsr()
         Hpp = (1e-8 * self.alpha) * self._Kp + sp.diags(1e-10 * self.m_p)
-        rows_m = np.flatnonzero(self.keep > 0)  # momentum rows (interior velocity dofs)
+        rows_m = self.momentum_rows
         G = sp.hstack([self.A, self.B.T]).tocsr()[rows_m]
         C = sp.hstack([self.B, sp.csr_matrix((n_p, n_p))]).tocsr()
         weight = self.alpha * self.pen_u[rows_m]
@@ -643,7 +644,7 @@ class StokesLevel:
         """``(controls, u, p)`` from a solution of the optimality system."""
         nu, n_p, band, D = self.nu, self.np_, self.band, self.D
         nb = band.size
-        rows_m = np.flatnonzero(self.keep > 0)
+        rows_m = self.momentum_rows
         weight = self.alpha * self.pen_u[rows_m]
         u, p = z[:nu], z[nu:nu + n_p]
         p = p - (self.m_p @ p) / self.m_p.sum()
@@ -891,6 +892,18 @@ class StokesControlSolver:
                            divergence_penalty=self.divergence_penalty, no_penalty=no_penalty,
                            rtol=self.rtol, lumped=lumped)
 
+    def _crop_problem(self, lin: Linearisation, sl, npm, rest,
+                      force_penalty: float | None = None) -> tuple[StokesLevel, _Data]:
+        """The exact-minimiser problem of the crop ``sl`` of ``lin``: its own level (lumped
+        masses, a free boundary control on the crop's border) and data rows; ``npm``,
+        ``rest`` the whole linearisation's Ω₀ and held pixels (or None)."""
+        sub = dataclasses.replace(lin, Ix=lin.Ix[sl], Iy=lin.Iy[sl], It=lin.It[sl],
+                                  valid=lin.valid[sl], u0=lin.u0[sl], v0=lin.v0[sl],
+                                  fluid=None if lin.fluid is None else lin.fluid[sl])
+        lev = self._new_level(sub.shape, None if npm is None else npm[sl], True,
+                              force_penalty=force_penalty)
+        return lev, _Data.from_lin(sub, lev, None if rest is None else rest[sl])
+
     def _choose_force_penalty(self, lin: Linearisation) -> dict:
         """α for ``force_penalty="auto"``: the modified GCV score of the exact minimiser.
 
@@ -918,12 +931,7 @@ class StokesControlSolver:
         problems = []
         crops = auto_crops(lin.shape)
         for sl in crops:
-            sub = dataclasses.replace(lin, Ix=lin.Ix[sl], Iy=lin.Iy[sl], It=lin.It[sl],
-                                      valid=lin.valid[sl], u0=lin.u0[sl], v0=lin.v0[sl],
-                                      fluid=None if lin.fluid is None else lin.fluid[sl])
-            lev = self._new_level(sub.shape, None if npm is None else npm[sl], True,
-                                  force_penalty=DEFAULT_FORCE_PENALTY)
-            data = _Data.from_lin(sub, lev, None if rest is None else rest[sl])
+            lev, data = self._crop_problem(lin, sl, npm, rest, DEFAULT_FORCE_PENALTY)
             if float(data.w.sum()) <= 0.0:
                 continue
             on = data.w > 0
@@ -1009,13 +1017,7 @@ class StokesControlSolver:
             wr = tile_weight(h, r0, min(r0 + size, h), overlap, TILE_SKIP)
             for c0 in cols:
                 sl = (slice(r0, min(r0 + size, h)), slice(c0, min(c0 + size, w)))
-                sub = dataclasses.replace(
-                    lin, Ix=lin.Ix[sl], Iy=lin.Iy[sl], It=lin.It[sl], valid=lin.valid[sl],
-                    u0=lin.u0[sl], v0=lin.v0[sl],
-                    fluid=None if lin.fluid is None else lin.fluid[sl])
-                # the exact minimiser needs the pixel-quadrature masses (lumped)
-                lev = self._new_level(sub.shape, None if npm is None else npm[sl], True)
-                data = _Data.from_lin(sub, lev, None if rest is None else rest[sl])
+                lev, data = self._crop_problem(lin, sl, npm, rest)
                 J0 += data.energy(data.rho(lev, np.zeros(lev.nu)))
                 x, u, p = lev.minimise(data)
                 J += data.energy(data.rho(lev, u)) + lev.penalty(x)
