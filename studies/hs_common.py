@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 import femflow as ff
-from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS
+from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS, THESIS_DERIVATIVES
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from correlation_openpiv import write_section  # noqa: E402,F401  (re-exported)
@@ -44,7 +44,7 @@ def variants(scale_space: int = 9, **common) -> dict:
     (docs/robustness.md).
     """
     base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False, warps=1,
-                repair=False, **THESIS_COARSE_LEVELS)
+                repair=False, **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES)
     base.update(common)
     return {"H&S R": dict(base, scale_space=0),
             "H&S R+S": dict(base, scale_space=scale_space),

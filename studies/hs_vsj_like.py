@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 import femflow as ff
-from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS
+from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS, THESIS_DERIVATIVES
 from femflow.imaging.synthetic import make_pair
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -132,7 +132,7 @@ def run(*, cases: tuple = tuple(VSJ_CASES), size: int = 256, seed: int = 0,
                 warnings.simplefilter("ignore", RuntimeWarning)
                 f = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=LAMBDA,
                                 scale_space=scale_space, max_displacement=md,
-                                noise_weight=False, warps=1, **THESIS_COARSE_LEVELS,
+                                noise_weight=False, warps=1, **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES,
                                 **extra)
             row[name] = errors(f.u, f.v, pair.u, pair.v, sel)
         out[case] = row

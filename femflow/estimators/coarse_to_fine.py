@@ -65,6 +65,18 @@ DEFAULT_MAX_DISPLACEMENT = 16.0
 MIN_MEASURED_DISPLACEMENT = 8.0
 #: σ (px of each level) of the local contrast normalisation of both frames
 DEFAULT_NORMALISE = 4.0
+#: σ (px) of the 5-tap derivative-of-Gaussian filters (and the matching smoothing of the
+#: frames' difference, :func:`_match_smoothing`) on the finest pyramid level.  It was the
+#: coarse levels' 1.0 (thesis §4.1.4).  A sweep of 1.0 … 0.4 on tuning pairs no table uses
+#: (seeds 8000+: turbulence, vortex drifts, rotations, Lamb–Oseen, a uniform shift, a
+#: cellular flow; docs/horn_schunck.md, "Derivative filters") had the lowest geometric
+#: mean error at 0.85 (0.980 of σ = 1): less smoothing resolves turbulence better (−7 % at
+#: 0.85, −15 % at 0.5) and costs clean pairs accuracy (a clean rotation +3 % at 0.85, +54 %
+#: at 0.6).  The coarse levels keep 1.0: with 0.7 there too a 25-px vortex drift locked
+#: (0.19 → 0.48 px)
+DERIVATIVE_SIGMA = 0.85
+#: σ of the derivative filters on the coarser levels
+COARSE_DERIVATIVE_SIGMA = 1.0
 #: floor of the pair's contrast (the finest level's high-pass RMS, :func:`filters.contrast_scale`,
 #: gray values jointly scaled to [0, 1]) below which the normalised frames are scaled up to it.
 #: The default weights were chosen and checked on pairs of contrast 0.095–0.33 (benchmark,
@@ -305,6 +317,7 @@ def coarse_to_fine(
     initial: dict | None = None,
     normalise: float | None = DEFAULT_NORMALISE,
     noise_weight: bool = False,
+    derivative_sigma: float = DERIVATIVE_SIGMA,
     progress: Callable[[int, int], None] | None = None,
     keep_level: int | None = None,
 ) -> CoarseToFineResult:
@@ -366,6 +379,10 @@ def coarse_to_fine(
         roughness).  Off by default in the driver; Horn–Schunck, div-curl,
         second order and Optical Stokes Flow turn it on (vorticity transport's
         tests failed with it).
+    derivative_sigma : float
+        σ (px) of the finest level's 5-tap derivative-of-Gaussian filters
+        (:data:`DERIVATIVE_SIGMA`); the coarser levels use
+        :data:`COARSE_DERIVATIVE_SIGMA`.  1.0 is the thesis' filter.
     progress : callable, optional
         ``progress(done, total)`` after every warp (fixed ``warps``) or every
         scale-space step (``warps="auto"``), for the CLI's bar.
@@ -404,6 +421,11 @@ def coarse_to_fine(
     if warp_tol is not None and not warp_tol > 0:
         raise ValueError(f"warp_tol must be a positive number of px, got {warp_tol!r}")
     tol = AUTO_WARP_TOL if warp_tol is None else float(warp_tol)
+    if isinstance(derivative_sigma, bool) or not (
+            isinstance(derivative_sigma, (int, float, np.integer, np.floating))
+            and 0.3 <= derivative_sigma <= 2.0):
+        raise ValueError("derivative_sigma must be a number of px in [0.3, 2] (5-tap filters; "
+                         f"default {DERIVATIVE_SIGMA}, thesis 1.0), got {derivative_sigma!r}")
     cutoffs = filters.scale_space_cutoffs(scale_space) if scale_space else np.array([math.pi])
 
     t0 = time.perf_counter()
@@ -453,11 +475,12 @@ def coarse_to_fine(
                 f1, f2 = prepare_frames(r1, r2, state, margin, normalise, sc, fl)
             g1 = filters.prefilter(f1, cutoff)
             g2 = filters.prefilter(f2, cutoff)
-            d1 = SplineWarper([_match_smoothing(g1), *filters.gradient(g1)], order=order,
-                              margin=margin)
+            sd = float(derivative_sigma) if level == 0 else COARSE_DERIVATIVE_SIGMA
+            d1 = SplineWarper([_match_smoothing(g1, sd), *filters.gradient(g1, sigma=sd)],
+                              order=order, margin=margin)
             del g1
-            d2 = SplineWarper([_match_smoothing(g2), *filters.gradient(g2)], order=order,
-                              margin=margin)
+            d2 = SplineWarper([_match_smoothing(g2, sd), *filters.gradient(g2, sigma=sd)],
+                              order=order, margin=margin)
             del g2
             for k in range(step_warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr1[level], mpyr2[level],
@@ -650,15 +673,15 @@ def prolong_state(state: dict, shape) -> dict:
     return out
 
 
-def _match_smoothing(image: np.ndarray) -> np.ndarray:
-    """Smooth with the Gaussian taps of the derivative filters in both axes.
+def _match_smoothing(image: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    """Smooth with the Gaussian taps of the derivative filters (``sigma``) in both axes.
 
     The derivative-of-Gaussian filters measure the gradient of a smoothed
     image; the temporal difference ``It`` must see the same smoothing or the
     linearised constraint is inconsistent (displacements biased ≈ 2× on
     particle images, whose energy sits at high frequencies).
     """
-    g = filters.smoothing_taps()
+    g = filters.smoothing_taps(sigma)
     out = ndimage.correlate1d(image, g, axis=0, mode="mirror")
     return ndimage.correlate1d(out, g, axis=1, mode="mirror")
 

@@ -56,7 +56,7 @@ from ..fem import multigrid, solvers
 from ..fem.forms.divcurl import grid_divcurl_operators
 from ..flow import Flow
 from ..imaging.warp import warp
-from .coarse_to_fine import Linearisation, coarse_to_fine
+from .coarse_to_fine import DERIVATIVE_SIGMA, Linearisation, coarse_to_fine
 from .horn_schunck import hold_at_rest, pointwise_data_blocks, rest_nodes, solve_with_boundary
 
 log = logging.getLogger(__name__)
@@ -832,6 +832,7 @@ def estimate_div_curl(
     maxiter: int = 500,
     preconditioner: str = "auto",
     noise_weight: bool = True,
+    derivative_sigma: float = DERIVATIVE_SIGMA,
     boundary: str = "natural",
     initial: dict | None = None,
     progress=None,
@@ -867,6 +868,10 @@ def estimate_div_curl(
         as for Horn–Schunck); clean pairs are unchanged (w = 1).  At 5 / 10 %
         noise it lowered the error by 24 / 40 % (second order) and 24 / 45 %
         (div-curl) on vortex-drift pairs (docs/turbulence.md).
+    derivative_sigma : float
+        σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
+        filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
+        everywhere is the thesis' filter; docs/horn_schunck.md, "Derivative filters").
     boundary : {"natural", "no-slip", "auto"}
         Condition at the bodies of ``mask``.  ``"natural"`` (default): the bodies carry
         no data and are not held (the regulariser is not cut at them yet, unlike
@@ -898,7 +903,8 @@ def estimate_div_curl(
                            stabilisation=float(stabilisation), rtol=float(rtol),
                            maxiter=int(maxiter), preconditioner=preconditioner)
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
-                  backwarp=backwarp, noise_weight=bool(noise_weight))
+                  backwarp=backwarp, noise_weight=bool(noise_weight),
+                  derivative_sigma=derivative_sigma)
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
                               progress=progress)
@@ -907,7 +913,8 @@ def estimate_div_curl(
                    levels=res.info["levels"], scale_space=scale_space,
                    max_displacement=max_displacement, warps=warps, backwarp=backwarp,
                    rtol=rtol, maxiter=maxiter, preconditioner=preconditioner,
-                   noise_weight=bool(noise_weight), boundary=boundary)
+                   noise_weight=bool(noise_weight), derivative_sigma=derivative_sigma,
+                   boundary=boundary)
     flow = res.to_flow("div-curl", options, mask=mask,
                        fields={"vorticity": curl, "divergence": div})
     flow.info["preconditioner"] = solver.resolved_preconditioner()
@@ -934,6 +941,7 @@ def estimate_second_order(
     coarse_rtol: float | None = DEFAULT_COARSE_RTOL_2ND,
     maxiter: int = 500,
     noise_weight: bool = True,
+    derivative_sigma: float = DERIVATIVE_SIGMA,
     boundary: str = "natural",
     initial: dict | None = None,
     progress=None,
@@ -1010,7 +1018,8 @@ def estimate_second_order(
                                coarse_rtol=None if coarse_rtol is None else float(coarse_rtol),
                                maxiter=int(maxiter))
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
-                  backwarp=backwarp, noise_weight=bool(noise_weight))
+                  backwarp=backwarp, noise_weight=bool(noise_weight),
+                  derivative_sigma=derivative_sigma)
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
                               progress=progress)
@@ -1024,6 +1033,7 @@ def estimate_second_order(
                    stabilisation=stabilisation, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, rtol=rtol, coarse_rtol=coarse_rtol, maxiter=maxiter,
-                   noise_weight=bool(noise_weight), boundary=boundary)
+                   noise_weight=bool(noise_weight), derivative_sigma=derivative_sigma,
+                   boundary=boundary)
     return res.to_flow("second-order", options, mask=mask,
                        fields={"vorticity": om, "divergence": xi})

@@ -54,6 +54,7 @@ from ..flow import Flow
 from . import smoothness as _auto
 from .coarse_to_fine import (
     DEFAULT_NORMALISE,
+    DERIVATIVE_SIGMA,
     Linearisation,
     coarse_to_fine,
     prolong_state,
@@ -68,7 +69,8 @@ __all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "fluid_cell
            "solve_with_boundary",
            "DEFAULT_SMOOTHNESS",
            "DEFAULT_BRIGHTNESS", "DEFAULT_COARSE_ROBUST", "DEFAULT_COARSE_SMOOTHNESS",
-           "DEFAULT_COARSE_BRIGHTNESS", "THESIS_COARSE_LEVELS"]
+           "DEFAULT_COARSE_BRIGHTNESS", "THESIS_COARSE_LEVELS",
+           "THESIS_DERIVATIVES"]
 
 #: thesis §4.1.4: λ = 5·10⁻³ (gray values in [0, 1])
 DEFAULT_SMOOTHNESS = 5e-3
@@ -113,6 +115,9 @@ COARSE_BRIGHTNESS_LEVEL = 2
 #: quadratic regulariser and no brightness field (the thesis-replication studies use it)
 THESIS_COARSE_LEVELS = MappingProxyType(dict(coarse_robust=None, coarse_smoothness=None,
                                              coarse_brightness=None))
+#: options of :func:`estimate` that give the thesis' derivative filters on the finest level
+#: (σ = 1 px, as on the coarse levels; the default is :data:`DERIVATIVE_SIGMA`)
+THESIS_DERIVATIVES = MappingProxyType(dict(derivative_sigma=1.0))
 
 
 def rest_nodes(lin: Linearisation, boundary: str, rest_bodies: np.ndarray | None
@@ -504,6 +509,7 @@ def estimate(
     integration: float | None = None,
     boundary: str = "auto",
     noise_weight: bool = True,
+    derivative_sigma: float = DERIVATIVE_SIGMA,
     coarse_robust: float | None = DEFAULT_COARSE_ROBUST,
     coarse_smoothness: float | str | None = "auto",
     coarse_brightness: float | None = DEFAULT_COARSE_BRIGHTNESS,
@@ -585,6 +591,10 @@ def estimate(
         the effective λ becomes ``λ + max(0, Q − 5·10⁻³)``; ``flow.info["noise"]``);
         ``False`` keeps λ as given (the thesis).  Off with
         ``smoothness="auto"`` (GCV already weighs noise against structure).
+    derivative_sigma : float
+        σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
+        filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
+        everywhere is the thesis' filter; docs/horn_schunck.md, "Derivative filters").
     coarse_robust : float or None
         Robust regulariser on the coarse pyramid levels: each linearisation
         there weighs ``λ|∇u|²`` per cell by ``1/√(1 + |∇u|²/ε²)`` (Charbonnier,
@@ -662,14 +672,15 @@ def estimate(
                                integration=None if not integration else float(integration))
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
                   backwarp=backwarp, order=interpolation_order, normalise=normalise,
-                  noise_weight=bool(noise_weight) and not auto)
+                  noise_weight=bool(noise_weight) and not auto,
+                  derivative_sigma=derivative_sigma)
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
                               progress=progress)
     if repair:  # one pass: a second one was measured and never kept (docs/robustness.md)
         res = repair_regions(
             res, _repair_hypotheses(im1, im2, mask=mask, max_displacement=max_displacement,
-                                    backwarp=backwarp),
+                                    backwarp=backwarp, derivative_sigma=derivative_sigma),
             lambda init, lv: solve_with_boundary(run, solver, boundary, mask, levels=lv,
                                                  max_displacement=None, initial=init,
                                                  progress=None),
@@ -682,6 +693,7 @@ def estimate(
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
                    maxiter=maxiter, normalise=normalise, integration=integration,
                    boundary=boundary, noise_weight=bool(noise_weight),
+                   derivative_sigma=derivative_sigma,
                    coarse_robust=coarse_robust, coarse_smoothness=coarse_smoothness,
                    coarse_brightness=coarse_brightness, repair=bool(repair))
     if auto:
@@ -694,7 +706,8 @@ def estimate(
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
 
 
-def _repair_hypotheses(im1, im2, *, mask=None, max_displacement=None, backwarp=True) -> dict:
+def _repair_hypotheses(im1, im2, *, mask=None, max_displacement=None, backwarp=True,
+                       derivative_sigma=DERIVATIVE_SIGMA) -> dict:
     """The candidate estimates :func:`repair_regions` may take a failed region from.
 
     Second order and div-curl extend a field affinely where the data are
@@ -708,7 +721,8 @@ def _repair_hypotheses(im1, im2, *, mask=None, max_displacement=None, backwarp=T
 
     def run(fn, box):
         return fn(im1[box], im2[box], mask=None if mask is None else np.asarray(mask)[box],
-                  max_displacement=max_displacement, backwarp=backwarp)
+                  max_displacement=max_displacement, backwarp=backwarp,
+                  derivative_sigma=derivative_sigma)
 
     return {"second-order": partial(run, estimate_second_order),
             "div-curl": partial(run, estimate_div_curl)}

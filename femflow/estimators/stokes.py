@@ -80,7 +80,7 @@ from ..fem.forms.divcurl import grid_divcurl_operators
 from ..fem.forms.stokes import force_smoothness, force_tangential_smoothness
 from ..flow import Flow
 from ..imaging import pyramid
-from .coarse_to_fine import Linearisation, coarse_to_fine
+from .coarse_to_fine import DERIVATIVE_SIGMA, Linearisation, coarse_to_fine
 from .horn_schunck import NO_SLIP_WEIGHT, HornSchunckSolver, rest_nodes, solve_with_boundary
 
 log = logging.getLogger(__name__)
@@ -1301,6 +1301,7 @@ def estimate(
     interpolation_order: int = 3,
     initial: dict | None = None,
     noise_weight: bool = True,
+    derivative_sigma: float = DERIVATIVE_SIGMA,
     boundary: str = "natural",
     progress=None,
 ) -> Flow:
@@ -1373,6 +1374,10 @@ def estimate(
         Horn–Schunck does by default; clean pairs are unchanged (weight 1).  That
         linearisation is the Stokes step.  Poiseuille 129² (tuning seed 305) at
         10 / 25 / 50 % noise: RMS 0.184 / 0.354 / 0.799 → 0.132 / 0.223 / 0.547 px.
+    derivative_sigma : float
+        σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
+        filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
+        everywhere is the thesis' filter; docs/horn_schunck.md, "Derivative filters").
     boundary : {"natural", "no-slip", "auto"}
         Wall condition at the bodies of ``mask`` (default ``"natural"``: no data in the
         bodies, nothing holds them).  ``"no-slip"`` pulls the bodies to u = 0 on the
@@ -1432,7 +1437,8 @@ def estimate(
                                  max_iterations=int(max_iterations), tol=float(tol),
                                  rtol=float(rtol))
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
-                  backwarp=backwarp, order=interpolation_order, noise_weight=bool(noise_weight))
+                  backwarp=backwarp, order=interpolation_order, noise_weight=bool(noise_weight),
+                  derivative_sigma=derivative_sigma)
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
                               progress=progress)
@@ -1476,7 +1482,8 @@ def estimate(
                    no_penalty_mask=None if omega0 is None else "given",
                    divergence_penalty=beta, optimizer=optimizer, stokes_levels=stokes_levels,
                    max_iterations=max_iterations, tol=tol, rtol=rtol, levels=info["levels"],
-                   noise_weight=bool(noise_weight), boundary=boundary,
+                   noise_weight=bool(noise_weight), derivative_sigma=derivative_sigma,
+                   boundary=boundary,
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order)
     return res.to_flow("stokes", options, mask=mask, fields=fields)
