@@ -93,6 +93,7 @@ def check_pairs() -> dict:
     """The pairs checked after the choice: third-party with truth, rotation A, large motion."""
     import hs_rotation
     import robustness_limits as rl
+
     from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS
 
     pairs = {name: (p, {}) for name, p in rb.third_party_pairs().items()}
