@@ -25,7 +25,8 @@ Set-up
 
 Errors: mean endpoint error (px) over each pair's interior (as in the tables they
 come from).  ``python studies/derivative_filters.py [tune|check|all]`` writes
-its sections of docs/horn_schunck.md.
+its sections of docs/horn_schunck.md; ``... stokes`` runs the tuning sweep with
+Optical Stokes Flow (docs/stokes.md).
 """
 
 from __future__ import annotations
@@ -50,6 +51,9 @@ from correlation_openpiv import write_section  # noqa: E402
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "horn_schunck.md"
 #: σ values of the tuning sweep (px; 1.0 = the thesis' filters)
 SIGMAS = (1.0, 0.85, 0.7, 0.6, 0.5, 0.4)
+#: σ values of the Optical Stokes Flow sweep (each 256² estimate costs 15-30 s)
+STOKES_SIGMAS = (1.0, 0.85, 0.7, 0.6)
+STOKES_DOCS = DOCS.parent / "stokes.md"
 
 
 def tuning_pairs(size: int = 256) -> dict:
@@ -158,6 +162,12 @@ if __name__ == "__main__":
         write_section(DOCS, "derivative-tuning", markdown(
             rows, SIGMAS, "**Tuning pairs (seeds 8000+)** — default H&S, mean endpoint "
             "error (px), interior; σ of the finest level's derivative filters"))
+    if what == "stokes":
+        rows = sweep(tuning_pairs(), STOKES_SIGMAS, method="stokes")
+        write_section(STOKES_DOCS, "derivative-tuning-stokes", markdown(
+            rows, STOKES_SIGMAS, "**Tuning pairs (seeds 8000+)** — default Optical Stokes "
+            "Flow, mean endpoint error (px), interior; σ of the finest level's derivative "
+            "filters"))
     if what in ("check", "all"):
         sig = (1.0, DERIVATIVE_SIGMA)
         rows = sweep(check_pairs(), sig)
