@@ -466,6 +466,26 @@ def test_extend_pair_moves_the_extension_with_the_field_and_is_symmetric():
     assert extend_pair(f1, f2, u, v, 0) == (f1, f2)
 
 
+def test_extend_pair_survives_a_diverged_field():
+    """A field that moves the ring far beyond the frame (a diverged coarse field, a repair
+    candidate's crop) takes the nearest edge's values instead of failing on an empty crop
+    (it raised "can't extend empty axis" from scipy)."""
+    from femflow.estimators.coarse_to_fine import extend_pair
+
+    rng = np.random.default_rng(6)
+    f1, f2 = rng.random((30, 20)), rng.random((30, 20))
+    for shift in (500.0, -500.0):
+        u = np.full(f1.shape, shift)
+        v = np.full(f1.shape, -0.5 * shift)
+        e1, e2 = extend_pair(f1, f2, u, v, 6)
+        assert e1.shape == e2.shape == (42, 32)
+        assert np.isfinite(e1).all() and np.isfinite(e2).all()
+        np.testing.assert_array_equal(e1[6:-6, 6:-6], f1)
+        # every ring value is a gray value of the frames (edges, no overshoot)
+        assert e1.min() >= min(f1.min(), f2.min()) - 1e-9
+        assert e1.max() <= max(f1.max(), f2.max()) + 1e-9
+
+
 def test_extended_borders_lower_the_border_error():
     """A shear-free channel flow through the left and right edges (Poiseuille, max 3 px):
     mirrored frame borders bias the data there; the extension takes the border strip's

@@ -768,11 +768,13 @@ def extend_pair(f1: np.ndarray, f2: np.ndarray, u: np.ndarray, v: np.ndarray,
             if not sel.any():
                 continue
             ys, xs = y[sel], x[sel]
-            # the cubic spline's prefilter decays ≈ 0.27× per px: 12 px of context
-            r0 = max(int(np.floor(ys.min())) - 12, 0)
-            r1 = min(int(np.ceil(ys.max())) + 13, a.shape[0])
-            c0 = max(int(np.floor(xs.min())) - 12, 0)
-            c1 = min(int(np.ceil(xs.max())) + 13, a.shape[1])
+            # the cubic spline's prefilter decays ≈ 0.27× per px: 12 px of context.  The
+            # crop holds at least one row and column: samples beyond the frame (a diverged
+            # field moves the ring far outside) take the nearest edge, as without a crop
+            r0 = min(max(int(np.floor(ys.min())) - 12, 0), a.shape[0] - 1)
+            r1 = max(min(int(np.ceil(ys.max())) + 13, a.shape[0]), r0 + 1)
+            c0 = min(max(int(np.floor(xs.min())) - 12, 0), a.shape[1] - 1)
+            c1 = max(min(int(np.ceil(xs.max())) + 13, a.shape[1]), c0 + 1)
             out[sel] = ndimage.map_coordinates(a[r0:r1, c0:c1], [ys - r0, xs - c0], order=3,
                                                mode="nearest")
         return out[keep]
