@@ -80,14 +80,21 @@ from ..fem.forms.divcurl import grid_divcurl_operators
 from ..fem.forms.stokes import force_smoothness, force_tangential_smoothness
 from ..flow import Flow
 from ..imaging import pyramid
-from .coarse_to_fine import DERIVATIVE_SIGMA, Linearisation, coarse_to_fine
+from .coarse_to_fine import Linearisation, coarse_to_fine
 from .horn_schunck import NO_SLIP_WEIGHT, HornSchunckSolver, rest_nodes, solve_with_boundary
 
 log = logging.getLogger(__name__)
 
+#: σ (px) of the finest level's derivative filters for Optical Stokes Flow (the driver's
+#: ``derivative_sigma``; H&S and the other dense methods use 0.85).  The sweep of
+#: ``studies/derivative_filters.py stokes`` on the tuning pairs (seeds 8000+) had the lowest
+#: geometric mean error at 0.6 (0.927 of σ = 1, 0.972 at 0.85; turbulence −13 to −15 %):
+#: the force penalty holds the small scales that less smoothing lets the data see
+STOKES_DERIVATIVE_SIGMA = 0.6
+
 __all__ = ["estimate", "StokesLevel", "StokesControlSolver", "Controls", "DEFAULT_VISCOSITY",
-           "DEFAULT_FORCE_PENALTY", "DEFAULT_BOUNDARY_SMOOTHNESS", "PRESSURE_UNITS", "FORCE_UNITS",
-           "auto_crops", "influence_terms"]
+           "STOKES_DERIVATIVE_SIGMA", "DEFAULT_FORCE_PENALTY", "DEFAULT_BOUNDARY_SMOOTHNESS",
+           "PRESSURE_UNITS", "FORCE_UNITS", "auto_crops", "influence_terms"]
 
 #: thesis §5.3.3: μ = 1, α = 10⁻³, γ = 2·10⁻³ (gray values in [0, 1]).  femflow's default
 #: α is 30× the thesis': the thesis stopped its gradient method early, which regularises
@@ -1301,7 +1308,7 @@ def estimate(
     interpolation_order: int = 3,
     initial: dict | None = None,
     noise_weight: bool = True,
-    derivative_sigma: float = DERIVATIVE_SIGMA,
+    derivative_sigma: float = STOKES_DERIVATIVE_SIGMA,
     boundary: str = "natural",
     progress=None,
 ) -> Flow:
@@ -1376,8 +1383,9 @@ def estimate(
         10 / 25 / 50 % noise: RMS 0.184 / 0.354 / 0.799 → 0.132 / 0.223 / 0.547 px.
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
-        filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
-        everywhere is the thesis' filter; docs/horn_schunck.md, "Derivative filters").
+        filters (default 0.6, :data:`STOKES_DERIVATIVE_SIGMA`; the coarser levels keep
+        the thesis' 1.0; ``1.0`` everywhere is the thesis' filter; docs/stokes.md,
+        "Derivative filters").
     boundary : {"natural", "no-slip", "auto"}
         Wall condition at the bodies of ``mask`` (default ``"natural"``: no data in the
         bodies, nothing holds them).  ``"no-slip"`` pulls the bodies to u = 0 on the
