@@ -149,6 +149,9 @@ def test_nonconvergence_is_reported():
     (dict(scale_space=-2), "scale_space"),
     (dict(warps=0), "warps"),
     (dict(max_displacement=-3), "max_displacement"),
+    (dict(derivative_sigma=0.0), "derivative_sigma"),
+    (dict(derivative_sigma=float("nan")), "derivative_sigma"),
+    (dict(derivative_sigma="fine"), "derivative_sigma"),
 ])
 def test_absurd_parameters_rejected(bad, match):
     p = synthetic.make_pair((48, 48), flows.Uniform(0.5, 0.0), ppp=0.06, seed=8)
@@ -512,3 +515,27 @@ def test_extended_borders_lower_the_border_error():
         C.BORDER_REACH = default
     assert strip < 0.8 * strip0, (strip, strip0)
     assert inner < 1.05 * inner0 + 1e-3, (inner, inner0)
+
+
+@pytest.mark.parametrize("method, gain", [("horn-schunck", 0.97), ("stokes", 0.92)])
+def test_finer_derivative_filters_resolve_turbulence(method, gain):
+    """The default derivative filters of the finest level (σ = 0.85 px for H&S, 0.6 for
+    Stokes) beat the thesis' σ = 1 on a turbulence crop of a tuning seed (docs/horn_schunck.md
+    "Derivative filters"; measured 0.130 vs 0.140 px for H&S, 0.068 vs 0.080 for Stokes)."""
+    from femflow.estimators.coarse_to_fine import DERIVATIVE_SIGMA
+    from femflow.estimators.horn_schunck import THESIS_DERIVATIVES
+    from femflow.estimators.stokes import STOKES_DERIVATIVE_SIGMA
+    from femflow.flows import turbulence
+
+    t = turbulence.cemagref_like_pair(seed=8002, n=256)
+    sl = (slice(64, 192), slice(64, 192))
+    im1, im2, u, v = t.im1[sl], t.im2[sl], t.u[sl], t.v[sl]
+    inner = (slice(8, -8), slice(8, -8))
+    default = ff.estimate(im1, im2, method=method)
+    thesis = ff.estimate(im1, im2, method=method, **THESIS_DERIVATIVES)
+    sigma = STOKES_DERIVATIVE_SIGMA if method == "stokes" else DERIVATIVE_SIGMA
+    assert default.info["options"]["derivative_sigma"] == sigma
+    assert thesis.info["options"]["derivative_sigma"] == 1.0
+    e = np.hypot(default.u - u, default.v - v)[inner].mean()
+    e1 = np.hypot(thesis.u - u, thesis.v - v)[inner].mean()
+    assert e < gain * e1, (e, e1)
