@@ -66,7 +66,7 @@ MIN_MEASURED_DISPLACEMENT = 8.0
 #: σ (px of each level) of the local contrast normalisation of both frames
 DEFAULT_NORMALISE = 4.0
 #: σ (px) of the 5-tap derivative-of-Gaussian filters (and the matching smoothing of the
-#: frames' difference, :func:`_match_smoothing`) on the finest pyramid level.  It was the
+#: frames' difference, :func:`_with_derivatives`) on the finest pyramid level.  It was the
 #: coarse levels' 1.0 (thesis §4.1.4).  A sweep of 1.0 … 0.4 on tuning pairs no table uses
 #: (seeds 8000+: turbulence, vortex drifts, rotations, Lamb–Oseen, a uniform shift, a
 #: cellular flow; docs/horn_schunck.md, "Derivative filters") had the lowest geometric
@@ -476,11 +476,9 @@ def coarse_to_fine(
             g1 = filters.prefilter(f1, cutoff)
             g2 = filters.prefilter(f2, cutoff)
             sd = float(derivative_sigma) if level == 0 else COARSE_DERIVATIVE_SIGMA
-            d1 = SplineWarper([_match_smoothing(g1, sd), *filters.gradient(g1, sigma=sd)],
-                              order=order, margin=margin)
+            d1 = SplineWarper(_with_derivatives(g1, sd), order=order, margin=margin)
             del g1
-            d2 = SplineWarper([_match_smoothing(g2, sd), *filters.gradient(g2, sigma=sd)],
-                              order=order, margin=margin)
+            d2 = SplineWarper(_with_derivatives(g2, sd), order=order, margin=margin)
             del g2
             for k in range(step_warps):
                 lin = _linearise(d1, d2, state["u"], state["v"], mpyr1[level], mpyr2[level],
@@ -673,17 +671,19 @@ def prolong_state(state: dict, shape) -> dict:
     return out
 
 
-def _match_smoothing(image: np.ndarray, sigma: float = 1.0) -> np.ndarray:
-    """Smooth with the Gaussian taps of the derivative filters (``sigma``) in both axes.
+def _with_derivatives(image: np.ndarray, sigma: float) -> list[np.ndarray]:
+    """``[smoothed image, Ix, Iy]`` with the 5-tap filters of ``sigma`` px.
 
     The derivative-of-Gaussian filters measure the gradient of a smoothed
-    image; the temporal difference ``It`` must see the same smoothing or the
-    linearised constraint is inconsistent (displacements biased ≈ 2× on
-    particle images, whose energy sits at high frequencies).
+    image; the temporal difference ``It`` must see the same smoothing (the
+    Gaussian taps of the filters in both axes) or the linearised constraint is
+    inconsistent (displacements biased ≈ 2× on particle images, whose energy
+    sits at high frequencies).
     """
     g = filters.smoothing_taps(sigma)
     out = ndimage.correlate1d(image, g, axis=0, mode="mirror")
-    return ndimage.correlate1d(out, g, axis=1, mode="mirror")
+    return [ndimage.correlate1d(out, g, axis=1, mode="mirror"),
+            *filters.gradient(image, sigma=sigma)]
 
 
 def border_margin(normalise: float | None, shape: tuple[int, int], level: int = 0) -> int:

@@ -103,7 +103,9 @@ __all__ = ["estimate", "StokesLevel", "StokesControlSolver", "Controls", "DEFAUL
 #: of femflow's turbulence pair (seeds 7, 11) and one small Poiseuille pair, and checked
 #: on seeds and flows not used for it (docs/stokes.md).  It is the start of the search of
 #: ``force_penalty="auto"`` (the default), which raises α where the data support a
-#: smoother flow: creeping flows without body forces get 0.2–0.27, turbulence keeps 3·10⁻².
+#: smoother flow: creeping flows without body forces get 0.4–0.95, the Cemagref-like
+#: turbulence pairs 0.07–0.12, the FLUID DNS pair keeps 3·10⁻² (with the σ = 0.6 derivative
+#: filters; with σ = 1: 0.2–0.27 and 3·10⁻² on all turbulence pairs).
 THESIS_FORCE_PENALTY = 1e-3
 THESIS_BOUNDARY_SMOOTHNESS = 2e-3
 DEFAULT_VISCOSITY = 1.0
@@ -120,7 +122,8 @@ DEFAULT_BOUNDARY_SMOOTHNESS = BOUNDARY_SMOOTHNESS_RATIO * DEFAULT_FORCE_PENALTY
 #: pair at 25 % noise, GCV's α 0.044 gives 0.546 px, α = 0.3 0.455 px; the clean FLUID
 #: DNS pair, GCV's α 3·10⁻³ lowers the EPE 9 % but raises the vorticity error 15 %),
 #: while a GCV minimum above the default is real (creeping flows without body forces:
-#: Poiseuille 257² RMS 0.0325 → 0.0238 px at α 0.227).
+#: Poiseuille 257² RMS 0.0325 → 0.0238 px at α 0.227, measured with σ = 1 derivative
+#: filters; 0.0197 px at α 0.43 with the default σ = 0.6).
 AUTO_RANGE = (DEFAULT_FORCE_PENALTY, 1.0)
 AUTO_STEP = 10 ** 0.5
 AUTO_GCV_GAMMA = 2.0
@@ -1329,13 +1332,14 @@ def estimate(
         modified GCV score of the exact minimiser on up to four 96² crops of the first
         Stokes linearisation (the finest level's, with the default ``stokes_levels``;
         :meth:`StokesControlSolver._choose_force_penalty`; 2–5 candidates, one
-        factorisation per crop each: 6–17 s at 256²), searched upwards from
+        factorisation per crop each: 6–20 s at 256²), searched upwards from
         :data:`DEFAULT_FORCE_PENALTY` = 3·10⁻² (the best fixed value on turbulence
         pairs; thesis 10⁻³) within :data:`AUTO_RANGE` (GCV under-smooths on noisy pairs,
         so it may only raise α); the choice and its GCV curve are in
         ``info["stokes"]["auto"]``, the α used in ``info["options"]``.  Creeping flows
-        without body forces get 0.2–0.27 (Poiseuille 257² RMS 0.0325 → 0.0238 px),
-        turbulence keeps 3·10⁻² (docs/stokes.md, "Automatic α").
+        without body forces get 0.4–0.95 (Poiseuille 257² RMS 0.0197 px at α 0.43),
+        turbulence 3·10⁻² (FLUID DNS) to 0.12 (docs/stokes.md, "Automatic α",
+        "Derivative filters").
     boundary_smoothness : float, optional
         γ of ``γ/2 ∫_Γ |∂_t g|²`` (default None: 2α, the thesis' ratio).
     no_penalty_mask : (H, W) bool, optional
