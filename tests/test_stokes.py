@@ -675,7 +675,8 @@ def test_auto_force_penalty_raises_alpha_for_creeping_flow():
     t = T.cemagref_like_pair(seed=7, n=256)
     sl = (slice(96, 160), slice(96, 160))
     a = ff.estimate(t.im1[sl], t.im2[sl], method="stokes")
-    b = ff.estimate(t.im1[sl], t.im2[sl], method="stokes",
-                    force_penalty=stokes.DEFAULT_FORCE_PENALTY)
-    assert a.info["stokes"]["auto"]["force_penalty"] == stokes.DEFAULT_FORCE_PENALTY
+    # the chosen α, passed as a number, reproduces the automatic estimate bit for bit
+    chosen = a.info["stokes"]["auto"]["force_penalty"]
+    b = ff.estimate(t.im1[sl], t.im2[sl], method="stokes", force_penalty=chosen)
+    assert a.info["options"]["force_penalty"] == chosen
     np.testing.assert_array_equal(a.u, b.u)

@@ -124,7 +124,15 @@ DEFAULT_BOUNDARY_SMOOTHNESS = BOUNDARY_SMOOTHNESS_RATIO * DEFAULT_FORCE_PENALTY
 #: while a GCV minimum above the default is real (creeping flows without body forces:
 #: Poiseuille 257² RMS 0.0325 → 0.0238 px at α 0.227, measured with σ = 1 derivative
 #: filters; 0.0197 px at α 0.43 with the default σ = 0.6).
-AUTO_RANGE = (DEFAULT_FORCE_PENALTY, 1.0)
+AUTO_RANGE = (DEFAULT_FORCE_PENALTY, 10.0)
+#: steps of iterated Tikhonov of the exact minimiser (``tikhonov_steps``): the second step
+#: fits the data residual the first left, penalising only its own increment of the
+#: controls.  A mode the data determine with a weight s relative to the penalty keeps
+#: 1 − (1 + s)⁻² of its amplitude instead of s / (1 + s): less loss where the data are good,
+#: as little noise where they are not, and GCV raises α to match.  Chosen on the 256²
+#: turbulence pair of seed 7 (EPE 0.0677 → 0.0653 px with two steps, three the same);
+#: every pair checked after that improved (docs/stokes.md, "Iterated Tikhonov").
+TIKHONOV_STEPS = 2
 AUTO_STEP = 10 ** 0.5
 AUTO_GCV_GAMMA = 2.0
 AUTO_CROP = 96
@@ -301,6 +309,9 @@ class StokesLevel:
         Ω₀ (True = no pointwise force penalty).
     rtol : float
         Relative MINRES tolerance of the state and adjoint solves.
+    tikhonov_steps : int
+        Steps of :meth:`minimise` (iterated Tikhonov, :meth:`solve_iterated`); 1 (default)
+        = the exact minimiser of J.
     no_penalty_factor, no_penalty_smoothness, no_penalty_derivative
         The force penalty in Ω₀: ``α/2 ∫_{Ω₀} (factor |f|² + κ|∇f|²)`` (or ``κ|∂_t f|²``
         with ``"tangential"``) with κ = smoothness·α; defaults
@@ -325,11 +336,13 @@ class StokesLevel:
                  no_penalty: np.ndarray | None, rtol: float = 1e-6, maxiter: int = 500,
                  lumped: bool = True, no_penalty_factor: float | None = None,
                  no_penalty_smoothness: float | None = None,
-                 no_penalty_derivative: str | None = None) -> None:
+                 no_penalty_derivative: str | None = None,
+                 tikhonov_steps: int = 1) -> None:
         from skfem import FacetBasis, asm
 
         h, w = (int(s) for s in shape)
         self.shape = (h, w)
+        self.tikhonov_steps = int(tikhonov_steps)
         self.padded = fgrid.odd_shape((h, w))
         hp, wp = self.padded
         self.mu = float(viscosity)
@@ -570,12 +583,28 @@ class StokesLevel:
         the f_b unknowns sit at their nodes in the same nested-dissection order.
         It is factorised without pivoting in a geometric nested-dissection order
         (:class:`femflow.fem.solvers.QuasiDefiniteLU`), one refinement step.
+        With :attr:`tikhonov_steps` > 1 the steps of iterated Tikhonov follow with the same
+        factorisation (:meth:`solve_iterated`): the result is then no longer J's minimiser.
         Returns ``(controls, u, p)``; the controls reproduce ``u`` through :meth:`state`.
         """
         lu = self.factorise(data)
-        z = lu.solve(self.rhs(data, lu.K.shape[0]))
+        z = self.solve_iterated(lu, data)
         self.stats["direct_residual"] = lu.residual
         return self.unpack(z)
+
+    def solve_iterated(self, lu, data: _Data) -> np.ndarray:
+        """:attr:`tikhonov_steps` steps of iterated Tikhonov with one factorisation: the first
+        the minimiser of J, each next one the minimiser for the data residual the previous
+        steps left, penalising only its own increment of the controls (the system is
+        linear: one more solve of ``lu`` with the data gradient at the current ``u``)."""
+        steps = self.tikhonov_steps
+        size = lu.K.shape[0]
+        z = lu.solve(self.rhs(data, size))
+        for _ in range(steps - 1):
+            b = np.zeros(size)
+            b[:self.nu] = -data.load(self, data.rho(self, z[:self.nu]))
+            z = z + lu.solve(b)
+        return z
 
     def factorise(self, data: _Data):
         """The optimality system of :meth:`minimise` at this level's weights, factorised
@@ -788,6 +817,9 @@ class StokesControlSolver:
         MINRES tolerance of the state and adjoint solves.
     memory : int
         L-BFGS memory (pairs).
+    tikhonov_steps : int
+        Steps of iterated Tikhonov of the direct and tiled optimisers
+        (:meth:`StokesLevel.solve_iterated`; 1 = the minimiser of J).
     hs : HornSchunckSolver
         Solver of the coarse levels (it gets this solver's ``boundary`` and
         ``rest_bodies``).
@@ -817,6 +849,8 @@ class StokesControlSolver:
     tile_overlap: int | None = None  # None: TILE_OVERLAP
     boundary: str = "natural"
     rest_bodies: np.ndarray | None = None
+    #: steps of iterated Tikhonov of the exact minimiser (1 = the minimiser of J)
+    tikhonov_steps: int = 1
     #: ``force_penalty="auto"``: the choice (shared by the copies of one estimate)
     auto: dict = field(default_factory=dict)
 
@@ -900,7 +934,7 @@ class StokesControlSolver:
         return StokesLevel(shape, viscosity=self.viscosity, force_penalty=alpha,
                            boundary_smoothness=gamma,
                            divergence_penalty=self.divergence_penalty, no_penalty=no_penalty,
-                           rtol=self.rtol, lumped=lumped)
+                           rtol=self.rtol, lumped=lumped, tikhonov_steps=self.tikhonov_steps)
 
     def _crop_problem(self, lin: Linearisation, sl, npm, rest,
                       force_penalty: float | None = None) -> tuple[StokesLevel, _Data]:
@@ -1261,14 +1295,14 @@ def influence_terms(lev: StokesLevel, data: _Data, probes: np.ndarray) -> np.nda
     sw = np.sqrt(np.where(on, data.w, 0.0))
     lu = lev.factorise(data)
     size = lu.K.shape[0]
-    u = lev.unpack(lu.solve(lev.rhs(data, size)))[1]
+    u = lev.unpack(lev.solve_iterated(lu, data))[1]
     rho = data.rho(lev, u)
     tr = 0.0
     for z in probes:
         r0 = np.zeros(on.size)
         r0[on] = -z[on] / sw[on]
         dz = _Data(data.ix, data.iy, r0, data.w, data.dx, data.dy)
-        uz = lev.unpack(lu.solve(lev.rhs(dz, size)))[1]
+        uz = lev.unpack(lev.solve_iterated(lu, dz))[1]
         tr += float(np.sum(z * sw * dz.drho(lev, uz))) / len(probes)
     return np.array([float(np.sum(data.w * rho * rho)), float(data.w.sum()), tr])
 
@@ -1312,6 +1346,7 @@ def estimate(
     initial: dict | None = None,
     noise_weight: bool = True,
     derivative_sigma: float = STOKES_DERIVATIVE_SIGMA,
+    tikhonov_steps: int | None = None,
     boundary: str = "natural",
     progress=None,
 ) -> Flow:
@@ -1390,6 +1425,15 @@ def estimate(
         filters (default 0.6, :data:`STOKES_DERIVATIVE_SIGMA`; the coarser levels keep
         the thesis' 1.0; ``1.0`` everywhere is the thesis' filter; docs/stokes.md,
         "Derivative filters").
+    tikhonov_steps : int, optional
+        Steps of iterated Tikhonov of the direct and tiled optimisers: the first step is
+        the minimiser of J, each next one fits the data residual the previous left,
+        penalising only its own increment of the controls (one more solve with the same
+        factorisation; :data:`TIKHONOV_STEPS`).  It keeps more of the flow the data
+        determine for as little noise; GCV (``force_penalty="auto"``) raises α to match.
+        Default None: :data:`TIKHONOV_STEPS` = 2 for those optimisers (measured: EPE −3
+        to −10 % on every pair checked, docs/stokes.md "Iterated Tikhonov"), 1 for
+        ``"lbfgs"`` and ``"gradient"``, which minimise J itself (they accept only 1).
     boundary : {"natural", "no-slip", "auto"}
         Wall condition at the bodies of ``mask`` (default ``"natural"``: no data in the
         bodies, nothing holds them).  ``"no-slip"`` pulls the bodies to u = 0 on the
@@ -1431,7 +1475,15 @@ def estimate(
     if not isinstance(optimizer, str) or optimizer.lower() not in _OPTIMIZERS:
         raise ValueError(f"optimizer must be one of {_OPTIMIZERS}, got {optimizer!r}")
     optimizer = optimizer.lower()
-    for name, val in (("stokes_levels", stokes_levels), ("max_iterations", max_iterations)):
+    iterative = optimizer in ("lbfgs", "gradient")
+    if tikhonov_steps is None:
+        tikhonov_steps = 1 if iterative else TIKHONOV_STEPS
+    elif iterative and tikhonov_steps != 1:
+        raise ValueError(f"tikhonov_steps={tikhonov_steps!r} needs the exact minimiser: "
+                         f"optimizer={optimizer!r} minimises J itself (tikhonov_steps=1); use "
+                         "optimizer='direct', 'tiled' or 'auto'")
+    for name, val in (("stokes_levels", stokes_levels), ("max_iterations", max_iterations),
+                      ("tikhonov_steps", tikhonov_steps)):
         if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 1:
             raise ValueError(f"{name} must be a positive integer, got {val!r}")
     omega0 = as_mask(no_penalty_mask, im1.shape, name="no_penalty_mask")
@@ -1447,7 +1499,7 @@ def estimate(
                                  divergence_penalty=beta, no_penalty_mask=omega0,
                                  optimizer=optimizer, stokes_levels=int(stokes_levels),
                                  max_iterations=int(max_iterations), tol=float(tol),
-                                 rtol=float(rtol))
+                                 rtol=float(rtol), tikhonov_steps=int(tikhonov_steps))
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
                   backwarp=backwarp, order=interpolation_order, noise_weight=bool(noise_weight),
                   derivative_sigma=derivative_sigma)
@@ -1495,7 +1547,7 @@ def estimate(
                    divergence_penalty=beta, optimizer=optimizer, stokes_levels=stokes_levels,
                    max_iterations=max_iterations, tol=tol, rtol=rtol, levels=info["levels"],
                    noise_weight=bool(noise_weight), derivative_sigma=derivative_sigma,
-                   boundary=boundary,
+                   tikhonov_steps=int(tikhonov_steps), boundary=boundary,
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order)
     return res.to_flow("stokes", options, mask=mask, fields=fields)
