@@ -1294,7 +1294,6 @@ def influence_terms(lev: StokesLevel, data: _Data, probes: np.ndarray) -> np.nda
     on = data.w > 0
     sw = np.sqrt(np.where(on, data.w, 0.0))
     lu = lev.factorise(data)
-    size = lu.K.shape[0]
     u = lev.unpack(lev.solve_iterated(lu, data))[1]
     rho = data.rho(lev, u)
     tr = 0.0
