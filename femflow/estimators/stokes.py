@@ -1283,13 +1283,15 @@ def auto_crops(shape, size: int | None = None) -> list[tuple[slice, slice]]:
 
 
 def influence_terms(lev: StokesLevel, data: _Data, probes: np.ndarray) -> np.ndarray:
-    """``(RSS, n, tr H)`` of the exact minimiser at ``lev``'s weights, for the GCV score.
+    """``(RSS, n, tr H)`` of the direct estimate at ``lev``'s weights, for the GCV score.
 
     ``H = W^½ G K⁻¹ Gᵀ W^½`` maps the weighted data to the weighted fitted values
     (``G`` the data rows, ``K`` the optimality system); tr H is the mean of ``zᵀ H z``
     over the rows of ``probes`` (zero where the weight is), each one more solve with
     the same factorisation: the data vector ``r0 = −W^-½ z`` has the minimiser
     ``u = K⁻¹ Gᵀ W^½ z``.  RSS is the weighted data residual, n the data weight.
+    With ``lev.tikhonov_steps`` = k > 1 every solve is the k-step one
+    (:meth:`StokesLevel.solve_iterated`), so H is that of the estimate, ``I − (I − H₁)ᵏ``.
     """
     on = data.w > 0
     sw = np.sqrt(np.where(on, data.w, 0.0))
