@@ -154,9 +154,11 @@ def _vorticity(u, v):
 
 def vorticity_spectrum(*, seed: int = 7, n: int = 128, smooth=(0.7,), **options) -> dict:
     """Share of the vorticity error's power per |k| band (:data:`BANDS`, cycles/px) for
-    default H&S and Stokes, the true vorticity's share per band, the regression slope of
-    the error on the true vorticity (negative = lost amplitude), and the vorticity RMS
-    after Gaussian smoothing of the estimate with each σ in ``smooth``."""
+    default H&S and Stokes, the true vorticity's share per band, each estimate's gain and
+    coherence against the truth per band, the regression slope of the error on the true
+    vorticity (negative = lost amplitude), the vorticity RMS after Gaussian smoothing of
+    the estimate with each σ in ``smooth``, and after the best real gain per band (an
+    oracle: the limit of any linear post-filter of the estimate)."""
     from scipy import ndimage
 
     pair = T.cemagref_like_pair(seed=seed)
@@ -175,12 +177,34 @@ def vorticity_spectrum(*, seed: int = 7, n: int = 128, smooth=(0.7,), **options)
         return [float(p[(k >= lo) & (k < hi)].sum() / p.sum())
                 for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True)]
 
+    sel = [(k >= lo) & (k < hi) for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True)]
+    ft_w, ft = np.fft.fft2(wt * win), np.fft.fft2(wt)
+
+    def transfer(we):
+        """Per band: gain and coherence of the estimate against the truth (windowed), and
+        the RMS after the best real gain per band (an oracle post-filter: it knows the
+        truth; what no linear filter of the estimate can beat)."""
+        fe_w, fe = np.fft.fft2(we * win), np.fft.fft2(we)
+        gain, coh, best = [], [], np.zeros_like(fe)
+        for b in sel:
+            cross = np.sum(fe_w[b] * np.conj(ft_w[b]))
+            pt, pe = np.sum(np.abs(ft_w[b]) ** 2), np.sum(np.abs(fe_w[b]) ** 2)
+            gain.append(float(cross.real / pt))
+            coh.append(float(np.abs(cross) ** 2 / (pe * pt)))
+            c = np.sum(fe[b] * np.conj(ft[b])).real / max(np.sum(np.abs(fe[b]) ** 2), 1e-300)
+            best[b] = c * fe[b]
+        oracle = np.fft.ifft2(best).real - wt
+        return gain, coh, float(np.sqrt(np.mean(oracle**2)))
+
     out: dict = {"seed": seed, "n": n, "truth": shares(wt)}
     for name, method, opts in (("hs", "horn-schunck", {}), ("stokes", "stokes", options)):
         est = ff.estimate(im1, im2, method=method, **opts)
-        err = _vorticity(est.u, est.v)[inner] - wt
+        we = _vorticity(est.u, est.v)[inner]
+        err = we - wt
+        gain, coh, oracle = transfer(we)
         rec = {"rms": float(np.sqrt(np.mean(err**2))), "bands": shares(err),
-               "slope": float(np.sum(err * wt) / np.sum(wt * wt))}
+               "slope": float(np.sum(err * wt) / np.sum(wt * wt)), "gain": gain,
+               "coherence": coh, "oracle_filter_rms": oracle}
         for s_ in smooth:
             us, vs = ndimage.gaussian_filter(est.u, s_), ndimage.gaussian_filter(est.v, s_)
             rec[f"smoothed {s_}"] = float(np.sqrt(np.mean((_vorticity(us, vs)[inner] - wt) ** 2)))
@@ -191,16 +215,22 @@ def vorticity_spectrum(*, seed: int = 7, n: int = 128, smooth=(0.7,), **options)
 def _spectrum_table(rows: list[dict]) -> str:
     bands = [f"{lo:g}–{hi:g}" for lo, hi in zip(BANDS[:-1], BANDS[1:], strict=True)]
     lines = ["| pair | field | vorticity RMS | share of the error power per band "
-             f"(cycles/px: {', '.join(bands)}) | slope on true ω | RMS after σ = 0.7 px "
-             "smoothing |", "|---|---|---|---|---|---|"]
+             f"(cycles/px: {', '.join(bands)}) | gain per band | coherence per band | "
+             "slope on true ω | RMS after σ = 0.7 px smoothing | RMS after the best gain "
+             "per band (oracle) |", "|---|---|---|---|---|---|---|---|---|"]
+
+    def fmt(xs):
+        return " / ".join(f"{x:.2f}" for x in xs)
+
     for r in rows:
         lines.append(f"| seed {r['seed']}, {r['n']}² | truth (power, not error) | — | "
-                     f"{' / '.join(f'{x:.2f}' for x in r['truth'])} | — | — |")
+                     f"{fmt(r['truth'])} | — | — | — | — | — |")
         for name, label in (("hs", "H&S"), ("stokes", "Stokes")):
             e = r[name]
             lines.append(f"| seed {r['seed']}, {r['n']}² | {label} | {e['rms']:.4f} | "
-                         f"{' / '.join(f'{x:.2f}' for x in e['bands'])} | {e['slope']:.3f} | "
-                         f"{e['smoothed 0.7']:.4f} |")
+                         f"{fmt(e['bands'])} | {fmt(e['gain'])} | {fmt(e['coherence'])} | "
+                         f"{e['slope']:.3f} | {e['smoothed 0.7']:.4f} | "
+                         f"{e['oracle_filter_rms']:.4f} |")
     return "\n".join(lines) + "\n"
 
 

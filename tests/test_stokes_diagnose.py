@@ -61,6 +61,11 @@ def test_vorticity_spectrum_bands_partition_the_error():
     for name in ("hs", "stokes"):
         assert sum(r[name]["bands"]) == pytest.approx(1.0)
         assert r[name]["rms"] > 0 and np.isfinite(r[name]["slope"])
+        assert all(0.0 <= c <= 1.0 + 1e-12 for c in r[name]["coherence"])
+        # the oracle gains include 1 (the estimate itself), so they cannot do worse
+        assert r[name]["oracle_filter_rms"] <= r[name]["rms"] * (1 + 1e-9)
+        # the large scales are resolved: gain near 1 and coherent
+        assert r[name]["gain"][0] > 0.8 and r[name]["coherence"][0] > 0.9
     # the true vorticity of the turbulence pair is large-scale (most power below 0.1 cycles/px)
     assert r["truth"][0] + r["truth"][1] > 0.5
     assert "seed 3, 64²" in stokes_turbulence._spectrum_table([r])
