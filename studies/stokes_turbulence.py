@@ -13,6 +13,12 @@ wavenumber bands (Hann-windowed FFT of the error over the interior): how much of
 it is noise at the grid scale, how much lost small-scale vorticity, and how much
 of it a light Gaussian smoothing of the field would remove.
 ``python studies/stokes_turbulence.py spectrum [n] [seed ...]`` writes that table.
+It also gives each estimate's gain and coherence against the truth per band, and the
+RMS after the best gain per band: the limit of any linear post-filter of the estimate.
+
+:func:`tikhonov_study` compares 1, 2 and 3 steps of iterated Tikhonov
+(``tikhonov_steps``) with the α GCV chooses for each:
+``python studies/stokes_turbulence.py tikhonov`` writes that table.
 
 :func:`scalar_pair` replaces the particles by a passive scalar (thesis §5.3.3, Fig.
 5.25: dye in 2-D turbulence, where "cross-correlation approaches completely fail"): a
@@ -145,6 +151,46 @@ def scalar_study(*, seeds=(7, 2027), n: int = 256, lengths=SCALAR_LENGTHS,
     return rows
 
 
+TIKHONOV_STEPS = (1, 2, 3)
+
+
+def tikhonov_study(*, seeds=(7, 2027), n: int = 256, steps=TIKHONOV_STEPS,
+                   dns: bool = True) -> list[dict]:
+    """Default Stokes with 1, 2, 3 steps of iterated Tikhonov (``tikhonov_steps``) against
+    default H&S: EPE, vorticity RMS and the α GCV chooses for each, on the Cemagref-like
+    pairs of ``seeds`` (seed 7 chose the default of 2) and the FLUID DNS pair."""
+    pairs = [(None, seed, None) for seed in seeds]
+    if dns:
+        try:
+            d = ff.datasets.fluid_dns_pair()
+        except (FileNotFoundError, OSError, ValueError) as exc:
+            print(f"FLUID DNS pair skipped: {exc}")
+        else:
+            pairs.append((d, 0, f"FLUID DNS pair, {d.im1.shape[0]}²"))
+    rows = []
+    for pair, seed, label in pairs:
+        extra = {f"steps {k}": ("stokes", {"tikhonov_steps": k}) for k in steps[1:]}
+        r = run(seed=seed, n=n if pair is None else pair.im1.shape[0], pair=pair,
+                label=label, others=False, extra=extra, tikhonov_steps=steps[0])
+        r[f"steps {steps[0]}"] = r["stokes"]
+        rows.append(r)
+        print(r, flush=True)
+    return rows
+
+
+def _tikhonov_table(rows: list[dict], steps=TIKHONOV_STEPS) -> str:
+    head = " | ".join(f"{k} step{'s' if k > 1 else ''}: EPE / vorticity RMS / α"
+                      for k in steps)
+    lines = [f"| pair | H&S EPE / vorticity RMS | {head} |",
+             "|---|---|" + "---|" * len(steps)]
+    for r in rows:
+        cells = [f"{r[f'steps {k}']['epe']:.4f} / {r[f'steps {k}']['vorticity_rms']:.4f} / "
+                 f"{r[f'steps {k}']['alpha']:.3g}" for k in steps]
+        lines.append(f"| {r['label']} | {r['hs']['epe']:.4f} / {r['hs']['vorticity_rms']:.4f} "
+                     f"| {' | '.join(cells)} |")
+    return "\n".join(lines) + "\n"
+
+
 BANDS = (0.0, 0.05, 0.1, 0.2, 0.3, 0.71)  # cycles/px
 
 
@@ -262,6 +308,10 @@ if __name__ == "__main__":
         for r in rows:
             print(r)
         write_section(DOCS, "scalar", _scalar_table(rows))
+        sys.exit(0)
+    if len(sys.argv) > 1 and sys.argv[1] == "tikhonov":
+        rows = tikhonov_study()
+        write_section(DOCS, "tikhonov", _tikhonov_table(rows))
         sys.exit(0)
     if len(sys.argv) > 1 and sys.argv[1] == "spectrum":
         n = int(sys.argv[2]) if len(sys.argv) > 2 else 128

@@ -85,3 +85,20 @@ def test_passive_scalar_study_small():
     assert r["stokes"]["epe"] < r["hs"]["epe"] < r["cc"]["epe"], r
     table = stokes_turbulence._scalar_table([r])
     assert "| scalar | 4 |" in table and f"{r['hs_small']['epe']:.4f}" in table
+
+
+def test_tikhonov_study_small():
+    """The iterated-Tikhonov study on a 64² crop: every step count runs, GCV chooses an α
+    within its range for each, and the table has one row per pair."""
+    import stokes_turbulence
+
+    from femflow.estimators import stokes
+
+    rows = stokes_turbulence.tikhonov_study(seeds=(3,), n=64, steps=(1, 2), dns=False)
+    r = rows[0]
+    for k in (1, 2):
+        rec = r[f"steps {k}"]
+        assert 0 < rec["epe"] < r["hs"]["epe"]
+        assert stokes.AUTO_RANGE[0] <= rec["alpha"] <= stokes.AUTO_RANGE[1]
+    table = stokes_turbulence._tikhonov_table(rows, steps=(1, 2))
+    assert table.count("\n") == 3 and "2 steps" in table
