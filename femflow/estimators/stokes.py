@@ -103,9 +103,10 @@ __all__ = ["estimate", "StokesLevel", "StokesControlSolver", "Controls", "DEFAUL
 #: of femflow's turbulence pair (seeds 7, 11) and one small Poiseuille pair, and checked
 #: on seeds and flows not used for it (docs/stokes.md).  It is the start of the search of
 #: ``force_penalty="auto"`` (the default), which raises α where the data support a
-#: smoother flow: creeping flows without body forces get 0.4–0.95, the Cemagref-like
-#: turbulence pairs 0.07–0.12, the FLUID DNS pair keeps 3·10⁻² (with the σ = 0.6 derivative
-#: filters; with σ = 1: 0.2–0.27 and 3·10⁻² on all turbulence pairs).
+#: smoother flow.  With the σ = 0.6 derivative filters and two steps of iterated Tikhonov
+#: (the defaults) creeping flows without body forces get 1.1–1.9, the Cemagref-like
+#: turbulence pairs 0.19–0.31 and the FLUID DNS pair 0.057 (one step: 0.4–0.95, 0.07–0.12
+#: and 3·10⁻²; σ = 1 and one step: 0.2–0.27, and 3·10⁻² on all turbulence pairs).
 THESIS_FORCE_PENALTY = 1e-3
 THESIS_BOUNDARY_SMOOTHNESS = 2e-3
 DEFAULT_VISCOSITY = 1.0
@@ -123,7 +124,8 @@ DEFAULT_BOUNDARY_SMOOTHNESS = BOUNDARY_SMOOTHNESS_RATIO * DEFAULT_FORCE_PENALTY
 #: DNS pair, GCV's α 3·10⁻³ lowers the EPE 9 % but raises the vorticity error 15 %),
 #: while a GCV minimum above the default is real (creeping flows without body forces:
 #: Poiseuille 257² RMS 0.0325 → 0.0238 px at α 0.227, measured with σ = 1 derivative
-#: filters; 0.0197 px at α 0.43 with the default σ = 0.6).
+#: filters; 0.0197 px at α 0.43 with the default σ = 0.6, 0.0191 px at α 1.36 with two
+#: Tikhonov steps).
 AUTO_RANGE = (DEFAULT_FORCE_PENALTY, 10.0)
 #: steps of iterated Tikhonov of the exact minimiser (``tikhonov_steps``): the second step
 #: fits the data residual the first left, penalising only its own increment of the
@@ -1373,9 +1375,10 @@ def estimate(
         pairs; thesis 10⁻³) within :data:`AUTO_RANGE` (GCV under-smooths on noisy pairs,
         so it may only raise α); the choice and its GCV curve are in
         ``info["stokes"]["auto"]``, the α used in ``info["options"]``.  Creeping flows
-        without body forces get 0.4–0.95 (Poiseuille 257² RMS 0.0197 px at α 0.43),
-        turbulence 3·10⁻² (FLUID DNS) to 0.12 (docs/stokes.md, "Automatic α",
-        "Derivative filters").
+        without body forces get 1.1–1.9 (Poiseuille 257² RMS 0.0191 px at α 1.36),
+        turbulence 0.057 (FLUID DNS) to 0.31 (with the default two steps of iterated
+        Tikhonov, ``tikhonov_steps``; docs/stokes.md, "Automatic α", "Derivative
+        filters", "Iterated Tikhonov").
     boundary_smoothness : float, optional
         γ of ``γ/2 ∫_Γ |∂_t g|²`` (default None: 2α, the thesis' ratio).
     no_penalty_mask : (H, W) bool, optional
