@@ -133,7 +133,9 @@ AUTO_RANGE = (DEFAULT_FORCE_PENALTY, 10.0)
 #: 1 − (1 + s)⁻² of its amplitude instead of s / (1 + s): less loss where the data are good,
 #: as little noise where they are not, and GCV raises α to match.  Chosen on the 256²
 #: turbulence pair of seed 7 (EPE 0.0677 → 0.0653 px with two steps, three the same);
-#: every pair checked after that improved (docs/stokes.md, "Iterated Tikhonov").
+#: the analytic, turbulence and moderately noisy pairs checked after that improved by
+#: 3–10 %; the out-of-plane pair and a Poiseuille pair at 50 % noise lost 7–11 %, and the
+#: relaxed model (β), which lost 6–32 %, keeps one step (docs/stokes.md, "Iterated Tikhonov").
 TIKHONOV_STEPS = 2
 AUTO_STEP = 10 ** 0.5
 AUTO_GCV_GAMMA = 2.0
@@ -1435,9 +1437,14 @@ def estimate(
         penalising only its own increment of the controls (one more solve with the same
         factorisation; :data:`TIKHONOV_STEPS`).  It keeps more of the flow the data
         determine for as little noise; GCV (``force_penalty="auto"``) raises α to match.
-        Default None: :data:`TIKHONOV_STEPS` = 2 for those optimisers (measured: EPE −3
-        to −10 % on every pair checked, docs/stokes.md "Iterated Tikhonov"), 1 for
+        Default None: :data:`TIKHONOV_STEPS` = 2 for those optimisers and the
+        incompressible model; 1 with ``divergence_penalty`` (two steps cost the relaxed
+        model 6 % on the out-of-plane pair and 32 % on a 16-px drift) and for
         ``"lbfgs"`` and ``"gradient"``, which minimise J itself (they accept only 1).
+        Measured on the incompressible model: EPE −3 to −10 % on the analytic,
+        turbulence and moderately noisy pairs, +7–11 % on the out-of-plane pair and at
+        50 % noise on a Poiseuille pair (docs/stokes.md, "Iterated Tikhonov").  The steps
+        used are in ``info["options"]``.
     boundary : {"natural", "no-slip", "auto"}
         Wall condition at the bodies of ``mask`` (default ``"natural"``: no data in the
         bodies, nothing holds them).  ``"no-slip"`` pulls the bodies to u = 0 on the
@@ -1481,7 +1488,8 @@ def estimate(
     optimizer = optimizer.lower()
     iterative = optimizer in ("lbfgs", "gradient")
     if tikhonov_steps is None:
-        tikhonov_steps = 1 if iterative else TIKHONOV_STEPS
+        # the relaxed model keeps one step (two: out-of-plane pair +6 %, 16-px drift +32 %)
+        tikhonov_steps = 1 if iterative or beta is not None else TIKHONOV_STEPS
     elif iterative and tikhonov_steps != 1:
         raise ValueError(f"tikhonov_steps={tikhonov_steps!r} needs the exact minimiser: "
                          f"optimizer={optimizer!r} minimises J itself (tikhonov_steps=1); use "
