@@ -308,6 +308,49 @@ def test_bad_options_name_the_fix():
         ff.estimate(a, b, method="stokes", optimizer="newton")
     with pytest.raises(ValueError, match="max_iterations"):
         ff.estimate(a, b, method="stokes", max_iterations=0)
+    with pytest.raises(ValueError, match="tikhonov_steps"):
+        ff.estimate(a, b, method="stokes", tikhonov_steps=0)
+    with pytest.raises(ValueError, match="exact minimiser"):
+        ff.estimate(a, b, method="stokes", optimizer="lbfgs", tikhonov_steps=2)
+
+
+def test_iterated_tikhonov_step_fits_the_residual():
+    """Two steps of iterated Tikhonov with one factorisation: the second step is the
+    minimiser of J for the residual data, started from the first (so the two-step controls
+    minus the first step's minimise J with the first step's residual as data), and the
+    data residual falls from the first step to the second."""
+    from femflow.estimators.stokes import _Data
+
+    lin = _random_lin((21, 25), np.random.default_rng(3))
+    lev = _level((21, 25), alpha=0.1, gamma=0.2)
+    data = _Data.from_lin(lin, lev)
+    lu = lev.factorise(data)
+    lev.tikhonov_steps = 1
+    z1 = lev.solve_iterated(lu, data)
+    lev.tikhonov_steps = 2
+    z2 = lev.solve_iterated(lu, data)
+    u1, u2 = z1[:lev.nu], z2[:lev.nu]
+    res1 = data.energy(data.rho(lev, u1))
+    res2 = data.energy(data.rho(lev, u2))
+    assert res2 < res1
+    # the increment is the J-minimiser for the residual data r0 + G u1
+    shifted = _Data(data.ix, data.iy, data.rho(lev, u1), data.w, data.dx, data.dy)
+    lev.tikhonov_steps = 1
+    dz = lev.solve_iterated(lu, shifted)
+    np.testing.assert_allclose(u2 - u1, dz[:lev.nu], rtol=1e-8, atol=1e-10)
+
+
+def test_default_tikhonov_steps():
+    """Two steps for the incompressible model with the direct optimiser, one for the
+    relaxed model and for L-BFGS; the steps used are in info["options"]."""
+    _, pair = _poiseuille_pair(5, height=33)
+    kw = dict(levels=1, scale_space=0, force_penalty=0.1)
+    assert ff.estimate(pair.im1, pair.im2, method="stokes",
+                       **kw).info["options"]["tikhonov_steps"] == 2
+    assert ff.estimate(pair.im1, pair.im2, method="stokes", divergence_penalty=1e-2,
+                       **kw).info["options"]["tikhonov_steps"] == 1
+    assert ff.estimate(pair.im1, pair.im2, method="stokes", optimizer="lbfgs", max_iterations=2,
+                       **kw).info["options"]["tikhonov_steps"] == 1
 
 
 def test_non_convergence_is_reported():
