@@ -134,7 +134,7 @@ AUTO_RANGE = (DEFAULT_FORCE_PENALTY, 10.0)
 #: as little noise where they are not, and GCV raises α to match.  Chosen on the 256²
 #: turbulence pair of seed 7 (EPE 0.0677 → 0.0653 px with two steps, three the same);
 #: the analytic, turbulence and moderately noisy pairs checked after that improved by
-#: 3–10 %; the out-of-plane pair and a Poiseuille pair at 50 % noise lost 7–11 %, and the
+#: 3–10 %; the out-of-plane pair and a Poiseuille pair at 50 % noise lost 7–10 %, and the
 #: relaxed model (β), which lost 6–32 %, keeps one step (docs/stokes.md, "Iterated Tikhonov").
 TIKHONOV_STEPS = 2
 AUTO_STEP = 10 ** 0.5
@@ -1442,7 +1442,7 @@ def estimate(
         model 6 % on the out-of-plane pair and 32 % on a 16-px drift) and for
         ``"lbfgs"`` and ``"gradient"``, which minimise J itself (they accept only 1).
         Measured on the incompressible model: EPE −3 to −10 % on the analytic,
-        turbulence and moderately noisy pairs, +7–11 % on the out-of-plane pair and at
+        turbulence and moderately noisy pairs, +7–10 % on the out-of-plane pair and at
         50 % noise on a Poiseuille pair (docs/stokes.md, "Iterated Tikhonov").  The steps
         used are in ``info["options"]``.
     boundary : {"natural", "no-slip", "auto"}
