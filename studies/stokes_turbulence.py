@@ -151,22 +151,27 @@ def scalar_study(*, seeds=(7, 2027), n: int = 256, lengths=SCALAR_LENGTHS,
     return rows
 
 
-TIKHONOV_STEPS = (1, 2, 3)
+STEP_COUNTS = (1, 2, 3)
 
 
-def tikhonov_study(*, seeds=(7, 2027), n: int = 256, steps=TIKHONOV_STEPS,
+def dns_pair():
+    """The FLUID DNS pair from ``FEMFLOW_DATA``, or None (with a message) without it."""
+    try:
+        return ff.datasets.fluid_dns_pair()
+    except (FileNotFoundError, OSError, ValueError) as exc:
+        print(f"FLUID DNS pair skipped: {exc}")
+        return None
+
+
+def tikhonov_study(*, seeds=(7, 2027), n: int = 256, steps=STEP_COUNTS,
                    dns: bool = True) -> list[dict]:
     """Default Stokes with 1, 2, 3 steps of iterated Tikhonov (``tikhonov_steps``) against
     default H&S: EPE, vorticity RMS and the α GCV chooses for each, on the Cemagref-like
     pairs of ``seeds`` (seed 7 chose the default of 2) and the FLUID DNS pair."""
     pairs = [(None, seed, None) for seed in seeds]
-    if dns:
-        try:
-            d = ff.datasets.fluid_dns_pair()
-        except (FileNotFoundError, OSError, ValueError) as exc:
-            print(f"FLUID DNS pair skipped: {exc}")
-        else:
-            pairs.append((d, 0, f"FLUID DNS pair, {d.im1.shape[0]}²"))
+    d = dns_pair() if dns else None
+    if d is not None:
+        pairs.append((d, 0, f"FLUID DNS pair, {d.im1.shape[0]}²"))
     rows = []
     for pair, seed, label in pairs:
         extra = {f"steps {k}": ("stokes", {"tikhonov_steps": k}) for k in steps[1:]}
@@ -178,7 +183,7 @@ def tikhonov_study(*, seeds=(7, 2027), n: int = 256, steps=TIKHONOV_STEPS,
     return rows
 
 
-def _tikhonov_table(rows: list[dict], steps=TIKHONOV_STEPS) -> str:
+def _tikhonov_table(rows: list[dict], steps=STEP_COUNTS) -> str:
     head = " | ".join(f"{k} step{'s' if k > 1 else ''}: EPE / vorticity RMS / α"
                       for k in steps)
     lines = [f"| pair | H&S EPE / vorticity RMS | {head} |",
@@ -325,11 +330,8 @@ if __name__ == "__main__":
     # FLUID DNS pair when FEMFLOW_DATA holds it
     specs = [a.split(":") for a in sys.argv[1:]] or [["256", "7"], ["512", "2031"]]
     rows = [run(seed=int(sd), n=int(n)) for n, sd in specs]
-    try:
-        dns = ff.datasets.fluid_dns_pair()
-    except (FileNotFoundError, OSError, ValueError) as exc:
-        print(f"FLUID DNS pair skipped: {exc}")
-    else:
+    dns = dns_pair()
+    if dns is not None:
         rows.append(run(pair=dns, n=dns.im1.shape[0], label="FLUID DNS pair (thesis' Cemagref "
                         f"pair), {dns.im1.shape[0]}²"))
     for r in rows:
