@@ -344,6 +344,50 @@ def test_repair_regions_takes_the_more_confident_hypothesis_only():
     assert repair_regions(clean, never, rerun) is clean and "repair" not in clean.info
 
 
+def test_repair_keeps_a_real_gain_against_small_losses_elsewhere():
+    """Re-solving the finest levels moves the rest of the image a little: a region gain of
+    at least the candidates' margin is kept against a loss elsewhere below a tenth of it,
+    not against a larger loss, a smaller gain or a new failed region."""
+    from femflow.estimators.coarse_to_fine import CoarseToFineResult, repair_regions
+
+    shape = (192, 192)  # the region is 2.4 % of the image
+    conf = np.full(shape, 0.8)
+    conf[30:60, 30:60] = 0.01
+    u = np.zeros(shape)
+
+    def result(c, value=0.0):
+        return CoarseToFineResult(u=u + value, v=u.copy(), state={}, confidence=c,
+                                  info={"levels": 3, "steps": [{"iterations": 1}]})
+
+    def rerun(rest, region=0.1, hole=None):
+        def f(initial, levels):
+            c = np.full(shape, rest)
+            c[30:60, 30:60] = region
+            if hole is not None:
+                c[hole] = 0.01
+            return result(c, value=1.0)
+        return f
+
+    strong = {"strong": lambda box: ff.Flow(u=(u + 5.0)[box], v=u[box],
+                                            fields={"confidence": np.full(shape, 0.6)[box]})}
+    out = repair_regions(result(conf), strong, rerun(0.795))
+    rec = out.info["repair"]
+    assert rec["kept"] and out.u.max() == 1.0
+    assert rec["mean_confidence_after"] < rec["mean_confidence_before"]
+    assert rec["rest_confidence_loss"] == pytest.approx(0.005) and not rec["new_regions"]
+    out = repair_regions(result(conf), strong, rerun(0.785))
+    assert not out.info["repair"]["kept"] and out.u.max() == 0.0
+    out = repair_regions(result(conf), strong, rerun(0.799, region=0.025))
+    assert not out.info["repair"]["kept"]
+    out = repair_regions(result(conf), strong,
+                         rerun(0.799, hole=(slice(120, 150), slice(120, 150))))
+    assert not out.info["repair"]["kept"] and out.info["repair"]["new_regions"]
+    # a region that moved (it touches the old one) is not a new failure
+    out = repair_regions(result(conf), strong,
+                         rerun(0.799, hole=(slice(30, 60), slice(56, 66))))
+    assert out.info["repair"]["kept"] and not out.info["repair"]["new_regions"]
+
+
 def test_repair_box_pads_the_regions_and_falls_back_to_the_image():
     from femflow.estimators.coarse_to_fine import _repair_box
 

@@ -1002,6 +1002,9 @@ def midpoint_from_frame1(u: np.ndarray, v: np.ndarray, *, iterations: int = 60
 REPAIR_BLEND = 8.0
 #: a hypothesis replaces a region only if its mean confidence there is higher by this
 REPAIR_MARGIN = 0.02
+#: a re-run whose regions gained ≥ REPAIR_MARGIN is kept if the rest of the fluid lost
+#: less than this fraction of the gain (and no unreliable region appeared elsewhere)
+REPAIR_REST = 0.1
 #: finest pyramid levels re-run from the repaired field
 REPAIR_LEVELS = 2
 #: the hypotheses are estimated on the regions' bounding box padded by this many px, at
@@ -1026,8 +1029,12 @@ def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *
     blended over :data:`REPAIR_BLEND` px.  The finest :data:`REPAIR_LEVELS`
     levels are then re-run from that field, and the re-run is kept if the
     mean confidence over the regions rose and that over the whole image (the
-    fluid) did not fall.  A pair without unreliable regions
-    is returned unchanged (no cost).
+    fluid) did not fall -- or if the regions rose by at least
+    :data:`REPAIR_MARGIN`, the rest of the fluid lost less than
+    :data:`REPAIR_REST` of that gain, and every unreliable region of the
+    re-run touches one of the old ones (within :data:`REPAIR_BLEND` px): no
+    failure elsewhere.  A pair without unreliable regions is returned
+    unchanged (no cost).
 
     Parameters
     ----------
@@ -1109,11 +1116,28 @@ def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *
     after, after_all = ((float(new.confidence[bad].mean()), float(new.confidence[fluid].mean()))
                         if new.confidence is not None else (-1.0, -1.0))
     # kept if the regions gained and the image as a whole did not lose: a re-run that buys
-    # a little confidence in the regions with errors elsewhere is not a repair
-    kept = after > before and after_all >= before_all
+    # a little confidence in the regions with errors elsewhere is not a repair.  Re-solving
+    # the finest levels also moves the rest of the image's confidence by a few 0.01 %,
+    # which must not veto a real repair: a re-run whose regions gained at least the
+    # candidates' margin is kept if the rest of the fluid lost less than a tenth of that
+    # gain and no unreliable region appeared away from the old ones
+    gain = after - before
+    rest = fluid & ~bad
+    rest_loss = (float(res.confidence[rest].mean() - new.confidence[rest].mean())
+                 if new.confidence is not None and rest.any() else 0.0)
+    spread = False
+    if new.confidence is not None:
+        lab_new, n_new = ndimage.label(unreliable_mask(new.confidence, new.u, new.v,
+                                                       mask=mask))
+        near = ndimage.binary_dilation(bad, iterations=int(REPAIR_BLEND))
+        spread = n_new > np.unique(lab_new[near & (lab_new > 0)]).size
+    kept = gain > 0 and (after_all >= before_all
+                         or (gain >= REPAIR_MARGIN and rest_loss < REPAIR_REST * gain
+                             and not spread))
     record.update(confidence_before=before, confidence_after=after,
                   mean_confidence_before=before_all, mean_confidence_after=after_all,
-                  kept=kept, levels=levels)
+                  rest_confidence_loss=rest_loss, new_regions=spread, kept=kept,
+                  levels=levels)
     if not kept:
         res.info["repair"] = record
         return res
