@@ -386,6 +386,13 @@ def test_repair_keeps_a_real_gain_against_small_losses_elsewhere():
     out = repair_regions(result(conf), strong,
                          rerun(0.799, hole=(slice(30, 60), slice(56, 66))))
     assert out.info["repair"]["kept"] and not out.info["repair"]["new_regions"]
+    # several re-runs: the one more confident over the regions is judged and kept
+    out = repair_regions(result(conf), strong, {"a": rerun(0.8, region=0.05),
+                                                "b": rerun(0.8, region=0.3),
+                                                "c": rerun(0.8, region=0.2)})
+    rec = out.info["repair"]
+    assert rec["rerun"] == "b" and rec["kept"] and rec["confidence_after"] == pytest.approx(0.3)
+    assert rec["reruns"] == pytest.approx({"a": 0.05, "b": 0.3, "c": 0.2})
 
 
 def test_repair_box_pads_the_regions_and_falls_back_to_the_image():

@@ -1015,7 +1015,8 @@ REPAIR_PAD = 64
 REPAIR_PAD_DISPLACEMENT = 4.0
 
 
-def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *,
+def repair_regions(res: CoarseToFineResult, hypotheses: dict,
+                   rerun: Callable | dict, *,
                    mask: np.ndarray | None = None, midpoint: bool = False
                    ) -> CoarseToFineResult:
     """Re-start the regions where an estimate failed from a better hypothesis.
@@ -1046,9 +1047,12 @@ def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *
         :data:`REPAIR_PAD` px or 4× the largest displacement, or the whole
         image when that box is more than half of it), computed only when a
         region needs it.
-    rerun : callable
+    rerun : callable or dict
         ``rerun(initial, levels) -> CoarseToFineResult``: the same method,
-        started from the midpoint state ``initial`` on ``levels`` levels.
+        started from the midpoint state ``initial`` on ``levels`` levels; or
+        name -> such a callable: each is run and the one with the highest mean
+        confidence over the regions is the re-run (``info["repair"]["rerun"]``,
+        the scores in ``["reruns"]``).
     mask : (H, W) bool, optional
         Fluid mask (regions are looked for in the fluid).
     midpoint : bool
@@ -1110,7 +1114,15 @@ def repair_regions(res: CoarseToFineResult, hypotheses: dict, rerun: Callable, *
         return res
     um, vm = (u0, v0) if midpoint else midpoint_from_frame1(u0, v0)
     levels = min(REPAIR_LEVELS, int(res.info["levels"]))
-    new = rerun({"u": um, "v": vm}, levels)
+    reruns = rerun if isinstance(rerun, dict) else {"rerun": rerun}
+    new, scores = None, {}
+    for name, fn in reruns.items():
+        r = fn({"u": um, "v": vm}, levels)
+        scores[name] = float(r.confidence[bad].mean()) if r.confidence is not None else -1.0
+        if new is None or scores[name] > scores[record["rerun"]]:
+            new, record["rerun"] = r, name
+    if len(reruns) > 1:
+        record["reruns"] = scores
     fluid = np.ones(bad.shape, bool) if mask is None else np.asarray(mask, bool)
     before, before_all = float(res.confidence[bad].mean()), float(res.confidence[fluid].mean())
     after, after_all = ((float(new.confidence[bad].mean()), float(new.confidence[fluid].mean()))

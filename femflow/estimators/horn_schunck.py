@@ -681,9 +681,10 @@ def estimate(
         res = repair_regions(
             res, _repair_hypotheses(im1, im2, mask=mask, max_displacement=max_displacement,
                                     backwarp=backwarp, derivative_sigma=derivative_sigma),
-            lambda init, lv: solve_with_boundary(run, solver, boundary, mask, levels=lv,
-                                                 max_displacement=None, initial=init,
-                                                 progress=None),
+            {name: partial(_rerun, r, solver, boundary, mask)
+             for name, r in (("scale space", run),
+                             ("no scale space", partial(run, scale_space=0)))
+             if scale_space or name == "scale space"},
             mask=mask, midpoint=not backwarp)
     fields = {}
     if brightness is not None:
@@ -704,6 +705,21 @@ def estimate(
     else:
         res.info["smoothness"] = float(smoothness)
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
+
+
+def _rerun(run, solver, boundary, mask, initial, levels):
+    """The repair's re-run: ``run`` from the midpoint state ``initial`` on ``levels`` levels.
+
+    The repair tries it with the finest levels' scale space and without it
+    (each level re-warped until it settles): from a repaired start the
+    blurred first scale-space steps can move a rapidly turning core off again
+    (Lamb–Oseen vortex 0.153 px with them, 0.141 without), while a start
+    further off needs their capture range (25-px vortex drift 0.189 with,
+    0.239 without); the more confident over the regions is kept
+    (docs/robustness.md, "Local failures").
+    """
+    return solve_with_boundary(run, solver, boundary, mask, levels=levels,
+                               max_displacement=None, initial=initial, progress=None)
 
 
 def _repair_hypotheses(im1, im2, *, mask=None, max_displacement=None, backwarp=True,
