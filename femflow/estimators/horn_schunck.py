@@ -630,7 +630,8 @@ def estimate(
         :func:`~femflow.estimators.quality.unreliable_mask`: a vortex core
         that turns by ≈ 1 rad between the frames locks to a wrong minimum),
         take the second-order or div-curl estimate of the same pair there if
-        its confidence is higher, and re-run the finest two levels from it
+        its confidence is higher, and re-run the finest two levels from it,
+        with and without their scale space, keeping the more confident run
         (:func:`~femflow.estimators.coarse_to_fine.repair_regions`;
         ``flow.info["repair"]``).  Costs nothing on a pair without such
         regions; measured in docs/robustness.md ("Local failures").
