@@ -712,12 +712,12 @@ def _rerun(run, solver, boundary, mask, initial, levels):
     """The repair's re-run: ``run`` from the midpoint state ``initial`` on ``levels`` levels.
 
     The repair tries it with the finest levels' scale space and without it
-    (each level re-warped until it settles): from a repaired start the
-    blurred first scale-space steps can move a rapidly turning core off again
-    (Lamb–Oseen vortex 0.153 px with them, 0.141 without), while a start
-    further off needs their capture range (25-px vortex drift 0.189 with,
-    0.239 without); the more confident over the regions is kept
-    (docs/robustness.md, "Local failures").
+    (with ``warps="auto"`` each level is then re-warped until it settles):
+    from a repaired start the blurred first scale-space steps can move a
+    rapidly turning core off again (Lamb–Oseen vortex 0.153 px with them,
+    0.141 without), while a start further off needs their capture range
+    (25-px vortex drift 0.189 with, 0.239 without); the more confident over
+    the regions is kept (docs/robustness.md, "Local failures").
     """
     return solve_with_boundary(run, solver, boundary, mask, levels=levels,
                                max_displacement=None, initial=initial, progress=None)
