@@ -539,3 +539,61 @@ def test_finer_derivative_filters_resolve_turbulence(method, gain):
     e = np.hypot(default.u - u, default.v - v)[inner].mean()
     e1 = np.hypot(thesis.u - u, thesis.v - v)[inner].mean()
     assert e < gain * e1, (e, e1)
+
+
+def test_iterated_tikhonov_resolves_more_of_a_turbulent_flow():
+    """``tikhonov_steps=2`` re-solves the finest level penalising only the change from the
+    smoothed first step: on a turbulence crop (a seed no default was chosen on) it lowers
+    the error well below the plain estimate's (measured 0.122 → 0.101 px, 256² pairs
+    0.103 → 0.085; three steps 0.099), a third step changes less than the second, and
+    info records it."""
+    from femflow.flows import turbulence
+
+    t = turbulence.cemagref_like_pair(seed=8013, n=256)
+    sl = (slice(64, 192), slice(64, 192))
+    im1, im2, u, v = t.im1[sl], t.im2[sl], t.u[sl], t.v[sl]
+    inner = (slice(8, -8), slice(8, -8))
+    err = {}
+    for k in (1, 2, 3):
+        f = ff.estimate(im1, im2, tikhonov_steps=k)
+        err[k] = np.hypot(f.u - u, f.v - v)[inner].mean()
+        assert f.info["options"]["tikhonov_steps"] == k
+        if k > 1:
+            rec = f.info["tikhonov"]
+            assert rec["steps"] == k and len(rec["change"]) == k - 1
+            assert np.all(np.isfinite(f.fields["confidence"]))
+    assert "tikhonov" not in ff.estimate(im1, im2).info
+    assert err[2] < 0.92 * err[1], err
+    assert rec["change"][1] < rec["change"][0], rec
+    assert err[3] < 1.05 * err[2], err
+
+
+def test_tikhonov_prior_enters_the_regulariser():
+    """The prior of a Tikhonov step: a constant prior changes nothing (K annihilates
+    constants), and with a very large λ the field follows the prior's shape, the data
+    fixing only its mean — on the plain and on the mask-cut regulariser."""
+    from functools import partial
+
+    from femflow.estimators.coarse_to_fine import coarse_to_fine
+    from femflow.estimators.horn_schunck import HornSchunckSolver
+
+    p = synthetic.make_pair((64, 64), flows.Uniform(1.2, -0.4), ppp=0.08, seed=11)
+    im1, im2 = p.im1 / p.im1.max(), p.im2 / p.im1.max()
+    yy, xx = np.mgrid[0:64, 0:64].astype(float)
+    fluid = np.ones((64, 64), bool)
+    fluid[20:30, 36:50] = False
+    for mask in (None, fluid):
+        run = partial(coarse_to_fine, im1, im2, levels=1, scale_space=0, warps=1, mask=mask,
+                      initial={"u": np.full((64, 64), 1.2), "v": np.full((64, 64), -0.4)})
+        plain = run(HornSchunckSolver(smoothness=5e-3))
+        const = run(HornSchunckSolver(smoothness=5e-3,
+                                      prior={"u": np.full((64, 64), 3.0),
+                                             "v": np.full((64, 64), -2.0)}))
+        np.testing.assert_allclose(const.state["u"], plain.state["u"], atol=1e-6)
+        ramp = {"u": 0.02 * xx, "v": -0.01 * yy}
+        stiff = run(HornSchunckSolver(smoothness=1e3, prior=ramp))
+        keep = fluid if mask is not None else np.ones_like(fluid)
+        for k, truth in (("u", 1.2), ("v", -0.4)):
+            d = (stiff.state[k] - ramp[k])[keep]
+            assert d.std() < 0.01 * ramp[k][keep].std(), (k, d.std())
+            assert abs(np.mean(stiff.state[k][keep]) - truth) < 0.1, k

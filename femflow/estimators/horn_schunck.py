@@ -118,6 +118,12 @@ THESIS_COARSE_LEVELS = MappingProxyType(dict(coarse_robust=None, coarse_smoothne
 #: options of :func:`estimate` that give the thesis' derivative filters on the finest level
 #: (σ = 1 px, as on the coarse levels; the default is :data:`DERIVATIVE_SIGMA`)
 THESIS_DERIVATIVES = MappingProxyType(dict(derivative_sigma=1.0))
+#: σ (px) of the Gaussian that smooths one Tikhonov step's midpoint field before it becomes
+#: the next step's prior (``tikhonov_steps``).  The unsmoothed prior passes the previous
+#: step's noise on: measured (by hand) on the FLUID DNS pair 0.113 px with one step, 0.088
+#: with the plain prior, 0.078 with σ = 2 and 0.084 with σ = 4 (femflow's own turbulence
+#: pair 0.104 / 0.103 / 0.085 / 0.087)
+TIKHONOV_PRIOR_SIGMA = 2.0
 
 
 def rest_nodes(lin: Linearisation, boundary: str, rest_bodies: np.ndarray | None
@@ -255,6 +261,10 @@ class HornSchunckSolver:
     rest_bodies : (H, W) bool or None
         With ``boundary="no-slip"``: the body pixels held at rest on the finest
         level (``None``: every body); the other bodies keep the natural boundary.
+    prior : dict or None
+        ``{"u": (H, W), "v": (H, W)}`` on the finest level's midpoint grid: the
+        regulariser there becomes ``λ|∇(u − prior)|²`` (a step of iterated
+        Tikhonov; the right-hand side gains ``λ K prior``).  ``None``: ``λ|∇u|²``.
 
     Notes
     -----
@@ -275,6 +285,7 @@ class HornSchunckSolver:
     coarse_smoothness: float | None = DEFAULT_COARSE_SMOOTHNESS
     coarse_brightness: float | None = DEFAULT_COARSE_BRIGHTNESS
     rest_bodies: np.ndarray | None = None
+    prior: dict | None = None
 
     def level_weights(self, level: int) -> list[float]:
         """Regulariser weights of pyramid ``level``: ``[λ, λ]`` or ``[λ, λ, μ]`` (with b)."""
@@ -313,6 +324,13 @@ class HornSchunckSolver:
             weight = weight * mg.hierarchy.active[0]
         blocks, rhs = pointwise_data_blocks(lin, weight, c == 3, self.integration)
         del weight
+        if self.prior is not None and lin.level == 0:
+            # iterated Tikhonov: the regulariser penalises the change from the prior
+            # (cut at the mask as the level's own stiffness is)
+            prior = np.stack([np.asarray(self.prior["u"], np.float64).ravel(),
+                              np.asarray(self.prior["v"], np.float64).ravel()], axis=1)
+            rhs[:, :2] += weights[0] * (cache["mg"].hierarchy.K[0] @ prior)
+            del prior
         if at_rest is not None:
             hold_at_rest(blocks, rhs, at_rest, fgrid.lumped_mass(shape))
         select = (self.auto and lin.level == 0 and lin.unfiltered
@@ -514,6 +532,7 @@ def estimate(
     coarse_smoothness: float | str | None = "auto",
     coarse_brightness: float | None = DEFAULT_COARSE_BRIGHTNESS,
     repair: bool = True,
+    tikhonov_steps: int = 1,
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -636,6 +655,18 @@ def estimate(
         ``flow.info["repair"]``).  Costs nothing on a pair without such
         regions; measured in docs/robustness.md ("Local failures").
         ``False``: the plain coarse-to-fine estimate.
+    tikhonov_steps : int
+        Steps of iterated Tikhonov on the finest level (default 1, the plain
+        estimate).  Each further step re-solves the finest level (re-warped until
+        it settles, without its scale space) with the regulariser
+        ``λ|∇(u − ū)|²``, ``ū`` the previous step's field smoothed with a
+        Gaussian of :data:`TIKHONOV_PRIOR_SIGMA` px: the first-order regulariser no
+        longer pulls the field's own gradients down, only the change.  It helps
+        where the smoothing, not the noise, limits the estimate (2 steps: FLUID DNS
+        turbulence 0.113 → 0.078 px, Quénot cylinders 1 → 2 0.064 → 0.049) and costs
+        where noise does (smooth flows at 3–5 % noise +5–20 %), so it is not the
+        default (docs/robustness.md, "Iterated Tikhonov").  Each step costs about one
+        more finest level; ``info["tikhonov"]`` records the steps.
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -664,6 +695,10 @@ def estimate(
                          f"got {coarse_smoothness!r}")
     coarse_smoothness = check_positive(coarse_smoothness, "coarse_smoothness", allow_none=True)
     coarse_brightness = check_positive(coarse_brightness, "coarse_brightness", allow_none=True)
+    if (isinstance(tikhonov_steps, bool) or not isinstance(tikhonov_steps, (int, np.integer))
+            or tikhonov_steps < 1):
+        raise ValueError(f"tikhonov_steps must be a positive integer (1 = the plain "
+                         f"estimate), got {tikhonov_steps!r}")
     solver = HornSchunckSolver(boundary=boundary, auto=auto, coarse_robust=coarse_robust,
                                coarse_smoothness=coarse_smoothness,
                                coarse_brightness=coarse_brightness,
@@ -687,6 +722,8 @@ def estimate(
                              ("no scale space", partial(run, scale_space=0)))
              if scale_space or name == "scale space"},
             mask=mask, midpoint=not backwarp)
+    if tikhonov_steps > 1:
+        res = _iterated_tikhonov(run, solver, boundary, mask, res, int(tikhonov_steps))
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
@@ -697,7 +734,8 @@ def estimate(
                    boundary=boundary, noise_weight=bool(noise_weight),
                    derivative_sigma=derivative_sigma,
                    coarse_robust=coarse_robust, coarse_smoothness=coarse_smoothness,
-                   coarse_brightness=coarse_brightness, repair=bool(repair))
+                   coarse_brightness=coarse_brightness, repair=bool(repair),
+                   tikhonov_steps=int(tikhonov_steps))
     if auto:
         rec = next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
                    None)
@@ -706,6 +744,47 @@ def estimate(
     else:
         res.info["smoothness"] = float(smoothness)
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
+
+
+def _chosen_smoothness(res) -> float | None:
+    """λ that ``smoothness="auto"`` chose in ``res`` (``None`` without the choice)."""
+    rec = next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
+               None)
+    return None if rec is None else float(rec["smoothness"])
+
+
+def _iterated_tikhonov(run, solver, boundary, mask, res, steps: int):
+    """Steps 2…``steps`` of iterated Tikhonov on the finest level (``tikhonov_steps``).
+
+    Each starts from the previous step's midpoint state and penalises the change
+    from it, smoothed with :data:`TIKHONOV_PRIOR_SIGMA` (:attr:`HornSchunckSolver.prior`);
+    the finest level is re-warped without its scale space.  With
+    ``smoothness="auto"`` the steps keep the λ the first one chose.  The result
+    carries every run's steps and the summed timings, and ``info["tikhonov"]``.
+    """
+    lam = _chosen_smoothness(res) if solver.auto else solver.smoothness
+    base = replace(solver, auto=False, smoothness=solver.smoothness if lam is None else lam)
+    first, runs = res, [res]
+    for _ in range(1, steps):
+        prior = {k: ndimage.gaussian_filter(res.state[k], TIKHONOV_PRIOR_SIGMA, mode="nearest")
+                 for k in ("u", "v")}
+        res = solve_with_boundary(partial(run, scale_space=0), replace(base, prior=prior),
+                                  boundary, mask, levels=1, max_displacement=None,
+                                  initial=res.state, progress=None)
+        runs.append(res)
+    info = dict(res.info, levels=first.info["levels"],
+                measured_displacement=first.info.get("measured_displacement"),
+                **summarise_steps([s for r in runs for s in r.info["steps"]]))
+    if "repair" in first.info:
+        info["repair"] = first.info["repair"]
+    info["timings"] = {k: sum(r.info["timings"].get(k, 0.0) for r in runs)
+                       for k in first.info["timings"]}
+    info["tikhonov"] = {"steps": steps, "prior_sigma": TIKHONOV_PRIOR_SIGMA,
+                        "smoothness": base.smoothness,
+                        "change": [float(np.hypot(b.u - a.u, b.v - a.v).mean())
+                                   for a, b in zip(runs[:-1], runs[1:], strict=True)]}
+    res.info = info
+    return res
 
 
 def _rerun(run, solver, boundary, mask, initial, levels):
