@@ -45,6 +45,20 @@ of 0–30 px plus the vortex pair scaled to a peak of 4 or 8 px of its own
 (:func:`drift_plus_vortices`, seeds 7000+), default and second order against
 OpenPIV windef and femflow's correlation in the same run.
 
+``tikhonov`` — does the regulariser or the noise limit the default?  The
+first-order regulariser pulls every gradient of the field down, and the
+pixel-wise particle data term (round particles in both frames, a warp that
+stretches them) prefers a field that is constant over each particle: both
+shrink the gradients of a vortex core or a turbulent eddy.  Iterated Tikhonov
+(``tikhonov_steps``) penalises only the change from the previous step's field
+(smoothed, :data:`femflow.estimators.horn_schunck.TIKHONOV_PRIOR_SIGMA`), so it
+undoes that shrinkage where it dominates and passes more noise on where noise
+does.  The section runs 1, 2 and 3 steps on every third-party pair with truth,
+femflow's own turbulence pairs, the held-out noisy pairs, smooth vortices at 3 %
+noise (seeds 32000+, chosen after the option) and the large-motion pairs, with
+the noise ratio Q of :func:`femflow.estimators.coarse_to_fine.noise_level` (the
+λ the noise asks for; the default λ is 5·10⁻³).
+
 ``border`` — the image border.  Every filter of the data term (contrast
 normalisation, scale-space pre-filter, derivatives, spline) needs content
 beyond the image; mirrored content does not move with the flow, so the
@@ -55,7 +69,7 @@ each pair with the extension and with the old mirror
 (``coarse_to_fine.BORDER_REACH = 0``) and reports the error over the whole
 image, over its outer :data:`BORDER_STRIP` px and over the rest.
 
-Run ``python studies/robustness_limits.py floors|oracle|regions|gradient|border``
+Run ``python studies/robustness_limits.py floors|oracle|regions|gradient|tikhonov|border``
 (tables into docs/robustness.md); a small version of each runs in the test
 suite.
 """
@@ -83,6 +97,9 @@ MARK_ORACLE = "robustness-limits-oracle"
 MARK_REGIONS = "robustness-limits-regions"
 MARK_GRADIENT = "robustness-limits-gradient"
 MARK_BORDER = "robustness-limits-border"
+MARK_TIKHONOV = "robustness-limits-tikhonov"
+#: ``tikhonov_steps`` compared with the default's one step
+TIKHONOV_STEPS = (2, 3)
 #: width (px) of the image border strip of the ``border`` section
 BORDER_STRIP = 16
 #: coarse_robust values compared with the default (2.0)
@@ -473,11 +490,83 @@ def border_markdown(res: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def tikhonov_pairs(*, size: int = 256, data: bool = True) -> dict:
+    """Name -> ``(im1, im2, u, v, selection)``: the pairs of the ``tikhonov`` section."""
+    pairs = dict(rb.third_party_pairs(shifts=(112,))) if data else {}
+    for seed in (5001, 5002):
+        t = flows.turbulence.cemagref_like_pair(seed=seed, n=size)
+        pairs[f"own turbulence, seed {seed}"] = (t.im1, t.im2, t.u, t.v,
+                                                 rb.interior(t.u.shape))
+    heldout = rb.heldout_flows(size)
+    for k, name in enumerate(heldout):
+        for j, noise in enumerate((2.0, 5.0)):
+            p = rb.syn.make_pair((size, size), heldout[name], ppp=0.05, diameter=3.0,
+                                 diameter_std=0.5, noise=noise, seed=9000 + 10 * k + j)
+            pairs[f"{name}, {noise:g} % noise (seed {9000 + 10 * k + j})"] = (
+                p.im1, p.im2, p.u, p.v, rb.interior(p.u.shape, 14))
+    lo = flows.LambOseen(center=(250, 150), circulation=900.0, core_radius=25.0)
+    for seed, ppp in ((32000, 0.2), (32001, 0.05)):
+        p = rb.syn.make_pair((300, 500), lo, ppp=ppp, diameter=2.5, diameter_std=0.5,
+                             noise=3.0, seed=seed)
+        pairs[f"Lamb–Oseen 300×500, {ppp:g} ppp, 3 % noise (seed {seed})"] = (
+            p.im1, p.im2, p.u, p.v, rb.interior(p.u.shape, 12))
+    for name, pair in large_motion_pairs(size=size, data=False).items():
+        if "16 px" not in name:
+            pairs[name] = pair[:5]
+    return pairs
+
+
+def iterated_tikhonov(pairs: dict | None = None, *, steps=TIKHONOV_STEPS) -> dict:
+    """Default and ``tikhonov_steps`` = each of ``steps`` per pair: EPE, CPU s, noise ratio."""
+    pairs = tikhonov_pairs() if pairs is None else pairs
+    out = {}
+    for name, (im1, im2, ut, vt, sel) in pairs.items():
+        row = {}
+        for k in (1, *steps):
+            f, t = rb._estimate(im1, im2, clock=time.process_time, tikhonov_steps=k)
+            row[k] = {"epe": _epe(f, ut, vt, sel), "seconds": t}
+            if k == 1:
+                row["ratio"] = f.info.get("noise", {}).get("ratio")
+        out[name] = row
+        print(name, {k: round(r["epe"], 4) for k, r in row.items() if k != "ratio"},
+              flush=True)
+    return out
+
+
+def tikhonov_markdown(rows: dict) -> str:
+    steps = [k for k in next(iter(rows.values())) if isinstance(k, int) and k > 1]
+    out = ["Mean endpoint error (px) of the default (1 step) and with `tikhonov_steps`; "
+           "change against 1 step; CPU time ratio; Q = the noise ratio of the default's "
+           "finest level (noise against flow structure, the λ the noise asks for; the "
+           "default λ is 0.005).", "",
+           "| pair | Q | 1 step | " + " | ".join(f"{k} steps" for k in steps)
+           + " | CPU ratio (2 steps) |", "|---" * (len(steps) + 4) + "|"]
+    gains = {k: [] for k in steps}
+    for name, r in rows.items():
+        e1 = r[1]["epe"]
+        cells = []
+        for k in steps:
+            gains[k].append(r[k]["epe"] / e1)
+            cells.append(f"{r[k]['epe']:.4f} ({r[k]['epe'] / e1 - 1:+.0%})")
+        q = "—" if r.get("ratio") is None else f"{r['ratio']:.4f}"
+        out.append(f"| {name} | {q} | {e1:.4f} | " + " | ".join(cells)
+                   + f" | {r[steps[0]]['seconds'] / r[1]['seconds']:.2f} |")
+    out.append("")
+    for k in steps:
+        g = np.asarray(gains[k])
+        out.append(f"{k} steps against 1: lower on {int((g < 0.99).sum())}, level (±1 %) on "
+                   f"{int(((g >= 0.99) & (g <= 1.01)).sum())}, higher on "
+                   f"{int((g > 1.01).sum())} of {g.size} pairs; geometric mean of the "
+                   f"ratio {float(np.exp(np.log(g).mean())):.3f}.")
+    return "\n".join(out) + "\n"
+
+
 SECTIONS = {
     "floors": (run_floors, MARK_FLOORS, floors_markdown),
     "oracle": (confidence_oracle, MARK_ORACLE, oracle_markdown),
     "regions": (local_failures, MARK_REGIONS, regions_markdown),
     "gradient": (gradient_sweep, MARK_GRADIENT, gradient_markdown),
+    "tikhonov": (iterated_tikhonov, MARK_TIKHONOV, tikhonov_markdown),
     "border": (border_effect, MARK_BORDER, border_markdown),
 }
 

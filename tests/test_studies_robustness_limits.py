@@ -119,3 +119,18 @@ def test_border_effect_small():
     assert row["extended"]["strip"] < 0.8 * row["mirror"]["strip"], row
     assert row["extended"]["interior"] < 1.05 * row["mirror"]["interior"] + 1e-3, row
     assert "| channel | H&S |" in rl.border_markdown(res)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_iterated_tikhonov_small():
+    from femflow.flows import turbulence
+
+    t = turbulence.cemagref_like_pair(seed=8021, n=128)
+    sel = robustness.interior(t.u.shape, 8)
+    rows = rl.iterated_tikhonov({"turbulence": (t.im1, t.im2, t.u, t.v, sel)}, steps=(2,))
+    r = rows["turbulence"]
+    assert set(r) == {1, 2, "ratio"} and r["ratio"] is not None
+    # a clean turbulent pair is limited by the regulariser: the second step lowers the error
+    assert r[2]["epe"] < r[1]["epe"], r
+    text = rl.tikhonov_markdown(rows)
+    assert "| turbulence |" in text and "2 steps against 1: lower on 1" in text
