@@ -491,7 +491,7 @@ def border_markdown(res: dict) -> str:
 
 
 def tikhonov_pairs(*, size: int = 256, data: bool = True) -> dict:
-    """Name -> ``(im1, im2, u, v, selection)``: the pairs of the ``tikhonov`` section."""
+    """Name -> ``(im1, im2, u, v, selection)``: the pairs the ``"auto"`` rule was chosen on."""
     pairs = dict(rb.third_party_pairs(shifts=(112,))) if data else {}
     for seed in (5001, 5002):
         t = flows.turbulence.cemagref_like_pair(seed=seed, n=size)
@@ -504,27 +504,77 @@ def tikhonov_pairs(*, size: int = 256, data: bool = True) -> dict:
                                  diameter_std=0.5, noise=noise, seed=9000 + 10 * k + j)
             pairs[f"{name}, {noise:g} % noise (seed {9000 + 10 * k + j})"] = (
                 p.im1, p.im2, p.u, p.v, rb.interior(p.u.shape, 14))
-    lo = flows.LambOseen(center=(250, 150), circulation=900.0, core_radius=25.0)
     for seed, ppp in ((32000, 0.2), (32001, 0.05)):
-        p = rb.syn.make_pair((300, 500), lo, ppp=ppp, diameter=2.5, diameter_std=0.5,
-                             noise=3.0, seed=seed)
-        pairs[f"Lamb–Oseen 300×500, {ppp:g} ppp, 3 % noise (seed {seed})"] = (
-            p.im1, p.im2, p.u, p.v, rb.interior(p.u.shape, 12))
+        pairs.update(_lamb_oseen_wide(ppp, 3.0, seed))
     for name, pair in large_motion_pairs(size=size, data=False).items():
-        if "16 px" not in name:
+        if not name.startswith("vortex drift 16"):
             pairs[name] = pair[:5]
     return pairs
 
 
-def iterated_tikhonov(pairs: dict | None = None, *, steps=TIKHONOV_STEPS) -> dict:
-    """Default and ``tikhonov_steps`` = each of ``steps`` per pair: EPE, CPU s, noise ratio."""
+def _lamb_oseen_wide(ppp: float, noise: float, seed: int) -> dict:
+    """A smooth Lamb–Oseen vortex on 300 × 500 px (max 3.7 px, core radius 25 px)."""
+    lo = flows.LambOseen(center=(250, 150), circulation=900.0, core_radius=25.0)
+    p = rb.syn.make_pair((300, 500), lo, ppp=ppp, diameter=2.5, diameter_std=0.5,
+                         noise=noise, seed=seed)
+    return {f"Lamb–Oseen 300×500, {ppp:g} ppp, {noise:g} % noise (seed {seed})":
+            (p.im1, p.im2, p.u, p.v, rb.interior(p.u.shape, 12))}
+
+
+def tikhonov_heldout_pairs(*, size: int = 256, data: bool = True) -> dict:
+    """Pairs made after :data:`~femflow.estimators.horn_schunck.TIKHONOV_AUTO_RATIO` was
+    chosen (seeds 33000+, flows and noise levels not in :func:`tikhonov_pairs`)."""
+    pairs = {}
+    for seed in (5003, 41):
+        t = flows.turbulence.cemagref_like_pair(seed=seed, n=size)
+        pairs[f"own turbulence, seed {seed}"] = (t.im1, t.im2, t.u, t.v,
+                                                 rb.interior(t.u.shape))
+    from femflow import datasets
+    if data and datasets.data_root(required=False) is not None:
+        d = datasets.fluid_dns_pair()
+        rng = np.random.default_rng(33000)
+        scale = 0.02 * max(float(d.im1.max()), float(d.im2.max()))
+        pairs["FLUID DNS + 2 % noise"] = (d.im1 + rng.normal(0, scale, d.im1.shape),
+                                          d.im2 + rng.normal(0, scale, d.im2.shape),
+                                          d.u, d.v, rb.interior(d.u.shape))
+        for _var, k, q, ut, vt, base in rb.quenot_pairs(("perfect",)):
+            if k == 2:
+                pairs["Quénot cyl10 perfect 1→3"] = (q.im1, q.im2, ut, vt,
+                                                    base.mask & rb.interior(base.mask.shape))
+    cell = flows.Sinusoidal(amplitude=2.5, wavelength=48.0)
+    for seed, noise in ((33001, 0.0), (33002, 3.0)):
+        p = rb.syn.make_pair((size, size), cell, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                             noise=noise, seed=seed)
+        pairs[f"cellular flow λ = 48 px, {noise:g} % noise (seed {seed})"] = (
+            p.im1, p.im2, p.u, p.v, rb.interior(p.u.shape, 14))
+    for seed, noise in ((33003, 0.0), (33004, 1.0)):
+        pairs.update(_lamb_oseen_wide(0.05, noise, seed))
+    c = (size - 1) / 2
+    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
+    p = rb.syn.make_pair((size, size), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                         seed=33005)
+    pairs["rotation, max 8 px, clean (seed 33005)"] = (p.im1, p.im2, p.u, p.v,
+                                                       rb.interior(p.u.shape, 16))
+    heldout = rb.heldout_flows(size)
+    for seed, name in ((33006, "vortex pair"), (33007, "shear layer")):
+        p = rb.syn.make_pair((size, size), heldout[name], ppp=0.05, diameter=3.0,
+                             diameter_std=0.5, seed=seed)
+        pairs[f"{name}, clean (seed {seed})"] = (p.im1, p.im2, p.u, p.v,
+                                                 rb.interior(p.u.shape, 14))
+    return pairs
+
+
+def iterated_tikhonov(pairs: dict | None = None, *, variants=TIKHONOV_STEPS) -> dict:
+    """The default (1 step) and each ``tikhonov_steps`` of ``variants`` (an int or
+    ``"auto"``) per pair: EPE, CPU s, steps taken; the default's noise ratio Q."""
     pairs = tikhonov_pairs() if pairs is None else pairs
     out = {}
     for name, (im1, im2, ut, vt, sel) in pairs.items():
         row = {}
-        for k in (1, *steps):
+        for k in (1, *variants):
             f, t = rb._estimate(im1, im2, clock=time.process_time, tikhonov_steps=k)
-            row[k] = {"epe": _epe(f, ut, vt, sel), "seconds": t}
+            row[k] = {"epe": _epe(f, ut, vt, sel), "seconds": t,
+                      "steps": f.info.get("tikhonov", {}).get("steps", 1)}
             if k == 1:
                 row["ratio"] = f.info.get("noise", {}).get("ratio")
         out[name] = row
@@ -533,32 +583,53 @@ def iterated_tikhonov(pairs: dict | None = None, *, steps=TIKHONOV_STEPS) -> dic
     return out
 
 
+def _label(k) -> str:
+    return "auto" if k == "auto" else f"{k} steps"
+
+
 def tikhonov_markdown(rows: dict) -> str:
-    steps = [k for k in next(iter(rows.values())) if isinstance(k, int) and k > 1]
+    variants = [k for k in next(iter(rows.values())) if k not in (1, "ratio")]
+    first = variants[0]
     out = ["Mean endpoint error (px) of the default (1 step) and with `tikhonov_steps`; "
-           "change against 1 step; CPU time ratio; Q = the noise ratio of the default's "
-           "finest level (noise against flow structure, the λ the noise asks for; the "
-           "default λ is 0.005).", "",
-           "| pair | Q | 1 step | " + " | ".join(f"{k} steps" for k in steps)
-           + " | CPU ratio (2 steps) |", "|---" * (len(steps) + 4) + "|"]
-    gains = {k: [] for k in steps}
+           "change against 1 step (auto: and the steps it took); CPU time ratio; Q = the "
+           "noise ratio of the default's finest level (noise against flow structure, the λ "
+           "the noise asks for; the default λ is 0.005).", "",
+           "| pair | Q | 1 step | " + " | ".join(_label(k) for k in variants)
+           + f" | CPU ratio ({_label(first)}) |", "|---" * (len(variants) + 4) + "|"]
+    gains = {k: [] for k in variants}
     for name, r in rows.items():
         e1 = r[1]["epe"]
         cells = []
-        for k in steps:
+        for k in variants:
             gains[k].append(r[k]["epe"] / e1)
-            cells.append(f"{r[k]['epe']:.4f} ({r[k]['epe'] / e1 - 1:+.0%})")
+            took = f", {r[k]['steps']}" if k == "auto" else ""
+            cells.append(f"{r[k]['epe']:.4f} ({r[k]['epe'] / e1 - 1:+.0%}{took})")
         q = "—" if r.get("ratio") is None else f"{r['ratio']:.4f}"
         out.append(f"| {name} | {q} | {e1:.4f} | " + " | ".join(cells)
-                   + f" | {r[steps[0]]['seconds'] / r[1]['seconds']:.2f} |")
+                   + f" | {r[first]['seconds'] / r[1]['seconds']:.2f} |")
     out.append("")
-    for k in steps:
+    for k in variants:
         g = np.asarray(gains[k])
-        out.append(f"{k} steps against 1: lower on {int((g < 0.99).sum())}, level (±1 %) on "
-                   f"{int(((g >= 0.99) & (g <= 1.01)).sum())}, higher on "
+        out.append(f"{_label(k)} against 1 step: lower on {int((g < 0.99).sum())}, level "
+                   f"(±1 %) on {int(((g >= 0.99) & (g <= 1.01)).sum())}, higher on "
                    f"{int((g > 1.01).sum())} of {g.size} pairs; geometric mean of the "
-                   f"ratio {float(np.exp(np.log(g).mean())):.3f}.")
+                   f"ratio {float(np.exp(np.log(g).mean())):.3f}, worst "
+                   f"{float(g.max()):.3f}.")
     return "\n".join(out) + "\n"
+
+
+def run_tikhonov(*, data: bool = True) -> dict:
+    return {"chosen on": iterated_tikhonov(tikhonov_pairs(data=data),
+                                           variants=(*TIKHONOV_STEPS, "auto")),
+            "held out": iterated_tikhonov(tikhonov_heldout_pairs(data=data),
+                                          variants=("auto", 2))}
+
+
+def tikhonov_tables(res: dict) -> str:
+    return ("**The pairs the `\"auto\"` rule was chosen on**\n\n"
+            + tikhonov_markdown(res["chosen on"])
+            + "\n**Held out** (made after the rule: seeds 33000+, other flows and noise "
+            "levels)\n\n" + tikhonov_markdown(res["held out"]))
 
 
 SECTIONS = {
@@ -566,7 +637,7 @@ SECTIONS = {
     "oracle": (confidence_oracle, MARK_ORACLE, oracle_markdown),
     "regions": (local_failures, MARK_REGIONS, regions_markdown),
     "gradient": (gradient_sweep, MARK_GRADIENT, gradient_markdown),
-    "tikhonov": (iterated_tikhonov, MARK_TIKHONOV, tikhonov_markdown),
+    "tikhonov": (run_tikhonov, MARK_TIKHONOV, tikhonov_tables),
     "border": (border_effect, MARK_BORDER, border_markdown),
 }
 

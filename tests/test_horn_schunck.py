@@ -566,6 +566,13 @@ def test_iterated_tikhonov_resolves_more_of_a_turbulent_flow():
     assert err[2] < 0.92 * err[1], err
     assert rec["change"][1] < rec["change"][0], rec
     assert err[3] < 1.05 * err[2], err
+    for bad in (0, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="tikhonov_steps"):
+            ff.estimate(im1, im2, tikhonov_steps=bad)
+    with pytest.raises(ValueError, match="noise_weight=True"):
+        ff.estimate(im1, im2, tikhonov_steps="auto", noise_weight=False)
+    auto = ff.estimate(im1, im2, tikhonov_steps="auto").info["tikhonov"]
+    assert auto["auto"] and auto["steps"] == (2 if auto["ratio"] < auto["threshold"] else 1)
 
 
 def test_tikhonov_prior_enters_the_regulariser():

@@ -127,10 +127,14 @@ def test_iterated_tikhonov_small():
 
     t = turbulence.cemagref_like_pair(seed=8021, n=128)
     sel = robustness.interior(t.u.shape, 8)
-    rows = rl.iterated_tikhonov({"turbulence": (t.im1, t.im2, t.u, t.v, sel)}, steps=(2,))
+    rows = rl.iterated_tikhonov({"turbulence": (t.im1, t.im2, t.u, t.v, sel)},
+                                variants=(2, "auto"))
     r = rows["turbulence"]
-    assert set(r) == {1, 2, "ratio"} and r["ratio"] is not None
+    assert set(r) == {1, 2, "auto", "ratio"} and r["ratio"] is not None
     # a clean turbulent pair is limited by the regulariser: the second step lowers the error
-    assert r[2]["epe"] < r[1]["epe"], r
+    assert r[2]["epe"] < r[1]["epe"] and r[2]["steps"] == 2, r
+    # "auto" takes the second step exactly when the noise ratio is below the threshold
+    from femflow.estimators.horn_schunck import TIKHONOV_AUTO_RATIO
+    assert r["auto"]["steps"] == (2 if r["ratio"] < TIKHONOV_AUTO_RATIO else 1), r
     text = rl.tikhonov_markdown(rows)
-    assert "| turbulence |" in text and "2 steps against 1: lower on 1" in text
+    assert "| turbulence |" in text and "2 steps against 1 step: lower on 1" in text

@@ -124,6 +124,12 @@ THESIS_DERIVATIVES = MappingProxyType(dict(derivative_sigma=1.0))
 #: with the plain prior, 0.078 with σ = 2 and 0.084 with σ = 4 (femflow's own turbulence
 #: pair 0.104 / 0.103 / 0.085 / 0.087)
 TIKHONOV_PRIOR_SIGMA = 2.0
+#: ``tikhonov_steps="auto"`` takes a second step when the noise ratio Q of the finest level
+#: (:func:`~femflow.estimators.coarse_to_fine.noise_level`: the λ the image noise asks for)
+#: is below this, i.e. when the data ask for well under the default λ (5·10⁻³).  Chosen on
+#: the 21 pairs of docs/robustness.md "Iterated Tikhonov": every pair with Q ≤ 0.0023 gained
+#: (1–29 %), every pair with Q ≥ 0.0079 lost (4–41 %), the pairs between went either way
+TIKHONOV_AUTO_RATIO = 3e-3
 
 
 def rest_nodes(lin: Linearisation, boundary: str, rest_bodies: np.ndarray | None
@@ -655,7 +661,7 @@ def estimate(
         ``flow.info["repair"]``).  Costs nothing on a pair without such
         regions; measured in docs/robustness.md ("Local failures").
         ``False``: the plain coarse-to-fine estimate.
-    tikhonov_steps : int
+    tikhonov_steps : int or "auto"
         Steps of iterated Tikhonov on the finest level (default 1, the plain
         estimate).  Each further step re-solves the finest level (re-warped until
         it settles, without its scale space) with the regulariser
@@ -663,10 +669,14 @@ def estimate(
         Gaussian of :data:`TIKHONOV_PRIOR_SIGMA` px: the first-order regulariser no
         longer pulls the field's own gradients down, only the change.  It helps
         where the smoothing, not the noise, limits the estimate (2 steps: FLUID DNS
-        turbulence 0.113 → 0.078 px, Quénot cylinders 1 → 2 0.064 → 0.049) and costs
-        where noise does (smooth flows at 3–5 % noise +5–20 %), so it is not the
-        default (docs/robustness.md, "Iterated Tikhonov").  Each step costs about one
-        more finest level; ``info["tikhonov"]`` records the steps.
+        turbulence 0.109 → 0.078 px, Quénot cylinders 1 → 2 0.062 → 0.049) and costs
+        where noise does (smooth flows at 2–5 % noise +5–23 %), so it is not the
+        default (docs/robustness.md, "Iterated Tikhonov").  ``"auto"`` takes two
+        steps when the noise ratio Q of the noise weight is below
+        :data:`TIKHONOV_AUTO_RATIO` (the data ask for well under the default λ), one
+        otherwise; it needs ``noise_weight=True`` and a numeric ``smoothness``.  Each
+        step costs about one more finest level; ``info["tikhonov"]`` records the steps
+        (with ``"auto"``: the ratio it decided from).
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -695,10 +705,15 @@ def estimate(
                          f"got {coarse_smoothness!r}")
     coarse_smoothness = check_positive(coarse_smoothness, "coarse_smoothness", allow_none=True)
     coarse_brightness = check_positive(coarse_brightness, "coarse_brightness", allow_none=True)
-    if (isinstance(tikhonov_steps, bool) or not isinstance(tikhonov_steps, (int, np.integer))
-            or tikhonov_steps < 1):
+    if tikhonov_steps == "auto":
+        if auto or not noise_weight:
+            raise ValueError("tikhonov_steps='auto' decides from the noise ratio of the noise "
+                             "weight: it needs noise_weight=True and a numeric smoothness; "
+                             "pass an integer number of steps instead")
+    elif (isinstance(tikhonov_steps, bool)
+          or not isinstance(tikhonov_steps, (int, np.integer)) or tikhonov_steps < 1):
         raise ValueError(f"tikhonov_steps must be a positive integer (1 = the plain "
-                         f"estimate), got {tikhonov_steps!r}")
+                         f"estimate) or 'auto', got {tikhonov_steps!r}")
     solver = HornSchunckSolver(boundary=boundary, auto=auto, coarse_robust=coarse_robust,
                                coarse_smoothness=coarse_smoothness,
                                coarse_brightness=coarse_brightness,
@@ -722,7 +737,12 @@ def estimate(
                              ("no scale space", partial(run, scale_space=0)))
              if scale_space or name == "scale space"},
             mask=mask, midpoint=not backwarp)
-    if tikhonov_steps > 1:
+    if tikhonov_steps == "auto":
+        ratio = (res.info.get("noise") or {}).get("ratio")
+        steps = 2 if ratio is not None and ratio < TIKHONOV_AUTO_RATIO else 1
+        res = _iterated_tikhonov(run, solver, boundary, mask, res, steps)
+        res.info["tikhonov"].update(auto=True, ratio=ratio, threshold=TIKHONOV_AUTO_RATIO)
+    elif tikhonov_steps > 1:
         res = _iterated_tikhonov(run, solver, boundary, mask, res, int(tikhonov_steps))
     fields = {}
     if brightness is not None:
@@ -735,7 +755,8 @@ def estimate(
                    derivative_sigma=derivative_sigma,
                    coarse_robust=coarse_robust, coarse_smoothness=coarse_smoothness,
                    coarse_brightness=coarse_brightness, repair=bool(repair),
-                   tikhonov_steps=int(tikhonov_steps))
+                   tikhonov_steps=tikhonov_steps if tikhonov_steps == "auto"
+                   else int(tikhonov_steps))
     if auto:
         rec = next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
                    None)
@@ -765,6 +786,10 @@ def _iterated_tikhonov(run, solver, boundary, mask, res, steps: int):
     lam = _chosen_smoothness(res) if solver.auto else solver.smoothness
     base = replace(solver, auto=False, smoothness=solver.smoothness if lam is None else lam)
     first, runs = res, [res]
+    if steps == 1:  # (``"auto"`` chose the plain estimate)
+        res.info["tikhonov"] = {"steps": 1, "prior_sigma": TIKHONOV_PRIOR_SIGMA,
+                                "smoothness": base.smoothness, "change": []}
+        return res
     for _ in range(1, steps):
         prior = {k: ndimage.gaussian_filter(res.state[k], TIKHONOV_PRIOR_SIGMA, mode="nearest")
                  for k in ("u", "v")}
