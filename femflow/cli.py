@@ -67,6 +67,20 @@ def _warps(text: str) -> int | str:
     return n
 
 
+def _tikhonov_steps(text: str) -> int | str:
+    if text.lower() == "auto":
+        return "auto"
+    try:
+        n = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(
+            f"--tikhonov-steps takes a positive integer or 'auto', got {text!r}") from exc
+    if n < 1:
+        raise argparse.ArgumentTypeError(
+            f"--tikhonov-steps takes a positive integer or 'auto', got {n}")
+    return n
+
+
 def _coarse_robust(text: str) -> float | str:
     if text.lower() == "none":
         return "none"
@@ -139,6 +153,13 @@ def _method_options(args) -> dict:
         if args.method != "horn-schunck":
             raise ValueError("--coarse-robust applies only to --method horn-schunck")
         opts["coarse_robust"] = None if args.coarse_robust == "none" else args.coarse_robust
+    if args.tikhonov_steps is not None:
+        if args.method not in ("horn-schunck", "stokes"):
+            raise ValueError("--tikhonov-steps applies only to --method horn-schunck or stokes")
+        if args.method == "stokes" and args.tikhonov_steps == "auto":
+            raise ValueError("--tikhonov-steps auto applies only to --method horn-schunck "
+                             "(stokes takes an integer)")
+        opts["tikhonov_steps"] = args.tikhonov_steps
     if args.boundary is not None:
         if args.method not in WALL_METHODS:
             raise ValueError(f"--boundary applies only to --method {', '.join(WALL_METHODS)}")
@@ -416,6 +437,10 @@ def _add_method_options(e) -> None:
                    help="horn-schunck: ε of the coarse levels' robust regulariser relative to "
                         "the field's RMS gradient (default 2.0), or 'none' (quadratic "
                         "everywhere, the thesis)")
+    e.add_argument("--tikhonov-steps", type=_tikhonov_steps, dest="tikhonov_steps",
+                   help="horn-schunck: steps of iterated Tikhonov on the finest level (default "
+                        "1), or 'auto' (a second step where the noise ratio says the smoothing, "
+                        "not the noise, limits the estimate); stokes: an integer (default 2)")
     e.add_argument("--boundary", choices=("auto", "natural", "no-slip"),
                    help="horn-schunck, second-order, div-curl, stokes: wall condition at the "
                         "bodies of --mask: a free (natural) or an at-rest (no-slip) wall, or auto "

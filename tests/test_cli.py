@@ -232,3 +232,22 @@ def test_cli_boundary(tmp_path):
         cli.main(["estimate", a, b, "-o", str(out), "--boundary", "slip"])
     assert cli.main(["estimate", a, b, "-o", str(out), "--method", "cross-correlation",
                      "--boundary", "natural", "-q"]) != 0
+
+
+def test_cli_tikhonov_steps(tmp_path):
+    """``--tikhonov-steps 2`` / ``auto`` reach H&S and are recorded in the file; bad values
+    are refused by the parser, methods without the option refuse it."""
+    pair = tmp_path / "pair"
+    assert cli.main(["synth", "--flow", "uniform", "--size", "64", "--out", str(pair)]) == 0
+    a, b = str(pair / "frame1.tif"), str(pair / "frame2.tif")
+    out = tmp_path / "r.nc"
+    for arg, want in (("2", 2), ("auto", "auto")):
+        assert cli.main(["estimate", a, b, "-o", str(out), "--tikhonov-steps", arg, "-q"]) == 0
+        flow = io.load_flow(out)
+        assert flow.info["options"]["tikhonov_steps"] == want
+    for bad in ("0", "-1", "many"):
+        with pytest.raises(SystemExit):
+            cli.main(["estimate", a, b, "-o", str(out), "--tikhonov-steps", bad])
+    for method, arg in (("second-order", "2"), ("stokes", "auto")):
+        assert cli.main(["estimate", a, b, "-o", str(out), "--method", method,
+                         "--tikhonov-steps", arg, "-q"]) != 0
