@@ -127,8 +127,9 @@ TIKHONOV_PRIOR_SIGMA = 2.0
 #: ``tikhonov_steps="auto"`` takes a second step when the noise ratio Q of the finest level
 #: (:func:`~femflow.estimators.coarse_to_fine.noise_level`: the λ the image noise asks for)
 #: is below this, i.e. when the data ask for well under the default λ (5·10⁻³).  Chosen on
-#: the 21 pairs of docs/robustness.md "Iterated Tikhonov": every pair with Q ≤ 0.0023 gained
-#: (1–29 %), every pair with Q ≥ 0.0079 lost (4–41 %), the pairs between went either way
+#: the 22 pairs of docs/robustness.md "Iterated Tikhonov": every pair with Q ≤ 0.0023 gained
+#: (1–29 %), every pair with Q ≥ 0.0079 lost (4–41 %), the pairs between went either way;
+#: on 11 pairs made afterwards it gained on 5 (2–31 %) and lost on one (+6 %, 0.0009 px)
 TIKHONOV_AUTO_RATIO = 3e-3
 
 
@@ -538,7 +539,7 @@ def estimate(
     coarse_smoothness: float | str | None = "auto",
     coarse_brightness: float | None = DEFAULT_COARSE_BRIGHTNESS,
     repair: bool = True,
-    tikhonov_steps: int = 1,
+    tikhonov_steps: int | str = 1,
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -780,7 +781,8 @@ def _iterated_tikhonov(run, solver, boundary, mask, res, steps: int):
     Each starts from the previous step's midpoint state and penalises the change
     from it, smoothed with :data:`TIKHONOV_PRIOR_SIGMA` (:attr:`HornSchunckSolver.prior`);
     the finest level is re-warped without its scale space.  With
-    ``smoothness="auto"`` the steps keep the λ the first one chose.  The result
+    ``smoothness="auto"`` the steps keep the λ the first one chose; with a mask and
+    ``boundary="auto"`` each step chooses the wall condition again from its own run.  The result
     carries every run's steps and the summed timings, and ``info["tikhonov"]``.
     """
     lam = _chosen_smoothness(res) if solver.auto else solver.smoothness
