@@ -54,45 +54,28 @@ def _ints(text: str) -> tuple[int, ...]:
             f"expected comma-separated integers, got {text!r}") from exc
 
 
-def _warps(text: str) -> int | str:
-    if text == "auto":
-        return text
-    try:
-        n = int(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(
-            f"--warps takes a positive integer or 'auto', got {text!r}") from exc
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"--warps takes a positive integer or 'auto', got {n}")
-    return n
+def _number_or_word(flag: str, word: str, kind=int):
+    """argparse type of ``flag``: ``word``, or a positive number of type ``kind``
+    (an integer ≥ 1, or a finite float > 0)."""
+    what = "a positive integer" if kind is int else "a positive number"
+
+    def parse(text: str) -> int | float | str:
+        if text.lower() == word:
+            return word
+        try:
+            x = kind(text)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(
+                f"{flag} takes {what} or '{word}', got {text!r}") from exc
+        if not x > 0 or x == float("inf"):
+            raise argparse.ArgumentTypeError(f"{flag} takes {what} or '{word}', got {text!r}")
+        return x
+    return parse
 
 
-def _tikhonov_steps(text: str) -> int | str:
-    if text.lower() == "auto":
-        return "auto"
-    try:
-        n = int(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(
-            f"--tikhonov-steps takes a positive integer or 'auto', got {text!r}") from exc
-    if n < 1:
-        raise argparse.ArgumentTypeError(
-            f"--tikhonov-steps takes a positive integer or 'auto', got {n}")
-    return n
-
-
-def _coarse_robust(text: str) -> float | str:
-    if text.lower() == "none":
-        return "none"
-    try:
-        x = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(
-            f"--coarse-robust takes a positive number or 'none', got {text!r}") from exc
-    if not x > 0 or x == float("inf"):
-        raise argparse.ArgumentTypeError(
-            f"--coarse-robust takes a positive number or 'none', got {text!r}")
-    return x
+_warps = _number_or_word("--warps", "auto")
+_tikhonov_steps = _number_or_word("--tikhonov-steps", "auto")
+_coarse_robust = _number_or_word("--coarse-robust", "none", float)
 
 
 def _progress_bar(quiet: bool):
