@@ -53,11 +53,12 @@ shrink the gradients of a vortex core or a turbulent eddy.  Iterated Tikhonov
 (``tikhonov_steps``) penalises only the change from the previous step's field
 (smoothed, :data:`femflow.estimators.horn_schunck.TIKHONOV_PRIOR_SIGMA`), so it
 undoes that shrinkage where it dominates and passes more noise on where noise
-does.  The section runs 1, 2 and 3 steps on every third-party pair with truth,
-femflow's own turbulence pairs, the held-out noisy pairs, smooth vortices at 3 %
-noise (seeds 32000+, chosen after the option) and the large-motion pairs, with
-the noise ratio Q of :func:`femflow.estimators.coarse_to_fine.noise_level` (the
-λ the noise asks for; the default λ is 5·10⁻³).
+does.  The section runs 1, 2 and 3 steps and ``"auto"`` on every third-party pair
+with truth, femflow's own turbulence pairs, the held-out noisy pairs, smooth
+vortices at 3 % noise (seeds 32000+, chosen after the option) and the large-motion
+pairs, with the noise ratio Q of :func:`femflow.estimators.coarse_to_fine.noise_level`
+(the λ the noise asks for; the default λ is 5·10⁻³); then 1 step, ``"auto"`` and 2
+steps on two held-out sets (seeds 33000+ and 34000+).
 
 ``border`` — the image border.  Every filter of the data term (contrast
 normalisation, scale-space pre-filter, derivatives, spline) needs content
@@ -564,6 +565,41 @@ def tikhonov_heldout_pairs(*, size: int = 256, data: bool = True) -> dict:
     return pairs
 
 
+def tikhonov_heldout_pairs_2(*, size: int = 256, data: bool = True) -> dict:
+    """Pairs made after the change rule of ``tikhonov_steps="auto"`` was chosen
+    (seeds 34000+ and unused turbulence seeds; flows, sizes and noise levels new)."""
+    pairs = {}
+    for seed, n in ((777, size), (2468, size), (5005, 192)):
+        t = flows.turbulence.cemagref_like_pair(seed=seed, n=n)
+        pairs[f"own turbulence, seed {seed}, {n}²"] = (t.im1, t.im2, t.u, t.v,
+                                                      rb.interior(t.u.shape))
+    heldout = rb.heldout_flows(size)
+    for seed, name, noise in ((34001, "vortex pair", 3.0), (34002, "shear layer", 1.0)):
+        p = rb.syn.make_pair((size, size), heldout[name], ppp=0.05, diameter=3.0,
+                             diameter_std=0.5, noise=noise, seed=seed)
+        pairs[f"{name}, {noise:g} % noise (seed {seed})"] = (p.im1, p.im2, p.u, p.v,
+                                                            rb.interior(p.u.shape, 14))
+    cell = flows.Sinusoidal(amplitude=3.0, wavelength=80.0)
+    p = rb.syn.make_pair((size, size), cell, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                         noise=1.0, seed=34003)
+    pairs["cellular flow λ = 80 px, 1 % noise (seed 34003)"] = (p.im1, p.im2, p.u, p.v,
+                                                               rb.interior(p.u.shape, 14))
+    pairs.update(_lamb_oseen_wide(0.1, 2.0, 34004))
+    c = (size - 1) / 2
+    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
+    p = rb.syn.make_pair((size, size), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                         noise=5.0, seed=34005)
+    pairs["rotation, max 8 px, 5 % noise (seed 34005)"] = (p.im1, p.im2, p.u, p.v,
+                                                          rb.interior(p.u.shape, 16))
+    from femflow import datasets
+    if data and datasets.data_root(required=False) is not None:
+        for _var, k, q, ut, vt, base in rb.quenot_pairs(("noise10",)):
+            if k == 2:
+                pairs["Quénot cyl10 noise10 1→3"] = (q.im1, q.im2, ut, vt,
+                                                    base.mask & rb.interior(base.mask.shape))
+    return pairs
+
+
 def iterated_tikhonov(pairs: dict | None = None, *, variants=TIKHONOV_STEPS) -> dict:
     """The default (1 step) and each ``tikhonov_steps`` of ``variants`` (an int or
     ``"auto"``) per pair: EPE, CPU s, steps taken; the default's noise ratio Q."""
@@ -622,14 +658,19 @@ def run_tikhonov(*, data: bool = True) -> dict:
     return {"chosen on": iterated_tikhonov(tikhonov_pairs(data=data),
                                            variants=(*TIKHONOV_STEPS, "auto")),
             "held out": iterated_tikhonov(tikhonov_heldout_pairs(data=data),
-                                          variants=("auto", 2))}
+                                          variants=("auto", 2)),
+            "held out 2": iterated_tikhonov(tikhonov_heldout_pairs_2(data=data),
+                                            variants=("auto", 2))}
 
 
 def tikhonov_tables(res: dict) -> str:
     return ("**The pairs the `\"auto\"` rule was chosen on**\n\n"
             + tikhonov_markdown(res["chosen on"])
-            + "\n**Held out** (made after the rule: seeds 33000+, other flows and noise "
-            "levels)\n\n" + tikhonov_markdown(res["held out"]))
+            + "\n**Held out** (made before the rule was chosen, after a first rule on the "
+            "noise ratio Q: seeds 33000+, other flows and noise levels)\n\n"
+            + tikhonov_markdown(res["held out"])
+            + "\n**Held out, second set** (made after the rule: seeds 34000+ and unused "
+            "turbulence seeds)\n\n" + tikhonov_markdown(res["held out 2"]))
 
 
 SECTIONS = {

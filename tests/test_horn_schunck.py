@@ -571,8 +571,14 @@ def test_iterated_tikhonov_resolves_more_of_a_turbulent_flow():
             ff.estimate(im1, im2, tikhonov_steps=bad)
     with pytest.raises(ValueError, match="noise_weight=True"):
         ff.estimate(im1, im2, tikhonov_steps="auto", noise_weight=False)
-    auto = ff.estimate(im1, im2, tikhonov_steps="auto").info["tikhonov"]
-    assert auto["auto"] and auto["steps"] == (2 if auto["ratio"] < auto["threshold"] else 1)
+    auto = ff.estimate(im1, im2, tikhonov_steps="auto")
+    rec = auto.info["tikhonov"]
+    want = (rec["change_over_nu"] >= rec["thresholds"]["change_over_nu"]
+            and rec["smooth_fraction"] >= rec["thresholds"]["smooth_fraction"])
+    assert rec["auto"] and rec["kept"] == want and rec["steps"] == (2 if want else 1)
+    # a clean turbulent crop: the step recovers structure, and auto keeps it
+    assert rec["kept"], rec
+    assert np.hypot(auto.u - u, auto.v - v)[inner].mean() == pytest.approx(err[2], rel=1e-6)
 
 
 def test_tikhonov_prior_enters_the_regulariser():

@@ -133,8 +133,8 @@ def test_iterated_tikhonov_small():
     assert set(r) == {1, 2, "auto", "ratio"} and r["ratio"] is not None
     # a clean turbulent pair is limited by the regulariser: the second step lowers the error
     assert r[2]["epe"] < r[1]["epe"] and r[2]["steps"] == 2, r
-    # "auto" takes the second step exactly when the noise ratio is below the threshold
-    from femflow.estimators.horn_schunck import TIKHONOV_AUTO_RATIO
-    assert r["auto"]["steps"] == (2 if r["ratio"] < TIKHONOV_AUTO_RATIO else 1), r
+    # "auto" returns one of the two estimates, and records which
+    took = r["auto"]["steps"]
+    assert took in (1, 2) and r["auto"]["epe"] == pytest.approx(r[took]["epe"], rel=1e-6), r
     text = rl.tikhonov_markdown(rows)
     assert "| turbulence |" in text and "2 steps against 1 step: lower on 1" in text

@@ -124,13 +124,20 @@ THESIS_DERIVATIVES = MappingProxyType(dict(derivative_sigma=1.0))
 #: with the plain prior, 0.078 with σ = 2 and 0.084 with σ = 4 (femflow's own turbulence
 #: pair 0.104 / 0.103 / 0.085 / 0.087)
 TIKHONOV_PRIOR_SIGMA = 2.0
-#: ``tikhonov_steps="auto"`` takes a second step when the noise ratio Q of the finest level
-#: (:func:`~femflow.estimators.coarse_to_fine.noise_level`: the λ the image noise asks for)
-#: is below this, i.e. when the data ask for well under the default λ (5·10⁻³).  Chosen on
-#: the 22 pairs of docs/robustness.md "Iterated Tikhonov": every pair with Q ≤ 0.0023 gained
-#: (1–29 %), every pair with Q ≥ 0.0079 lost (4–41 %), the pairs between went either way;
-#: on 11 pairs made afterwards it gained on 5 (2–31 %) and lost on one (+6 %, 0.0009 px)
-TIKHONOV_AUTO_RATIO = 3e-3
+#: ``tikhonov_steps="auto"`` makes the second step and keeps it when its change from the
+#: first is large against the image noise (mean |Δu| ≥ TIKHONOV_AUTO_CHANGE × ν, ν the noise
+#: weight's displacement uncertainty per pixel) and mostly smooth (mean |G * Δu| ≥
+#: TIKHONOV_AUTO_SMOOTH × mean |Δu|, G a Gaussian of TIKHONOV_AUTO_SIGMA px): a step that
+#: recovers flow structure moves the field coherently, one that passes noise on moves it
+#: by less than the noise and roughly.  Chosen on the 19 small-motion pairs of
+#: docs/robustness.md "Iterated Tikhonov": the pairs the step improved had a change of
+#: 0.79–1.31 ν and a smooth fraction of 0.77–0.94, the pairs it made worse 0.02–0.36 ν, or
+#: 1.41 ν with a smooth fraction of 0.46 (Cai uniform); the thresholds sit in those gaps
+TIKHONOV_AUTO_CHANGE = 0.5
+TIKHONOV_AUTO_SMOOTH = 0.6
+TIKHONOV_AUTO_SIGMA = 3.0
+#: pixels of the image border left out of the change measure (extrapolated there)
+TIKHONOV_AUTO_BORDER = 8
 
 
 def rest_nodes(lin: Linearisation, boundary: str, rest_bodies: np.ndarray | None
@@ -672,12 +679,14 @@ def estimate(
         where the smoothing, not the noise, limits the estimate (2 steps: FLUID DNS
         turbulence 0.109 → 0.078 px, Quénot cylinders 1 → 2 0.062 → 0.049) and costs
         where noise does (smooth flows at 2–5 % noise +5–23 %), so it is not the
-        default (docs/robustness.md, "Iterated Tikhonov").  ``"auto"`` takes two
-        steps when the noise ratio Q of the noise weight is below
-        :data:`TIKHONOV_AUTO_RATIO` (the data ask for well under the default λ), one
-        otherwise; it needs ``noise_weight=True`` and a numeric ``smoothness``.  Each
-        step costs about one more finest level; ``info["tikhonov"]`` records the steps
-        (with ``"auto"``: the ratio it decided from).
+        default (docs/robustness.md, "Iterated Tikhonov").  ``"auto"`` makes the
+        second step and keeps it only if it moved the field coherently: by at least
+        :data:`TIKHONOV_AUTO_CHANGE` × the noise weight's ν on average, mostly at
+        scales above :data:`TIKHONOV_AUTO_SIGMA` px (:func:`_auto_tikhonov`); it
+        needs ``noise_weight=True`` and a numeric ``smoothness``, and always costs
+        the second step.  Each step costs about one more finest level;
+        ``info["tikhonov"]`` records the steps (with ``"auto"``: the figures it
+        decided from and whether the step was kept).
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -739,10 +748,7 @@ def estimate(
              if scale_space or name == "scale space"},
             mask=mask, midpoint=not backwarp)
     if tikhonov_steps == "auto":
-        ratio = (res.info.get("noise") or {}).get("ratio")
-        steps = 2 if ratio is not None and ratio < TIKHONOV_AUTO_RATIO else 1
-        res = _iterated_tikhonov(run, solver, boundary, mask, res, steps)
-        res.info["tikhonov"].update(auto=True, ratio=ratio, threshold=TIKHONOV_AUTO_RATIO)
+        res = _auto_tikhonov(run, solver, boundary, mask, res)
     elif tikhonov_steps > 1:
         res = _iterated_tikhonov(run, solver, boundary, mask, res, int(tikhonov_steps))
     fields = {}
@@ -766,6 +772,43 @@ def estimate(
     else:
         res.info["smoothness"] = float(smoothness)
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
+
+
+def _auto_tikhonov(run, solver, boundary, mask, res):
+    """``tikhonov_steps="auto"``: the second step, kept if it moved the field coherently.
+
+    The change ``Δ`` of the second step over the first (frame-1 grid, the fluid
+    without a :data:`TIKHONOV_AUTO_BORDER`-px border) is kept when its mean is at
+    least :data:`TIKHONOV_AUTO_CHANGE` × ν (the noise weight's displacement
+    uncertainty of one pixel, ``info["noise"]["nu"]``) and at least
+    :data:`TIKHONOV_AUTO_SMOOTH` of it survives a Gaussian of
+    :data:`TIKHONOV_AUTO_SIGMA` px.  ``info["tikhonov"]`` records both figures.
+    """
+    nu = float((res.info.get("noise") or {}).get("nu") or 0.0)
+    two = _iterated_tikhonov(run, solver, boundary, mask, res, 2)
+    du, dv = two.u - res.u, two.v - res.v
+    sel = np.zeros(du.shape, bool)
+    b = TIKHONOV_AUTO_BORDER
+    sel[b:-b or None, b:-b or None] = True
+    if mask is not None:
+        sel &= np.asarray(mask, bool)
+    if not sel.any():
+        sel[:] = True
+    change = float(np.hypot(du, dv)[sel].mean())
+    smooth = float(np.hypot(ndimage.gaussian_filter(du, TIKHONOV_AUTO_SIGMA),
+                            ndimage.gaussian_filter(dv, TIKHONOV_AUTO_SIGMA))[sel].mean())
+    fraction = smooth / change if change > 0 else 0.0
+    kept = nu > 0 and change >= TIKHONOV_AUTO_CHANGE * nu and fraction >= TIKHONOV_AUTO_SMOOTH
+    rec = dict(two.info["tikhonov"], auto=True, kept=kept, nu=nu,
+               change_over_nu=change / nu if nu > 0 else None, smooth_fraction=fraction,
+               thresholds={"change_over_nu": TIKHONOV_AUTO_CHANGE,
+                           "smooth_fraction": TIKHONOV_AUTO_SMOOTH})
+    out = two if kept else res
+    if not kept:  # the plain estimate, with the tried step's cost
+        rec.update(steps=1, tried_change=rec.pop("change"), change=[])
+        res.info["timings"] = dict(two.info["timings"])
+    out.info["tikhonov"] = rec
+    return out
 
 
 def _chosen_smoothness(res) -> float | None:
