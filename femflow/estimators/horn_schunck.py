@@ -678,13 +678,13 @@ def estimate(
         longer pulls the field's own gradients down, only the change.  It helps
         where the smoothing, not the noise, limits the estimate (2 steps: FLUID DNS
         turbulence 0.109 → 0.078 px, Quénot cylinders 1 → 2 0.062 → 0.049) and costs
-        where noise does (smooth flows at 2–5 % noise +5–23 %), so it is not the
+        where noise does (smooth flows at 1–5 % noise +4–41 %), so it is not the
         default (docs/robustness.md, "Iterated Tikhonov").  ``"auto"`` makes the
         second step and keeps it only if it moved the field coherently: by at least
         :data:`TIKHONOV_AUTO_CHANGE` × the noise weight's ν on average, mostly at
         scales above :data:`TIKHONOV_AUTO_SIGMA` px (:func:`_auto_tikhonov`); it
         needs ``noise_weight=True`` and a numeric ``smoothness``, and always costs
-        the second step.  Each step costs about one more finest level;
+        the second step (on 42 pairs it gained on 21, up to 31 %, and lost on none).  Each step costs about one more finest level;
         ``info["tikhonov"]`` records the steps (with ``"auto"``: the figures it
         decided from and whether the step was kept).
     progress : callable, optional
