@@ -684,9 +684,10 @@ def estimate(
         :data:`TIKHONOV_AUTO_CHANGE` × the noise weight's ν on average, mostly at
         scales above :data:`TIKHONOV_AUTO_SIGMA` px (:func:`_auto_tikhonov`); it
         needs ``noise_weight=True`` and a numeric ``smoothness``, and always costs
-        the second step (on 42 pairs it gained on 21, up to 31 %, and lost on none).  Each step costs about one more finest level;
-        ``info["tikhonov"]`` records the steps (with ``"auto"``: the figures it
-        decided from and whether the step was kept).
+        the second step (on 42 pairs it gained on 21, up to 31 %, and lost on
+        none).  Each step costs about one more finest level; ``info["tikhonov"]``
+        records the steps (with ``"auto"``: the figures it decided from and whether
+        the step was kept).
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
