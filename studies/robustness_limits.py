@@ -491,20 +491,40 @@ def border_markdown(res: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def _particle_pair(flow, shape, noise: float, seed: int, border: int) -> tuple:
+    """``(im1, im2, u, v, interior)``: 0.05 ppp, 3 ± 0.5 px particles (the sweeps' seeding)."""
+    p = rb.syn.make_pair(shape, flow, ppp=0.05, diameter=3.0, diameter_std=0.5, noise=noise,
+                         seed=seed)
+    return p.im1, p.im2, p.u, p.v, rb.interior(p.u.shape, border)
+
+
+def _turbulence_pairs(seeds, size: int, *, with_size: bool = False) -> dict:
+    """femflow's own turbulence pairs (clean, 0.1 ppp) of ``seeds`` (or ``(seed, n)``)."""
+    out = {}
+    for item in seeds:
+        seed, n = item if isinstance(item, tuple) else (item, size)
+        t = flows.turbulence.cemagref_like_pair(seed=seed, n=n)
+        name = f"own turbulence, seed {seed}" + (f", {n}²" if with_size else "")
+        out[name] = (t.im1, t.im2, t.u, t.v, rb.interior(t.u.shape))
+    return out
+
+
+def _rotation(size: int):
+    """The rotation of the sweeps: 8 px at the image corners."""
+    c = (size - 1) / 2
+    return flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
+
+
 def tikhonov_pairs(*, size: int = 256, data: bool = True) -> dict:
     """Name -> ``(im1, im2, u, v, selection)``: the pairs the ``"auto"`` rule was chosen on."""
     pairs = dict(rb.third_party_pairs(shifts=(112,))) if data else {}
-    for seed in (5001, 5002):
-        t = flows.turbulence.cemagref_like_pair(seed=seed, n=size)
-        pairs[f"own turbulence, seed {seed}"] = (t.im1, t.im2, t.u, t.v,
-                                                 rb.interior(t.u.shape))
+    pairs.update(_turbulence_pairs((5001, 5002), size))
     heldout = rb.heldout_flows(size)
     for k, name in enumerate(heldout):
         for j, noise in enumerate((2.0, 5.0)):
-            p = rb.syn.make_pair((size, size), heldout[name], ppp=0.05, diameter=3.0,
-                                 diameter_std=0.5, noise=noise, seed=9000 + 10 * k + j)
-            pairs[f"{name}, {noise:g} % noise (seed {9000 + 10 * k + j})"] = (
-                p.im1, p.im2, p.u, p.v, rb.interior(p.u.shape, 14))
+            seed = 9000 + 10 * k + j
+            pairs[f"{name}, {noise:g} % noise (seed {seed})"] = _particle_pair(
+                heldout[name], (size, size), noise, seed, 14)
     for seed, ppp in ((32000, 0.2), (32001, 0.05)):
         pairs.update(_lamb_oseen_wide(ppp, 3.0, seed))
     for name, pair in large_motion_pairs(size=size, data=False).items():
@@ -523,13 +543,10 @@ def _lamb_oseen_wide(ppp: float, noise: float, seed: int) -> dict:
 
 
 def tikhonov_heldout_pairs(*, size: int = 256, data: bool = True) -> dict:
-    """Pairs made after :data:`~femflow.estimators.horn_schunck.TIKHONOV_AUTO_RATIO` was
-    chosen (seeds 33000+, flows and noise levels not in :func:`tikhonov_pairs`)."""
-    pairs = {}
-    for seed in (5003, 41):
-        t = flows.turbulence.cemagref_like_pair(seed=seed, n=size)
-        pairs[f"own turbulence, seed {seed}"] = (t.im1, t.im2, t.u, t.v,
-                                                 rb.interior(t.u.shape))
+    """Pairs made after a first ``"auto"`` rule (a threshold on the noise ratio Q) and
+    before the change rule was chosen (seeds 33000+, flows and noise levels not in
+    :func:`tikhonov_pairs`)."""
+    pairs = _turbulence_pairs((5003, 41), size)
     from femflow import datasets
     if data and datasets.data_root(required=False) is not None:
         d = datasets.fluid_dns_pair()
@@ -544,53 +561,32 @@ def tikhonov_heldout_pairs(*, size: int = 256, data: bool = True) -> dict:
                                                     base.mask & rb.interior(base.mask.shape))
     cell = flows.Sinusoidal(amplitude=2.5, wavelength=48.0)
     for seed, noise in ((33001, 0.0), (33002, 3.0)):
-        p = rb.syn.make_pair((size, size), cell, ppp=0.05, diameter=3.0, diameter_std=0.5,
-                             noise=noise, seed=seed)
-        pairs[f"cellular flow λ = 48 px, {noise:g} % noise (seed {seed})"] = (
-            p.im1, p.im2, p.u, p.v, rb.interior(p.u.shape, 14))
+        pairs[f"cellular flow λ = 48 px, {noise:g} % noise (seed {seed})"] = _particle_pair(
+            cell, (size, size), noise, seed, 14)
     for seed, noise in ((33003, 0.0), (33004, 1.0)):
         pairs.update(_lamb_oseen_wide(0.05, noise, seed))
-    c = (size - 1) / 2
-    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
-    p = rb.syn.make_pair((size, size), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
-                         seed=33005)
-    pairs["rotation, max 8 px, clean (seed 33005)"] = (p.im1, p.im2, p.u, p.v,
-                                                       rb.interior(p.u.shape, 16))
+    pairs["rotation, max 8 px, clean (seed 33005)"] = _particle_pair(
+        _rotation(size), (size, size), 0.0, 33005, 16)
     heldout = rb.heldout_flows(size)
     for seed, name in ((33006, "vortex pair"), (33007, "shear layer")):
-        p = rb.syn.make_pair((size, size), heldout[name], ppp=0.05, diameter=3.0,
-                             diameter_std=0.5, seed=seed)
-        pairs[f"{name}, clean (seed {seed})"] = (p.im1, p.im2, p.u, p.v,
-                                                 rb.interior(p.u.shape, 14))
+        pairs[f"{name}, clean (seed {seed})"] = _particle_pair(heldout[name], (size, size),
+                                                               0.0, seed, 14)
     return pairs
 
 
 def tikhonov_heldout_pairs_2(*, size: int = 256, data: bool = True) -> dict:
     """Pairs made after the change rule of ``tikhonov_steps="auto"`` was chosen
     (seeds 34000+ and unused turbulence seeds; flows, sizes and noise levels new)."""
-    pairs = {}
-    for seed, n in ((777, size), (2468, size), (5005, 192)):
-        t = flows.turbulence.cemagref_like_pair(seed=seed, n=n)
-        pairs[f"own turbulence, seed {seed}, {n}²"] = (t.im1, t.im2, t.u, t.v,
-                                                      rb.interior(t.u.shape))
+    pairs = _turbulence_pairs(((777, size), (2468, size), (5005, 192)), size, with_size=True)
     heldout = rb.heldout_flows(size)
     for seed, name, noise in ((34001, "vortex pair", 3.0), (34002, "shear layer", 1.0)):
-        p = rb.syn.make_pair((size, size), heldout[name], ppp=0.05, diameter=3.0,
-                             diameter_std=0.5, noise=noise, seed=seed)
-        pairs[f"{name}, {noise:g} % noise (seed {seed})"] = (p.im1, p.im2, p.u, p.v,
-                                                            rb.interior(p.u.shape, 14))
-    cell = flows.Sinusoidal(amplitude=3.0, wavelength=80.0)
-    p = rb.syn.make_pair((size, size), cell, ppp=0.05, diameter=3.0, diameter_std=0.5,
-                         noise=1.0, seed=34003)
-    pairs["cellular flow λ = 80 px, 1 % noise (seed 34003)"] = (p.im1, p.im2, p.u, p.v,
-                                                               rb.interior(p.u.shape, 14))
+        pairs[f"{name}, {noise:g} % noise (seed {seed})"] = _particle_pair(
+            heldout[name], (size, size), noise, seed, 14)
+    pairs["cellular flow λ = 80 px, 1 % noise (seed 34003)"] = _particle_pair(
+        flows.Sinusoidal(amplitude=3.0, wavelength=80.0), (size, size), 1.0, 34003, 14)
     pairs.update(_lamb_oseen_wide(0.1, 2.0, 34004))
-    c = (size - 1) / 2
-    rot = flows.Rotation(center=(c, c), rate=8.0 / (c * np.sqrt(2)))
-    p = rb.syn.make_pair((size, size), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,
-                         noise=5.0, seed=34005)
-    pairs["rotation, max 8 px, 5 % noise (seed 34005)"] = (p.im1, p.im2, p.u, p.v,
-                                                          rb.interior(p.u.shape, 16))
+    pairs["rotation, max 8 px, 5 % noise (seed 34005)"] = _particle_pair(
+        _rotation(size), (size, size), 5.0, 34005, 16)
     from femflow import datasets
     if data and datasets.data_root(required=False) is not None:
         for _var, k, q, ut, vt, base in rb.quenot_pairs(("noise10",)):

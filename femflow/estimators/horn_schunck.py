@@ -339,12 +339,13 @@ class HornSchunckSolver:
         blocks, rhs = pointwise_data_blocks(lin, weight, c == 3, self.integration)
         del weight
         if self.prior is not None and lin.level == 0:
-            # iterated Tikhonov: the regulariser penalises the change from the prior
-            # (cut at the mask as the level's own stiffness is)
-            prior = np.stack([np.asarray(self.prior["u"], np.float64).ravel(),
-                              np.asarray(self.prior["v"], np.float64).ravel()], axis=1)
-            rhs[:, :2] += weights[0] * (cache["mg"].hierarchy.K[0] @ prior)
-            del prior
+            # iterated Tikhonov: the regulariser penalises the change from the prior (cut at
+            # the mask as the level's own stiffness is); fixed over the level's linearisations
+            if "prior_rhs" not in cache:
+                prior = np.stack([np.asarray(self.prior["u"], np.float64).ravel(),
+                                  np.asarray(self.prior["v"], np.float64).ravel()], axis=1)
+                cache["prior_rhs"] = weights[0] * (cache["mg"].hierarchy.K[0] @ prior)
+            rhs[:, :2] += cache["prior_rhs"]
         if at_rest is not None:
             hold_at_rest(blocks, rhs, at_rest, fgrid.lumped_mass(shape))
         select = (self.auto and lin.level == 0 and lin.unfiltered
@@ -718,8 +719,8 @@ def estimate(
     coarse_brightness = check_positive(coarse_brightness, "coarse_brightness", allow_none=True)
     if tikhonov_steps == "auto":
         if auto or not noise_weight:
-            raise ValueError("tikhonov_steps='auto' decides from the noise ratio of the noise "
-                             "weight: it needs noise_weight=True and a numeric smoothness; "
+            raise ValueError("tikhonov_steps='auto' compares the step's change with the noise "
+                             "weight's ν: it needs noise_weight=True and a numeric smoothness; "
                              "pass an integer number of steps instead")
     elif (isinstance(tikhonov_steps, bool)
           or not isinstance(tikhonov_steps, (int, np.integer)) or tikhonov_steps < 1):
@@ -766,8 +767,7 @@ def estimate(
                    tikhonov_steps=tikhonov_steps if tikhonov_steps == "auto"
                    else int(tikhonov_steps))
     if auto:
-        rec = next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
-                   None)
+        rec = _auto_smoothness_record(res)
         res.info["smoothness"] = rec["smoothness"] if rec else DEFAULT_SMOOTHNESS
         res.info["auto_smoothness"] = rec
     else:
@@ -812,11 +812,10 @@ def _auto_tikhonov(run, solver, boundary, mask, res):
     return out
 
 
-def _chosen_smoothness(res) -> float | None:
-    """λ that ``smoothness="auto"`` chose in ``res`` (``None`` without the choice)."""
-    rec = next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
-               None)
-    return None if rec is None else float(rec["smoothness"])
+def _auto_smoothness_record(res) -> dict | None:
+    """The GCV record of ``smoothness="auto"`` in ``res`` (``None`` without the choice)."""
+    return next((s["auto_smoothness"] for s in res.info["steps"] if "auto_smoothness" in s),
+                None)
 
 
 def _iterated_tikhonov(run, solver, boundary, mask, res, steps: int):
@@ -829,13 +828,10 @@ def _iterated_tikhonov(run, solver, boundary, mask, res, steps: int):
     ``boundary="auto"`` each step chooses the wall condition again from its own run.  The result
     carries every run's steps and the summed timings, and ``info["tikhonov"]``.
     """
-    lam = _chosen_smoothness(res) if solver.auto else solver.smoothness
-    base = replace(solver, auto=False, smoothness=solver.smoothness if lam is None else lam)
+    rec = _auto_smoothness_record(res) if solver.auto else None
+    base = replace(solver, auto=False,
+                   smoothness=solver.smoothness if rec is None else float(rec["smoothness"]))
     first, runs = res, [res]
-    if steps == 1:  # (``"auto"`` chose the plain estimate)
-        res.info["tikhonov"] = {"steps": 1, "prior_sigma": TIKHONOV_PRIOR_SIGMA,
-                                "smoothness": base.smoothness, "change": []}
-        return res
     for _ in range(1, steps):
         prior = {k: ndimage.gaussian_filter(res.state[k], TIKHONOV_PRIOR_SIGMA, mode="nearest")
                  for k in ("u", "v")}
