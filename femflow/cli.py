@@ -421,9 +421,10 @@ def _add_method_options(e) -> None:
                         "the field's RMS gradient (default 2.0), or 'none' (quadratic "
                         "everywhere, the thesis)")
     e.add_argument("--tikhonov-steps", type=_tikhonov_steps, dest="tikhonov_steps",
-                   help="horn-schunck: steps of iterated Tikhonov on the finest level (default "
-                        "1), or 'auto' (a second step, kept where it moved the field coherently "
-                        "against the image noise); stokes: an integer (default 2)")
+                   help="horn-schunck: 'auto' (the default: a second step of iterated Tikhonov "
+                        "on the finest level, kept where it moved the field coherently against "
+                        "the image noise) or an integer number of steps (1 = the plain "
+                        "estimate); stokes: an integer (default 2)")
     e.add_argument("--boundary", choices=("auto", "natural", "no-slip"),
                    help="horn-schunck, second-order, div-curl, stokes: wall condition at the "
                         "bodies of --mask: a free (natural) or an at-rest (no-slip) wall, or auto "

@@ -129,7 +129,8 @@ def test_div_curl_with_equal_weights_is_close_to_horn_schunck():
     disp = _vortex_pair(shape, gamma=30.0, sep=12.0)
     pair = make_pair(shape, disp, ppp=0.08, diameter=3.0, seed=2)
     kw = dict(levels=1, scale_space=0)
-    hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=5e-3, **kw)
+    hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=5e-3,
+                     tikhonov_steps=1, **kw)  # the same functional: one Tikhonov step
     dcf = ff.estimate(pair.im1, pair.im2, method="div-curl", alpha=5e-3, beta=5e-3, **kw)
     assert dcf.info["preconditioner"] == "grid"  # auto at α = β
     d = np.hypot(hs.u - dcf.u, hs.v - dcf.v)[4:-4, 4:-4].mean()

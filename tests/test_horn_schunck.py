@@ -193,7 +193,9 @@ def test_auto_warps_settle_the_linearisation():
     # the thesis' coarse levels (the robust coarse levels and the coarse levels' smaller λ,
     # tested below, also fix this pair with one warp: 0.101 -> 0.088 px)
     # (repair=False: the region the one-warp estimate loses in the core would be repaired)
-    kw = dict(scale_space=0, max_displacement=14, repair=False, **THESIS_COARSE_LEVELS)
+    # (tikhonov_steps=1: the second step re-warps the finest level until it settles itself)
+    kw = dict(scale_space=0, max_displacement=14, repair=False, tikhonov_steps=1,
+              **THESIS_COARSE_LEVELS)
     f1 = ff.estimate(p.im1, p.im2, warps=1, **kw)
     fa = ff.estimate(p.im1, p.im2, warps="auto", **kw)
     e1 = np.hypot(f1.u - p.u, f1.v - p.v)[m].mean()
@@ -278,10 +280,11 @@ def test_noise_weight_averages_image_noise():
 
 
 def test_noise_weight_leaves_clean_pairs_alone():
-    """Clean pair: ν small, weight exactly 1, the estimate bit-identical to noise_weight=False."""
+    """Clean pair: ν small, weight exactly 1, the estimate bit-identical to noise_weight=False
+    (one Tikhonov step: without the noise weight ``"auto"`` has no ν and makes one)."""
     p = _rotation_pair(0.0, 32)
     f0 = ff.estimate(p.im1, p.im2, noise_weight=False)
-    f = ff.estimate(p.im1, p.im2)
+    f = ff.estimate(p.im1, p.im2, tikhonov_steps=1)
     assert f.info["noise"]["nu"] < 0.02 and f.info["noise"]["weight"] == 1.0
     np.testing.assert_array_equal(f.u, f0.u)
     np.testing.assert_array_equal(f.v, f0.v)
@@ -302,11 +305,12 @@ def test_adaptive_warps_keep_the_memory_of_one_warp():
     import tracemalloc
 
     p = synthetic.make_pair((192, 192), flows.Uniform(2.3, -1.4), ppp=0.05, seed=3)
-    ff.estimate(p.im1, p.im2, scale_space=3)  # warm-up: caches filled outside the measurement
+    kw = dict(scale_space=3, tikhonov_steps=1)  # the warps alone
+    ff.estimate(p.im1, p.im2, **kw)  # warm-up: caches filled outside the measurement
     peaks = {}
     for w in (1, "auto"):
         tracemalloc.start()
-        ff.estimate(p.im1, p.im2, scale_space=3, warps=w)
+        ff.estimate(p.im1, p.im2, warps=w, **kw)
         peaks[w] = tracemalloc.get_traced_memory()[1]
         tracemalloc.stop()
     assert peaks["auto"] <= 1.02 * peaks[1], peaks
@@ -562,16 +566,21 @@ def test_iterated_tikhonov_resolves_more_of_a_turbulent_flow():
             rec = f.info["tikhonov"]
             assert rec["steps"] == k and len(rec["change"]) == k - 1
             assert np.all(np.isfinite(f.fields["confidence"]))
-    assert "tikhonov" not in ff.estimate(im1, im2).info
+    assert "tikhonov" not in ff.estimate(im1, im2, tikhonov_steps=1).info
     assert err[2] < 0.92 * err[1], err
     assert rec["change"][1] < rec["change"][0], rec
     assert err[3] < 1.05 * err[2], err
     for bad in (0, 1.5, True, "2"):
         with pytest.raises(ValueError, match="tikhonov_steps"):
             ff.estimate(im1, im2, tikhonov_steps=bad)
-    with pytest.raises(ValueError, match="noise_weight=True"):
-        ff.estimate(im1, im2, tikhonov_steps="auto", noise_weight=False)
-    auto = ff.estimate(im1, im2, tikhonov_steps="auto")
+    # without the noise weight there is no ν: the default "auto" makes one step, and says so
+    plain = ff.estimate(im1, im2, noise_weight=False)
+    assert plain.info["tikhonov"]["steps"] == 1 and "noise_weight" in plain.info["tikhonov"][
+        "skipped"]
+    assert np.array_equal(plain.u, ff.estimate(im1, im2, noise_weight=False,
+                                               tikhonov_steps=1).u)
+    auto = ff.estimate(im1, im2)  # the default
+    assert auto.info["options"]["tikhonov_steps"] == "auto"
     rec = auto.info["tikhonov"]
     want = (rec["change_over_nu"] >= rec["thresholds"]["change_over_nu"]
             and rec["smooth_fraction"] >= rec["thresholds"]["smooth_fraction"])

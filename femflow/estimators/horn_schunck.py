@@ -547,7 +547,7 @@ def estimate(
     coarse_smoothness: float | str | None = "auto",
     coarse_brightness: float | None = DEFAULT_COARSE_BRIGHTNESS,
     repair: bool = True,
-    tikhonov_steps: int | str = 1,
+    tikhonov_steps: int | str = "auto",
     progress=None,
 ) -> Flow:
     """Horn–Schunck estimate (variants R, R+S, R+S+B are option settings).
@@ -671,24 +671,25 @@ def estimate(
         regions; measured in docs/robustness.md ("Local failures").
         ``False``: the plain coarse-to-fine estimate.
     tikhonov_steps : int or "auto"
-        Steps of iterated Tikhonov on the finest level (default 1, the plain
-        estimate).  Each further step re-solves the finest level (re-warped until
-        it settles, without its scale space) with the regulariser
-        ``λ|∇(u − ū)|²``, ``ū`` the previous step's field smoothed with a
-        Gaussian of :data:`TIKHONOV_PRIOR_SIGMA` px: the first-order regulariser no
-        longer pulls the field's own gradients down, only the change.  It helps
-        where the smoothing, not the noise, limits the estimate (2 steps: FLUID DNS
-        turbulence 0.109 → 0.078 px, Quénot cylinders 1 → 2 0.062 → 0.049) and costs
-        where noise does (smooth flows at 1–5 % noise +4–41 %), so it is not the
-        default (docs/robustness.md, "Iterated Tikhonov").  ``"auto"`` makes the
+        Steps of iterated Tikhonov on the finest level.  Each further step re-solves
+        the finest level (re-warped until it settles, without its scale space) with
+        the regulariser ``λ|∇(u − ū)|²``, ``ū`` the previous step's field smoothed
+        with a Gaussian of :data:`TIKHONOV_PRIOR_SIGMA` px: the first-order
+        regulariser no longer pulls the field's own gradients down, only the change.
+        It helps where the smoothing, not the noise, limits the estimate (2 steps:
+        FLUID DNS turbulence 0.109 → 0.078 px, Quénot cylinders 1 → 2 0.062 → 0.049)
+        and costs where noise does (smooth flows at 1–5 % noise +4–41 %;
+        docs/robustness.md, "Iterated Tikhonov").  The default ``"auto"`` makes the
         second step and keeps it only if it moved the field coherently: by at least
         :data:`TIKHONOV_AUTO_CHANGE` × the noise weight's ν on average, mostly at
-        scales above :data:`TIKHONOV_AUTO_SIGMA` px (:func:`_auto_tikhonov`); it
-        needs ``noise_weight=True`` and a numeric ``smoothness``, and always costs
-        the second step (on 42 pairs it gained on 21, up to 31 %, and lost on
-        none).  Each step costs about one more finest level; ``info["tikhonov"]``
-        records the steps (with ``"auto"``: the figures it decided from and whether
-        the step was kept).
+        scales above :data:`TIKHONOV_AUTO_SIGMA` px (:func:`_auto_tikhonov`); on 42
+        pairs it gained on 21, up to 31 %, and lost on none.  It always costs the
+        second step (about one more finest level, 1.0–1.9× the CPU time); ``1`` is
+        the plain estimate.  The rule compares with the noise weight's ν, so with
+        ``noise_weight=False`` or ``smoothness="auto"`` ``"auto"`` makes one step
+        (``info["tikhonov"]["skipped"]`` says why).  ``info["tikhonov"]`` records
+        the steps (with ``"auto"``: the figures it decided from and whether the
+        step was kept).
     progress : callable, optional
         ``progress(done, total)`` (used by the CLI).
 
@@ -717,11 +718,12 @@ def estimate(
                          f"got {coarse_smoothness!r}")
     coarse_smoothness = check_positive(coarse_smoothness, "coarse_smoothness", allow_none=True)
     coarse_brightness = check_positive(coarse_brightness, "coarse_brightness", allow_none=True)
+    skip_auto = None
     if tikhonov_steps == "auto":
-        if auto or not noise_weight:
-            raise ValueError("tikhonov_steps='auto' compares the step's change with the noise "
-                             "weight's ν: it needs noise_weight=True and a numeric smoothness; "
-                             "pass an integer number of steps instead")
+        if not noise_weight:
+            skip_auto = "noise_weight=False: no ν to compare the step's change with"
+        elif auto:
+            skip_auto = "smoothness='auto' has no noise weight: no ν to compare the change with"
     elif (isinstance(tikhonov_steps, bool)
           or not isinstance(tikhonov_steps, (int, np.integer)) or tikhonov_steps < 1):
         raise ValueError(f"tikhonov_steps must be a positive integer (1 = the plain "
@@ -749,7 +751,9 @@ def estimate(
                              ("no scale space", partial(run, scale_space=0)))
              if scale_space or name == "scale space"},
             mask=mask, midpoint=not backwarp)
-    if tikhonov_steps == "auto":
+    if tikhonov_steps == "auto" and skip_auto:
+        res.info["tikhonov"] = {"steps": 1, "auto": True, "kept": False, "skipped": skip_auto}
+    elif tikhonov_steps == "auto":
         res = _auto_tikhonov(run, solver, boundary, mask, res)
     elif tikhonov_steps > 1:
         res = _iterated_tikhonov(run, solver, boundary, mask, res, int(tikhonov_steps))
