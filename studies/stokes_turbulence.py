@@ -64,6 +64,9 @@ def run(*, seed: int = 7, n: int = 256, pair=None, label: str | None = None,
     out: dict = {"seed": seed, "n": n, "label": label or f"{n}²"}
     runs = [("hs", "horn-schunck", {}), ("stokes", "stokes", options)]
     if others:
+        # the thesis' H&S functional: one Tikhonov step (the default adds a second where
+        # it moves the field coherently, docs/robustness.md "Iterated Tikhonov")
+        runs.insert(1, ("hs1", "horn-schunck", {"tikhonov_steps": 1}))
         # CC with the multi-pass windows that reproduce the thesis CC on the DNS pair
         # (docs/turbulence.md: 0.1446 px against 0.1420)
         runs += [("cc", "cross-correlation", {"window_sizes": (32, 16, 8)}),
@@ -81,6 +84,10 @@ def run(*, seed: int = 7, n: int = 256, pair=None, label: str | None = None,
             out[name]["alpha"] = est.info["options"]["force_penalty"]
     out["epe_ratio"] = out["stokes"]["epe"] / out["hs"]["epe"]
     out["vorticity_ratio"] = out["stokes"]["vorticity_rms"] / out["hs"]["vorticity_rms"]
+    if "hs1" in out:
+        out["epe_ratio_1"] = out["stokes"]["epe"] / out["hs1"]["epe"]
+        out["vorticity_ratio_1"] = (out["stokes"]["vorticity_rms"]
+                                    / out["hs1"]["vorticity_rms"])
     return out
 
 
@@ -287,17 +294,23 @@ def _spectrum_table(rows: list[dict]) -> str:
 
 def _table(rows: list[dict]) -> str:
     epe = _epe_cell
-    lines = ["| pair | CC EPE (px) | H&S EPE (px) | 2nd-order EPE (px) | Stokes EPE (px) | "
-             "EPE ratio Stokes / H&S (thesis 0.58) | vorticity RMS ratio | Stokes α | "
-             "Stokes time (s) |",
-             "|---|---|---|---|---|---|---|---|---|",
-             "| *thesis, Cemagref pair* | *0.1420* | *0.0821* | *0.0525* | *0.0480* | *0.58* | "
-             "— | *10⁻³* | — |"]
+    lines = ["| pair | CC EPE (px) | H&S EPE (px) | H&S 1 step EPE (px) | 2nd-order EPE (px) | "
+             "Stokes EPE (px) | EPE ratio Stokes / H&S (thesis 0.58) | vorticity RMS ratio | "
+             "ratios to H&S 1 step (EPE / vorticity) | Stokes α | Stokes time (s) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|",
+             "| *thesis, Cemagref pair* | *0.1420* | *0.0821* | — | *0.0525* | *0.0480* | *0.58* "
+             "| — | — | *10⁻³* | — |"]
+
+    def ratios_1(r):
+        if "epe_ratio_1" not in r:
+            return "—"
+        return f"{r['epe_ratio_1']:.2f} / {r['vorticity_ratio_1']:.2f}"
 
     for r in rows:
-        lines.append(f"| {r['label']} | {epe(r, 'cc')} | {epe(r, 'hs')} | {epe(r, 'second')} | "
+        lines.append(f"| {r['label']} | {epe(r, 'cc')} | {epe(r, 'hs')} | {epe(r, 'hs1')} | "
+                     f"{epe(r, 'second')} | "
                      f"{epe(r, 'stokes')} ({r['stokes'].get('optimizer', '')}) | "
-                     f"{r['epe_ratio']:.2f} | {r['vorticity_ratio']:.2f} | "
+                     f"{r['epe_ratio']:.2f} | {r['vorticity_ratio']:.2f} | {ratios_1(r)} | "
                      f"{r['stokes']['alpha']:.3g} | {r['stokes']['seconds']:.0f} |")
     return "\n".join(lines) + "\n"
 

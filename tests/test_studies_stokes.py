@@ -11,6 +11,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+import pytest
+
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
 sys.path.insert(0, str(STUDIES))
 sys.path.insert(0, str(STUDIES / "benchmarks"))
@@ -61,8 +63,10 @@ def test_turbulence_study_small():
     import stokes_turbulence
 
     r = stokes_turbulence.run(seed=3, n=96)
-    assert set(r) >= {"hs", "stokes", "cc", "second", "epe_ratio", "vorticity_ratio"}
-    assert all(0 < r[k]["epe"] < 3.0 for k in ("hs", "stokes", "cc", "second"))
+    assert set(r) >= {"hs", "hs1", "stokes", "cc", "second", "epe_ratio", "vorticity_ratio",
+                      "epe_ratio_1"}
+    assert all(0 < r[k]["epe"] < 3.0 for k in ("hs", "hs1", "stokes", "cc", "second"))
+    assert r["epe_ratio_1"] == pytest.approx(r["stokes"]["epe"] / r["hs1"]["epe"])
     table = stokes_turbulence._table([r])
     assert "*thesis, Cemagref pair*" in table and "Cemagref-like seed 3, 96²" in table
     assert "(direct)" in table
