@@ -39,7 +39,9 @@ def _epe(f, p):
 def _run(p, lam):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        return ff.estimate(p.im1, p.im2, method="horn-schunck", smoothness=lam)
+        # one Tikhonov step: GCV's λ against the best fixed λ of the same functional
+        return ff.estimate(p.im1, p.im2, method="horn-schunck", smoothness=lam,
+                           tikhonov_steps=1)
 
 
 @pytest.mark.parametrize("noise", [2.0, 20.0])

@@ -96,7 +96,7 @@ def test_adaptive_warps_default_catches_a_coarse_level_miss():
     assert e_auto < 0.8 * e_one and e_auto < 0.13, (e_auto, e_one)
     assert auto.info["warps"] == "auto" and one.info["warps"] == 1
     small = robustness.vortex_pair(128, 2, 1001)
-    f = ff.estimate(small.im1, small.im2)
+    f = ff.estimate(small.im1, small.im2, tikhonov_steps=1)  # the warps, not the step
     steps = f.info["steps"]
     fine = [s for s in steps if s["level"] == 0]
     # the extra warps sit on the coarse levels: one warp per scale-space step on the finest
