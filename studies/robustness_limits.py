@@ -99,7 +99,7 @@ MARK_REGIONS = "robustness-limits-regions"
 MARK_GRADIENT = "robustness-limits-gradient"
 MARK_BORDER = "robustness-limits-border"
 MARK_TIKHONOV = "robustness-limits-tikhonov"
-#: ``tikhonov_steps`` compared with the default's one step
+#: ``tikhonov_steps`` compared with one step (the plain estimate)
 TIKHONOV_STEPS = (2, 3)
 #: width (px) of the image border strip of the ``border`` section
 BORDER_STRIP = 16
@@ -597,7 +597,7 @@ def tikhonov_heldout_pairs_2(*, size: int = 256, data: bool = True) -> dict:
 
 
 def iterated_tikhonov(pairs: dict | None = None, *, variants=TIKHONOV_STEPS) -> dict:
-    """The default (1 step) and each ``tikhonov_steps`` of ``variants`` (an int or
+    """One Tikhonov step (the plain estimate) and each ``tikhonov_steps`` of ``variants`` (an int or
     ``"auto"``) per pair: EPE, CPU s, steps taken; the default's noise ratio Q."""
     pairs = tikhonov_pairs() if pairs is None else pairs
     out = {}
@@ -622,10 +622,11 @@ def _label(k) -> str:
 def tikhonov_markdown(rows: dict) -> str:
     variants = [k for k in next(iter(rows.values())) if k not in (1, "ratio")]
     first = variants[0]
-    out = ["Mean endpoint error (px) of the default (1 step) and with `tikhonov_steps`; "
-           "change against 1 step (auto: and the steps it took); CPU time ratio; Q = the "
-           "noise ratio of the default's finest level (noise against flow structure, the λ "
-           "the noise asks for; the default λ is 0.005).", "",
+    out = ["Mean endpoint error (px) of the default options with one Tikhonov step "
+           "(`tikhonov_steps=1`) and with `tikhonov_steps`; change against 1 step (auto, the "
+           "default since these tables: and the steps it took); CPU time ratio; Q = the "
+           "noise ratio of the one-step estimate's finest level (noise against flow "
+           "structure, the λ the noise asks for; the default λ is 0.005).", "",
            "| pair | Q | 1 step | " + " | ".join(_label(k) for k in variants)
            + f" | CPU ratio ({_label(first)}) |", "|---" * (len(variants) + 4) + "|"]
     gains = {k: [] for k in variants}
