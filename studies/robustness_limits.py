@@ -598,7 +598,7 @@ def tikhonov_heldout_pairs_2(*, size: int = 256, data: bool = True) -> dict:
 
 def iterated_tikhonov(pairs: dict | None = None, *, variants=TIKHONOV_STEPS) -> dict:
     """One Tikhonov step (the plain estimate) and each ``tikhonov_steps`` of ``variants`` (an int or
-    ``"auto"``) per pair: EPE, CPU s, steps taken; the default's noise ratio Q."""
+    ``"auto"``) per pair: EPE, CPU s, steps taken; the one-step estimate's noise ratio Q."""
     pairs = tikhonov_pairs() if pairs is None else pairs
     out = {}
     for name, (im1, im2, ut, vt, sel) in pairs.items():
