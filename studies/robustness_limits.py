@@ -60,6 +60,13 @@ pairs, with the noise ratio Q of :func:`femflow.estimators.coarse_to_fine.noise_
 (the λ the noise asks for; the default λ is 5·10⁻³); then 1 step, ``"auto"`` and 2
 steps on two held-out sets (seeds 33000+ and 34000+).
 
+``smoothness`` — is the default λ too small now?  With the iterated-Tikhonov step the
+best fixed λ of the automatic-smoothness study moved up.  The section runs the default
+with λ = 5·10⁻³ (the default), 10⁻² and 2·10⁻² (everything else default: the coarse
+levels and the noise weight scale with it) on the three sets of ``tikhonov`` and on a
+fourth set made for this section (:func:`smoothness_heldout_pairs`, seeds 36000+: flows,
+seedings, particle sizes and noise levels of no other set).
+
 ``border`` — the image border.  Every filter of the data term (contrast
 normalisation, scale-space pre-filter, derivatives, spline) needs content
 beyond the image; mirrored content does not move with the flow, so the
@@ -70,7 +77,7 @@ each pair with the extension and with the old mirror
 (``coarse_to_fine.BORDER_REACH = 0``) and reports the error over the whole
 image, over its outer :data:`BORDER_STRIP` px and over the rest.
 
-Run ``python studies/robustness_limits.py floors|oracle|regions|gradient|tikhonov|border``
+Run ``python studies/robustness_limits.py floors|oracle|regions|gradient|tikhonov|smoothness|border``
 (tables into docs/robustness.md); a small version of each runs in the test
 suite.
 """
@@ -99,6 +106,9 @@ MARK_REGIONS = "robustness-limits-regions"
 MARK_GRADIENT = "robustness-limits-gradient"
 MARK_BORDER = "robustness-limits-border"
 MARK_TIKHONOV = "robustness-limits-tikhonov"
+MARK_SMOOTHNESS = "robustness-limits-smoothness"
+#: λ values compared with the default (5·10⁻³) in the ``smoothness`` section
+SMOOTHNESS_VALUES = (1e-2, 2e-2)
 #: ``tikhonov_steps`` compared with one step (the plain estimate)
 TIKHONOV_STEPS = (2, 3)
 #: width (px) of the image border strip of the ``border`` section
@@ -670,12 +680,112 @@ def tikhonov_tables(res: dict) -> str:
             "turbulence seeds)\n\n" + tikhonov_markdown(res["held out 2"]))
 
 
+def smoothness_heldout_pairs(*, size: int = 256, data: bool = True) -> dict:
+    """Pairs made for the ``smoothness`` section (seeds 36000+ and unused turbulence seeds):
+    sparse and dense seeding, small and large particles, a channel profile, a large
+    rotation, a drift with vortices, a long-wave cellular flow; the Quénot mixed10 and
+    noise10 pairs at two intervals."""
+    pairs = _turbulence_pairs(((90210, size), (31337, 192)), size, with_size=True)
+    shape = (size, size)
+
+    def pair(name, flow, seed, *, ppp=0.05, d=3.0, noise=0.0, border=14):
+        p = rb.syn.make_pair(shape, flow, ppp=ppp, diameter=d, diameter_std=0.25 * d,
+                             noise=noise, seed=seed)
+        pairs[f"{name} (seed {seed})"] = (p.im1, p.im2, p.u, p.v, rb.interior(shape, border))
+
+    heldout = rb.heldout_flows(size)
+    pair("vortex pair, 0.02 ppp, clean", heldout["vortex pair"], 36001, ppp=0.02)
+    pair("shear layer, 5 px particles, 2 % noise", heldout["shear layer"], 36002, d=5.0,
+         noise=2.0)
+    pair("cellular flow λ = 100 px, 4 px, 0.1 ppp, 3 % noise",
+         flows.Sinusoidal(amplitude=4.0, wavelength=100.0), 36003, ppp=0.1, noise=3.0)
+    pair("Poiseuille 5 px, 2 % noise", flows.Poiseuille(height=float(size), dpdx=-40.0 / size ** 2),
+         36004, noise=2.0)
+    c = (size - 1) / 2
+    pair("rotation, max 12 px, 2.2 px particles, clean",
+         flows.Rotation(center=(c, c), rate=12.0 / (c * np.sqrt(2))), 36005, d=2.2,
+         border=20)
+    p = rb.vortex_pair(size, 12, 36006)
+    pairs["vortex drift 12 px (seed 36006)"] = (p.im1, p.im2, p.u, p.v,
+                                                rb.interior(p.u.shape, 20))
+    pair("Lamb–Oseen, core 12 px, 4 % noise",
+         flows.LambOseen(center=(c, c), circulation=450.0, core_radius=12.0), 36007,
+         noise=4.0)
+    from femflow import datasets
+    if data and datasets.data_root(required=False) is not None:
+        for var, k, q, ut, vt, base in rb.quenot_pairs(("mixed10",)):
+            pairs[f"Quénot cyl10 {var} 1→{1 + k}"] = (q.im1, q.im2, ut, vt,
+                                                     base.mask & rb.interior(base.mask.shape))
+    return pairs
+
+
+def smoothness_compare(pairs: dict, *, values=SMOOTHNESS_VALUES) -> dict:
+    """Per pair: the default's EPE and CPU s, and the same with ``smoothness`` = each of
+    ``values`` (everything else default)."""
+    from femflow.estimators.horn_schunck import DEFAULT_SMOOTHNESS
+    out = {}
+    for name, (im1, im2, ut, vt, sel) in pairs.items():
+        row = {}
+        for lam in (DEFAULT_SMOOTHNESS, *values):
+            f, t = rb._estimate(im1, im2, clock=time.process_time, smoothness=lam)
+            row[lam] = {"epe": _epe(f, ut, vt, sel), "seconds": t,
+                        "kept": bool(f.info.get("tikhonov", {}).get("kept", False))}
+        out[name] = row
+        print(name, {k: round(r["epe"], 4) for k, r in row.items()}, flush=True)
+    return out
+
+
+def run_smoothness(*, data: bool = True) -> dict:
+    return {"chosen on": smoothness_compare(tikhonov_pairs(data=data)),
+            "held out": smoothness_compare(tikhonov_heldout_pairs(data=data)),
+            "held out 2": smoothness_compare(tikhonov_heldout_pairs_2(data=data)),
+            "held out 3": smoothness_compare(smoothness_heldout_pairs(data=data))}
+
+
+def smoothness_markdown(rows: dict) -> str:
+    lams = list(next(iter(rows.values())))
+    base = lams[0]
+    out = [f"Mean endpoint error (px) of the default (λ = {base:g}) and of the default with "
+           "a larger `smoothness` (change against the default; `*` = the Tikhonov step "
+           "kept).", "",
+           "| pair | " + " | ".join(f"λ = {lam:g}" for lam in lams) + " |",
+           "|---" * (len(lams) + 1) + "|"]
+    ratios = {lam: [] for lam in lams[1:]}
+    for name, r in rows.items():
+        e0 = r[base]["epe"]
+        cells = [f"{e0:.4f}{'*' if r[base]['kept'] else ''}"]
+        for lam in lams[1:]:
+            ratios[lam].append(r[lam]["epe"] / e0)
+            cells.append(f"{r[lam]['epe']:.4f}{'*' if r[lam]['kept'] else ''} "
+                         f"({r[lam]['epe'] / e0 - 1:+.0%})")
+        out.append(f"| {name} | " + " | ".join(cells) + " |")
+    out.append("")
+    for lam, g in ratios.items():
+        g = np.asarray(g)
+        out.append(f"λ = {lam:g} against {base:g}: lower on {int((g < 0.99).sum())}, level "
+                   f"(±1 %) on {int(((g >= 0.99) & (g <= 1.01)).sum())}, higher on "
+                   f"{int((g > 1.01).sum())} of {g.size} pairs; geometric mean of the ratio "
+                   f"{float(np.exp(np.log(g).mean())):.3f}, best {float(g.min()):.3f}, worst "
+                   f"{float(g.max()):.3f}.")
+    return "\n".join(out) + "\n"
+
+
+def smoothness_tables(res: dict) -> str:
+    titles = {"chosen on": "The pairs the `tikhonov_steps=\"auto\"` rule was chosen on",
+              "held out": "Held out (seeds 33000+)",
+              "held out 2": "Held out, second set (seeds 34000+)",
+              "held out 3": "Held out, third set (made for this table: seeds 36000+)"}
+    return "\n".join(f"**{titles[k]}**\n\n" + smoothness_markdown(v)
+                     for k, v in res.items() if v)
+
+
 SECTIONS = {
     "floors": (run_floors, MARK_FLOORS, floors_markdown),
     "oracle": (confidence_oracle, MARK_ORACLE, oracle_markdown),
     "regions": (local_failures, MARK_REGIONS, regions_markdown),
     "gradient": (gradient_sweep, MARK_GRADIENT, gradient_markdown),
     "tikhonov": (run_tikhonov, MARK_TIKHONOV, tikhonov_tables),
+    "smoothness": (run_smoothness, MARK_SMOOTHNESS, smoothness_tables),
     "border": (border_effect, MARK_BORDER, border_markdown),
 }
 
