@@ -322,11 +322,25 @@ def test_progress_counts_steps_or_warps(warps, per_step):
     many warps it took), one per warp with a fixed count; monotone, ending at total."""
     p = synthetic.make_pair((64, 64), flows.Uniform(1.2, -0.4), ppp=0.06, seed=4)
     calls = []
-    f = ff.estimate(p.im1, p.im2, scale_space=3, warps=warps,
+    f = ff.estimate(p.im1, p.im2, scale_space=3, warps=warps, tikhonov_steps=1,
                     progress=lambda d, t: calls.append((d, t)))
     total = f.info["levels"] * 3 * per_step
     assert [d for d, _ in calls] == list(range(1, total + 1))
     assert {t for _, t in calls} == {total}
+
+
+@pytest.mark.parametrize("steps", ["auto", 3])
+def test_progress_ticks_through_the_tikhonov_steps(steps):
+    """The iterated-Tikhonov steps after the pyramid tick the same bar on: one more
+    scale-space step (a re-warped finest level) per step, the total growing as each starts."""
+    p = synthetic.make_pair((64, 64), flows.Uniform(1.2, -0.4), ppp=0.06, noise=3.0, seed=4)
+    calls = []
+    f = ff.estimate(p.im1, p.im2, scale_space=3, tikhonov_steps=steps,
+                    progress=lambda d, t: calls.append((d, t)))
+    pyramid = f.info["levels"] * 3
+    tried = 2 if steps == "auto" else steps
+    assert [d for d, _ in calls] == list(range(1, pyramid + tried))
+    assert calls[-1][1] == pyramid + tried - 1 and calls[pyramid - 1] == (pyramid, pyramid)
 
 
 def test_robust_cell_weights():

@@ -739,9 +739,10 @@ def estimate(
                   backwarp=backwarp, order=interpolation_order, normalise=normalise,
                   noise_weight=bool(noise_weight) and not auto,
                   derivative_sigma=derivative_sigma)
+    chained = _ChainedProgress(progress)  # the Tikhonov steps tick after the pyramid
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
-                              progress=progress)
+                              progress=chained.next())
     if repair:  # one pass: a second one was measured and never kept (docs/robustness.md)
         res = repair_regions(
             res, _repair_hypotheses(im1, im2, mask=mask, max_displacement=max_displacement,
@@ -754,9 +755,10 @@ def estimate(
     if tikhonov_steps == "auto" and skip_auto:
         res.info["tikhonov"] = {"steps": 1, "auto": True, "kept": False, "skipped": skip_auto}
     elif tikhonov_steps == "auto":
-        res = _auto_tikhonov(run, solver, boundary, mask, res)
+        res = _auto_tikhonov(run, solver, boundary, mask, res, progress=chained)
     elif tikhonov_steps > 1:
-        res = _iterated_tikhonov(run, solver, boundary, mask, res, int(tikhonov_steps))
+        res = _iterated_tikhonov(run, solver, boundary, mask, res, int(tikhonov_steps),
+                                 progress=chained)
     fields = {}
     if brightness is not None:
         fields["brightness"] = res.state["b"]
@@ -779,7 +781,7 @@ def estimate(
     return res.to_flow("horn-schunck", options, mask=mask, fields=fields)
 
 
-def _auto_tikhonov(run, solver, boundary, mask, res):
+def _auto_tikhonov(run, solver, boundary, mask, res, *, progress=None):
     """``tikhonov_steps="auto"``: the second step, kept if it moved the field coherently.
 
     The change ``Δ`` of the second step over the first (frame-1 grid, the fluid
@@ -790,7 +792,7 @@ def _auto_tikhonov(run, solver, boundary, mask, res):
     :data:`TIKHONOV_AUTO_SIGMA` px.  ``info["tikhonov"]`` records both figures.
     """
     nu = float((res.info.get("noise") or {}).get("nu") or 0.0)
-    two = _iterated_tikhonov(run, solver, boundary, mask, res, 2)
+    two = _iterated_tikhonov(run, solver, boundary, mask, res, 2, progress=progress)
     du, dv = two.u - res.u, two.v - res.v
     sel = np.zeros(du.shape, bool)
     b = TIKHONOV_AUTO_BORDER
@@ -822,7 +824,7 @@ def _auto_smoothness_record(res) -> dict | None:
                 None)
 
 
-def _iterated_tikhonov(run, solver, boundary, mask, res, steps: int):
+def _iterated_tikhonov(run, solver, boundary, mask, res, steps: int, *, progress=None):
     """Steps 2…``steps`` of iterated Tikhonov on the finest level (``tikhonov_steps``).
 
     Each starts from the previous step's midpoint state and penalises the change
@@ -831,6 +833,7 @@ def _iterated_tikhonov(run, solver, boundary, mask, res, steps: int):
     ``smoothness="auto"`` the steps keep the λ the first one chose; with a mask and
     ``boundary="auto"`` each step chooses the wall condition again from its own run.  The result
     carries every run's steps and the summed timings, and ``info["tikhonov"]``.
+    ``progress`` (a :class:`_ChainedProgress`) ticks on after the first step's run.
     """
     rec = _auto_smoothness_record(res) if solver.auto else None
     base = replace(solver, auto=False,
@@ -841,7 +844,8 @@ def _iterated_tikhonov(run, solver, boundary, mask, res, steps: int):
                  for k in ("u", "v")}
         res = solve_with_boundary(partial(run, scale_space=0), replace(base, prior=prior),
                                   boundary, mask, levels=1, max_displacement=None,
-                                  initial=res.state, progress=None)
+                                  initial=res.state,
+                                  progress=None if progress is None else progress.next())
         runs.append(res)
     info = dict(res.info, levels=first.info["levels"],
                 measured_displacement=first.info.get("measured_displacement"),
