@@ -138,3 +138,24 @@ def test_iterated_tikhonov_small():
     assert took in (1, 2) and r["auto"]["epe"] == pytest.approx(r[took]["epe"], rel=1e-6), r
     text = rl.tikhonov_markdown(rows)
     assert "| turbulence |" in text and "2 steps against 1 step: lower on 1" in text
+
+
+def test_smoothness_section_small():
+    """The smoothness section runs small: a smooth rotation (where a larger λ takes out
+    more of the particle pattern's noise) and the table with its tally."""
+    from femflow import flows
+    from femflow.estimators.horn_schunck import DEFAULT_SMOOTHNESS
+    from femflow.imaging import synthetic
+
+    c = 95 / 2
+    p = synthetic.make_pair((96, 96), flows.Rotation(center=(c, c), rate=0.05), ppp=0.05,
+                            noise=3.0, seed=36100)
+    pairs = {"rotation": (p.im1, p.im2, p.u, p.v, robustness.interior(p.u.shape, 12))}
+    rows = rl.smoothness_compare(pairs, values=(2e-2,))
+    r = rows["rotation"]
+    assert set(r) == {DEFAULT_SMOOTHNESS, 2e-2}
+    assert r[2e-2]["epe"] < r[DEFAULT_SMOOTHNESS]["epe"], r
+    text = rl.smoothness_tables({"chosen on": rows, "held out": {}})
+    assert "| rotation |" in text and "λ = 0.02 against 0.005: lower on 1" in text
+    assert "Held out (seeds" not in text  # empty sets are left out
+    assert rl.smoothness_heldout_pairs.__doc__
