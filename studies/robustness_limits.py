@@ -77,9 +77,9 @@ each pair with the extension and with the old mirror
 (``coarse_to_fine.BORDER_REACH = 0``) and reports the error over the whole
 image, over its outer :data:`BORDER_STRIP` px and over the rest.
 
-Run ``python studies/robustness_limits.py floors|oracle|regions|gradient|tikhonov|smoothness|border``
-(tables into docs/robustness.md); a small version of each runs in the test
-suite.
+Run ``python studies/robustness_limits.py SECTION`` with SECTION one of floors, oracle,
+regions, gradient, tikhonov, smoothness, border (tables into docs/robustness.md); a small
+version of each runs in the test suite.
 """
 
 from __future__ import annotations

@@ -40,3 +40,24 @@ def test_a_generous_limit_lets_the_estimate_run(monkeypatch):
     monkeypatch.setenv("FEMFLOW_MEMORY_LIMIT", "4G")
     flow = ff.estimate(im1, im2, method="horn-schunck", max_displacement=2)
     assert abs(np.median(flow.u[8:-8, 8:-8]) - 1.0) < 0.05
+
+
+def test_confidence_map_is_computed_once_on_first_use():
+    """A coarse-to-fine result computes its confidence map only when asked (a dropped
+    Tikhonov step never is), once, and adds the time to ``info["timings"]``."""
+    from femflow.estimators.coarse_to_fine import CoarseToFineResult
+
+    calls = []
+
+    def fn():
+        calls.append(1)
+        return np.full((4, 5), 0.5)
+
+    z = np.zeros((4, 5))
+    r = CoarseToFineResult(z, z, {}, {"timings": {"confidence": 0.0}}, confidence_fn=fn)
+    assert not calls
+    assert r.confidence.shape == (4, 5) and r.confidence is r.confidence and calls == [1]
+    assert r.info["timings"]["confidence"] >= 0.0
+    given = CoarseToFineResult(z, z, {}, confidence=np.ones((4, 5)))
+    assert given.confidence.sum() == 20 and given.info == {}
+    assert CoarseToFineResult(z, z, {}).confidence is None

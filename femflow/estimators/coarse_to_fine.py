@@ -37,7 +37,8 @@ import math
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
+from functools import partial
 
 import numpy as np
 from scipy import ndimage
@@ -170,22 +171,37 @@ class Linearisation:
         return self.Ix * (u - self.u0) + self.Iy * (v - self.v0) + self.It
 
 
-@dataclass
 class CoarseToFineResult:
     """Output of :func:`coarse_to_fine`.
 
     ``u, v`` are on the frame-1 pixel grid (back-warped unless disabled);
     ``state`` holds the finest-level midpoint fields (``"u"``, ``"v"`` and the
-    method's own, e.g. ``"b"``); ``info`` the per-step solver records.
+    method's own, e.g. ``"b"``); ``info`` the per-step solver records; ``kept``
+    the midpoint state after pyramid level ``keep_level``.  The confidence map is
+    either given (``confidence``) or computed on first use of :attr:`confidence`
+    (``confidence_fn() -> (H, W)``, its time added to ``info["timings"]["confidence"]``):
+    a run that is only compared and then discarded, like a dropped iterated-Tikhonov
+    step, does not pay for its map.
     """
 
-    u: np.ndarray
-    v: np.ndarray
-    state: dict
-    info: dict = field(default_factory=dict)
-    confidence: np.ndarray | None = None
-    #: the midpoint state after pyramid level ``keep_level`` (:func:`coarse_to_fine`)
-    kept: dict | None = None
+    def __init__(self, u: np.ndarray, v: np.ndarray, state: dict, info: dict | None = None,
+                 confidence: np.ndarray | None = None, kept: dict | None = None, *,
+                 confidence_fn: Callable[[], np.ndarray] | None = None):
+        self.u, self.v, self.state = u, v, state
+        self.info = {} if info is None else info
+        self.kept = kept
+        self._confidence, self._confidence_fn = confidence, confidence_fn
+
+    @property
+    def confidence(self) -> np.ndarray | None:
+        """The confidence map (:func:`~femflow.estimators.quality.confidence_map`)."""
+        if self._confidence is None and self._confidence_fn is not None:
+            t = time.perf_counter()
+            self._confidence = self._confidence_fn()
+            self._confidence_fn = None
+            timings = self.info.setdefault("timings", {})
+            timings["confidence"] = timings.get("confidence", 0.0) + time.perf_counter() - t
+        return self._confidence
 
     def to_flow(self, method: str, options: dict, *, mask=None, fields: dict | None = None,
                 stacklevel: int = 3) -> Flow:
@@ -527,9 +543,7 @@ def coarse_to_fine(
         u, v = backwarp_midpoint(u_mid, v_mid)
     else:
         u, v = u_mid.copy(), v_mid.copy()
-    tc = time.perf_counter()
-    conf = confidence_map(im1, im2, u, v, mask=mask, midpoint=not backwarp)
-    t_conf = time.perf_counter() - tc
+    conf = partial(confidence_map, im1, im2, u, v, mask=mask, midpoint=not backwarp)
     info = {
         "levels": int(levels),
         "measured_displacement": measured,
@@ -539,10 +553,10 @@ def coarse_to_fine(
         "noise": noise,
         "contrast": contrast,
         **summarise_steps(steps),
-        "timings": {"estimate": t_est, "backwarp": time.perf_counter() - t0 - t_est - t_conf,
-                    "confidence": t_conf},
+        "timings": {"estimate": t_est, "backwarp": time.perf_counter() - t0 - t_est,
+                    "confidence": 0.0},  # the map's time is added when it is computed
     }
-    return CoarseToFineResult(u=u, v=v, state=state, info=info, confidence=conf, kept=kept)
+    return CoarseToFineResult(u=u, v=v, state=state, info=info, confidence_fn=conf, kept=kept)
 
 
 def summarise_steps(steps: list[dict]) -> dict:
