@@ -683,8 +683,8 @@ def tikhonov_tables(res: dict) -> str:
 def smoothness_heldout_pairs(*, size: int = 256, data: bool = True) -> dict:
     """Pairs made for the ``smoothness`` section (seeds 36000+ and unused turbulence seeds):
     sparse and dense seeding, small and large particles, a channel profile, a large
-    rotation, a drift with vortices, a long-wave cellular flow; the Quénot mixed10 and
-    noise10 pairs at two intervals."""
+    rotation, a drift with vortices, a long-wave cellular flow; the Quénot mixed10 pairs at
+    one and two intervals."""
     pairs = _turbulence_pairs(((90210, size), (31337, 192)), size, with_size=True)
     shape = (size, size)
 
