@@ -91,12 +91,11 @@ def _progress_bar(quiet: bool):
             state["bar"] = tqdm(total=total, desc="estimating", unit="step", file=sys.stderr,
                                 leave=False)
         bar = state["bar"]
-        if total != bar.total:  # more work appeared (extra finest levels, Tikhonov steps)
-            bar.total = total
-            bar.update(done - bar.n)
-            bar.refresh()  # tqdm redraws at most every 0.1 s: show the new total now
-            return
+        grew = total != bar.total  # more work appeared (extra finest levels, Tikhonov steps)
+        bar.total = total
         bar.update(done - bar.n)
+        if grew:
+            bar.refresh()  # tqdm redraws at most every 0.1 s: show the new total now
 
     def close() -> None:
         if "bar" in state:

@@ -501,10 +501,12 @@ def border_markdown(res: dict) -> str:
     return "\n".join(out) + "\n"
 
 
-def _particle_pair(flow, shape, noise: float, seed: int, border: int) -> tuple:
-    """``(im1, im2, u, v, interior)``: 0.05 ppp, 3 ± 0.5 px particles (the sweeps' seeding)."""
-    p = rb.syn.make_pair(shape, flow, ppp=0.05, diameter=3.0, diameter_std=0.5, noise=noise,
-                         seed=seed)
+def _particle_pair(flow, shape, noise: float, seed: int, border: int, *, ppp: float = 0.05,
+                   diameter: float = 3.0, diameter_std: float = 0.5) -> tuple:
+    """``(im1, im2, u, v, interior)``; by default 0.05 ppp, 3 ± 0.5 px particles (the
+    sweeps' seeding)."""
+    p = rb.syn.make_pair(shape, flow, ppp=ppp, diameter=diameter, diameter_std=diameter_std,
+                         noise=noise, seed=seed)
     return p.im1, p.im2, p.u, p.v, rb.interior(p.u.shape, border)
 
 
@@ -625,6 +627,17 @@ def iterated_tikhonov(pairs: dict | None = None, *, variants=TIKHONOV_STEPS) -> 
     return out
 
 
+def _tally(ratios, label: str, *, best: bool = False) -> str:
+    """One line of a comparison table: how many pairs ``ratios`` (variant / reference
+    error) put lower, level (±1 %) and higher, their geometric mean and extremes."""
+    g = np.asarray(ratios)
+    extremes = (f", best {float(g.min()):.3f}" if best else "") + f", worst {float(g.max()):.3f}"
+    return (f"{label}: lower on {int((g < 0.99).sum())}, level (±1 %) on "
+            f"{int(((g >= 0.99) & (g <= 1.01)).sum())}, higher on {int((g > 1.01).sum())} of "
+            f"{g.size} pairs; geometric mean of the ratio "
+            f"{float(np.exp(np.log(g).mean())):.3f}{extremes}.")
+
+
 def _label(k) -> str:
     return "auto" if k == "auto" else f"{k} steps"
 
@@ -652,12 +665,7 @@ def tikhonov_markdown(rows: dict) -> str:
                    + f" | {r[first]['seconds'] / r[1]['seconds']:.2f} |")
     out.append("")
     for k in variants:
-        g = np.asarray(gains[k])
-        out.append(f"{_label(k)} against 1 step: lower on {int((g < 0.99).sum())}, level "
-                   f"(±1 %) on {int(((g >= 0.99) & (g <= 1.01)).sum())}, higher on "
-                   f"{int((g > 1.01).sum())} of {g.size} pairs; geometric mean of the "
-                   f"ratio {float(np.exp(np.log(g).mean())):.3f}, worst "
-                   f"{float(g.max()):.3f}.")
+        out.append(_tally(gains[k], f"{_label(k)} against 1 step"))
     return "\n".join(out) + "\n"
 
 
@@ -689,9 +697,9 @@ def smoothness_heldout_pairs(*, size: int = 256, data: bool = True) -> dict:
     shape = (size, size)
 
     def pair(name, flow, seed, *, ppp=0.05, d=3.0, noise=0.0, border=14):
-        p = rb.syn.make_pair(shape, flow, ppp=ppp, diameter=d, diameter_std=0.25 * d,
-                             noise=noise, seed=seed)
-        pairs[f"{name} (seed {seed})"] = (p.im1, p.im2, p.u, p.v, rb.interior(shape, border))
+        pairs[f"{name} (seed {seed})"] = _particle_pair(flow, shape, noise, seed, border,
+                                                        ppp=ppp, diameter=d,
+                                                        diameter_std=0.25 * d)
 
     heldout = rb.heldout_flows(size)
     pair("vortex pair, 0.02 ppp, clean", heldout["vortex pair"], 36001, ppp=0.02)
@@ -761,12 +769,7 @@ def smoothness_markdown(rows: dict) -> str:
         out.append(f"| {name} | " + " | ".join(cells) + " |")
     out.append("")
     for lam, g in ratios.items():
-        g = np.asarray(g)
-        out.append(f"λ = {lam:g} against {base:g}: lower on {int((g < 0.99).sum())}, level "
-                   f"(±1 %) on {int(((g >= 0.99) & (g <= 1.01)).sum())}, higher on "
-                   f"{int((g > 1.01).sum())} of {g.size} pairs; geometric mean of the ratio "
-                   f"{float(np.exp(np.log(g).mean())):.3f}, best {float(g.min()):.3f}, worst "
-                   f"{float(g.max()):.3f}.")
+        out.append(_tally(g, f"λ = {lam:g} against {base:g}", best=True))
     return "\n".join(out) + "\n"
 
 
