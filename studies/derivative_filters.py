@@ -103,7 +103,7 @@ def check_pairs() -> dict:
     pairs = {name: (p, {}) for name, p in rb.third_party_pairs().items()}
     rp, _ = hs_rotation.rotation_pair(257)
     thesis = dict(smoothness=hs_rotation.LAMBDA, scale_space=5, normalise=None,
-                  noise_weight=False, warps=1, **THESIS_COARSE_LEVELS)
+                  noise_weight=False, robust_data=None, warps=1, **THESIS_COARSE_LEVELS)
     pairs["thesis rotation, case A (H&S R+S, back-warp)"] = (
         (rp.im1, rp.im2, rp.u, rp.v, hs_rotation.border_mask((257, 257), 8)), thesis)
     for name, p in rl.large_motion_pairs().items():

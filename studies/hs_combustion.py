@@ -72,7 +72,8 @@ def run(*, size: int = 256, seed: int = 0, scale_space: int = 9, amplitude: floa
                 # removes this patch: docs/robustness.md)
                 f = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=LAMBDA,
                                 scale_space=scale_space, normalise=None,
-                                noise_weight=False, warps=1, **THESIS_COARSE_LEVELS,
+                                noise_weight=False, robust_data=None, warps=1,
+                                **THESIS_COARSE_LEVELS,
                                 **THESIS_DERIVATIVES,
                                 **extra)
             out[key][name] = errors(f.u, f.v, pair.u, pair.v, sel)

@@ -38,13 +38,13 @@ def variants(scale_space: int = 9, **common) -> dict:
 
     They work on the raw gray values with the thesis' fixed λ and one
     linearisation per scale-space step (``normalise=None``, ``noise_weight=False``,
-    ``warps=1``, the thesis' coarse levels: ``THESIS_COARSE_LEVELS``, no repair of
-    unreliable regions: ``repair=False``); femflow's default adds a local contrast
-    normalisation, a noise weight, adaptive warps, robust coarse levels and the repair
-    (docs/robustness.md).
+    ``robust_data=None``, ``warps=1``, the thesis' coarse levels: ``THESIS_COARSE_LEVELS``,
+    no repair of unreliable regions: ``repair=False``); femflow's default adds a local
+    contrast normalisation, a noise weight, a robust data term, adaptive warps, robust
+    coarse levels and the repair (docs/robustness.md).
     """
-    base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False, warps=1,
-                repair=False, **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES)
+    base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False, robust_data=None,
+                warps=1, repair=False, **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES)
     base.update(common)
     return {"H&S R": dict(base, scale_space=0),
             "H&S R+S": dict(base, scale_space=scale_space),

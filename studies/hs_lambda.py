@@ -55,7 +55,7 @@ def run(*, lambdas: tuple = LAMBDAS, size: int = 257, quenot: bool = True,
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             f = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=lam,
-                            scale_space=scale_space, noise_weight=False, warps=1,
+                            scale_space=scale_space, noise_weight=False, robust_data=None, warps=1,
                             **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES)
         rot.append(errors(f.u, f.v, pair.u, pair.v, sel))
     que = None
@@ -67,7 +67,7 @@ def run(*, lambdas: tuple = LAMBDAS, size: int = 257, quenot: bool = True,
                 warnings.simplefilter("ignore", RuntimeWarning)
                 f = ff.estimate(q.im1, q.im2, method="horn-schunck", smoothness=lam,
                                 scale_space=scale_space, max_displacement=14.0,
-                                backwarp=False, noise_weight=False, warps=1,
+                                backwarp=False, noise_weight=False, robust_data=None, warps=1,
                                 **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES)
             que.append(errors(f.u, f.v, q.u, q.v, q.mask))
     return {"lambdas": [float(x) for x in lambdas], "rotation": rot, "quenot": que,

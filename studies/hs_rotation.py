@@ -89,7 +89,7 @@ def run(*, size: int = 257, seed: int = 0, scale_space: int = 5, border: int = 8
     sel = border_mask((size, size), border)
     # the thesis' raw gray values (femflow's default normalisation: docs/robustness.md)
     opts = dict(smoothness=LAMBDA, scale_space=scale_space, normalise=None,
-                noise_weight=False, warps=1,
+                noise_weight=False, robust_data=None, warps=1,
                 **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)

@@ -132,7 +132,8 @@ def run(*, cases: tuple = tuple(VSJ_CASES), size: int = 256, seed: int = 0,
                 warnings.simplefilter("ignore", RuntimeWarning)
                 f = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=LAMBDA,
                                 scale_space=scale_space, max_displacement=md,
-                                noise_weight=False, warps=1, **THESIS_COARSE_LEVELS,
+                                noise_weight=False, robust_data=None, warps=1,
+                                **THESIS_COARSE_LEVELS,
                                 **THESIS_DERIVATIVES,
                                 **extra)
             row[name] = errors(f.u, f.v, pair.u, pair.v, sel)

@@ -46,7 +46,7 @@ METHODS = {
     "femflow default": dict(),
     "default, warps=1": dict(warps=1),
     "default, noise_weight=False": dict(noise_weight=False),
-    "H&S raw (thesis)": dict(normalise=None, noise_weight=False, warps=1,
+    "H&S raw (thesis)": dict(normalise=None, noise_weight=False, robust_data=None, warps=1,
                              **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES),
 }
 #: the held-out noise section also shows the default without the noise weight

@@ -122,6 +122,20 @@ BORDER_LEVELS = 1
 
 #: σ (px) over which the field is smoothed before its roughness is measured
 ROUGHNESS_WINDOW = 4.0
+#: ε² (px² of the level) of the robust data weight ``w = 1 / (1 + m/ε²)²`` (``robust_data``,
+#: :func:`outlier_weight`): chosen by hand on vortex-drift pairs with 5 / 20 % of the
+#: particles replaced (seed 61003) and checked on turbulence, DNS, Cai SQG and Quénot pairs
+#: (docs/robustness.md, "Particles that have no partner")
+DEFAULT_ROBUST_DATA = 0.3
+#: σ (px) of the local motion fit whose misfit ``m`` the robust data weight reads
+ROBUST_DATA_WINDOW = 1.5
+#: radius (px of the level) of the largest disk a low-weight region (w < ½) may hold and
+#: still be outliers: particles without a partner are blobs of a particle's size; a region
+#: holding a larger disk (and 2 px around it) is a motion the field has not reached yet and
+#: keeps its data term (without this rule the IRLS feedback — a wrong region loses its data
+#: and stays wrong — cost a vortex drift with 30 % out-of-plane motion 25 %: 0.33 → 0.41 px;
+#: 3 px lost most of the gain on the replaced particles, docs/robustness.md)
+ROBUST_DATA_EXTENT = 5
 
 
 @dataclass(frozen=True)
@@ -333,6 +347,7 @@ def coarse_to_fine(
     initial: dict | None = None,
     normalise: float | None = DEFAULT_NORMALISE,
     noise_weight: bool = False,
+    robust_data: float | None = None,
     derivative_sigma: float = DERIVATIVE_SIGMA,
     progress: Callable[[int, int], None] | None = None,
     keep_level: int | None = None,
@@ -395,6 +410,13 @@ def coarse_to_fine(
         roughness).  Off by default in the driver; Horn–Schunck, div-curl,
         second order and Optical Stokes Flow turn it on (vorticity transport's
         tests failed with it).
+    robust_data : float or None
+        ε² (px² of the level) of a robust data term: each linearisation's data
+        term is weighted per pixel by :func:`outlier_weight` — pixels whose
+        frames no local displacement can match (a particle without a partner:
+        out-of-plane loss, a particle that entered the sheet) lose their pull.
+        ``None`` (the driver's default) keeps the quadratic data term;
+        Horn–Schunck passes :data:`DEFAULT_ROBUST_DATA`.
     derivative_sigma : float
         σ (px) of the finest level's 5-tap derivative-of-Gaussian filters
         (:data:`DERIVATIVE_SIGMA`); the coarser levels use
@@ -505,6 +527,8 @@ def coarse_to_fine(
                     if noise is None:
                         noise = noise_level(lin)
                     lin = _weighted(lin, noise["weight"])
+                if robust_data is not None:
+                    lin = _weighted(lin, outlier_weight(lin, robust_data))
                 if k == step_warps - 1:
                     # last warp of the step: free the splines before the solve (memory: six
                     # full-size coefficient arrays, 200 MiB at 2048²)
@@ -620,21 +644,12 @@ def noise_level(lin: Linearisation) -> dict:
         ``nu`` (px), ``ratio`` Q, ``weight`` w ∈ (0, 1].
     """
     sel = lin.valid if lin.valid.any() else np.ones(lin.shape, bool)
-    v = sel.astype(np.float64)
-
-    def g(a):
-        return ndimage.gaussian_filter(a * v, NOISE_WINDOW, mode="mirror")
-
     g2 = lin.Ix * lin.Ix + lin.Iy * lin.Iy
-    j11, j12, j22 = g(lin.Ix * lin.Ix), g(lin.Ix * lin.Iy), g(lin.Iy * lin.Iy)
-    b1, b2, c = g(lin.Ix * lin.It), g(lin.Iy * lin.It), g(lin.It * lin.It)
-    det = j11 * j22 - j12 * j12
-    tr = j11 + j22
-    ok = sel & (det > 1e-12 * tr * tr) & (tr > 0)
+    misfit, tr, ok = _local_misfit(lin, sel, NOISE_WINDOW)
+    ok &= sel
     if not ok.any():
         return {"nu": 0.0, "ratio": 0.0, "weight": 1.0}
-    fit = (j22 * b1 * b1 - 2 * j12 * b1 * b2 + j11 * b2 * b2)[ok] / det[ok]
-    nu = math.sqrt(float(np.median(np.maximum(c[ok] - fit, 0.0))) / float(np.median(tr[ok])))
+    nu = math.sqrt(float(np.median(misfit[ok])) / float(np.median(tr[ok])))
     gu = np.gradient(ndimage.gaussian_filter(lin.u0, ROUGHNESS_WINDOW, mode="nearest"))
     gv = np.gradient(ndimage.gaussian_filter(lin.v0, ROUGHNESS_WINDOW, mode="nearest"))
     rough = float(np.mean((gu[0] ** 2 + gu[1] ** 2 + gv[0] ** 2 + gv[1] ** 2)[sel]))
@@ -644,11 +659,65 @@ def noise_level(lin: Linearisation) -> dict:
     return {"nu": nu, "ratio": ratio, "weight": weight}
 
 
-def _weighted(lin: Linearisation, w: float) -> Linearisation:
-    """The linearisation with its data term scaled by ``w`` (Ix, Iy, It by √w)."""
-    if w >= 1.0:
-        return lin
-    r = math.sqrt(w)
+def _local_misfit(lin: Linearisation, sel: np.ndarray, sigma: float, dtype=np.float64):
+    """``(m, tr J, ok)``: the data energy a local constant displacement cannot fit.
+
+    In a Gaussian window of σ px (over ``sel``) the Lucas–Kanade normal
+    equations ``J δ = b`` fit the best constant correction δ of the current
+    field; ``m = G*It² − bᵀ J⁻¹ b ≥ 0`` is the energy left.  ``ok`` marks
+    windows whose ``J`` is invertible (``m`` is 0 elsewhere).  ``dtype``
+    float32 halves the cost (the robust weight); the noise level keeps float64.
+    """
+    v = sel.astype(dtype)
+    ix, iy, it = (np.asarray(a, dtype=dtype) for a in (lin.Ix, lin.Iy, lin.It))
+
+    def g(a):
+        return ndimage.gaussian_filter(a * v, sigma, mode="mirror")
+
+    j11, j12, j22 = g(ix * ix), g(ix * iy), g(iy * iy)
+    b1, b2, c = g(ix * it), g(iy * it), g(it * it)
+    det = j11 * j22 - j12 * j12
+    tr = j11 + j22
+    ok = (det > 1e-6 * tr * tr if dtype == np.float32 else det > 1e-12 * tr * tr) & (tr > 0)
+    fit = np.zeros_like(c)
+    fit[ok] = (j22 * b1 * b1 - 2 * j12 * b1 * b2 + j11 * b2 * b2)[ok] / det[ok]
+    return np.where(ok, np.maximum(c - fit, 0.0), 0.0), tr, ok
+
+
+def outlier_weight(lin: Linearisation, eps2: float) -> np.ndarray:
+    """Per-pixel weight of a robust data term (``robust_data``; IRLS, lagged by one warp).
+
+    ``m`` (:func:`_local_misfit`, σ = :data:`ROBUST_DATA_WINDOW`) over the window's
+    gradient energy ``tr J`` (floored at 0.1 of its mean) is, in px² of the level,
+    how far the frames are from any local displacement: a few 10⁻³ for image noise
+    and a converging field, ≈ 1 where a particle has no partner in the other frame.
+    ``w = 1 / (1 + m/ε²)²`` (Geman–McClure) takes those pixels' pull off the field and
+    leaves the rest at w ≈ 1; the regulariser fills them in from their neighbours.
+    A low-weight region larger than :data:`ROBUST_DATA_EXTENT` is not an outlier
+    and keeps w = 1.
+    """
+    sel = lin.valid if lin.valid.any() else np.ones(lin.shape, bool)
+    misfit, tr, _ = _local_misfit(lin, sel, ROBUST_DATA_WINDOW, np.float32)
+    m = misfit / (tr + np.float32(0.1 * float(np.mean(tr[sel])) + 1e-30))
+    w = (1.0 / (1.0 + m / np.float32(eps2)) ** 2).astype(np.float64)
+    low = w < 0.5
+    if low.any():  # an extended region: a motion the field has not reached, not an outlier
+        core = ndimage.distance_transform_edt(low) > ROBUST_DATA_EXTENT
+        if core.any():
+            w[ndimage.distance_transform_edt(~core) <= ROBUST_DATA_EXTENT + 2] = 1.0
+    return w
+
+
+def _weighted(lin: Linearisation, w) -> Linearisation:
+    """The linearisation with its data term scaled by ``w`` (Ix, Iy, It by √w).
+
+    ``w`` is a number or a per-pixel (H, W) array."""
+    if np.isscalar(w):
+        if w >= 1.0:
+            return lin
+        r = math.sqrt(w)
+    else:
+        r = np.sqrt(w)
     return replace(lin, Ix=lin.Ix * r, Iy=lin.Iy * r, It=lin.It * r)
 
 

@@ -54,6 +54,7 @@ from ..flow import Flow
 from . import smoothness as _auto
 from .coarse_to_fine import (
     DEFAULT_NORMALISE,
+    DEFAULT_ROBUST_DATA,
     DERIVATIVE_SIGMA,
     Linearisation,
     coarse_to_fine,
@@ -542,6 +543,7 @@ def estimate(
     integration: float | None = None,
     boundary: str = "auto",
     noise_weight: bool = True,
+    robust_data: float | None = DEFAULT_ROBUST_DATA,
     derivative_sigma: float = DERIVATIVE_SIGMA,
     coarse_robust: float | None = DEFAULT_COARSE_ROBUST,
     coarse_smoothness: float | str | None = "auto",
@@ -625,6 +627,15 @@ def estimate(
         the effective λ becomes ``λ + max(0, Q − 5·10⁻³)``; ``flow.info["noise"]``);
         ``False`` keeps λ as given (the thesis).  Off with
         ``smoothness="auto"`` (GCV already weighs noise against structure).
+    robust_data : float or None
+        Robust data term: every linearisation weighs its data term per pixel
+        by ``1 / (1 + m/ε²)²`` with ε² = ``robust_data`` (px²), ``m`` the local
+        misfit no constant displacement explains
+        (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`): particles
+        without a partner in the other frame (out-of-plane loss, particles
+        entering the sheet) no longer drag the field.  Default 0.3; ``None``
+        = the quadratic data term (the thesis).  Measured in docs/robustness.md
+        ("Particles without a partner").
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
@@ -708,6 +719,7 @@ def estimate(
         check_positive(smoothness, "smoothness")
     check_positive(brightness, "brightness", allow_none=True)
     check_positive(rtol, "rtol")
+    robust_data = check_positive(robust_data, "robust_data", allow_none=True)
     if max_displacement is not None:
         check_positive(max_displacement, "max_displacement")
     coarse_robust = check_positive(coarse_robust, "coarse_robust", allow_none=True)
@@ -737,7 +749,7 @@ def estimate(
                                integration=None if not integration else float(integration))
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
                   backwarp=backwarp, order=interpolation_order, normalise=normalise,
-                  noise_weight=bool(noise_weight) and not auto,
+                  noise_weight=bool(noise_weight) and not auto, robust_data=robust_data,
                   derivative_sigma=derivative_sigma)
     chained = _ChainedProgress(progress)  # the Tikhonov steps tick after the pyramid
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
@@ -766,7 +778,7 @@ def estimate(
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order, rtol=rtol,
                    maxiter=maxiter, normalise=normalise, integration=integration,
-                   boundary=boundary, noise_weight=bool(noise_weight),
+                   boundary=boundary, noise_weight=bool(noise_weight), robust_data=robust_data,
                    derivative_sigma=derivative_sigma,
                    coarse_robust=coarse_robust, coarse_smoothness=coarse_smoothness,
                    coarse_brightness=coarse_brightness, repair=bool(repair),
