@@ -1220,7 +1220,99 @@ def tvl1_markdown(rows: dict) -> str:
 
 
 #: sections run by ``python studies/robustness.py NAME``: (run, docs marker, table)
+MARK_PARTNERS = "robustness-partners"
+#: the ``partners`` section's estimates: the default and its quadratic data term
+PARTNER_METHODS = {
+    "femflow default": dict(),
+    "default, robust_data=None": dict(robust_data=None),
+}
+
+
+def partner_pairs(*, size: int = 256, data: bool = True) -> dict:
+    """Pairs whose particles do not all have a partner, and check pairs without that.
+
+    Name -> ``(im1, im2, u, v, sel)``.  Particles replaced between the frames
+    (``add_remove``) and out-of-plane motion in a Gaussian light sheet (10 px thick)
+    on the sweeps' vortex drift (6 px) and the held-out flows, seeds 62000+ (the
+    robust data term was chosen by hand on seed 61003, its first row); then the
+    same drift without either, femflow's turbulence pair and the third-party pairs
+    with truth (their Quénot variants include ``addrm10``: 10 % of the particles
+    replaced).
+    """
+    shape = (size, size)
+    drift = vortex_drift(size, 6.0)
+    heldout = heldout_flows(size)
+    sel = interior(shape, 14)
+    pairs = {}
+
+    def add(name, fl, seed, **kw):
+        p = syn.make_pair(shape, fl, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                          noise=kw.pop("noise", 2.0), seed=seed, **kw)
+        pairs[f"{name} (seed {seed})"] = (p.im1, p.im2, p.u, p.v, sel)
+
+    add("vortex drift, 5 % replaced (chosen on)", drift, 61003, add_remove=5.0)
+    for k, frac in enumerate((5.0, 10.0, 20.0)):
+        add(f"vortex drift, {frac:g} % replaced", drift, 62001 + k, add_remove=frac)
+    add("vortex pair, 10 % replaced", heldout["vortex pair"], 62011, add_remove=10.0)
+    add("shear layer, 10 % replaced", heldout["shear layer"], 62012, add_remove=10.0)
+    add("cellular flow, 10 % replaced", heldout["cellular flow"], 62013, add_remove=10.0)
+    for k, dz in enumerate((1.0, 3.0)):
+        add(f"vortex drift, out-of-plane {dz / 10:.0%} of the sheet", drift, 62021 + k,
+            sheet_thickness=10.0, out_of_plane=dz)
+    add("shear layer, out-of-plane 30 % of the sheet", heldout["shear layer"], 62023,
+        sheet_thickness=10.0, out_of_plane=3.0)
+    add("vortex drift, every particle kept", drift, 62031)
+    t = flows.turbulence.cemagref_like_pair(seed=5001, n=size)
+    pairs["own turbulence, seed 5001"] = (t.im1, t.im2, t.u, t.v, interior(t.u.shape))
+    if data:
+        pairs.update(third_party_pairs(quenot=("perfect", "noise10", "addrm10", "mixed10"),
+                                       shifts=()))
+    return pairs
+
+
+def partners_comparison(pairs: dict | None = None, *, peers: bool = True) -> dict:
+    """The default with and without its robust data term, and the correlation peers."""
+    pairs = partner_pairs() if pairs is None else pairs
+    rows = {}
+    for name, (im1, im2, ut, vt, sel) in pairs.items():
+        row = {}
+        for label, kw in PARTNER_METHODS.items():
+            f, t = _estimate(im1, im2, clock=time.process_time, **kw)
+            row[label] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t)
+        if peers:
+            f, t = _estimate(im1, im2, method="cross-correlation")
+            row["femflow CC"] = dict(epe=_epe(f.u, f.v, ut, vt, sel))
+            o = _openpiv(im1, im2)
+            if o is not None:
+                row["OpenPIV windef"] = dict(epe=_epe(*o, ut, vt, sel))
+        rows[name] = row
+        print(name, {k: round(r["epe"], 4) for k, r in row.items()}, flush=True)
+    return rows
+
+
+def partners_markdown(rows: dict) -> str:
+    cols = list(next(iter(rows.values())))
+    out = ["Mean endpoint error (px), interior (synthetic: 256², 0.05 ppp, 3 ± 0.5 px, 2 % "
+           "noise, 14-px border; third-party pairs as in the TV-L1 table).  \"robust / "
+           "quadratic\": the default over the default with `robust_data=None` (CPU time "
+           "ratio in brackets).", "",
+           "| pair | " + " | ".join(cols) + " | robust / quadratic |",
+           "|---" * (len(cols) + 2) + "|"]
+    ratios = []
+    for name, r in rows.items():
+        a, b = r["femflow default"], r["default, robust_data=None"]
+        ratios.append(a["epe"] / b["epe"])
+        out.append(f"| {name} | " + " | ".join(f"{r[c]['epe']:.4f}" for c in cols)
+                   + f" | {a['epe'] / b['epe']:.2f} ({a['seconds'] / b['seconds']:.2f}) |")
+    g = float(np.exp(np.mean(np.log(ratios))))
+    out += ["", f"Geometric mean of robust / quadratic: {g:.3f}; range "
+            f"{min(ratios):.3f}–{max(ratios):.3f}; lower on {sum(x < 1 for x in ratios)} of "
+            f"{len(ratios)} pairs."]
+    return "\n".join(out) + "\n"
+
+
 SECTIONS = {
+    "partners": (partners_comparison, MARK_PARTNERS, partners_markdown),
     "auto": (run_auto, MARK_AUTO, auto_markdown),
     "noise": (noise_heldout, MARK_NOISE, noise_markdown),
     "warps": (warps_comparison, MARK_WARPS, warps_markdown),
