@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from scipy import ndimage
 
 import femflow as ff
 from femflow import flows, metrics
@@ -152,6 +153,8 @@ def test_nonconvergence_is_reported():
     (dict(derivative_sigma=0.0), "derivative_sigma"),
     (dict(derivative_sigma=float("nan")), "derivative_sigma"),
     (dict(derivative_sigma="fine"), "derivative_sigma"),
+    (dict(robust_data=0.0), "robust_data"),
+    (dict(robust_data=float("inf")), "robust_data"),
 ])
 def test_absurd_parameters_rejected(bad, match):
     p = synthetic.make_pair((48, 48), flows.Uniform(0.5, 0.0), ppp=0.06, seed=8)
@@ -633,3 +636,59 @@ def test_tikhonov_prior_enters_the_regulariser():
             d = (stiff.state[k] - ramp[k])[keep]
             assert d.std() < 0.01 * ramp[k][keep].std(), (k, d.std())
             assert abs(np.mean(stiff.state[k][keep]) - truth) < 0.1, k
+
+
+def _drift_pair(size, seed, **kw):
+    c = size / 2
+    a = flows.LambOseen(center=(c - size / 5, c), circulation=260.0, core_radius=size / 10)
+    b = flows.LambOseen(center=(c + size / 5, c), circulation=-260.0, core_radius=size / 10)
+
+    def disp(x, y):
+        ua, va = a.displacement(x, y)
+        ub, vb = b.displacement(x, y)
+        return ua + ub + 2.5, va + vb
+
+    return synthetic.make_pair((size, size), disp, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                               noise=2.0, seed=seed, **kw)
+
+
+def test_robust_data_term_ignores_particles_without_a_partner():
+    """10 % of the particles replaced in frame 2 (seed 63001, 160²): the robust data term
+    cuts the error (measured 0.342 → 0.160 px; the quadratic term makes a ≈ 5-px blob of
+    > 0.5 px error around each unpaired particle), and a pair where every particle is kept
+    changes by < 5 % (0.0453 → 0.0451)."""
+    m = _interior((160, 160), 14)
+    for frac, bound in ((10.0, 0.7), (0.0, 1.05)):
+        p = _drift_pair(160, 63001, add_remove=frac)
+        f0 = ff.estimate(p.im1, p.im2, robust_data=None)
+        f = ff.estimate(p.im1, p.im2)
+        e0 = np.hypot(f0.u - p.u, f0.v - p.v)[m].mean()
+        e = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
+        assert e < bound * e0, (frac, e, e0)
+        if frac == 0.0:
+            assert e > 0.95 * e0, (e, e0)
+    assert f.info["options"]["robust_data"] == 0.3 and f0.info["options"]["robust_data"] is None
+
+
+def test_outlier_weight_marks_particle_sized_misfits_only():
+    """An unpaired particle (It without a matching gradient) loses its weight; a region of
+    misfit larger than ROBUST_DATA_EXTENT keeps it, and so does a matched pair."""
+    from femflow.estimators import coarse_to_fine as ctf
+
+    n = 96
+    yy, xx = np.mgrid[0:n, 0:n].astype(float)
+    rng = np.random.default_rng(4)
+    ix, iy = rng.normal(size=(2, n, n))
+    it = 0.01 * rng.normal(size=(n, n))
+    blob = np.exp(-((xx - 30) ** 2 + (yy - 30) ** 2) / 2.0)  # a particle of 3 px
+    it += 3.0 * blob
+    wide = (np.abs(xx - 70) < 14) & (np.abs(yy - 60) < 14)  # 28 × 28 px of misfit
+    it[wide] += 3.0 * rng.normal(size=wide.sum())
+    lin = ctf.Linearisation(Ix=ix, Iy=iy, It=it, valid=np.ones((n, n), bool),
+                            u0=np.zeros((n, n)), v0=np.zeros((n, n)), level=0, cutoff=np.pi)
+    w = ctf.outlier_weight(lin, ctf.DEFAULT_ROBUST_DATA)
+    assert w.shape == (n, n) and np.all((w > 0) & (w <= 1))
+    assert w[30, 30] < 0.2, w[30, 30]
+    assert w[wide].min() == 1.0
+    far = (np.hypot(xx - 30, yy - 30) > 8) & ~ndimage.binary_dilation(wide, iterations=10)
+    assert np.median(w[far]) > 0.95, np.median(w[far])

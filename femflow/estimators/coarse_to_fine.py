@@ -122,14 +122,14 @@ BORDER_LEVELS = 1
 
 #: σ (px) over which the field is smoothed before its roughness is measured
 ROUGHNESS_WINDOW = 4.0
-#: ε² (px² of the level) of the robust data weight ``w = 1 / (1 + m/ε²)²`` (``robust_data``,
+#: ε² (px², finest level) of the robust data weight ``w = 1 / (1 + m/ε²)²`` (``robust_data``,
 #: :func:`outlier_weight`): chosen by hand on vortex-drift pairs with 5 / 20 % of the
 #: particles replaced (seed 61003) and checked on turbulence, DNS, Cai SQG and Quénot pairs
 #: (docs/robustness.md, "Particles that have no partner")
 DEFAULT_ROBUST_DATA = 0.3
 #: σ (px) of the local motion fit whose misfit ``m`` the robust data weight reads
 ROBUST_DATA_WINDOW = 1.5
-#: radius (px of the level) of the largest disk a low-weight region (w < ½) may hold and
+#: radius (px) of the largest disk a low-weight region (w < ½) may hold and
 #: still be outliers: particles without a partner are blobs of a particle's size; a region
 #: holding a larger disk (and 2 px around it) is a motion the field has not reached yet and
 #: keeps its data term (without this rule the IRLS feedback — a wrong region loses its data
@@ -411,10 +411,12 @@ def coarse_to_fine(
         second order and Optical Stokes Flow turn it on (vorticity transport's
         tests failed with it).
     robust_data : float or None
-        ε² (px² of the level) of a robust data term: each linearisation's data
-        term is weighted per pixel by :func:`outlier_weight` — pixels whose
-        frames no local displacement can match (a particle without a partner:
-        out-of-plane loss, a particle that entered the sheet) lose their pull.
+        ε² (px²) of a robust data term: each linearisation of the finest level
+        (once a field exists) is weighted per pixel by :func:`outlier_weight`;
+        pixels whose frames no local displacement can match (a particle without
+        a partner: out-of-plane loss, a particle that entered the sheet) lose
+        their pull.  The coarser levels keep the quadratic term (there it cost
+        the Quénot pair without scale space 0.08 → 0.24 px).
         ``None`` (the driver's default) keeps the quadratic data term;
         Horn–Schunck passes :data:`DEFAULT_ROBUST_DATA`.
     derivative_sigma : float
@@ -527,7 +529,7 @@ def coarse_to_fine(
                     if noise is None:
                         noise = noise_level(lin)
                     lin = _weighted(lin, noise["weight"])
-                if robust_data is not None:
+                if robust_data is not None and level == 0 and steps:
                     lin = _weighted(lin, outlier_weight(lin, robust_data))
                 if k == step_warps - 1:
                     # last warp of the step: free the splines before the solve (memory: six

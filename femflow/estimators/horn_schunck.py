@@ -628,7 +628,7 @@ def estimate(
         ``False`` keeps λ as given (the thesis).  Off with
         ``smoothness="auto"`` (GCV already weighs noise against structure).
     robust_data : float or None
-        Robust data term: every linearisation weighs its data term per pixel
+        Robust data term: every linearisation of the finest level weighs its data term per pixel
         by ``1 / (1 + m/ε²)²`` with ε² = ``robust_data`` (px²), ``m`` the local
         misfit no constant displacement explains
         (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`): particles
