@@ -528,12 +528,12 @@ def real_crops(names=None, *, crop: int = 512):
         yield f"{name} ({a.shape[0]}×{a.shape[1]})", a, b, cc, interior(a.shape, 32)
 
 
-def real_recordings(names=None, *, crop: int = 512) -> dict:
+def real_recordings(names=None, *, crop: int = 512, methods=None) -> dict:
     """Default dense estimate vs femflow's cross-correlation on real pairs (no truth)."""
     out = {}
     for name, a, b, cc, sel in real_crops(names, crop=crop):
         row = {}
-        for label, kw in METHODS.items():
+        for label, kw in (METHODS if methods is None else methods).items():
             f, t = _estimate(a, b, **kw)
             d = np.hypot(f.u - cc.u, f.v - cc.v)
             row[label] = dict(median=float(np.median(d[sel])),
@@ -1311,8 +1311,29 @@ def partners_markdown(rows: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+MARK_PARTNERS_REAL = "robustness-partners-real"
+
+
+def partners_real(names=None) -> dict:
+    """The real recordings with and without the robust data term (against correlation)."""
+    return real_recordings(names, methods=PARTNER_METHODS)
+
+
+def partners_real_markdown(rows: dict) -> str:
+    cols = list(next(iter(rows.values())))
+    out = ["Real recordings: endpoint difference to femflow's cross-correlation (median / "
+           "90th percentile, px, interior) and mean confidence.", "",
+           "| recording | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, r in rows.items():
+        out.append(f"| {name} | " + " | ".join(
+            f"{r[c]['median']:.3f} / {r[c]['p90']:.3f} (c {r[c]['confidence']:.2f})"
+            for c in cols) + " |")
+    return "\n".join(out) + "\n"
+
+
 SECTIONS = {
     "partners": (partners_comparison, MARK_PARTNERS, partners_markdown),
+    "partners-real": (partners_real, MARK_PARTNERS_REAL, partners_real_markdown),
     "auto": (run_auto, MARK_AUTO, auto_markdown),
     "noise": (noise_heldout, MARK_NOISE, noise_markdown),
     "warps": (warps_comparison, MARK_WARPS, warps_markdown),

@@ -166,3 +166,19 @@ def test_tvl1_comparison_small():
     assert row["femflow default"]["epe"] < 0.5 * best, row
     text = robustness.tvl1_markdown(rows)
     assert "| uniform |" in text and "≤ 0.65 on 1 of 1 pairs" in text
+
+
+def test_partners_comparison_small():
+    """The ``partners`` section on one small pair with replaced particles (seed 63002)."""
+    from femflow.imaging import synthetic as syn
+
+    p = syn.make_pair((128, 128), robustness.vortex_drift(128, 4.0), ppp=0.05, diameter=3.0,
+                      diameter_std=0.5, noise=2.0, add_remove=10.0, seed=63002)
+    rows = robustness.partners_comparison(
+        {"replaced": (p.im1, p.im2, p.u, p.v, robustness.interior(p.u.shape, 12))},
+        peers=False)
+    row = rows["replaced"]
+    assert set(row) == set(robustness.PARTNER_METHODS)
+    assert row["femflow default"]["epe"] < 0.8 * row["default, robust_data=None"]["epe"], row
+    text = robustness.partners_markdown(rows)
+    assert "| replaced |" in text and "lower on 1 of 1 pairs" in text
