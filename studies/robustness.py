@@ -1221,10 +1221,10 @@ def tvl1_markdown(rows: dict) -> str:
 
 #: sections run by ``python studies/robustness.py NAME``: (run, docs marker, table)
 MARK_PARTNERS = "robustness-partners"
-#: the ``partners`` section's estimates: the default and its quadratic data term
+#: the ``partners`` section's estimates: the default with the robust data term, and without
 PARTNER_METHODS = {
+    "default, robust_data=0.3": dict(robust_data=0.3),
     "femflow default": dict(),
-    "default, robust_data=None": dict(robust_data=None),
 }
 
 
@@ -1294,13 +1294,13 @@ def partners_markdown(rows: dict) -> str:
     cols = list(next(iter(rows.values())))
     out = ["Mean endpoint error (px), interior (synthetic: 256², 0.05 ppp, 3 ± 0.5 px, 2 % "
            "noise, 14-px border; third-party pairs as in the TV-L1 table).  \"robust / "
-           "quadratic\": the default over the default with `robust_data=None` (CPU time "
-           "ratio in brackets).", "",
+           "quadratic\": `robust_data=0.3` over the default's quadratic data term (CPU "
+           "time ratio in brackets).", "",
            "| pair | " + " | ".join(cols) + " | robust / quadratic |",
            "|---" * (len(cols) + 2) + "|"]
     ratios = []
     for name, r in rows.items():
-        a, b = r["femflow default"], r["default, robust_data=None"]
+        a, b = r["default, robust_data=0.3"], r["femflow default"]
         ratios.append(a["epe"] / b["epe"])
         out.append(f"| {name} | " + " | ".join(f"{r[c]['epe']:.4f}" for c in cols)
                    + f" | {a['epe'] / b['epe']:.2f} ({a['seconds'] / b['seconds']:.2f}) |")

@@ -654,14 +654,15 @@ def _drift_pair(size, seed, **kw):
 
 def test_robust_data_term_ignores_particles_without_a_partner():
     """10 % of the particles replaced in frame 2 (seed 63001, 160²): the robust data term
+    (an option, ``robust_data=0.3``)
     cuts the error (measured 0.342 → 0.160 px; the quadratic term makes a ≈ 5-px blob of
     > 0.5 px error around each unpaired particle), and a pair where every particle is kept
     changes by < 5 % (0.0453 → 0.0451)."""
     m = _interior((160, 160), 14)
     for frac, bound in ((10.0, 0.7), (0.0, 1.05)):
         p = _drift_pair(160, 63001, add_remove=frac)
-        f0 = ff.estimate(p.im1, p.im2, robust_data=None)
-        f = ff.estimate(p.im1, p.im2)
+        f0 = ff.estimate(p.im1, p.im2)
+        f = ff.estimate(p.im1, p.im2, robust_data=0.3)
         e0 = np.hypot(f0.u - p.u, f0.v - p.v)[m].mean()
         e = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
         assert e < bound * e0, (frac, e, e0)
@@ -686,7 +687,7 @@ def test_outlier_weight_marks_particle_sized_misfits_only():
     it[wide] += 3.0 * rng.normal(size=wide.sum())
     lin = ctf.Linearisation(Ix=ix, Iy=iy, It=it, valid=np.ones((n, n), bool),
                             u0=np.zeros((n, n)), v0=np.zeros((n, n)), level=0, cutoff=np.pi)
-    w = ctf.outlier_weight(lin, ctf.DEFAULT_ROBUST_DATA)
+    w = ctf.outlier_weight(lin, ctf.ROBUST_DATA_EPS2)
     assert w.shape == (n, n) and np.all((w > 0) & (w <= 1))
     assert w[30, 30] < 0.2, w[30, 30]
     assert w[wide].min() == 1.0

@@ -179,6 +179,6 @@ def test_partners_comparison_small():
         peers=False)
     row = rows["replaced"]
     assert set(row) == set(robustness.PARTNER_METHODS)
-    assert row["femflow default"]["epe"] < 0.8 * row["default, robust_data=None"]["epe"], row
+    assert row["default, robust_data=0.3"]["epe"] < 0.8 * row["femflow default"]["epe"], row
     text = robustness.partners_markdown(rows)
     assert "| replaced |" in text and "lower on 1 of 1 pairs" in text

@@ -122,11 +122,12 @@ BORDER_LEVELS = 1
 
 #: σ (px) over which the field is smoothed before its roughness is measured
 ROUGHNESS_WINDOW = 4.0
-#: ε² (px², finest level) of the robust data weight ``w = 1 / (1 + m/ε²)²`` (``robust_data``,
+#: ε² (px², finest level) of the robust data weight ``w = 1 / (1 + m/ε²)²`` (the value to pass
+#: as ``robust_data``; off by default: it cost noisy pairs, docs/robustness.md;
 #: :func:`outlier_weight`): chosen by hand on vortex-drift pairs with 5 / 20 % of the
 #: particles replaced (seed 61003) and checked on turbulence, DNS, Cai SQG and Quénot pairs
 #: (docs/robustness.md, "Particles that have no partner")
-DEFAULT_ROBUST_DATA = 0.3
+ROBUST_DATA_EPS2 = 0.3
 #: σ (px) of the local motion fit whose misfit ``m`` the robust data weight reads
 ROBUST_DATA_WINDOW = 1.5
 #: radius (px) of the largest disk a low-weight region (w < ½) may hold and
@@ -417,8 +418,9 @@ def coarse_to_fine(
         a partner: out-of-plane loss, a particle that entered the sheet) lose
         their pull.  The coarser levels keep the quadratic term (there it cost
         the Quénot pair without scale space 0.08 → 0.24 px).
-        ``None`` (the driver's default) keeps the quadratic data term;
-        Horn–Schunck passes :data:`DEFAULT_ROBUST_DATA`.
+        ``None`` (the default) keeps the quadratic data term; Horn–Schunck takes
+        it as an option (``robust_data=`` :data:`ROBUST_DATA_EPS2` is the value
+        measured in docs/robustness.md).
     derivative_sigma : float
         σ (px) of the finest level's 5-tap derivative-of-Gaussian filters
         (:data:`DERIVATIVE_SIGMA`); the coarser levels use
@@ -529,7 +531,7 @@ def coarse_to_fine(
                     if noise is None:
                         noise = noise_level(lin)
                     lin = _weighted(lin, noise["weight"])
-                if robust_data is not None and level == 0 and steps:
+                if robust_data is not None and level == 0 and (steps or initial is not None):
                     lin = _weighted(lin, outlier_weight(lin, robust_data))
                 if k == step_warps - 1:
                     # last warp of the step: free the splines before the solve (memory: six

@@ -54,7 +54,6 @@ from ..flow import Flow
 from . import smoothness as _auto
 from .coarse_to_fine import (
     DEFAULT_NORMALISE,
-    DEFAULT_ROBUST_DATA,
     DERIVATIVE_SIGMA,
     Linearisation,
     coarse_to_fine,
@@ -543,7 +542,7 @@ def estimate(
     integration: float | None = None,
     boundary: str = "auto",
     noise_weight: bool = True,
-    robust_data: float | None = DEFAULT_ROBUST_DATA,
+    robust_data: float | None = None,
     derivative_sigma: float = DERIVATIVE_SIGMA,
     coarse_robust: float | None = DEFAULT_COARSE_ROBUST,
     coarse_smoothness: float | str | None = "auto",
@@ -633,9 +632,12 @@ def estimate(
         misfit no constant displacement explains
         (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`): particles
         without a partner in the other frame (out-of-plane loss, particles
-        entering the sheet) no longer drag the field.  Default 0.3; ``None``
-        = the quadratic data term (the thesis).  Measured in docs/robustness.md
-        ("Particles without a partner").
+        entering the sheet) no longer drag the field.  Default ``None`` (the
+        quadratic data term, the thesis); 0.3
+        (:data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`) halves the
+        error where particles are replaced between the frames but cost noisy
+        pairs (10 % noise) and out-of-plane motion, so it is an option.  Measured
+        in docs/robustness.md ("Particles without a partner").
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
