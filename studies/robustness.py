@@ -195,6 +195,19 @@ def _openpiv(im1, im2):
     return dense(res, im1.shape)
 
 
+def _peer_errors(im1, im2, ut, vt, sel, *, cc: bool = False) -> dict:
+    """The peers' mean endpoint errors: OpenPIV windef (when installed) and, with ``cc``,
+    femflow's cross-correlation first."""
+    out = {}
+    if cc:
+        f, _ = _estimate(im1, im2, method="cross-correlation")
+        out["femflow CC"] = dict(epe=_epe(f.u, f.v, ut, vt, sel))
+    o = _openpiv(im1, im2)
+    if o is not None:
+        out["OpenPIV windef"] = dict(epe=_epe(*o, ut, vt, sel))
+    return out
+
+
 def evaluate(pair, sel, *, peers: bool = True, methods=None) -> dict:
     """Endpoint error of every method on one synthetic pair (and the default's confidence)."""
     methods = METHODS if methods is None else methods
@@ -916,9 +929,7 @@ def robust_comparison(*, size: int = 256, data: bool = True, peers: bool = True,
             row[label] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t,
                               levels=f.info["levels"])
         if peers:
-            o = _openpiv(im1, im2)
-            if o is not None:
-                row["OpenPIV windef"] = dict(epe=_epe(*o, ut, vt, sel))
+            row.update(_peer_errors(im1, im2, ut, vt, sel))
         rows[name] = row
         print(name, {k: round(r["epe"], 4) for k, r in row.items()}, flush=True)
     return rows
@@ -1280,11 +1291,7 @@ def partners_comparison(pairs: dict | None = None, *, peers: bool = True) -> dic
             f, t = _estimate(im1, im2, clock=time.process_time, **kw)
             row[label] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t)
         if peers:
-            f, t = _estimate(im1, im2, method="cross-correlation")
-            row["femflow CC"] = dict(epe=_epe(f.u, f.v, ut, vt, sel))
-            o = _openpiv(im1, im2)
-            if o is not None:
-                row["OpenPIV windef"] = dict(epe=_epe(*o, ut, vt, sel))
+            row.update(_peer_errors(im1, im2, ut, vt, sel, cc=True))
         rows[name] = row
         print(name, {k: round(r["epe"], 4) for k, r in row.items()}, flush=True)
     return rows
