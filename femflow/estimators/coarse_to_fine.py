@@ -126,16 +126,17 @@ ROUGHNESS_WINDOW = 4.0
 #: as ``robust_data``; off by default: it cost noisy pairs, docs/robustness.md;
 #: :func:`outlier_weight`): chosen by hand on vortex-drift pairs with 5 / 20 % of the
 #: particles replaced (seed 61003) and checked on turbulence, DNS, Cai SQG and Quénot pairs
-#: (docs/robustness.md, "Particles that have no partner")
+#: (docs/robustness.md, "Particles without a partner")
 ROBUST_DATA_EPS2 = 0.3
 #: σ (px) of the local motion fit whose misfit ``m`` the robust data weight reads
 ROBUST_DATA_WINDOW = 1.5
 #: radius (px) of the largest disk a low-weight region (w < ½) may hold and
 #: still be outliers: particles without a partner are blobs of a particle's size; a region
 #: holding a larger disk (and 2 px around it) is a motion the field has not reached yet and
-#: keeps its data term (without this rule the IRLS feedback — a wrong region loses its data
-#: and stays wrong — cost a vortex drift with 30 % out-of-plane motion 25 %: 0.33 → 0.41 px;
-#: 3 px lost most of the gain on the replaced particles, docs/robustness.md)
+#: keeps its data term (without this rule, with every level weighted, the IRLS feedback — a
+#: wrong region loses its data and stays wrong — cost a vortex drift with 30 % out-of-plane
+#: motion 25 %: 0.33 → 0.41 px; 3 px lost most of the gain on the replaced particles,
+#: docs/robustness.md)
 ROBUST_DATA_EXTENT = 5
 
 
@@ -692,7 +693,7 @@ def outlier_weight(lin: Linearisation, eps2: float) -> np.ndarray:
     """Per-pixel weight of a robust data term (``robust_data``; IRLS, lagged by one warp).
 
     ``m`` (:func:`_local_misfit`, σ = :data:`ROBUST_DATA_WINDOW`) over the window's
-    gradient energy ``tr J`` (floored at 0.1 of its mean) is, in px² of the level,
+    gradient energy ``tr J`` (floored at 0.1 of its mean) is, in px²,
     how far the frames are from any local displacement: a few 10⁻³ for image noise
     and a converging field, ≈ 1 where a particle has no partner in the other frame.
     ``w = 1 / (1 + m/ε²)²`` (Geman–McClure) takes those pixels' pull off the field and
