@@ -40,8 +40,8 @@ def variants(scale_space: int = 9, **common) -> dict:
     linearisation per scale-space step (``normalise=None``, ``noise_weight=False``,
     ``robust_data=None``, ``warps=1``, the thesis' coarse levels: ``THESIS_COARSE_LEVELS``,
     no repair of unreliable regions: ``repair=False``); femflow's default adds a local
-    contrast normalisation, a noise weight, a robust data term, adaptive warps, robust
-    coarse levels and the repair (docs/robustness.md).
+    contrast normalisation, a noise weight, adaptive warps, robust coarse levels and the
+    repair (docs/robustness.md); ``robust_data=None`` pins the quadratic data term.
     """
     base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False, robust_data=None,
                 warps=1, repair=False, **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES)

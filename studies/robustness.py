@@ -1230,9 +1230,8 @@ def tvl1_markdown(rows: dict) -> str:
     return "\n".join(out) + "\n"
 
 
-#: sections run by ``python studies/robustness.py NAME``: (run, docs marker, table)
 MARK_PARTNERS = "robustness-partners"
-#: the ``partners`` section's estimates: the default with the robust data term, and without
+#: the ``partners`` section's estimates: the robust data term (an option) and the default
 PARTNER_METHODS = {
     "default, robust_data=0.3": dict(robust_data=0.3),
     "femflow default": dict(),
@@ -1257,8 +1256,8 @@ def partner_pairs(*, size: int = 256, data: bool = True) -> dict:
     pairs = {}
 
     def add(name, fl, seed, **kw):
-        p = syn.make_pair(shape, fl, ppp=0.05, diameter=3.0, diameter_std=0.5,
-                          noise=kw.pop("noise", 2.0), seed=seed, **kw)
+        p = syn.make_pair(shape, fl, ppp=0.05, diameter=3.0, diameter_std=0.5, noise=2.0,
+                          seed=seed, **kw)
         pairs[f"{name} (seed {seed})"] = (p.im1, p.im2, p.u, p.v, sel)
 
     add("vortex drift, 5 % replaced (chosen on)", drift, 61003, add_remove=5.0)
@@ -1282,7 +1281,7 @@ def partner_pairs(*, size: int = 256, data: bool = True) -> dict:
 
 
 def partners_comparison(pairs: dict | None = None, *, peers: bool = True) -> dict:
-    """The default with and without its robust data term, and the correlation peers."""
+    """``robust_data=0.3`` and the default (quadratic data term), and the correlation peers."""
     pairs = partner_pairs() if pairs is None else pairs
     rows = {}
     for name, (im1, im2, ut, vt, sel) in pairs.items():
@@ -1338,6 +1337,7 @@ def partners_real_markdown(rows: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+#: sections run by ``python studies/robustness.py NAME``: (run, docs marker, table)
 SECTIONS = {
     "partners": (partners_comparison, MARK_PARTNERS, partners_markdown),
     "partners-real": (partners_real, MARK_PARTNERS_REAL, partners_real_markdown),
