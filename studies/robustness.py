@@ -662,15 +662,16 @@ def heldout_flows(size: int = 256) -> dict:
 
 
 def noise_heldout(*, size: int = 256, noises=(2.0, 5.0, 10.0), seed: int = 9000,
-                  peers: bool = True) -> dict:
+                  peers: bool = True, methods=None) -> dict:
     """Held-out noisy pairs: flows and seeds (9000+) never used to choose the noise weight."""
     rows = {}
     for k, (name, fl) in enumerate(heldout_flows(size).items()):
         for j, n in enumerate(noises):
             p = syn.make_pair((size, size), fl, ppp=0.05, diameter=3.0, diameter_std=0.5,
                               noise=n, seed=seed + 10 * k + j)
-            rows[f"{name}, {n:g} % noise"] = evaluate(p, interior(p.u.shape, 14), peers=peers,
-                                                      methods=NOISE_METHODS)
+            rows[f"{name}, {n:g} % noise"] = evaluate(
+                p, interior(p.u.shape, 14), peers=peers,
+                methods=NOISE_METHODS if methods is None else methods)
     return rows
 
 
@@ -1318,6 +1319,12 @@ def partners_markdown(rows: dict) -> str:
 
 
 MARK_PARTNERS_REAL = "robustness-partners-real"
+MARK_PARTNERS_NOISE = "robustness-partners-noise"
+
+
+def partners_noise() -> dict:
+    """The held-out noisy pairs (:func:`noise_heldout`) with and without the robust term."""
+    return noise_heldout(methods=PARTNER_METHODS)
 
 
 def partners_real(names=None) -> dict:
@@ -1341,6 +1348,7 @@ def partners_real_markdown(rows: dict) -> str:
 SECTIONS = {
     "partners": (partners_comparison, MARK_PARTNERS, partners_markdown),
     "partners-real": (partners_real, MARK_PARTNERS_REAL, partners_real_markdown),
+    "partners-noise": (partners_noise, MARK_PARTNERS_NOISE, noise_markdown),
     "auto": (run_auto, MARK_AUTO, auto_markdown),
     "noise": (noise_heldout, MARK_NOISE, noise_markdown),
     "warps": (warps_comparison, MARK_WARPS, warps_markdown),
