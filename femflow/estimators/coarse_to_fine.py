@@ -123,7 +123,7 @@ BORDER_LEVELS = 1
 #: σ (px) over which the field is smoothed before its roughness is measured
 ROUGHNESS_WINDOW = 4.0
 #: ε² (px², finest level) of the robust data weight ``w = 1 / (1 + m/ε²)²`` (the value to pass
-#: as ``robust_data``; off by default: it cost noisy pairs, docs/robustness.md;
+#: as ``robust_data``; off by default: it cost out-of-plane pairs 2–6 %, docs/robustness.md;
 #: :func:`outlier_weight`): chosen by hand on vortex-drift pairs with 5 / 20 % of the
 #: particles replaced (seed 61003) and checked on turbulence, DNS, Cai SQG and Quénot pairs
 #: (docs/robustness.md, "Particles without a partner")

@@ -635,9 +635,9 @@ def estimate(
         entering the sheet) no longer drag the field.  Default ``None`` (the
         quadratic data term, the thesis); 0.3
         (:data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`) halves the
-        error where particles are replaced between the frames but cost noisy
-        pairs (10 % noise) and out-of-plane motion, so it is an option.  Measured
-        in docs/robustness.md ("Particles without a partner").
+        error where particles are replaced between the frames and lowers it a
+        little on noisy pairs, but costs out-of-plane motion 2–6 %, so it is an
+        option.  Measured in docs/robustness.md ("Particles without a partner").
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
