@@ -76,6 +76,7 @@ def _number_or_word(flag: str, word: str, kind=int):
 _warps = _number_or_word("--warps", "auto")
 _tikhonov_steps = _number_or_word("--tikhonov-steps", "auto")
 _coarse_robust = _number_or_word("--coarse-robust", "none", float)
+_robust_data = _number_or_word("--robust-data", "none", float)
 
 
 def _progress_bar(quiet: bool):
@@ -138,6 +139,10 @@ def _method_options(args) -> dict:
         if args.method != "horn-schunck":
             raise ValueError("--coarse-robust applies only to --method horn-schunck")
         opts["coarse_robust"] = None if args.coarse_robust == "none" else args.coarse_robust
+    if args.robust_data is not None:
+        if args.method != "horn-schunck":
+            raise ValueError("--robust-data applies only to --method horn-schunck")
+        opts["robust_data"] = None if args.robust_data == "none" else args.robust_data
     if args.tikhonov_steps is not None:
         if args.method not in ("horn-schunck", "stokes"):
             raise ValueError("--tikhonov-steps applies only to --method horn-schunck or stokes")
@@ -422,6 +427,10 @@ def _add_method_options(e) -> None:
                    help="horn-schunck: ε of the coarse levels' robust regulariser relative to "
                         "the field's RMS gradient (default 2.0), or 'none' (quadratic "
                         "everywhere, the thesis)")
+    e.add_argument("--robust-data", type=_robust_data, dest="robust_data",
+                   help="horn-schunck: ε² (px²) of the finest level's robust data term, which "
+                        "discounts particles without a partner (default 0.3), or 'none' (the "
+                        "quadratic data term, the thesis)")
     e.add_argument("--tikhonov-steps", type=_tikhonov_steps, dest="tikhonov_steps",
                    help="horn-schunck: 'auto' (the default: a second step of iterated Tikhonov "
                         "on the finest level, kept where it moved the field coherently against "

@@ -1234,8 +1234,8 @@ def tvl1_markdown(rows: dict) -> str:
 MARK_PARTNERS = "robustness-partners"
 #: the ``partners`` section's estimates: the robust data term (an option) and the default
 PARTNER_METHODS = {
-    "default, robust_data=0.3": dict(robust_data=0.3),
     "femflow default": dict(),
+    "default, robust_data=None": dict(robust_data=None),
 }
 
 
@@ -1281,13 +1281,16 @@ def partner_pairs(*, size: int = 256, data: bool = True) -> dict:
     return pairs
 
 
-def partners_comparison(pairs: dict | None = None, *, peers: bool = True) -> dict:
-    """``robust_data=0.3`` and the default (quadratic data term), and the correlation peers."""
+def partners_comparison(pairs: dict | None = None, *, peers: bool = True,
+                        methods: dict | None = None) -> dict:
+    """The default (``robust_data=0.3``) and the same with the quadratic data term
+    (``methods``: label -> options, :data:`PARTNER_METHODS` by default), and the
+    correlation peers."""
     pairs = partner_pairs() if pairs is None else pairs
     rows = {}
     for name, (im1, im2, ut, vt, sel) in pairs.items():
         row = {}
-        for label, kw in PARTNER_METHODS.items():
+        for label, kw in (PARTNER_METHODS if methods is None else methods).items():
             f, t = _estimate(im1, im2, clock=time.process_time, **kw)
             row[label] = dict(epe=_epe(f.u, f.v, ut, vt, sel), seconds=t)
         if peers:
@@ -1297,25 +1300,58 @@ def partners_comparison(pairs: dict | None = None, *, peers: bool = True) -> dic
     return rows
 
 
-def partners_markdown(rows: dict) -> str:
+def partners_markdown(rows: dict, pairs=(("femflow default", "default, robust_data=None"),),
+                      what: str = "the default (`robust_data=0.3`) over the same default "
+                                  "with the quadratic data term, `robust_data=None`") -> str:
+    """The table of :func:`partners_comparison`; ``pairs``: (robust, quadratic) columns
+    whose ratio is given."""
     cols = list(next(iter(rows.values())))
+    multi = len(pairs) > 1
+    heads = [f"{a} / {b}" if multi else "robust / quadratic" for a, b in pairs]
     out = ["Mean endpoint error (px), interior (synthetic: 256², 0.05 ppp, 3 ± 0.5 px, 2 % "
            "noise, 14-px border; third-party pairs as in the TV-L1 table).  \"robust / "
-           "quadratic\": `robust_data=0.3` over the default's quadratic data term (CPU "
-           "time ratio in brackets).", "",
-           "| pair | " + " | ".join(cols) + " | robust / quadratic |",
-           "|---" * (len(cols) + 2) + "|"]
-    ratios = []
+           f"quadratic\": {what} (CPU time ratio in brackets).", "",
+           "| pair | " + " | ".join(cols + heads) + " |",
+           "|---" * (len(cols) + len(heads) + 1) + "|"]
+    ratios = [[] for _ in pairs]
     for name, r in rows.items():
-        a, b = r["default, robust_data=0.3"], r["femflow default"]
-        ratios.append(a["epe"] / b["epe"])
-        out.append(f"| {name} | " + " | ".join(f"{r[c]['epe']:.4f}" for c in cols)
-                   + f" | {a['epe'] / b['epe']:.2f} ({a['seconds'] / b['seconds']:.2f}) |")
-    g = float(np.exp(np.mean(np.log(ratios))))
-    out += ["", f"Geometric mean of robust / quadratic: {g:.3f}; range "
-            f"{min(ratios):.3f}–{max(ratios):.3f}; lower on {sum(x < 1 for x in ratios)} of "
-            f"{len(ratios)} pairs."]
-    return "\n".join(out) + "\n"
+        cells = []
+        for k, (a, b) in enumerate(pairs):
+            ra, rb = r[a], r[b]
+            ratios[k].append(ra["epe"] / rb["epe"])
+            cells.append(f"{ra['epe'] / rb['epe']:.2f} ({ra['seconds'] / rb['seconds']:.2f})")
+        out.append(f"| {name} | " + " | ".join([f"{r[c]['epe']:.4f}" for c in cols] + cells)
+                   + " |")
+    out.append("")
+    for (a, b), q in zip(pairs, ratios, strict=True):
+        g = float(np.exp(np.mean(np.log(q))))
+        label = f"{a} / {b}" if multi else "robust / quadratic"
+        out.append(("* " if multi else "") + f"Geometric mean of {label}: {g:.3f}; range "
+                   f"{min(q):.3f}–{max(q):.3f}; lower on {sum(x < 1 for x in q)} of "
+                   f"{len(q)} pairs.")
+    return "\n".join(out).rstrip() + "\n"
+
+
+#: the other dense methods that share the driver, with and without the robust data term
+PARTNER_DENSE_METHODS = {
+    "div-curl": dict(method="div-curl"),
+    "div-curl, robust_data=0.3": dict(method="div-curl", robust_data=0.3),
+    "second order": dict(method="second-order"),
+    "second order, robust_data=0.3": dict(method="second-order", robust_data=0.3),
+}
+MARK_PARTNERS_DENSE = "robustness-partners-dense"
+
+
+def partners_dense() -> dict:
+    """The partner pairs for div-curl and second order with and without the robust term."""
+    return partners_comparison(methods=PARTNER_DENSE_METHODS, peers=False)
+
+
+def partners_dense_markdown(rows: dict) -> str:
+    return partners_markdown(
+        rows, pairs=(("div-curl, robust_data=0.3", "div-curl"),
+                     ("second order, robust_data=0.3", "second order")),
+        what="each method with `robust_data=0.3` over its default, the quadratic data term")
 
 
 MARK_PARTNERS_REAL = "robustness-partners-real"
@@ -1349,6 +1385,7 @@ SECTIONS = {
     "partners": (partners_comparison, MARK_PARTNERS, partners_markdown),
     "partners-real": (partners_real, MARK_PARTNERS_REAL, partners_real_markdown),
     "partners-noise": (partners_noise, MARK_PARTNERS_NOISE, noise_markdown),
+    "partners-dense": (partners_dense, MARK_PARTNERS_DENSE, partners_dense_markdown),
     "auto": (run_auto, MARK_AUTO, auto_markdown),
     "noise": (noise_heldout, MARK_NOISE, noise_markdown),
     "warps": (warps_comparison, MARK_WARPS, warps_markdown),

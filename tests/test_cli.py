@@ -185,21 +185,23 @@ def test_cli_warps_auto_integer_and_bad_values(tmp_path):
             cli.main(["estimate", a, b, "-o", str(out), "--warps", bad])
 
 
-def test_cli_coarse_robust(tmp_path):
-    """``--coarse-robust 1.5`` / ``none`` reach H&S (recorded in the file's options); other
-    values are refused by the parser, other methods refuse the option."""
+@pytest.mark.parametrize("flag, key", [("--coarse-robust", "coarse_robust"),
+                                       ("--robust-data", "robust_data")])
+def test_cli_robust_options(tmp_path, flag, key):
+    """``--coarse-robust`` / ``--robust-data`` 1.5 or ``none`` reach H&S (recorded in the
+    file's options); other values are refused by the parser, other methods refuse them."""
     pair = tmp_path / "pair"
     assert cli.main(["synth", "--flow", "uniform", "--size", "64", "--out", str(pair)]) == 0
     a, b = str(pair / "frame1.tif"), str(pair / "frame2.tif")
     out = tmp_path / "r.npz"
     for arg, want in (("1.5", 1.5), ("none", None)):
-        assert cli.main(["estimate", a, b, "-o", str(out), "--coarse-robust", arg, "-q"]) == 0
-        assert io.load_flow(out).info["options"]["coarse_robust"] == want
+        assert cli.main(["estimate", a, b, "-o", str(out), flag, arg, "-q"]) == 0
+        assert io.load_flow(out).info["options"][key] == want
     for bad in ("0", "-1", "lots"):
         with pytest.raises(SystemExit):
-            cli.main(["estimate", a, b, "-o", str(out), "--coarse-robust", bad])
+            cli.main(["estimate", a, b, "-o", str(out), flag, bad])
     assert cli.main(["estimate", a, b, "-o", str(out), "--method", "second-order",
-                     "--coarse-robust", "1", "-q"]) != 0
+                     flag, "1", "-q"]) != 0
 
 
 def test_cli_boundary(tmp_path):

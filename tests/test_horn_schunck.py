@@ -653,16 +653,16 @@ def _drift_pair(size, seed, **kw):
 
 
 def test_robust_data_term_ignores_particles_without_a_partner():
-    """10 % of the particles replaced in frame 2 (seed 63001, 160²): the robust data term
-    (an option, ``robust_data=0.3``)
-    cuts the error (measured 0.342 → 0.160 px; the quadratic term makes a ≈ 5-px blob of
-    > 0.5 px error around each unpaired particle), and a pair where every particle is kept
-    changes by < 5 % (0.0453 → 0.0451)."""
+    """10 % of the particles replaced in frame 2 (seed 63001, 160²): the default's robust
+    data term (``robust_data=0.3``) cuts the error against the quadratic term
+    (``robust_data=None``; measured 0.342 → 0.160 px; the quadratic term makes a ≈ 5-px
+    blob of > 0.5 px error around each unpaired particle), and a pair where every particle
+    is kept changes by < 5 % (0.0453 → 0.0451)."""
     m = _interior((160, 160), 14)
     for frac, bound in ((10.0, 0.7), (0.0, 1.05)):
         p = _drift_pair(160, 63001, add_remove=frac)
-        f0 = ff.estimate(p.im1, p.im2)
-        f = ff.estimate(p.im1, p.im2, robust_data=0.3)
+        f0 = ff.estimate(p.im1, p.im2, robust_data=None)
+        f = ff.estimate(p.im1, p.im2)
         e0 = np.hypot(f0.u - p.u, f0.v - p.v)[m].mean()
         e = np.hypot(f.u - p.u, f.v - p.v)[m].mean()
         assert e < bound * e0, (frac, e, e0)
@@ -693,3 +693,14 @@ def test_outlier_weight_marks_particle_sized_misfits_only():
     assert w[wide].min() == 1.0
     far = (np.hypot(xx - 30, yy - 30) > 8) & ~ndimage.binary_dilation(wide, iterations=10)
     assert np.median(w[far]) > 0.95, np.median(w[far])
+    # a noisy pair: misfit everywhere (median m ≈ 0.1–0.2 px², as at 20 % image noise) is
+    # the pair's typical misfit, not outliers — ε² follows ROBUST_DATA_SCALE × the median
+    noisy = ctf.Linearisation(Ix=ix, Iy=iy, It=it + 0.6 * rng.normal(size=(n, n)),
+                              valid=lin.valid, u0=lin.u0, v0=lin.v0, level=0, cutoff=np.pi)
+    misfit, tr, _ = ctf._local_misfit(noisy, noisy.valid, ctf.ROBUST_DATA_WINDOW, np.float32)
+    m = misfit / (tr + 0.1 * tr.mean())
+    assert np.median(m) > ctf.ROBUST_DATA_EPS2 / 3, np.median(m)  # measured 0.16
+    wn = ctf.outlier_weight(noisy, ctf.ROBUST_DATA_EPS2)
+    fixed = 1 / (1 + m / ctf.ROBUST_DATA_EPS2) ** 2  # the weight without the scale
+    assert np.median(wn[far]) > 0.8 > 0.6 > np.median(fixed[far]), (np.median(wn[far]),
+                                                                     np.median(fixed[far]))

@@ -36,12 +36,12 @@ def _epe(f, p):
     return float(np.hypot(f.u - p.u, f.v - p.v)[sel].mean())
 
 
-def _run(p, lam):
+def _run(p, lam, **kw):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         # one Tikhonov step: GCV's λ against the best fixed λ of the same functional
         return ff.estimate(p.im1, p.im2, method="horn-schunck", smoothness=lam,
-                           tikhonov_steps=1)
+                           tikhonov_steps=1, **kw)
 
 
 @pytest.mark.parametrize("noise", [2.0, 20.0])
@@ -59,8 +59,14 @@ def test_auto_close_to_best_of_sweep(noise):
 
 
 def test_auto_smooths_noisy_pairs_more():
-    lam = [_run(_pair(n), "auto").info["smoothness"] for n in (0.0, 20.0)]
-    assert lam[1] > 1.5 * lam[0], lam
+    """GCV's λ grows with the noise: with the quadratic data term 0.0087 → 0.0169 (20 %
+    noise); the default's robust data term takes part of the noise off the data term
+    itself (0.0087 → 0.0108, with a lower error: 0.271 against 0.281 px)."""
+    quadratic = [_run(_pair(n), "auto", robust_data=None).info["smoothness"]
+                 for n in (0.0, 20.0)]
+    assert quadratic[1] > 1.5 * quadratic[0], quadratic
+    default = [_run(_pair(n), "auto").info["smoothness"] for n in (0.0, 20.0)]
+    assert default[1] > 1.1 * default[0], default
 
 
 def test_fixed_smoothness_reported_and_bad_values_refused():

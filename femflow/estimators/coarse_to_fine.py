@@ -122,12 +122,21 @@ BORDER_LEVELS = 1
 
 #: σ (px) over which the field is smoothed before its roughness is measured
 ROUGHNESS_WINDOW = 4.0
-#: ε² (px², finest level) of the robust data weight ``w = 1 / (1 + m/ε²)²`` (the value to pass
-#: as ``robust_data``; off by default: it cost out-of-plane pairs 2–6 %, docs/robustness.md;
+#: ε² (px², finest level) of the robust data weight ``w = 1 / (1 + m/ε²)²`` (the H&S default
+#: ``robust_data``; the driver's own default is None, the quadratic term;
 #: :func:`outlier_weight`): chosen by hand on vortex-drift pairs with 5 / 20 % of the
 #: particles replaced (seed 61003) and checked on turbulence, DNS, Cai SQG and Quénot pairs
 #: (docs/robustness.md, "Particles without a partner")
 ROBUST_DATA_EPS2 = 0.3
+#: ε² is at least this multiple of the median misfit ``m`` over the data support (0 = the
+#: fixed ε²): outliers are pixels far beyond the pair's typical misfit.  With the fixed ε² a
+#: pair with 20 % noise, whose median m is 0.17 px² (a quarter of its pixels above ε² = 0.3),
+#: lost 10–14 % against the quadratic term; with 10× the median it is neutral (vortex drift and
+#: vortex pair at 20 % noise: 1.00×), the replaced particles keep their gain (5–20 % replaced:
+#: 0.39–0.59×); 30 % out-of-plane motion 1.05 / 1.29× (fixed ε²: 1.05 / 1.06; the 1.29 is the
+#: local repair not triggering: without the repair 6×, 10× and 15× the median gave 0.263–0.273
+#: px) — chosen by hand on seeds 62200–62211 (docs/robustness.md, "Particles without a partner")
+ROBUST_DATA_SCALE = 10.0
 #: σ (px) of the local motion fit whose misfit ``m`` the robust data weight reads
 ROBUST_DATA_WINDOW = 1.5
 #: radius (px) of the largest disk a low-weight region (w < ½) may hold and
@@ -419,9 +428,9 @@ def coarse_to_fine(
         a partner: out-of-plane loss, a particle that entered the sheet) lose
         their pull.  The coarser levels keep the quadratic term (there it cost
         the Quénot pair without scale space 0.08 → 0.24 px).
-        ``None`` (the default) keeps the quadratic data term; Horn–Schunck takes
-        it as an option (``robust_data=`` :data:`ROBUST_DATA_EPS2` is the value
-        measured in docs/robustness.md).
+        ``None`` (the driver's default) keeps the quadratic data term;
+        Horn–Schunck turns it on with :data:`ROBUST_DATA_EPS2` (measured in
+        docs/robustness.md, "Particles without a partner").
     derivative_sigma : float
         σ (px) of the finest level's 5-tap derivative-of-Gaussian filters
         (:data:`DERIVATIVE_SIGMA`); the coarser levels use
@@ -698,12 +707,15 @@ def outlier_weight(lin: Linearisation, eps2: float) -> np.ndarray:
     and a converging field, ≈ 1 where a particle has no partner in the other frame.
     ``w = 1 / (1 + m/ε²)²`` (Geman–McClure) takes those pixels' pull off the field and
     leaves the rest at w ≈ 1; the regulariser fills them in from their neighbours.
-    A low-weight region larger than :data:`ROBUST_DATA_EXTENT` is not an outlier
-    and keeps w = 1.
+    ε² is at least :data:`ROBUST_DATA_SCALE` times the median ``m``: on a noisy pair
+    the typical misfit is not an outlier.  A low-weight region larger than
+    :data:`ROBUST_DATA_EXTENT` is not an outlier and keeps w = 1.
     """
     sel = lin.valid if lin.valid.any() else np.ones(lin.shape, bool)
     misfit, tr, _ = _local_misfit(lin, sel, ROBUST_DATA_WINDOW, np.float32)
     m = misfit / (tr + np.float32(0.1 * float(np.mean(tr[sel])) + 1e-30))
+    if ROBUST_DATA_SCALE:
+        eps2 = max(eps2, ROBUST_DATA_SCALE * float(np.median(m[sel])))
     w = (1.0 / (1.0 + m / np.float32(eps2)) ** 2).astype(np.float64)
     low = w < 0.5
     if low.any():  # an extended region: a motion the field has not reached, not an outlier

@@ -832,6 +832,7 @@ def estimate_div_curl(
     maxiter: int = 500,
     preconditioner: str = "auto",
     noise_weight: bool = True,
+    robust_data: float | None = None,
     derivative_sigma: float = DERIVATIVE_SIGMA,
     boundary: str = "natural",
     initial: dict | None = None,
@@ -868,6 +869,10 @@ def estimate_div_curl(
         as for Horn–Schunck); clean pairs are unchanged (w = 1).  At 5 / 10 %
         noise it lowered the error by 24 / 40 % (second order) and 24 / 45 %
         (div-curl) on vortex-drift pairs (docs/turbulence.md).
+    robust_data : float or None
+        ε² (px²) of the finest level's robust data term, as for Horn–Schunck
+        (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`); ``None``
+        (default) keeps the quadratic data term.
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
@@ -896,6 +901,7 @@ def estimate_div_curl(
     check_positive(beta, "beta")
     check_positive(stabilisation, "stabilisation", allow_zero=True)
     _common_checks(levels, max_displacement, rtol)
+    robust_data = check_positive(robust_data, "robust_data", allow_none=True)
     if preconditioner not in ("auto", "grid", "amg"):
         raise ValueError(f"preconditioner must be 'auto', 'grid' or 'amg', got "
                          f"{preconditioner!r}")
@@ -904,7 +910,7 @@ def estimate_div_curl(
                            maxiter=int(maxiter), preconditioner=preconditioner)
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
                   backwarp=backwarp, noise_weight=bool(noise_weight),
-                  derivative_sigma=derivative_sigma)
+                  robust_data=robust_data, derivative_sigma=derivative_sigma)
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
                               progress=progress)
@@ -913,7 +919,8 @@ def estimate_div_curl(
                    levels=res.info["levels"], scale_space=scale_space,
                    max_displacement=max_displacement, warps=warps, backwarp=backwarp,
                    rtol=rtol, maxiter=maxiter, preconditioner=preconditioner,
-                   noise_weight=bool(noise_weight), derivative_sigma=derivative_sigma,
+                   noise_weight=bool(noise_weight), robust_data=robust_data,
+                   derivative_sigma=derivative_sigma,
                    boundary=boundary)
     flow = res.to_flow("div-curl", options, mask=mask,
                        fields={"vorticity": curl, "divergence": div})
@@ -941,6 +948,7 @@ def estimate_second_order(
     coarse_rtol: float | None = DEFAULT_COARSE_RTOL_2ND,
     maxiter: int = 500,
     noise_weight: bool = True,
+    robust_data: float | None = None,
     derivative_sigma: float = DERIVATIVE_SIGMA,
     boundary: str = "natural",
     initial: dict | None = None,
@@ -988,7 +996,7 @@ def estimate_second_order(
         1 → 2 (docs/speed.md, "Second order to 2× H&S").
     preconditioner : {"grid", "amg"}
         Preconditioner of the coupled scheme (:class:`SecondOrderSolver`).
-    noise_weight, boundary
+    noise_weight, robust_data, boundary
         As for :func:`estimate_div_curl`.
 
     Returns
@@ -1009,6 +1017,7 @@ def estimate_second_order(
     if preconditioner not in ("grid", "amg"):
         raise ValueError(f"preconditioner must be 'grid' or 'amg', got {preconditioner!r}")
     _common_checks(levels, max_displacement, rtol)
+    robust_data = check_positive(robust_data, "robust_data", allow_none=True)
     if coarse_rtol is not None:
         check_positive(coarse_rtol, "coarse_rtol")
     solver = SecondOrderSolver(coupling=float(coupling), smoothness=float(smoothness),
@@ -1019,7 +1028,7 @@ def estimate_second_order(
                                maxiter=int(maxiter))
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
                   backwarp=backwarp, noise_weight=bool(noise_weight),
-                  derivative_sigma=derivative_sigma)
+                  robust_data=robust_data, derivative_sigma=derivative_sigma)
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
                               progress=progress)
@@ -1033,7 +1042,8 @@ def estimate_second_order(
                    stabilisation=stabilisation, levels=res.info["levels"],
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, rtol=rtol, coarse_rtol=coarse_rtol, maxiter=maxiter,
-                   noise_weight=bool(noise_weight), derivative_sigma=derivative_sigma,
+                   noise_weight=bool(noise_weight), robust_data=robust_data,
+                   derivative_sigma=derivative_sigma,
                    boundary=boundary)
     return res.to_flow("second-order", options, mask=mask,
                        fields={"vorticity": om, "divergence": xi})

@@ -55,6 +55,7 @@ from . import smoothness as _auto
 from .coarse_to_fine import (
     DEFAULT_NORMALISE,
     DERIVATIVE_SIGMA,
+    ROBUST_DATA_EPS2,
     Linearisation,
     coarse_to_fine,
     prolong_state,
@@ -542,7 +543,7 @@ def estimate(
     integration: float | None = None,
     boundary: str = "auto",
     noise_weight: bool = True,
-    robust_data: float | None = None,
+    robust_data: float | None = ROBUST_DATA_EPS2,
     derivative_sigma: float = DERIVATIVE_SIGMA,
     coarse_robust: float | None = DEFAULT_COARSE_ROBUST,
     coarse_smoothness: float | str | None = "auto",
@@ -632,12 +633,12 @@ def estimate(
         misfit no constant displacement explains
         (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`): particles
         without a partner in the other frame (out-of-plane loss, particles
-        entering the sheet) no longer drag the field.  Default ``None`` (the
-        quadratic data term, the thesis); 0.3
-        (:data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`) halves the
+        entering the sheet) no longer drag the field.  Default 0.3
+        (:data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`): it halves the
         error where particles are replaced between the frames and lowers it a
-        little on noisy pairs, but costs out-of-plane motion 2–6 %, so it is an
-        option.  Measured in docs/robustness.md ("Particles without a partner").
+        little on noisy pairs, at a cost of 1–6 % on out-of-plane motion in a
+        Gaussian sheet; ``None`` is the quadratic data term (the thesis).
+        Measured in docs/robustness.md ("Particles without a partner").
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
