@@ -140,8 +140,8 @@ def _method_options(args) -> dict:
             raise ValueError("--coarse-robust applies only to --method horn-schunck")
         opts["coarse_robust"] = None if args.coarse_robust == "none" else args.coarse_robust
     if args.robust_data is not None:
-        if args.method != "horn-schunck":
-            raise ValueError("--robust-data applies only to --method horn-schunck")
+        if args.method not in WALL_METHODS:  # the dense methods on the shared driver
+            raise ValueError(f"--robust-data applies only to --method {', '.join(WALL_METHODS)}")
         opts["robust_data"] = None if args.robust_data == "none" else args.robust_data
     if args.tikhonov_steps is not None:
         if args.method not in ("horn-schunck", "stokes"):
@@ -428,9 +428,10 @@ def _add_method_options(e) -> None:
                         "the field's RMS gradient (default 2.0), or 'none' (quadratic "
                         "everywhere, the thesis)")
     e.add_argument("--robust-data", type=_robust_data, dest="robust_data",
-                   help="horn-schunck: ε² (px²) of the finest level's robust data term, which "
-                        "discounts particles without a partner (default 0.3), or 'none' (the "
-                        "quadratic data term, the thesis)")
+                   help="ε² (px²) of the finest level's robust data term, which discounts "
+                        "particles without a partner (horn-schunck: default 0.3; div-curl, "
+                        "second-order, stokes: default none), or 'none' (the quadratic data "
+                        "term, the thesis)")
     e.add_argument("--tikhonov-steps", type=_tikhonov_steps, dest="tikhonov_steps",
                    help="horn-schunck: 'auto' (the default: a second step of iterated Tikhonov "
                         "on the finest level, kept where it moved the field coherently against "

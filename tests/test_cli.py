@@ -185,11 +185,13 @@ def test_cli_warps_auto_integer_and_bad_values(tmp_path):
             cli.main(["estimate", a, b, "-o", str(out), "--warps", bad])
 
 
-@pytest.mark.parametrize("flag, key", [("--coarse-robust", "coarse_robust"),
-                                       ("--robust-data", "robust_data")])
-def test_cli_robust_options(tmp_path, flag, key):
+@pytest.mark.parametrize("flag, key, other", [
+    ("--coarse-robust", "coarse_robust", "second-order"),
+    ("--robust-data", "robust_data", "cross-correlation")])
+def test_cli_robust_options(tmp_path, flag, key, other):
     """``--coarse-robust`` / ``--robust-data`` 1.5 or ``none`` reach H&S (recorded in the
-    file's options); other values are refused by the parser, other methods refuse them."""
+    file's options); other values are refused by the parser, methods without the term
+    refuse them."""
     pair = tmp_path / "pair"
     assert cli.main(["synth", "--flow", "uniform", "--size", "64", "--out", str(pair)]) == 0
     a, b = str(pair / "frame1.tif"), str(pair / "frame2.tif")
@@ -200,7 +202,7 @@ def test_cli_robust_options(tmp_path, flag, key):
     for bad in ("0", "-1", "lots"):
         with pytest.raises(SystemExit):
             cli.main(["estimate", a, b, "-o", str(out), flag, bad])
-    assert cli.main(["estimate", a, b, "-o", str(out), "--method", "second-order",
+    assert cli.main(["estimate", a, b, "-o", str(out), "--method", other,
                      flag, "1", "-q"]) != 0
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -312,6 +314,31 @@ def test_bad_options_name_the_fix():
         ff.estimate(a, b, method="stokes", tikhonov_steps=0)
     with pytest.raises(ValueError, match="exact minimiser"):
         ff.estimate(a, b, method="stokes", optimizer="lbfgs", tikhonov_steps=2)
+    with pytest.raises(ValueError, match="robust_data"):
+        ff.estimate(a, b, method="stokes", robust_data=-0.3)
+
+
+def test_robust_data_option_ignores_particles_without_a_partner():
+    """The driver's robust data term as a Stokes option: 10 % of the particles replaced
+    (96², seed 63003; measured 0.411 → 0.275 px)."""
+    from femflow.imaging import synthetic
+
+    def disp(x, y):  # a vortex (peak 3 px) on a 1.5-px drift
+        r2 = (np.asarray(x) - 48.0) ** 2 + (np.asarray(y) - 48.0) ** 2
+        g = 3.0 * np.exp(-r2 / (2 * 16.0 ** 2)) / 16.0 * np.e ** 0.5
+        return 1.5 - g * (np.asarray(y) - 48.0), g * (np.asarray(x) - 48.0)
+
+    p = synthetic.make_pair((96, 96), disp, ppp=0.05, diameter=3.0, diameter_std=0.5,
+                            noise=2.0, add_remove=10.0, seed=63003)
+    sel = (slice(10, -10), slice(10, -10))
+    err = {}
+    for rd in (None, 0.3):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            f = ff.estimate(p.im1, p.im2, method="stokes", robust_data=rd)
+        err[rd] = float(np.hypot(f.u - p.u, f.v - p.v)[sel].mean())
+        assert f.info["options"]["robust_data"] == rd
+    assert err[0.3] < 0.75 * err[None], err
 
 
 def test_iterated_tikhonov_step_fits_the_residual():

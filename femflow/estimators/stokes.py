@@ -1350,6 +1350,7 @@ def estimate(
     interpolation_order: int = 3,
     initial: dict | None = None,
     noise_weight: bool = True,
+    robust_data: float | None = None,
     derivative_sigma: float = STOKES_DERIVATIVE_SIGMA,
     tikhonov_steps: int | None = None,
     boundary: str = "natural",
@@ -1426,6 +1427,10 @@ def estimate(
         Horn–Schunck does by default; clean pairs are unchanged (weight 1).  That
         linearisation is the Stokes step.  Poiseuille 129² (tuning seed 305) at
         10 / 25 / 50 % noise: RMS 0.184 / 0.354 / 0.799 → 0.132 / 0.223 / 0.547 px.
+    robust_data : float or None
+        ε² (px²) of the finest level's robust data term, as for Horn–Schunck
+        (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`: particles without
+        a partner lose their pull); ``None`` (default) keeps the quadratic data term.
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.6, :data:`STOKES_DERIVATIVE_SIGMA`; the coarser levels keep
@@ -1483,6 +1488,7 @@ def estimate(
     beta = check_positive(divergence_penalty, "divergence_penalty", allow_none=True)
     check_positive(tol, "tol")
     check_positive(rtol, "rtol")
+    robust_data = check_positive(robust_data, "robust_data", allow_none=True)
     if not isinstance(optimizer, str) or optimizer.lower() not in _OPTIMIZERS:
         raise ValueError(f"optimizer must be one of {_OPTIMIZERS}, got {optimizer!r}")
     optimizer = optimizer.lower()
@@ -1514,7 +1520,7 @@ def estimate(
                                  rtol=float(rtol), tikhonov_steps=int(tikhonov_steps))
     run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
                   backwarp=backwarp, order=interpolation_order, noise_weight=bool(noise_weight),
-                  derivative_sigma=derivative_sigma)
+                  robust_data=robust_data, derivative_sigma=derivative_sigma)
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
                               progress=progress)
@@ -1558,7 +1564,8 @@ def estimate(
                    no_penalty_mask=None if omega0 is None else "given",
                    divergence_penalty=beta, optimizer=optimizer, stokes_levels=stokes_levels,
                    max_iterations=max_iterations, tol=tol, rtol=rtol, levels=info["levels"],
-                   noise_weight=bool(noise_weight), derivative_sigma=derivative_sigma,
+                   noise_weight=bool(noise_weight), robust_data=robust_data,
+                   derivative_sigma=derivative_sigma,
                    tikhonov_steps=int(tikhonov_steps), boundary=boundary,
                    scale_space=scale_space, max_displacement=max_displacement, warps=warps,
                    backwarp=backwarp, interpolation_order=interpolation_order)
