@@ -107,6 +107,9 @@ def _progress_bar(quiet: bool):
 
 #: the dense methods with a wall condition at the bodies of --mask (``boundary=``)
 WALL_METHODS = ("horn-schunck", "second-order", "div-curl", "stokes")
+#: options of ``estimate`` that only the dense methods take
+DENSE_FLAGS = ("smoothness", "brightness", "levels", "scale_space", "max_displacement", "warps",
+               "coarse_robust", "robust_data", "tikhonov_steps")
 
 
 def _method_options(args) -> dict:
@@ -114,6 +117,11 @@ def _method_options(args) -> dict:
     if args.method == "cross-correlation":
         if args.boundary is not None:
             raise ValueError(f"--boundary applies only to --method {', '.join(WALL_METHODS)}")
+        given = [name for name in DENSE_FLAGS if getattr(args, name, None) is not None]
+        if given:  # refused, not ignored
+            flags = ", ".join("--" + name.replace("_", "-") for name in given)
+            raise ValueError(f"{flags} appl{'ies' if len(given) == 1 else 'y'} only to the "
+                             "dense methods, not to --method cross-correlation")
         if args.window:
             opts["window_sizes"] = args.window
         if args.overlap:
