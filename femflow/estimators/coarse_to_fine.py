@@ -130,13 +130,14 @@ ROUGHNESS_WINDOW = 4.0
 ROBUST_DATA_EPS2 = 0.3
 #: ε² is at least this multiple of the median misfit ``m`` over the data support (0 = the
 #: fixed ε²): outliers are pixels far beyond the pair's typical misfit.  With the fixed ε² a
-#: pair with 20 % noise, whose median m is 0.17 px² (a quarter of its pixels above ε² = 0.3),
-#: lost 10–14 % against the quadratic term; with 10× the median it is neutral (vortex drift and
-#: vortex pair at 20 % noise: 1.00×), the replaced particles keep their gain (5–20 % replaced:
-#: 0.39–0.59×); 30 % out-of-plane motion 1.05 / 1.29× (fixed ε²: 1.05 / 1.06; the 1.29 is the
-#: local repair not triggering: without the repair 6×, 10× and 15× the median gave 0.263–0.273
-#: px) — chosen by hand on seeds 62200–62211 (docs/robustness.md, "Particles without a partner")
-ROBUST_DATA_SCALE = 10.0
+#: pair with 20 % noise (median m 0.17 px², a quarter of its pixels above ε² = 0.3) lost
+#: 10–14 % against the quadratic term, and 1.5-px particles at 10 % noise 27 %.  Chosen by
+#: hand (seeds 62200–62211, 62400; the PIV Challenge pairs against correlation), ×0 / 10 / 20
+#: / 40: 20 % noise 1.14 / 1.00 / 0.99 / 0.99 of the quadratic term's error, 1.5-px particles
+#: 1.27 / 1.08 / 1.04 / 1.02, 20 % replaced 0.44 / 0.43 / 0.54 / 0.71, 10 % replaced 0.42 /
+#: 0.42 / 0.42 / 0.49; PIV Challenge 2003 A median difference to correlation 0.374 / 0.401 /
+#: 0.382 / 0.372 (quadratic 0.364); docs/robustness.md, "Particles without a partner"
+ROBUST_DATA_SCALE = 20.0
 #: σ (px) of the local motion fit whose misfit ``m`` the robust data weight reads
 ROBUST_DATA_WINDOW = 1.5
 #: radius (px) of the largest disk a low-weight region (w < ½) may hold and
