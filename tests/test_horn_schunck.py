@@ -694,7 +694,7 @@ def test_outlier_weight_marks_particle_sized_misfits_only():
     far = (np.hypot(xx - 30, yy - 30) > 8) & ~ndimage.binary_dilation(wide, iterations=10)
     assert np.median(w[far]) > 0.95, np.median(w[far])
     # a noisy pair: misfit everywhere (median m ≈ 0.1–0.2 px², as at 20 % image noise) is
-    # the pair's typical misfit, not outliers — ε² follows ROBUST_DATA_SCALE × the median
+    # the pair's typical misfit, not outliers — ε² follows ROBUST_DATA_SCALE × its 10th percentile
     noisy = ctf.Linearisation(Ix=ix, Iy=iy, It=it + 0.6 * rng.normal(size=(n, n)),
                               valid=lin.valid, u0=lin.u0, v0=lin.v0, level=0, cutoff=np.pi)
     misfit, tr, _ = ctf._local_misfit(noisy, noisy.valid, ctf.ROBUST_DATA_WINDOW, np.float32)

@@ -128,16 +128,20 @@ ROUGHNESS_WINDOW = 4.0
 #: particles replaced (seed 61003) and checked on turbulence, DNS, Cai SQG and Quénot pairs
 #: (docs/robustness.md, "Particles without a partner")
 ROBUST_DATA_EPS2 = 0.3
-#: ε² is at least this multiple of the median misfit ``m`` over the data support (0 = the
-#: fixed ε²): outliers are pixels far beyond the pair's typical misfit.  With the fixed ε² a
-#: pair with 20 % noise (median m 0.17 px², a quarter of its pixels above ε² = 0.3) lost
-#: 10–14 % against the quadratic term, and 1.5-px particles at 10 % noise 27 %.  Chosen by
-#: hand (seeds 62200–62211, 62400; the PIV Challenge pairs against correlation), ×0 / 10 / 20
-#: / 40: 20 % noise 1.14 / 1.00 / 0.99 / 0.99 of the quadratic term's error, 1.5-px particles
-#: 1.27 / 1.08 / 1.04 / 1.02, 20 % replaced 0.44 / 0.43 / 0.54 / 0.71, 10 % replaced 0.42 /
-#: 0.42 / 0.42 / 0.49; PIV Challenge 2003 A median difference to correlation 0.374 / 0.401 /
-#: 0.382 / 0.372 (quadratic 0.364); docs/robustness.md, "Particles without a partner"
-ROBUST_DATA_SCALE = 20.0
+#: ε² is at least this multiple of a low percentile of the misfit ``m`` over the data support
+#: (:data:`ROBUST_DATA_QUANTILE`; 0 = the fixed ε²): outliers are pixels far beyond the pair's
+#: typical misfit.  With the fixed ε² a pair with 20 % noise (median m 0.16 px², a quarter of
+#: its pixels above ε² = 0.3) lost 10–14 % against the quadratic term, and 1.5-px particles at
+#: 10 % noise 27 %.  The low percentile is the noise's: particles without a partner raise the
+#: median (20 % replaced: 0.09 px², 10th percentile 0.009) but not the 10th percentile (20 %
+#: noise: 0.06).  Chosen by hand (seeds 62200–62211, 62400), against the quadratic term's
+#: error: 20 % noise 1.14× fixed, 0.99× at 20 × the median, 0.99× at 50 × the 10th percentile;
+#: 1.5-px particles 1.27 / 1.04 / 1.07×; 20 % replaced 0.44 / 0.54 / 0.42×; 10 % replaced
+#: 0.42 / 0.42 / 0.41×; the PIV Challenge 2003 A pair's median difference to correlation
+#: 0.374 / 0.382 / 0.388 px (quadratic 0.364; docs/robustness.md, "Particles without a partner")
+ROBUST_DATA_SCALE = 50.0
+#: the percentile of ``m`` that ROBUST_DATA_SCALE multiplies
+ROBUST_DATA_QUANTILE = 10.0
 #: σ (px) of the local motion fit whose misfit ``m`` the robust data weight reads
 ROBUST_DATA_WINDOW = 1.5
 #: radius (px) of the largest disk a low-weight region (w < ½) may hold and
@@ -708,15 +712,16 @@ def outlier_weight(lin: Linearisation, eps2: float) -> np.ndarray:
     and a converging field, ≈ 1 where a particle has no partner in the other frame.
     ``w = 1 / (1 + m/ε²)²`` (Geman–McClure) takes those pixels' pull off the field and
     leaves the rest at w ≈ 1; the regulariser fills them in from their neighbours.
-    ε² is at least :data:`ROBUST_DATA_SCALE` times the median ``m``: on a noisy pair
-    the typical misfit is not an outlier.  A low-weight region larger than
-    :data:`ROBUST_DATA_EXTENT` is not an outlier and keeps w = 1.
+    ε² is at least :data:`ROBUST_DATA_SCALE` times the :data:`ROBUST_DATA_QUANTILE`-th
+    percentile of ``m``: on a noisy pair the typical misfit is not an outlier.  A
+    low-weight region larger than :data:`ROBUST_DATA_EXTENT` is not an outlier and keeps
+    w = 1.
     """
     sel = lin.valid if lin.valid.any() else np.ones(lin.shape, bool)
     misfit, tr, _ = _local_misfit(lin, sel, ROBUST_DATA_WINDOW, np.float32)
     m = misfit / (tr + np.float32(0.1 * float(np.mean(tr[sel])) + 1e-30))
     if ROBUST_DATA_SCALE:
-        eps2 = max(eps2, ROBUST_DATA_SCALE * float(np.median(m[sel])))
+        eps2 = max(eps2, ROBUST_DATA_SCALE * float(np.percentile(m[sel], ROBUST_DATA_QUANTILE)))
     w = (1.0 / (1.0 + m / np.float32(eps2)) ** 2).astype(np.float64)
     low = w < 0.5
     if low.any():  # an extended region: a motion the field has not reached, not an outlier
