@@ -655,7 +655,7 @@ def _drift_pair(size, seed, **kw):
 def test_robust_data_term_ignores_particles_without_a_partner():
     """10 % of the particles replaced in frame 2 (seed 63001, 160²): the default's robust
     data term (``robust_data=0.3``) cuts the error against the quadratic term
-    (``robust_data=None``; measured 0.342 → 0.146 px; the quadratic term makes a ≈ 5-px
+    (``robust_data=None``; measured 0.342 → 0.145 px; the quadratic term makes a ≈ 5-px
     blob of > 0.5 px error around each unpaired particle), and a pair where every particle
     is kept changes by < 5 % (0.0453 → 0.0452)."""
     m = _interior((160, 160), 14)

@@ -61,7 +61,7 @@ def test_auto_close_to_best_of_sweep(noise):
 def test_auto_smooths_noisy_pairs_more():
     """GCV's λ grows with the noise: with the quadratic data term 0.0087 → 0.0169 (20 %
     noise); the default's robust data term takes part of the noise off the data term
-    itself (0.0087 → 0.0138, with a lower error: 0.269 against 0.281 px)."""
+    itself (0.0087 → 0.0128, with a lower error: 0.268 against 0.281 px)."""
     quadratic = [_run(_pair(n), "auto", robust_data=None).info["smoothness"]
                  for n in (0.0, 20.0)]
     assert quadratic[1] > 1.5 * quadratic[0], quadratic

@@ -67,11 +67,11 @@ def test_noise_heldout_small():
     def pair(k):
         return rows[k]["femflow default"]["epe"], rows[k]["default, noise_weight=False"]["epe"]
 
-    # measured 0.158 vs 0.200 px (0.79×; with the quadratic data term 0.163 vs 0.207, 0.79×;
-    # with the robust term's ε² fixed, not following the median misfit, 0.81×)
+    # measured 0.158 vs 0.196 px (0.81×; with the quadratic data term 0.163 vs 0.207, 0.79×:
+    # the robust data term takes a little of the noise off the data term itself)
     on, off = pair("shear layer, 10 % noise")
     assert on < 0.85 * off, (on, off)
-    on, off = pair("vortex pair, 10 % noise")  # measured 0.264 vs 0.303 px (faster at 128²)
+    on, off = pair("vortex pair, 10 % noise")  # measured 0.260 vs 0.311 px (faster at 128²)
     assert on <= 1.02 * off, (on, off)
     assert "Held-out noisy pairs" in robustness.noise_markdown(rows)
 
@@ -182,7 +182,7 @@ def test_partners_comparison_small():
     assert row["femflow default"]["epe"] < 0.8 * row["default, robust_data=None"]["epe"], row
     text = robustness.partners_markdown(rows)
     assert "| replaced |" in text and "lower on 1 of 1 pairs" in text
-    # the other dense methods on the driver: measured 0.278 → 0.171 (div-curl), 0.420 → 0.257
+    # the other dense methods on the driver: measured 0.278 → 0.181 (div-curl), 0.420 → 0.242
     rows = robustness.partners_comparison(
         {"replaced": (p.im1, p.im2, p.u, p.v, robustness.interior(p.u.shape, 12))},
         peers=False, methods=robustness.PARTNER_DENSE_METHODS)
