@@ -199,6 +199,9 @@ def test_bad_options():
         ff.estimate(im, im, method="second-order", preconditioner="ilu")
     with pytest.raises(ValueError, match="coarse_rtol"):
         ff.estimate(im, im, method="second-order", coarse_rtol=-1.0)
+    for method in ("div-curl", "second-order"):  # checked once, in the shared driver
+        with pytest.raises(ValueError, match="robust_data"):
+            ff.estimate(im, im, method=method, robust_data=-0.3)
 
 
 def test_interleave_roundtrip():

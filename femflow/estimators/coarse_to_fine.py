@@ -43,7 +43,7 @@ from functools import partial
 import numpy as np
 from scipy import ndimage
 
-from .._validate import as_mask
+from .._validate import as_mask, check_positive
 from ..fem import solvers
 from ..flow import Flow
 from ..imaging import filters, pyramid
@@ -483,6 +483,7 @@ def coarse_to_fine(
             and 0.3 <= derivative_sigma <= 2.0):
         raise ValueError("derivative_sigma must be a number of px in [0.3, 2] (5-tap filters; "
                          f"default {DERIVATIVE_SIGMA}, thesis 1.0), got {derivative_sigma!r}")
+    robust_data = check_positive(robust_data, "robust_data", allow_none=True)
     cutoffs = filters.scale_space_cutoffs(scale_space) if scale_space else np.array([math.pi])
 
     t0 = time.perf_counter()

@@ -901,7 +901,6 @@ def estimate_div_curl(
     check_positive(beta, "beta")
     check_positive(stabilisation, "stabilisation", allow_zero=True)
     _common_checks(levels, max_displacement, rtol)
-    robust_data = check_positive(robust_data, "robust_data", allow_none=True)
     if preconditioner not in ("auto", "grid", "amg"):
         raise ValueError(f"preconditioner must be 'auto', 'grid' or 'amg', got "
                          f"{preconditioner!r}")
@@ -1017,7 +1016,6 @@ def estimate_second_order(
     if preconditioner not in ("grid", "amg"):
         raise ValueError(f"preconditioner must be 'grid' or 'amg', got {preconditioner!r}")
     _common_checks(levels, max_displacement, rtol)
-    robust_data = check_positive(robust_data, "robust_data", allow_none=True)
     if coarse_rtol is not None:
         check_positive(coarse_rtol, "coarse_rtol")
     solver = SecondOrderSolver(coupling=float(coupling), smoothness=float(smoothness),

@@ -628,17 +628,19 @@ def estimate(
         ``False`` keeps λ as given (the thesis).  Off with
         ``smoothness="auto"`` (GCV already weighs noise against structure).
     robust_data : float or None
-        Robust data term: every linearisation of the finest level weighs its data term per pixel
-        by ``1 / (1 + m/ε²)²`` with ε² = ``robust_data`` (px²), ``m`` the local
-        misfit no constant displacement explains
+        Robust data term: every linearisation of the finest level weighs its data term
+        per pixel by ``1 / (1 + m/ε²)²``, ``m`` the local misfit no constant
+        displacement explains, ε² = ``robust_data`` (px²) or 50× the pair's 10th
+        percentile of ``m`` when that is larger
         (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`): particles
         without a partner in the other frame (out-of-plane loss, particles
-        entering the sheet) no longer drag the field.  Default 0.3
-        (:data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`): it halves the
-        error where particles are replaced between the frames and lowers it a
-        little on noisy pairs, at a cost of 1–6 % on out-of-plane motion in a
-        Gaussian sheet; ``None`` is the quadratic data term (the thesis).
-        Measured in docs/robustness.md ("Particles without a partner").
+        entering the sheet, static dirt) no longer drag the field.  Default 0.3
+        (:data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`): it more than
+        halves the error where 10 % of the particles are replaced between the
+        frames and lowers it a little on noisy pairs; on strong out-of-plane motion
+        it cost 1–33 % (the local repair no longer triggers there); ``None`` is the
+        quadratic data term (the thesis).  Measured in docs/robustness.md
+        ("Particles without a partner").
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
@@ -722,7 +724,6 @@ def estimate(
         check_positive(smoothness, "smoothness")
     check_positive(brightness, "brightness", allow_none=True)
     check_positive(rtol, "rtol")
-    robust_data = check_positive(robust_data, "robust_data", allow_none=True)
     if max_displacement is not None:
         check_positive(max_displacement, "max_displacement")
     coarse_robust = check_positive(coarse_robust, "coarse_robust", allow_none=True)

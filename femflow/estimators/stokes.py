@@ -1488,7 +1488,6 @@ def estimate(
     beta = check_positive(divergence_penalty, "divergence_penalty", allow_none=True)
     check_positive(tol, "tol")
     check_positive(rtol, "rtol")
-    robust_data = check_positive(robust_data, "robust_data", allow_none=True)
     if not isinstance(optimizer, str) or optimizer.lower() not in _OPTIMIZERS:
         raise ValueError(f"optimizer must be one of {_OPTIMIZERS}, got {optimizer!r}")
     optimizer = optimizer.lower()
