@@ -704,3 +704,62 @@ def test_outlier_weight_marks_particle_sized_misfits_only():
     fixed = 1 / (1 + m / ctf.ROBUST_DATA_EPS2) ** 2  # the weight without the scale
     assert np.median(wn[far]) > 0.8 > 0.6 > np.median(fixed[far]), (np.median(wn[far]),
                                                                      np.median(fixed[far]))
+
+
+def _particle_linearisation(n: int, seed: int, *, gone: float, offset: float,
+                            noise: float = 0.0):
+    """A linearisation of two particle frames (3-px Gaussian particles): frame 2 has the
+    particles ``offset`` px further along x (a field still that far off) and lacks a fraction
+    ``gone`` of them (particles without a partner); ``noise`` is the standard deviation of a
+    noise added to ``It`` (the particles' peak is 1).
+    Returns ``(lin, centres kept, centres gone)``."""
+    from femflow.estimators import coarse_to_fine as ctf
+
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:n, 0:n].astype(float)
+    pts = rng.uniform(4, n - 4, size=(int(0.02 * n * n), 2))
+    lost = rng.random(len(pts)) < gone
+
+    def frame(shift, keep):
+        im, gx, gy = (np.zeros((n, n)) for _ in range(3))
+        for x, y in pts[keep]:
+            dx, dy = xx - x - shift, yy - y
+            g = np.exp(-(dx * dx + dy * dy) / 2.0)
+            im += g
+            gx -= dx * g
+            gy -= dy * g
+        return im, gx, gy
+
+    a, ax, ay = frame(-offset / 2, np.ones(len(pts), bool))
+    b, bx, by = frame(offset / 2, ~lost)
+    it = b - a + noise * rng.normal(size=(n, n))
+    lin = ctf.Linearisation(Ix=0.5 * (ax + bx), Iy=0.5 * (ay + by), It=it,
+                            valid=np.ones((n, n), bool), u0=np.zeros((n, n)),
+                            v0=np.zeros((n, n)), level=0, cutoff=np.pi)
+    idx = np.clip(np.round(pts).astype(int), 0, n - 1)
+    return lin, idx[~lost], idx[lost]
+
+
+def test_outlier_weight_light_change_flags_what_the_misfit_misses(monkeypatch):
+    """A particle without a partner removes light; a field 0.3 px off only moves it.  With the
+    light test (ROBUST_LIGHT_SCALE) the unpaired particles (disks of 2 px around their centres)
+    keep less than 0.6 of the weight the misfit alone leaves them (measured 0.030 against
+    0.067), while the paired ones keep theirs (0.88 / 0.91)."""
+    from femflow.estimators import coarse_to_fine as ctf
+
+    n = 128
+    lin, kept, gone = _particle_linearisation(n, 7, gone=0.1, offset=0.3, noise=0.01)
+
+    def disks(c):
+        hit = np.zeros((n, n), bool)
+        hit[c[:, 1], c[:, 0]] = True
+        return ndimage.binary_dilation(hit, iterations=2)
+
+    lost, paired = disks(gone), disks(kept) & ~disks(gone)
+    w = ctf.outlier_weight(lin, ctf.ROBUST_DATA_EPS2)
+    monkeypatch.setattr(ctf, "ROBUST_LIGHT_SCALE", 0.0)
+    w0 = ctf.outlier_weight(lin, ctf.ROBUST_DATA_EPS2)
+    assert w[lost].mean() < 0.6 * w0[lost].mean(), (w[lost].mean(), w0[lost].mean())
+    assert w[paired].mean() > 0.85 and w0[paired].mean() > 0.85, (w[paired].mean(),
+                                                                   w0[paired].mean())
+    assert np.all(w <= w0 + 1e-12)  # the light test only adds outliers

@@ -144,6 +144,25 @@ ROBUST_DATA_SCALE = 50.0
 ROBUST_DATA_QUANTILE = 10.0
 #: σ (px) of the local motion fit whose misfit ``m`` the robust data weight reads
 ROBUST_DATA_WINDOW = 1.5
+#: the lower misfit threshold (ε², px²) of :func:`outlier_weight` that applies where the
+#: warped frames also differ in light (``l``, :data:`ROBUST_LIGHT_EPS2`): a particle without
+#: a partner that the misfit alone flagged only in part (on a vortex drift with 10 % of the
+#: particles replaced its pixels kept a mean weight of 0.4, the rest 0.8).  Chosen by hand with
+#: the light thresholds below on seeds 62001–62031 (docs/robustness.md, "Particles without a
+#: partner": 5–10 % replaced 0.14–0.16 → 0.08–0.10 px, turbulence, noise and the Quénot pairs
+#: within 0–4 %)
+ROBUST_MISFIT_EPS2 = 0.05
+#: σ (px) of the window over which :func:`_light_change` averages ``It``
+ROBUST_LIGHT_WINDOW = 1.0
+#: ε² floor (px²) of the light change ``l``: below 0.1 the FLUID DNS and own turbulence
+#: pairs lost (0.03: +0–21 %, the light change alone), above it the gain went (0.2: 5 %
+#: replaced 0.085 → 0.101 px)
+ROBUST_LIGHT_EPS2 = 0.1
+#: ε_l² is at least this multiple of the median of ``l`` (``l`` is a squared local mean:
+#: its low percentiles are near 0 on any pair, so the median sets its scale); 0 turns the
+#: light test off (the misfit alone).  Out-of-plane motion changes every particle's light a
+#: little and raises the median with it
+ROBUST_LIGHT_SCALE = 40.0
 #: radius (px) of the largest disk a low-weight region (w < ½) may hold and
 #: still be outliers: particles without a partner are blobs of a particle's size; a region
 #: holding a larger disk (and 2 px around it) is a motion the field has not reached yet and
@@ -704,26 +723,64 @@ def _local_misfit(lin: Linearisation, sel: np.ndarray, sigma: float, dtype=np.fl
     return np.where(ok, np.maximum(c - fit, 0.0), 0.0), tr, ok
 
 
+def _light_change(lin: Linearisation, sel: np.ndarray, sigma: float) -> np.ndarray:
+    """``l`` (px²): the squared local mean of ``It`` over the window's gradient energy.
+
+    A displacement moves light, it does not make or remove it: where the field
+    is nearly right, the Gaussian mean ``G*It`` (σ px) of the warped frames'
+    difference nearly cancels over a particle (``It ≈ ∇I·δ`` changes sign across
+    it).  A particle without a partner in the other frame is all of one sign
+    there.  ``l = (G*It)² / (G*|∇I|² + 0.1 ⟨G*|∇I|²⟩)``, float32.
+    """
+    v = sel.astype(np.float32)
+
+    def g(a):
+        return ndimage.gaussian_filter(a, sigma, mode="mirror")
+
+    ix, iy, it = (np.asarray(a, dtype=np.float32) for a in (lin.Ix, lin.Iy, lin.It))
+    mean = g(it * v)
+    tr = g((ix * ix + iy * iy) * v)
+    return mean * mean / (tr + np.float32(0.1 * float(np.mean(tr[sel])) + 1e-30))
+
+
 def outlier_weight(lin: Linearisation, eps2: float) -> np.ndarray:
     """Per-pixel weight of a robust data term (``robust_data``; IRLS, lagged by one warp).
 
-    ``m`` (:func:`_local_misfit`, σ = :data:`ROBUST_DATA_WINDOW`) over the window's
-    gradient energy ``tr J`` (floored at 0.1 of its mean) is, in px²,
-    how far the frames are from any local displacement: a few 10⁻³ for image noise
-    and a converging field, ≈ 1 where a particle has no partner in the other frame.
-    ``w = 1 / (1 + m/ε²)²`` (Geman–McClure) takes those pixels' pull off the field and
-    leaves the rest at w ≈ 1; the regulariser fills them in from their neighbours.
-    ε² is at least :data:`ROBUST_DATA_SCALE` times the :data:`ROBUST_DATA_QUANTILE`-th
-    percentile of ``m``: on a noisy pair the typical misfit is not an outlier.  A
-    low-weight region larger than :data:`ROBUST_DATA_EXTENT` is not an outlier and keeps
-    w = 1.
+    Two local measures, both in px² (the misfit over the window's gradient energy):
+
+    * ``m`` (:func:`_local_misfit`, σ = :data:`ROBUST_DATA_WINDOW`): the data energy no
+      constant correction of the field explains — a few 10⁻³ for image noise and a
+      converging field, ≈ 1 where a particle has no partner in the other frame;
+    * ``l`` (:func:`_light_change`, σ = :data:`ROBUST_LIGHT_WINDOW`): the light the
+      warped frames do not share (a displacement moves light, a particle without a
+      partner adds or removes it).
+
+    A pixel is an outlier when ``m`` is large (``m/ε_m²`` with ε_m² at least ``eps2``),
+    or when ``m`` is moderately large (ε² at least :data:`ROBUST_MISFIT_EPS2`) *and* the
+    frames differ in light (``l/ε_l²``, ε_l² at least :data:`ROBUST_LIGHT_EPS2`):
+    ``w = 1 / (1 + r)²`` (Geman–McClure) with ``r = max(m/ε_m², min(m/ε₁², l/ε_l²))``.
+    Every ε² also follows the pair — at least :data:`ROBUST_DATA_SCALE` × the
+    :data:`ROBUST_DATA_QUANTILE`-th percentile of ``m`` (the misfit thresholds) and
+    :data:`ROBUST_LIGHT_SCALE` × the median of ``l`` — so that on a noisy pair the
+    typical misfit is not an outlier.  The weight takes those pixels' pull off the
+    field and leaves the rest at w ≈ 1; the regulariser fills them in from their
+    neighbours.  A low-weight region larger than :data:`ROBUST_DATA_EXTENT` is not an
+    outlier and keeps w = 1.
     """
     sel = lin.valid if lin.valid.any() else np.ones(lin.shape, bool)
     misfit, tr, _ = _local_misfit(lin, sel, ROBUST_DATA_WINDOW, np.float32)
     m = misfit / (tr + np.float32(0.1 * float(np.mean(tr[sel])) + 1e-30))
-    if ROBUST_DATA_SCALE:
-        eps2 = max(eps2, ROBUST_DATA_SCALE * float(np.percentile(m[sel], ROBUST_DATA_QUANTILE)))
-    w = (1.0 / (1.0 + m / np.float32(eps2)) ** 2).astype(np.float64)
+    del misfit, tr
+    typical = ROBUST_DATA_SCALE * float(np.percentile(m[sel], ROBUST_DATA_QUANTILE))
+    r = m / np.float32(max(eps2, typical))
+    if ROBUST_LIGHT_SCALE:
+        light = _light_change(lin, sel, ROBUST_LIGHT_WINDOW)
+        el2 = max(ROBUST_LIGHT_EPS2, ROBUST_LIGHT_SCALE * float(np.median(light[sel])))
+        both = np.minimum(m / np.float32(max(ROBUST_MISFIT_EPS2, typical)),
+                          light / np.float32(el2))
+        r = np.maximum(r, both)
+        del light, both
+    w = (1.0 / (1.0 + r) ** 2).astype(np.float64)
     low = w < 0.5
     if low.any():  # an extended region: a motion the field has not reached, not an outlier
         core = ndimage.distance_transform_edt(low) > ROBUST_DATA_EXTENT

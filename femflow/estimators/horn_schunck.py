@@ -629,18 +629,20 @@ def estimate(
         ``smoothness="auto"`` (GCV already weighs noise against structure).
     robust_data : float or None
         Robust data term: every linearisation of the finest level weighs its data term
-        per pixel by ``1 / (1 + m/ε²)²``, ``m`` the local misfit no constant
-        displacement explains, ε² = ``robust_data`` (px²) or 50× the pair's 10th
-        percentile of ``m`` when that is larger
-        (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`): particles
-        without a partner in the other frame (out-of-plane loss, particles
-        entering the sheet, static dirt) no longer drag the field.  Default 0.3
-        (:data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`): it more than
-        halves the error where 10 % of the particles are replaced between the
-        frames and lowers it a little on noisy pairs; on strong out-of-plane motion
-        it cost 1–33 % (the local repair no longer triggers there); ``None`` is the
-        quadratic data term (the thesis).  Measured in docs/robustness.md
-        ("Particles without a partner").
+        per pixel by ``1 / (1 + r)²`` (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`),
+        ``r`` large where no constant displacement explains the local misfit ``m``
+        (``m/ε²``, ε² = ``robust_data`` px² or 50× the pair's 10th percentile of ``m``
+        when that is larger), or where a smaller misfit comes with a change of the
+        local light between the warped frames (a displacement moves light; a particle
+        without a partner adds or removes it): particles without a partner in the
+        other frame (out-of-plane loss, particles entering the sheet, static dirt) no
+        longer drag the field.  Default 0.3
+        (:data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`): where 5–10 % of
+        the particles are replaced between the frames it takes the error to 0.4–0.6 of
+        the quadratic term's and lowers it a little on noisy pairs; on strong
+        out-of-plane motion it cost 0–33 % (the local repair no longer triggers there),
+        on the Quénot pairs 2–5 %; ``None`` is the quadratic data term (the thesis).
+        Measured in docs/robustness.md ("Particles without a partner").
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
