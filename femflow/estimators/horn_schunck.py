@@ -638,10 +638,10 @@ def estimate(
         other frame (out-of-plane loss, particles entering the sheet, static dirt) no
         longer drag the field.  Default 0.3
         (:data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`): where 5–10 % of
-        the particles are replaced between the frames it takes the error to 0.4–0.6 of
+        the particles are replaced between the frames it takes the error to 0.3–0.55 of
         the quadratic term's and lowers it a little on noisy pairs; on strong
         out-of-plane motion it cost 0–33 % (the local repair no longer triggers there),
-        on the Quénot pairs 2–5 %; ``None`` is the quadratic data term (the thesis).
+        on the Quénot pairs up to 6 %; ``None`` is the quadratic data term (the thesis).
         Measured in docs/robustness.md ("Particles without a partner").
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
