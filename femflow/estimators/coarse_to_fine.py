@@ -122,11 +122,12 @@ BORDER_LEVELS = 1
 
 #: σ (px) over which the field is smoothed before its roughness is measured
 ROUGHNESS_WINDOW = 4.0
-#: ε² (px², finest level) of the robust data weight ``w = 1 / (1 + m/ε²)²`` (the H&S default
-#: ``robust_data``; the driver's own default is None, the quadratic term;
-#: :func:`outlier_weight`): chosen by hand on vortex-drift pairs with 5 / 20 % of the
-#: particles replaced (seed 61003) and checked on turbulence, DNS, Cai SQG and Quénot pairs
-#: (docs/robustness.md, "Particles without a partner")
+#: ε² (px², finest level) of the misfit test of the robust data weight ``w = 1 / (1 + r)²``,
+#: ``r ≥ m/ε²`` (the H&S default ``robust_data``; the driver's own default is None, the
+#: quadratic term; :func:`outlier_weight`, whose light test adds the constants below): chosen
+#: by hand on vortex-drift pairs with 5 / 20 % of the particles replaced (seed 61003) and
+#: checked on turbulence, DNS, Cai SQG and Quénot pairs (docs/robustness.md, "Particles without
+#: a partner")
 ROBUST_DATA_EPS2 = 0.3
 #: ε² is at least this multiple of a low percentile of the misfit ``m`` over the data support
 #: (:data:`ROBUST_DATA_QUANTILE`; 0 = the fixed ε²): outliers are pixels far beyond the pair's
