@@ -150,14 +150,14 @@ ROBUST_DATA_WINDOW = 1.5
 #: a partner that the misfit alone flagged only in part (on a vortex drift with 10 % of the
 #: particles replaced its pixels kept a mean weight of 0.4, the rest 0.8).  Chosen by hand with
 #: the light thresholds below on seeds 62001–62031 (docs/robustness.md, "Particles without a
-#: partner": 5–10 % replaced 0.14–0.16 → 0.08–0.10 px, turbulence, noise and the Quénot pairs
-#: within 0–4 %)
+#: partner": 5 % replaced 0.14–0.15 → 0.085–0.087 px, 10 % 0.15–0.16 → 0.106–0.124 px; the
+#: turbulence and noisy pairs within 1 %, the Quénot pairs up to +4 %)
 ROBUST_MISFIT_EPS2 = 0.05
 #: σ (px) of the window over which :func:`_light_change` averages ``It``
 ROBUST_LIGHT_WINDOW = 1.0
-#: ε² floor (px²) of the light change ``l``: below 0.1 the FLUID DNS and own turbulence
-#: pairs lost (0.03: +0–21 %, the light change alone), above it the gain went (0.2: 5 %
-#: replaced 0.085 → 0.101 px)
+#: ε² floor (px²) of the light change ``l``: lower floors cost the turbulence pairs (the light
+#: change alone at 0.03: FLUID DNS +21 %, Cai SQG +26 %; at 0.01 femflow's own turbulence pair
+#: +3.5 %), a higher one lost the gain (0.2: 5 % replaced 0.085 → 0.101 px)
 ROBUST_LIGHT_EPS2 = 0.1
 #: ε_l² is at least this multiple of the median of ``l`` (``l`` is a squared local mean:
 #: its low percentiles are near 0 on any pair, so the median sets its scale); 0 turns the
