@@ -764,7 +764,8 @@ def estimate(
     if repair:  # one pass: a second one was measured and never kept (docs/robustness.md)
         res = repair_regions(
             res, _repair_hypotheses(im1, im2, mask=mask, max_displacement=max_displacement,
-                                    backwarp=backwarp, derivative_sigma=derivative_sigma),
+                                    backwarp=backwarp, derivative_sigma=derivative_sigma,
+                                    robust_data=robust_data),
             {name: partial(_rerun, r, solver, boundary, mask)
              for name, r in (("scale space", run),
                              ("no scale space", partial(run, scale_space=0)))
@@ -896,7 +897,7 @@ def _rerun(run, solver, boundary, mask, initial, levels):
 
 
 def _repair_hypotheses(im1, im2, *, mask=None, max_displacement=None, backwarp=True,
-                       derivative_sigma=DERIVATIVE_SIGMA) -> dict:
+                       derivative_sigma=DERIVATIVE_SIGMA, robust_data=None) -> dict:
     """The candidate estimates :func:`repair_regions` may take a failed region from.
 
     Second order and div-curl extend a field affinely where the data are
@@ -905,13 +906,16 @@ def _repair_hypotheses(im1, im2, *, mask=None, max_displacement=None, backwarp=T
     ("Local failures").  Each is computed on the crop ``box`` it is asked for,
     with the automatic pyramid depth (``max_displacement`` as given): a
     candidate is a fresh estimate, not one from the caller's start or depth.
+    The candidates share the estimate's data term (``robust_data``): with the
+    quadratic one they lost to a robust estimate where particles had no partner
+    (30 % out-of-plane motion: no candidate chosen, 0.318 px; with it 0.244 px).
     """
     from .div_curl import estimate_div_curl, estimate_second_order
 
     def run(fn, box):
         return fn(im1[box], im2[box], mask=None if mask is None else np.asarray(mask)[box],
                   max_displacement=max_displacement, backwarp=backwarp,
-                  derivative_sigma=derivative_sigma)
+                  derivative_sigma=derivative_sigma, robust_data=robust_data)
 
     return {"second-order": partial(run, estimate_second_order),
             "div-curl": partial(run, estimate_div_curl)}
