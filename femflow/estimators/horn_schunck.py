@@ -640,9 +640,9 @@ def estimate(
         (:data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`): where 5–10 % of
         the particles are replaced between the frames it takes the error to 0.3–0.55 of
         the quadratic term's and lowers it a little on noisy pairs; on strong
-        out-of-plane motion it cost 0–33 % (the local repair no longer triggers there),
-        on the Quénot pairs up to 6 %; ``None`` is the quadratic data term (the thesis).
-        Measured in docs/robustness.md ("Particles without a partner").
+        out-of-plane motion it costs 1–3 %, on the Quénot pairs up to 9 %; ``None`` is
+        the quadratic data term (the thesis).  Measured in docs/robustness.md
+        ("Particles without a partner").
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
