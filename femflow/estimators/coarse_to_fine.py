@@ -724,6 +724,13 @@ def _local_misfit(lin: Linearisation, sel: np.ndarray, sigma: float, dtype=np.fl
     return np.where(ok, np.maximum(c - fit, 0.0), 0.0), tr, ok
 
 
+def _over_gradient_energy(energy: np.ndarray, tr: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """``energy / (tr + 0.1 ⟨tr⟩)``: a local data energy in px² (``tr``: the window's
+    gradient energy, floored at 0.1 of its mean over ``sel`` so that textureless windows do
+    not divide by ≈ 0)."""
+    return energy / (tr + np.float32(0.1 * float(np.mean(tr[sel])) + 1e-30))
+
+
 def _light_change(lin: Linearisation, sel: np.ndarray, sigma: float) -> np.ndarray:
     """``l`` (px²): the squared local mean of ``It`` over the window's gradient energy.
 
@@ -741,7 +748,7 @@ def _light_change(lin: Linearisation, sel: np.ndarray, sigma: float) -> np.ndarr
     ix, iy, it = (np.asarray(a, dtype=np.float32) for a in (lin.Ix, lin.Iy, lin.It))
     mean = g(it * v)
     tr = g((ix * ix + iy * iy) * v)
-    return mean * mean / (tr + np.float32(0.1 * float(np.mean(tr[sel])) + 1e-30))
+    return _over_gradient_energy(mean * mean, tr, sel)
 
 
 def outlier_weight(lin: Linearisation, eps2: float) -> np.ndarray:
@@ -770,7 +777,7 @@ def outlier_weight(lin: Linearisation, eps2: float) -> np.ndarray:
     """
     sel = lin.valid if lin.valid.any() else np.ones(lin.shape, bool)
     misfit, tr, _ = _local_misfit(lin, sel, ROBUST_DATA_WINDOW, np.float32)
-    m = misfit / (tr + np.float32(0.1 * float(np.mean(tr[sel])) + 1e-30))
+    m = _over_gradient_energy(misfit, tr, sel)
     del misfit, tr
     typical = ROBUST_DATA_SCALE * float(np.percentile(m[sel], ROBUST_DATA_QUANTILE))
     r = m / np.float32(max(eps2, typical))
