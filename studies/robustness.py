@@ -1335,9 +1335,9 @@ def partners_markdown(rows: dict, pairs=(("femflow default", "default, robust_da
 #: the other dense methods that share the driver, with and without the robust data term
 PARTNER_DENSE_METHODS = {
     "div-curl": dict(method="div-curl"),
-    "div-curl, robust_data=0.3": dict(method="div-curl", robust_data=0.3),
+    "div-curl, robust_data=None": dict(method="div-curl", robust_data=None),
     "second order": dict(method="second-order"),
-    "second order, robust_data=0.3": dict(method="second-order", robust_data=0.3),
+    "second order, robust_data=None": dict(method="second-order", robust_data=None),
 }
 MARK_PARTNERS_DENSE = "robustness-partners-dense"
 
@@ -1349,9 +1349,10 @@ def partners_dense() -> dict:
 
 def partners_dense_markdown(rows: dict) -> str:
     return partners_markdown(
-        rows, pairs=(("div-curl, robust_data=0.3", "div-curl"),
-                     ("second order, robust_data=0.3", "second order")),
-        what="each method with `robust_data=0.3` over its default, the quadratic data term")
+        rows, pairs=(("div-curl", "div-curl, robust_data=None"),
+                     ("second order", "second order, robust_data=None")),
+        what="each method's default (`robust_data=0.3`) over the same with the quadratic "
+             "data term (`robust_data=None`)")
 
 
 MARK_PARTNERS_REAL = "robustness-partners-real"

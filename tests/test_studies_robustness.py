@@ -188,6 +188,6 @@ def test_partners_comparison_small():
         peers=False, methods=robustness.PARTNER_DENSE_METHODS)
     row = rows["replaced"]
     for m in ("div-curl", "second order"):
-        assert row[f"{m}, robust_data=0.3"]["epe"] < 0.8 * row[m]["epe"], row
+        assert row[m]["epe"] < 0.8 * row[f"{m}, robust_data=None"]["epe"], row
     text = robustness.partners_dense_markdown(rows)
     assert text.count("lower on 1 of 1 pairs") == 2 and "| replaced |" in text

@@ -56,7 +56,7 @@ from ..fem import multigrid, solvers
 from ..fem.forms.divcurl import grid_divcurl_operators
 from ..flow import Flow
 from ..imaging.warp import warp
-from .coarse_to_fine import DERIVATIVE_SIGMA, Linearisation, coarse_to_fine
+from .coarse_to_fine import DERIVATIVE_SIGMA, ROBUST_DATA_EPS2, Linearisation, coarse_to_fine
 from .horn_schunck import hold_at_rest, pointwise_data_blocks, rest_nodes, solve_with_boundary
 
 log = logging.getLogger(__name__)
@@ -832,7 +832,7 @@ def estimate_div_curl(
     maxiter: int = 500,
     preconditioner: str = "auto",
     noise_weight: bool = True,
-    robust_data: float | None = None,
+    robust_data: float | None = ROBUST_DATA_EPS2,
     derivative_sigma: float = DERIVATIVE_SIGMA,
     boundary: str = "natural",
     initial: dict | None = None,
@@ -871,8 +871,16 @@ def estimate_div_curl(
         (div-curl) on vortex-drift pairs (docs/turbulence.md).
     robust_data : float or None
         ε² (px²) of the finest level's robust data term, as for Horn–Schunck
-        (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`); ``None``
-        (default) keeps the quadratic data term.
+        (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`; default
+        :data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`, H&S's):
+        pixels whose frames no local displacement matches (particles without a
+        partner) lose their pull.  On 21 pairs (particles replaced, out-of-plane
+        motion, turbulence, the third-party pairs with truth) it gave 0.69× the
+        error of the quadratic term in the geometric mean (second order 0.72×),
+        0.23–0.64× where particles were replaced; the largest losses are Quénot
+        perfect 1 → 2 (+5 %; second order +10 %) and the FLUID DNS pair (+2 %)
+        (docs/robustness.md, "Particles without a partner").  ``None`` keeps the
+        quadratic data term (the thesis' functional).
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
@@ -947,7 +955,7 @@ def estimate_second_order(
     coarse_rtol: float | None = DEFAULT_COARSE_RTOL_2ND,
     maxiter: int = 500,
     noise_weight: bool = True,
-    robust_data: float | None = None,
+    robust_data: float | None = ROBUST_DATA_EPS2,
     derivative_sigma: float = DERIVATIVE_SIGMA,
     boundary: str = "natural",
     initial: dict | None = None,
