@@ -289,6 +289,28 @@ def test_a_vortex_core_lost_to_large_motion_is_flagged_and_repaired(tmp_path):
     assert g.info["levels"] == f.info["levels"] and g.info["options"]["repair"]
 
 
+def test_second_order_repairs_a_lost_vortex_core_from_the_div_curl_estimate():
+    # the strong Lamb–Oseen vortex (Γ = 2500, seed 3012, docs/robustness.md "Local failures"):
+    # second order locks in the core (measured 0.232 px over the interior); the shared repair
+    # takes the div-curl estimate there and re-runs the finest levels (measured 0.098 px)
+    import sys
+    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
+    import robustness as rb
+
+    ((im1, im2, ut, vt, sel),) = rb.lamb_oseen_pair(256).values()
+    with pytest.warns(RuntimeWarning, match="unreliable estimate"):
+        f = ff.estimate(im1, im2, method="second-order", repair=False)
+    g = ff.estimate(im1, im2, method="second-order")
+    rec = g.info["repair"]
+    assert rec["chosen"] == ["div-curl"] and rec["kept"], rec
+    assert g.info["options"]["repair"] and not f.info["options"]["repair"]
+    ef = np.hypot(f.u - ut, f.v - vt)[sel].mean()
+    eg = np.hypot(g.u - ut, g.v - vt)[sel].mean()
+    assert eg < 0.6 * ef and eg < 0.13, (eg, ef)
+    assert np.isfinite(g.fields["vorticity"]).all() and g.fields["vorticity"].shape == im1.shape
+
+
 def test_repair_regions_takes_the_more_confident_hypothesis_only():
     from femflow.estimators.coarse_to_fine import CoarseToFineResult, repair_regions
 

@@ -57,7 +57,13 @@ from ..fem.forms.divcurl import grid_divcurl_operators
 from ..flow import Flow
 from ..imaging.warp import warp
 from .coarse_to_fine import DERIVATIVE_SIGMA, ROBUST_DATA_EPS2, Linearisation, coarse_to_fine
-from .horn_schunck import hold_at_rest, pointwise_data_blocks, rest_nodes, solve_with_boundary
+from .horn_schunck import (
+    hold_at_rest,
+    pointwise_data_blocks,
+    repair_estimate,
+    rest_nodes,
+    solve_with_boundary,
+)
 
 log = logging.getLogger(__name__)
 
@@ -835,6 +841,7 @@ def estimate_div_curl(
     robust_data: float | None = ROBUST_DATA_EPS2,
     derivative_sigma: float = DERIVATIVE_SIGMA,
     boundary: str = "natural",
+    repair: bool = True,
     initial: dict | None = None,
     progress=None,
 ) -> Flow:
@@ -897,6 +904,14 @@ def estimate_div_curl(
         cue is not reliable enough to be the default: on a held-out divergence-free
         boundary-layer cylinder it chose the free wall where the wall at rest was better
         (docs/robustness.md, "Masks").  Without bodies in the mask nothing changes.
+    repair : bool
+        Where the estimate fails locally (an unreliable region of
+        :func:`~femflow.estimators.quality.unreliable_mask`: a vortex core turning
+        by ≈ 1 rad between the frames), take the second-order estimate there if its
+        confidence is higher and re-run the finest levels from it, as Horn–Schunck
+        does (:func:`~femflow.estimators.horn_schunck.repair_estimate`,
+        ``flow.info["repair"]``; docs/robustness.md, "Local failures").  Costs
+        nothing on a pair without such regions.  ``False``: the plain estimate.
 
     Returns
     -------
@@ -921,6 +936,12 @@ def estimate_div_curl(
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
                               progress=progress)
+    if repair:
+        res = repair_estimate(res, im1, im2, run, solver, boundary=boundary, mask=mask,
+                              scale_space=scale_space, backwarp=backwarp,
+                              max_displacement=max_displacement,
+                              derivative_sigma=derivative_sigma, robust_data=robust_data,
+                              candidates=("second-order",))
     div, curl = nodal_div_curl(res.u, res.v)
     options = dict(alpha=alpha, beta=beta, stabilisation=stabilisation,
                    levels=res.info["levels"], scale_space=scale_space,
@@ -928,7 +949,7 @@ def estimate_div_curl(
                    rtol=rtol, maxiter=maxiter, preconditioner=preconditioner,
                    noise_weight=bool(noise_weight), robust_data=robust_data,
                    derivative_sigma=derivative_sigma,
-                   boundary=boundary)
+                   boundary=boundary, repair=bool(repair))
     flow = res.to_flow("div-curl", options, mask=mask,
                        fields={"vorticity": curl, "divergence": div})
     flow.info["preconditioner"] = solver.resolved_preconditioner()
@@ -958,6 +979,7 @@ def estimate_second_order(
     robust_data: float | None = ROBUST_DATA_EPS2,
     derivative_sigma: float = DERIVATIVE_SIGMA,
     boundary: str = "natural",
+    repair: bool = True,
     initial: dict | None = None,
     progress=None,
 ) -> Flow:
@@ -1005,6 +1027,8 @@ def estimate_second_order(
         Preconditioner of the coupled scheme (:class:`SecondOrderSolver`).
     noise_weight, robust_data, boundary
         As for :func:`estimate_div_curl`.
+    repair : bool
+        As for :func:`estimate_div_curl`, with the div-curl estimate as the candidate.
 
     Returns
     -------
@@ -1038,6 +1062,12 @@ def estimate_second_order(
     res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
                               max_displacement=max_displacement, initial=initial,
                               progress=progress)
+    if repair:
+        res = repair_estimate(res, im1, im2, run, solver, boundary=boundary, mask=mask,
+                              scale_space=scale_space, backwarp=backwarp,
+                              max_displacement=max_displacement,
+                              derivative_sigma=derivative_sigma, robust_data=robust_data,
+                              candidates=("div-curl",))
     if backwarp:
         om = _to_frame1(res.state["vorticity"], res.u, res.v)
         xi = _to_frame1(res.state["divergence"], res.u, res.v)
@@ -1050,6 +1080,6 @@ def estimate_second_order(
                    backwarp=backwarp, rtol=rtol, coarse_rtol=coarse_rtol, maxiter=maxiter,
                    noise_weight=bool(noise_weight), robust_data=robust_data,
                    derivative_sigma=derivative_sigma,
-                   boundary=boundary)
+                   boundary=boundary, repair=bool(repair))
     return res.to_flow("second-order", options, mask=mask,
                        fields={"vorticity": om, "divergence": xi})

@@ -762,15 +762,10 @@ def estimate(
                               max_displacement=max_displacement, initial=initial,
                               progress=chained.next())
     if repair:  # one pass: a second one was measured and never kept (docs/robustness.md)
-        res = repair_regions(
-            res, _repair_hypotheses(im1, im2, mask=mask, max_displacement=max_displacement,
-                                    backwarp=backwarp, derivative_sigma=derivative_sigma,
-                                    robust_data=robust_data),
-            {name: partial(_rerun, r, solver, boundary, mask)
-             for name, r in (("scale space", run),
-                             ("no scale space", partial(run, scale_space=0)))
-             if scale_space or name == "scale space"},
-            mask=mask, midpoint=not backwarp)
+        res = repair_estimate(res, im1, im2, run, solver, boundary=boundary, mask=mask,
+                              scale_space=scale_space, backwarp=backwarp,
+                              max_displacement=max_displacement,
+                              derivative_sigma=derivative_sigma, robust_data=robust_data)
     if tikhonov_steps == "auto" and skip_auto:
         res.info["tikhonov"] = {"steps": 1, "auto": True, "kept": False, "skipped": skip_auto}
     elif tikhonov_steps == "auto":
@@ -896,8 +891,29 @@ def _rerun(run, solver, boundary, mask, initial, levels):
                                max_displacement=None, initial=initial, progress=None)
 
 
+def repair_estimate(res, im1, im2, run, solver, *, boundary, mask, scale_space, backwarp,
+                    max_displacement, derivative_sigma, robust_data,
+                    candidates=("second-order", "div-curl")):
+    """The local repair of every dense method's ``repair=True`` (one pass).
+
+    :func:`~femflow.estimators.coarse_to_fine.repair_regions` with the
+    ``candidates`` of :func:`_repair_hypotheses` (the method's own name left
+    out by the caller) and the method's own re-run (``run``, ``solver``) with
+    and without the finest levels' scale space (:func:`_rerun`).
+    """
+    return repair_regions(
+        res, _repair_hypotheses(im1, im2, mask=mask, max_displacement=max_displacement,
+                                backwarp=backwarp, derivative_sigma=derivative_sigma,
+                                robust_data=robust_data, candidates=candidates),
+        {name: partial(_rerun, r, solver, boundary, mask)
+         for name, r in (("scale space", run), ("no scale space", partial(run, scale_space=0)))
+         if scale_space or name == "scale space"},
+        mask=mask, midpoint=not backwarp)
+
+
 def _repair_hypotheses(im1, im2, *, mask=None, max_displacement=None, backwarp=True,
-                       derivative_sigma=DERIVATIVE_SIGMA, robust_data=None) -> dict:
+                       derivative_sigma=DERIVATIVE_SIGMA, robust_data=None,
+                       candidates=("second-order", "div-curl")) -> dict:
     """The candidate estimates :func:`repair_regions` may take a failed region from.
 
     Second order and div-curl extend a field affinely where the data are
@@ -909,13 +925,16 @@ def _repair_hypotheses(im1, im2, *, mask=None, max_displacement=None, backwarp=T
     The candidates share the estimate's data term (``robust_data``): with the
     quadratic one they lost to a robust estimate where particles had no partner
     (30 % out-of-plane motion: no candidate chosen, 0.318 px; with it 0.244 px).
+    They are plain estimates (``repair=False``): a candidate does not repair
+    itself from the others.
     """
     from .div_curl import estimate_div_curl, estimate_second_order
+
+    fns = {"second-order": estimate_second_order, "div-curl": estimate_div_curl}
 
     def run(fn, box):
         return fn(im1[box], im2[box], mask=None if mask is None else np.asarray(mask)[box],
                   max_displacement=max_displacement, backwarp=backwarp,
-                  derivative_sigma=derivative_sigma, robust_data=robust_data)
+                  derivative_sigma=derivative_sigma, robust_data=robust_data, repair=False)
 
-    return {"second-order": partial(run, estimate_second_order),
-            "div-curl": partial(run, estimate_div_curl)}
+    return {name: partial(run, fns[name]) for name in candidates}
