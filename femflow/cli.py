@@ -107,9 +107,11 @@ def _progress_bar(quiet: bool):
 
 #: the dense methods with a wall condition at the bodies of --mask (``boundary=``)
 WALL_METHODS = ("horn-schunck", "second-order", "div-curl", "stokes")
+#: the dense methods with the local repair of unreliable regions (``repair=``)
+REPAIR_METHODS = ("horn-schunck", "second-order", "div-curl")
 #: options of ``estimate`` that only the dense methods take
 DENSE_FLAGS = ("smoothness", "brightness", "levels", "scale_space", "max_displacement", "warps",
-               "coarse_robust", "robust_data", "tikhonov_steps")
+               "coarse_robust", "robust_data", "tikhonov_steps", "no_repair")
 
 
 def _method_options(args) -> dict:
@@ -117,7 +119,7 @@ def _method_options(args) -> dict:
     if args.method == "cross-correlation":
         if args.boundary is not None:
             raise ValueError(f"--boundary applies only to --method {', '.join(WALL_METHODS)}")
-        given = [name for name in DENSE_FLAGS if getattr(args, name, None) is not None]
+        given = [name for name in DENSE_FLAGS if getattr(args, name, None) not in (None, False)]
         if given:  # refused, not ignored
             flags = ", ".join("--" + name.replace("_", "-") for name in given)
             raise ValueError(f"{flags} appl{'ies' if len(given) == 1 else 'y'} only to the "
@@ -162,6 +164,10 @@ def _method_options(args) -> dict:
         if args.method not in WALL_METHODS:
             raise ValueError(f"--boundary applies only to --method {', '.join(WALL_METHODS)}")
         opts["boundary"] = args.boundary
+    if getattr(args, "no_repair", False):
+        if args.method not in REPAIR_METHODS:
+            raise ValueError(f"--no-repair applies only to --method {', '.join(REPAIR_METHODS)}")
+        opts["repair"] = False
     cc_only = (args.window, args.overlap, args.peak_fit, args.no_deformation, args.no_validation,
                args.median_threshold, args.s2n_threshold)
     if any(a not in (None, False) for a in cc_only):
@@ -437,9 +443,13 @@ def _add_method_options(e) -> None:
                         "everywhere, the thesis)")
     e.add_argument("--robust-data", type=_robust_data, dest="robust_data",
                    help="ε² (px²) of the finest level's robust data term, which discounts "
-                        "particles without a partner (horn-schunck: default 0.3; div-curl, "
-                        "second-order, stokes: default none), or 'none' (the quadratic data "
+                        "particles without a partner (horn-schunck, div-curl, second-order: "
+                        "default 0.3; stokes: default none), or 'none' (the quadratic data "
                         "term, the thesis)")
+    e.add_argument("--no-repair", dest="no_repair", action="store_true",
+                   help="horn-schunck, div-curl, second-order: skip the local repair of "
+                        "unreliable regions (the plain coarse-to-fine estimate; faster where "
+                        "regions are flagged)")
     e.add_argument("--tikhonov-steps", type=_tikhonov_steps, dest="tikhonov_steps",
                    help="horn-schunck: 'auto' (the default: a second step of iterated Tikhonov "
                         "on the finest level, kept where it moved the field coherently against "

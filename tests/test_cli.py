@@ -206,6 +206,23 @@ def test_cli_robust_options(tmp_path, flag, key, other):
                      flag, "1", "-q"]) != 0
 
 
+def test_cli_no_repair(tmp_path):
+    """``--no-repair`` reaches the methods with the local repair (recorded in the file's
+    options, ``True`` without the flag); Stokes and cross-correlation refuse it."""
+    pair = tmp_path / "pair"
+    assert cli.main(["synth", "--flow", "uniform", "--size", "64", "--out", str(pair)]) == 0
+    a, b = str(pair / "frame1.tif"), str(pair / "frame2.tif")
+    out = tmp_path / "r.npz"
+    for method in ("horn-schunck", "second-order"):
+        for flags, want in (([], True), (["--no-repair"], False)):
+            assert cli.main(["estimate", a, b, "-o", str(out), "--method", method, "-q",
+                             *flags]) == 0
+            assert io.load_flow(out).info["options"]["repair"] is want
+    for method in ("stokes", "cross-correlation"):
+        assert cli.main(["estimate", a, b, "-o", str(out), "--method", method,
+                         "--no-repair", "-q"]) != 0
+
+
 def test_cli_boundary(tmp_path):
     """``--boundary`` reaches H&S, second order and Stokes with the mask (the choice
     recorded in the file); other values are refused by the parser, the method without a
