@@ -886,8 +886,9 @@ def estimate_div_curl(
         error of the quadratic term in the geometric mean (second order 0.72×),
         0.23–0.64× where particles were replaced; the largest losses are Quénot
         perfect 1 → 2 (+5 %; second order +10 %) and the FLUID DNS pair (+2 %)
-        (docs/robustness.md, "Particles without a partner").  ``None`` keeps the
-        quadratic data term (the thesis' functional).
+        (docs/robustness.md, "Particles without a partner"), and for second order
+        clean drifts of 25 / 30 px (+12 / +28 %; "Large displacement or large
+        gradient?").  ``None`` keeps the quadratic data term (the thesis' functional).
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.85; the coarser levels keep the thesis' 1.0; ``1.0``
