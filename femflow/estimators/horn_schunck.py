@@ -894,7 +894,7 @@ def _rerun(run, solver, boundary, mask, initial, levels):
 def repair_estimate(res, im1, im2, run, solver, *, boundary, mask, scale_space, backwarp,
                     max_displacement, derivative_sigma, robust_data,
                     candidates=("second-order", "div-curl")):
-    """The local repair of every dense method's ``repair=True`` (one pass).
+    """The local repair of Horn–Schunck, div-curl and second order (``repair=True``, one pass).
 
     :func:`~femflow.estimators.coarse_to_fine.repair_regions` with the
     ``candidates`` of :func:`_repair_hypotheses` (the method's own name left
