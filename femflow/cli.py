@@ -443,9 +443,9 @@ def _add_method_options(e) -> None:
                         "everywhere, the thesis)")
     e.add_argument("--robust-data", type=_robust_data, dest="robust_data",
                    help="ε² (px²) of the finest level's robust data term, which discounts "
-                        "particles without a partner (horn-schunck, div-curl, second-order: "
-                        "default 0.3; stokes: default none), or 'none' (the quadratic data "
-                        "term, the thesis)")
+                        "particles without a partner (horn-schunck, div-curl, second-order, "
+                        "stokes: default 0.3), or 'none' (the quadratic data term, the "
+                        "thesis)")
     e.add_argument("--no-repair", dest="no_repair", action="store_true",
                    help="horn-schunck, div-curl, second-order: skip the local repair of "
                         "unreliable regions (the plain coarse-to-fine estimate; faster where "

@@ -319,8 +319,8 @@ def test_bad_options_name_the_fix():
 
 
 def test_robust_data_option_ignores_particles_without_a_partner():
-    """The driver's robust data term as a Stokes option: 10 % of the particles replaced
-    (96², seed 63003; measured 0.411 → 0.274 px)."""
+    """The driver's robust data term, Stokes' default: 10 % of the particles replaced
+    (96², seed 63003; measured 0.411 → 0.274 px against ``robust_data=None``)."""
     from femflow.imaging import synthetic
 
     def disp(x, y):  # a vortex (peak 3 px) on a 1.5-px drift

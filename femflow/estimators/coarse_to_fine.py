@@ -123,11 +123,11 @@ BORDER_LEVELS = 1
 #: σ (px) over which the field is smoothed before its roughness is measured
 ROUGHNESS_WINDOW = 4.0
 #: ε² (px², finest level) of the misfit test of the robust data weight ``w = 1 / (1 + r)²``,
-#: ``r ≥ m/ε²`` (the default ``robust_data`` of H&S, div-curl and second order; the driver's
-#: own default is None, the quadratic term; :func:`outlier_weight`, whose light test adds the
-#: constants below): chosen by hand on vortex-drift pairs with 5 / 20 % of the particles
-#: replaced (seed 61003) and checked on turbulence, DNS, Cai SQG and Quénot pairs
-#: (docs/robustness.md, "Particles without a partner")
+#: ``r ≥ m/ε²`` (the default ``robust_data`` of H&S, div-curl, second order and Optical Stokes
+#: Flow; the driver's own default is None, the quadratic term; :func:`outlier_weight`, whose
+#: light test adds the constants below): chosen by hand on vortex-drift pairs with 5 / 20 %
+#: of the particles replaced (seed 61003) and checked on turbulence, DNS, Cai SQG and Quénot
+#: pairs (docs/robustness.md, "Particles without a partner")
 ROBUST_DATA_EPS2 = 0.3
 #: ε² is at least this multiple of a low percentile of the misfit ``m`` over the data support
 #: (:data:`ROBUST_DATA_QUANTILE`; 0 = the fixed ε²): outliers are pixels far beyond the pair's
@@ -454,9 +454,9 @@ def coarse_to_fine(
         their pull.  The coarser levels keep the quadratic term (there it cost
         the Quénot pair without scale space 0.08 → 0.24 px).
         ``None`` (the driver's default) keeps the quadratic data term;
-        Horn–Schunck, div-curl and second order turn it on with
-        :data:`ROBUST_DATA_EPS2` (measured in docs/robustness.md, "Particles
-        without a partner"); Optical Stokes Flow keeps it off by default.
+        Horn–Schunck, div-curl, second order and Optical Stokes Flow turn it on
+        with :data:`ROBUST_DATA_EPS2` (measured in docs/robustness.md, "Particles
+        without a partner", and docs/stokes.md); vorticity transport does not take it.
     derivative_sigma : float
         σ (px) of the finest level's 5-tap derivative-of-Gaussian filters
         (:data:`DERIVATIVE_SIGMA`); the coarser levels use

@@ -80,7 +80,7 @@ from ..fem.forms.divcurl import grid_divcurl_operators
 from ..fem.forms.stokes import force_smoothness, force_tangential_smoothness
 from ..flow import Flow
 from ..imaging import pyramid
-from .coarse_to_fine import Linearisation, coarse_to_fine
+from .coarse_to_fine import ROBUST_DATA_EPS2, Linearisation, coarse_to_fine
 from .horn_schunck import NO_SLIP_WEIGHT, HornSchunckSolver, rest_nodes, solve_with_boundary
 
 log = logging.getLogger(__name__)
@@ -1350,7 +1350,7 @@ def estimate(
     interpolation_order: int = 3,
     initial: dict | None = None,
     noise_weight: bool = True,
-    robust_data: float | None = None,
+    robust_data: float | None = ROBUST_DATA_EPS2,
     derivative_sigma: float = STOKES_DERIVATIVE_SIGMA,
     tikhonov_steps: int | None = None,
     boundary: str = "natural",
@@ -1430,7 +1430,12 @@ def estimate(
     robust_data : float or None
         ε² (px²) of the finest level's robust data term, as for Horn–Schunck
         (:func:`~femflow.estimators.coarse_to_fine.outlier_weight`: particles without
-        a partner lose their pull); ``None`` (default) keeps the quadratic data term.
+        a partner lose their pull; default
+        :data:`~femflow.estimators.coarse_to_fine.ROBUST_DATA_EPS2`, H&S's).  By hand
+        against the quadratic term (docs/stokes.md, "The robust data term"): 10 % of the
+        particles replaced 0.387 → 0.150 px, 30 % out-of-plane motion 0.428 → 0.348;
+        Poiseuille and the annular gap (Ω₀, seed 101) within 0.3 %, the FLUID DNS pair
+        +0.4 %, femflow's turbulence pair equal.  ``None`` keeps the quadratic data term.
     derivative_sigma : float
         σ (px) of the finest pyramid level's 5-tap derivative-of-Gaussian
         filters (default 0.6, :data:`STOKES_DERIVATIVE_SIGMA`; the coarser levels keep
