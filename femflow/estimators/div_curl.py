@@ -821,6 +821,28 @@ def _common_checks(levels, max_displacement, rtol):
         check_positive(max_displacement, "max_displacement")
 
 
+def _run(im1, im2, solver, *, candidate, mask, scale_space, warps, backwarp, noise_weight,
+         robust_data, derivative_sigma, boundary, levels, max_displacement, initial, progress,
+         repair):
+    """The shared driver run of div-curl and second order: ``solver`` through
+    :func:`coarse_to_fine` with the wall condition, then the local repair
+    (:func:`~femflow.estimators.horn_schunck.repair_estimate`) with the other method,
+    ``candidate``, as the hypothesis."""
+    run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
+                  backwarp=backwarp, noise_weight=bool(noise_weight),
+                  robust_data=robust_data, derivative_sigma=derivative_sigma)
+    res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
+                              max_displacement=max_displacement, initial=initial,
+                              progress=progress)
+    if repair:
+        res = repair_estimate(res, im1, im2, run, solver, boundary=boundary, mask=mask,
+                              scale_space=scale_space, backwarp=backwarp,
+                              max_displacement=max_displacement,
+                              derivative_sigma=derivative_sigma, robust_data=robust_data,
+                              candidates=(candidate,))
+    return res
+
+
 def estimate_div_curl(
     im1: np.ndarray,
     im2: np.ndarray,
@@ -931,18 +953,11 @@ def estimate_div_curl(
     solver = DivCurlSolver(alpha=float(alpha), beta=float(beta),
                            stabilisation=float(stabilisation), rtol=float(rtol),
                            maxiter=int(maxiter), preconditioner=preconditioner)
-    run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
-                  backwarp=backwarp, noise_weight=bool(noise_weight),
-                  robust_data=robust_data, derivative_sigma=derivative_sigma)
-    res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
-                              max_displacement=max_displacement, initial=initial,
-                              progress=progress)
-    if repair:
-        res = repair_estimate(res, im1, im2, run, solver, boundary=boundary, mask=mask,
-                              scale_space=scale_space, backwarp=backwarp,
-                              max_displacement=max_displacement,
-                              derivative_sigma=derivative_sigma, robust_data=robust_data,
-                              candidates=("second-order",))
+    res = _run(im1, im2, solver, candidate="second-order", mask=mask, scale_space=scale_space,
+               warps=warps, backwarp=backwarp, noise_weight=noise_weight,
+               robust_data=robust_data, derivative_sigma=derivative_sigma, boundary=boundary,
+               levels=levels, max_displacement=max_displacement, initial=initial,
+               progress=progress, repair=repair)
     div, curl = nodal_div_curl(res.u, res.v)
     options = dict(alpha=alpha, beta=beta, stabilisation=stabilisation,
                    levels=res.info["levels"], scale_space=scale_space,
@@ -1057,18 +1072,11 @@ def estimate_second_order(
                                stabilisation=float(stabilisation), rtol=float(rtol),
                                coarse_rtol=None if coarse_rtol is None else float(coarse_rtol),
                                maxiter=int(maxiter))
-    run = partial(coarse_to_fine, im1, im2, scale_space=scale_space, warps=warps, mask=mask,
-                  backwarp=backwarp, noise_weight=bool(noise_weight),
-                  robust_data=robust_data, derivative_sigma=derivative_sigma)
-    res = solve_with_boundary(run, solver, boundary, mask, levels=levels,
-                              max_displacement=max_displacement, initial=initial,
-                              progress=progress)
-    if repair:
-        res = repair_estimate(res, im1, im2, run, solver, boundary=boundary, mask=mask,
-                              scale_space=scale_space, backwarp=backwarp,
-                              max_displacement=max_displacement,
-                              derivative_sigma=derivative_sigma, robust_data=robust_data,
-                              candidates=("div-curl",))
+    res = _run(im1, im2, solver, candidate="div-curl", mask=mask, scale_space=scale_space,
+               warps=warps, backwarp=backwarp, noise_weight=noise_weight,
+               robust_data=robust_data, derivative_sigma=derivative_sigma, boundary=boundary,
+               levels=levels, max_displacement=max_displacement, initial=initial,
+               progress=progress, repair=repair)
     if backwarp:
         om = _to_frame1(res.state["vorticity"], res.u, res.v)
         xi = _to_frame1(res.state["divergence"], res.u, res.v)
