@@ -891,9 +891,13 @@ def _rerun(run, solver, boundary, mask, initial, levels):
                                max_displacement=None, initial=initial, progress=None)
 
 
+#: the estimators the local repair may take a failed region from (:func:`_repair_hypotheses`)
+REPAIR_CANDIDATES = ("second-order", "div-curl")
+
+
 def repair_estimate(res, im1, im2, run, solver, *, boundary, mask, scale_space, backwarp,
                     max_displacement, derivative_sigma, robust_data,
-                    candidates=("second-order", "div-curl")):
+                    candidates=REPAIR_CANDIDATES):
     """The local repair of Horn–Schunck, div-curl and second order (``repair=True``, one pass).
 
     :func:`~femflow.estimators.coarse_to_fine.repair_regions` with the
@@ -913,7 +917,7 @@ def repair_estimate(res, im1, im2, run, solver, *, boundary, mask, scale_space, 
 
 def _repair_hypotheses(im1, im2, *, mask=None, max_displacement=None, backwarp=True,
                        derivative_sigma=DERIVATIVE_SIGMA, robust_data=None,
-                       candidates=("second-order", "div-curl")) -> dict:
+                       candidates=REPAIR_CANDIDATES) -> dict:
     """The candidate estimates :func:`repair_regions` may take a failed region from.
 
     Second order and div-curl extend a field affinely where the data are
