@@ -258,6 +258,39 @@ def test_local_integration_helps_on_noisy_images():
     assert f.info["options"]["integration"] == 3.0
 
 
+def test_integrated_data_term_acts_on_the_increment():
+    """With integration=ρ the window averages ``∇I·(u − u0) + It``, not ``u0`` over the
+    window: the data blocks alone recover u0 + (a constant increment) exactly, for a
+    linearisation point u0 that varies across the window."""
+    from femflow.estimators.coarse_to_fine import Linearisation
+    from femflow.estimators.horn_schunck import pointwise_data_blocks
+    rng = np.random.default_rng(3)
+    h, w = 40, 48
+    ix = ndimage.gaussian_filter(rng.normal(size=(h, w)), 1.0)
+    iy = ndimage.gaussian_filter(rng.normal(size=(h, w)), 1.0)
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    u0, v0 = 0.3 * xx - 0.1 * yy + 2.0, 0.05 * yy * yy - 0.2 * xx  # varies within a window
+    du, dv = 0.4, -0.25
+    it = -(ix * du + iy * dv)  # the warped frames' difference the increment explains
+    lin = Linearisation(Ix=ix, Iy=iy, It=it, valid=np.ones((h, w), bool), u0=u0, v0=v0,
+                        level=0, cutoff=np.pi)
+    blocks, rhs = pointwise_data_blocks(lin, np.ones(h * w), False, 2.0)
+    x = np.linalg.solve(blocks, rhs[:, :, None])[:, :, 0]  # the window makes each block regular
+    np.testing.assert_allclose(x[:, 0], (u0 + du).ravel(), atol=1e-8)
+    np.testing.assert_allclose(x[:, 1], (v0 + dv).ravel(), atol=1e-8)
+
+
+def test_local_integration_does_not_bias_a_clean_rotation():
+    """On a clean pair the integrated data term is as accurate as the pointwise one (it
+    was 3.6× worse when the window averaged the linearisation point u0 itself)."""
+    p = _rotation_pair(0.0, 31)
+    m = _interior(p.u.shape, 10)
+    e = {rho: np.hypot(*(np.subtract(a, b) for a, b in zip(
+        (lambda f: (f.u, f.v))(ff.estimate(p.im1, p.im2, integration=rho)),
+        (p.u, p.v), strict=True)))[m].mean() for rho in (None, 2.0)}
+    assert e[2.0] < 1.25 * e[None] and e[2.0] < 0.02, e
+
+
 def _rotation_pair(noise, seed):
     rot = flows.Rotation(center=(63.5, 63.5), rate=4.0 / (63.5 * np.sqrt(2)))
     return synthetic.make_pair((128, 128), rot, ppp=0.05, diameter=3.0, diameter_std=0.5,

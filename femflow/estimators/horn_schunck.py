@@ -186,16 +186,25 @@ def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
     blocks = gw[:, :, None] * g[:, None, :]
     rhs = gw * r0[:, None]
     if integration:
+        # the window averages the constraint on the *increment* from the linearisation
+        # point, ``∇I · (u − u0) + It``: ``G_ρ * (g gᵀ) u0(x) − G_ρ * (g It)``.  Averaging
+        # ``g r0`` instead would mix the u0 of the whole window into each node (a bias of
+        # the window's texture-weighted mean of u0 against u0(x) wherever u0 varies).
         h, w = lin.shape
         c = g.shape[1]
+        x0 = np.stack([lin.u0.ravel(), lin.v0.ravel()], axis=1)
+
+        def smooth(a):
+            return ndimage.gaussian_filter(a.reshape(h, w), integration, mode="mirror").ravel()
+
         for i in range(c):
-            rhs[:, i] = ndimage.gaussian_filter(rhs[:, i].reshape(h, w), integration,
-                                                mode="mirror").ravel()
             for j in range(i, c):
-                e = ndimage.gaussian_filter(blocks[:, i, j].reshape(h, w), integration,
-                                            mode="mirror").ravel()
+                e = smooth(blocks[:, i, j])
                 blocks[:, i, j] = e
                 blocks[:, j, i] = e
+        it = lin.It.ravel()
+        for i in range(c):
+            rhs[:, i] = -smooth(gw[:, i] * it) + np.einsum("nj,nj->n", blocks[:, i, :2], x0)
     return blocks, rhs
 
 
