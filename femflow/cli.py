@@ -77,6 +77,7 @@ _warps = _number_or_word("--warps", "auto")
 _tikhonov_steps = _number_or_word("--tikhonov-steps", "auto")
 _coarse_robust = _number_or_word("--coarse-robust", "none", float)
 _robust_data = _number_or_word("--robust-data", "none", float)
+_integration = _number_or_word("--integration", "none", float)
 
 
 def _progress_bar(quiet: bool):
@@ -111,7 +112,7 @@ WALL_METHODS = ("horn-schunck", "second-order", "div-curl", "stokes")
 REPAIR_METHODS = ("horn-schunck", "second-order", "div-curl")
 #: options of ``estimate`` that only the dense methods take
 DENSE_FLAGS = ("smoothness", "brightness", "levels", "scale_space", "max_displacement", "warps",
-               "coarse_robust", "robust_data", "tikhonov_steps", "no_repair")
+               "coarse_robust", "robust_data", "tikhonov_steps", "no_repair", "integration")
 
 
 def _method_options(args) -> dict:
@@ -149,6 +150,10 @@ def _method_options(args) -> dict:
         if args.method != "horn-schunck":
             raise ValueError("--coarse-robust applies only to --method horn-schunck")
         opts["coarse_robust"] = None if args.coarse_robust == "none" else args.coarse_robust
+    if args.integration is not None:
+        if args.method != "horn-schunck":
+            raise ValueError("--integration applies only to --method horn-schunck")
+        opts["integration"] = None if args.integration == "none" else args.integration
     if args.robust_data is not None:
         if args.method not in WALL_METHODS:  # the dense methods on the shared driver
             raise ValueError(f"--robust-data applies only to --method {', '.join(WALL_METHODS)}")
@@ -441,6 +446,10 @@ def _add_method_options(e) -> None:
                    help="horn-schunck: ε of the coarse levels' robust regulariser relative to "
                         "the field's RMS gradient (default 2.0), or 'none' (quadratic "
                         "everywhere, the thesis)")
+    e.add_argument("--integration", type=_integration,
+                   help="horn-schunck: σ (px) of the integrated data term, each pixel's "
+                        "constraint a local least-squares fit (default 2; pointwise with "
+                        "--smoothness auto), or 'none' (the pointwise term, the thesis)")
     e.add_argument("--robust-data", type=_robust_data, dest="robust_data",
                    help="ε² (px²) of the finest level's robust data term, which discounts "
                         "particles without a partner (horn-schunck, div-curl, second-order, "

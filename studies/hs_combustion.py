@@ -27,7 +27,11 @@ import warnings
 from pathlib import Path
 
 import femflow as ff
-from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS, THESIS_DERIVATIVES
+from femflow.estimators.horn_schunck import (
+    THESIS_COARSE_LEVELS,
+    THESIS_DATA_TERM,
+    THESIS_DERIVATIVES,
+)
 from femflow.imaging.synthetic import scalar_texture_pair
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -74,7 +78,7 @@ def run(*, size: int = 256, seed: int = 0, scale_space: int = 9, amplitude: floa
                                 scale_space=scale_space, normalise=None,
                                 noise_weight=False, robust_data=None, warps=1,
                                 **THESIS_COARSE_LEVELS,
-                                **THESIS_DERIVATIVES,
+                                **THESIS_DERIVATIVES, **THESIS_DATA_TERM,
                                 **extra)
             out[key][name] = errors(f.u, f.v, pair.u, pair.v, sel)
         out["settings"]["illumination"] = illum if amp else out["settings"].get("illumination")

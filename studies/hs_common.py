@@ -21,7 +21,11 @@ from pathlib import Path
 import numpy as np
 
 import femflow as ff
-from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS, THESIS_DERIVATIVES
+from femflow.estimators.horn_schunck import (
+    THESIS_COARSE_LEVELS,
+    THESIS_DATA_TERM,
+    THESIS_DERIVATIVES,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from correlation_openpiv import write_section  # noqa: E402,F401  (re-exported)
@@ -44,7 +48,8 @@ def variants(scale_space: int = 9, **common) -> dict:
     repair (docs/robustness.md); ``robust_data=None`` pins the quadratic data term.
     """
     base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False, robust_data=None,
-                warps=1, repair=False, **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES)
+                warps=1, repair=False, **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES,
+                **THESIS_DATA_TERM)
     base.update(common)
     return {"H&S R": dict(base, scale_space=0),
             "H&S R+S": dict(base, scale_space=scale_space),

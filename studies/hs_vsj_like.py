@@ -41,7 +41,11 @@ from pathlib import Path
 import numpy as np
 
 import femflow as ff
-from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS, THESIS_DERIVATIVES
+from femflow.estimators.horn_schunck import (
+    THESIS_COARSE_LEVELS,
+    THESIS_DATA_TERM,
+    THESIS_DERIVATIVES,
+)
 from femflow.imaging.synthetic import make_pair
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -134,7 +138,7 @@ def run(*, cases: tuple = tuple(VSJ_CASES), size: int = 256, seed: int = 0,
                                 scale_space=scale_space, max_displacement=md,
                                 noise_weight=False, robust_data=None, warps=1,
                                 **THESIS_COARSE_LEVELS,
-                                **THESIS_DERIVATIVES,
+                                **THESIS_DERIVATIVES, **THESIS_DATA_TERM,
                                 **extra)
             row[name] = errors(f.u, f.v, pair.u, pair.v, sel)
         out[case] = row

@@ -70,8 +70,8 @@ __all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "fluid_cell
            "solve_with_boundary",
            "DEFAULT_SMOOTHNESS",
            "DEFAULT_BRIGHTNESS", "DEFAULT_COARSE_ROBUST", "DEFAULT_COARSE_SMOOTHNESS",
-           "DEFAULT_COARSE_BRIGHTNESS", "THESIS_COARSE_LEVELS",
-           "THESIS_DERIVATIVES"]
+           "DEFAULT_COARSE_BRIGHTNESS", "DEFAULT_INTEGRATION", "THESIS_COARSE_LEVELS",
+           "THESIS_DERIVATIVES", "THESIS_DATA_TERM"]
 
 #: thesis §4.1.4: λ = 5·10⁻³ (gray values in [0, 1])
 DEFAULT_SMOOTHNESS = 5e-3
@@ -119,6 +119,17 @@ THESIS_COARSE_LEVELS = MappingProxyType(dict(coarse_robust=None, coarse_smoothne
 #: options of :func:`estimate` that give the thesis' derivative filters on the finest level
 #: (σ = 1 px, as on the coarse levels; the default is :data:`DERIVATIVE_SIGMA`)
 THESIS_DERIVATIVES = MappingProxyType(dict(derivative_sigma=1.0))
+#: σ_ρ (px) of the integrated data term by default (``integration="auto"``; the combined
+#: local–global term of Bruhn, Weickert & Schnörr 2005): each node's constraint is the
+#: least-squares fit of a local translation of the particle pattern, which the particles
+#: obey (round particle images do not deform with the flow; a pointwise constraint asks
+#: them to).  Measured on 53 pairs with truth (docs/robustness.md, "The integrated data
+#: term"): ρ = 2 lowers the error on 41 of them (geometric mean 0.89, the 25-px vortex
+#: drift 0.169 -> 0.133 px) and raises it on 10 (worst femflow's own dense turbulence,
+#: +7 to +13 %); ρ = 3 gains more on smooth flows (0.82) and loses up to +23 % there
+DEFAULT_INTEGRATION = 2.0
+#: options of :func:`estimate` that give the thesis' pointwise data term
+THESIS_DATA_TERM = MappingProxyType(dict(integration=None))
 #: σ (px) of the Gaussian that smooths one Tikhonov step's midpoint field before it becomes
 #: the next step's prior (``tikhonov_steps``).  The unsmoothed prior passes the previous
 #: step's noise on: measured (by hand) on the FLUID DNS pair 0.113 px with one step, 0.088
@@ -136,6 +147,16 @@ TIKHONOV_PRIOR_SIGMA = 2.0
 #: 1.41 ν with a smooth fraction of 0.46 (Cai uniform); the thresholds sit in those gaps
 TIKHONOV_AUTO_CHANGE = 0.5
 TIKHONOV_AUTO_SMOOTH = 0.6
+#: the same two thresholds with the integrated data term (``integration``): there the field
+#: follows less of the pixel-scale misfit, so ν reads 1.4–1.9× higher and the step's change
+#: is smaller against it.  Chosen on the same pairs (docs/robustness.md, "The integrated data
+#: term", ρ = 2): the step improved those with a change of 0.22–0.46 ν and a smooth fraction
+#: of 0.76–0.95 (Quénot noisy pairs, cellular flows, turbulence, Cai cylinder) and made worse
+#: those with 0.15–0.36 ν at a smooth fraction of 0.55–0.70 (noisy smooth vortices, shear
+#: layers, the backstep) or 0.55 ν at 0.59 (Cai uniform); the pairs it left within 3 % had
+#: 0.01–0.21 ν at 0.76–0.97
+TIKHONOV_AUTO_CHANGE_INTEGRATED = 0.2
+TIKHONOV_AUTO_SMOOTH_INTEGRATED = 0.73
 TIKHONOV_AUTO_SIGMA = 3.0
 #: pixels of the image border left out of the change measure (extrapolated there)
 TIKHONOV_AUTO_BORDER = 8
@@ -549,7 +570,7 @@ def estimate(
     maxiter: int = 400,
     initial: dict | None = None,
     normalise: float | None = DEFAULT_NORMALISE,
-    integration: float | None = None,
+    integration: float | str | None = "auto",
     boundary: str = "auto",
     noise_weight: bool = True,
     robust_data: float | None = ROBUST_DATA_EPS2,
@@ -615,10 +636,13 @@ def estimate(
     normalise : float or None
         σ (px) of the local contrast normalisation of both frames at every
         pyramid level (default 4); ``None`` = raw gray values (thesis).
-    integration : float or None
+    integration : float, "auto" or None
         σ_ρ (px) of the local integration of the data term (combined
-        local–global, :func:`pointwise_data_blocks`); ``None`` = pointwise
-        (thesis).
+        local–global, :func:`pointwise_data_blocks`: each node fits a local
+        translation of the particle pattern, on every pyramid level);
+        ``None`` = pointwise (thesis, :data:`THESIS_DATA_TERM`).  ``"auto"``
+        (default) is :data:`DEFAULT_INTEGRATION`, and pointwise with
+        ``smoothness="auto"`` (GCV needs the pointwise term).
     boundary : {"auto", "natural", "no-slip"}
         Condition at the edge of ``mask``: ``"natural"`` leaves the fluid free
         at the body (slip, or a boundary layer thinner than the pixels
@@ -729,8 +753,14 @@ def estimate(
     auto = isinstance(smoothness, str)
     if auto and smoothness != "auto":
         raise ValueError(f"smoothness must be a positive number or 'auto', got {smoothness!r}")
-    if auto and integration:
+    if isinstance(integration, str):
+        if integration != "auto":
+            raise ValueError(f"integration must be a positive number (px), 'auto' or None, "
+                             f"got {integration!r}")
+        integration = None if auto else DEFAULT_INTEGRATION
+    elif auto and integration:
         raise ValueError("smoothness='auto' needs the pointwise data term (integration=None)")
+    integration = check_positive(integration, "integration", allow_none=True)
     if not auto:
         check_positive(smoothness, "smoothness")
     check_positive(brightness, "brightness", allow_none=True)
@@ -812,9 +842,15 @@ def _auto_tikhonov(run, solver, boundary, mask, res, *, progress=None):
     least :data:`TIKHONOV_AUTO_CHANGE` × ν (the noise weight's displacement
     uncertainty of one pixel, ``info["noise"]["nu"]``) and at least
     :data:`TIKHONOV_AUTO_SMOOTH` of it survives a Gaussian of
-    :data:`TIKHONOV_AUTO_SIGMA` px.  ``info["tikhonov"]`` records both figures.
+    :data:`TIKHONOV_AUTO_SIGMA` px (with the integrated data term
+    :data:`TIKHONOV_AUTO_CHANGE_INTEGRATED` and :data:`TIKHONOV_AUTO_SMOOTH_INTEGRATED`).
+    ``info["tikhonov"]`` records both figures and the thresholds.
     """
     nu = float((res.info.get("noise") or {}).get("nu") or 0.0)
+    if solver.integration is None:
+        min_change, min_smooth = TIKHONOV_AUTO_CHANGE, TIKHONOV_AUTO_SMOOTH
+    else:
+        min_change, min_smooth = TIKHONOV_AUTO_CHANGE_INTEGRATED, TIKHONOV_AUTO_SMOOTH_INTEGRATED
     two = _iterated_tikhonov(run, solver, boundary, mask, res, 2, progress=progress)
     du, dv = two.u - res.u, two.v - res.v
     sel = np.zeros(du.shape, bool)
@@ -828,11 +864,10 @@ def _auto_tikhonov(run, solver, boundary, mask, res, *, progress=None):
     smooth = float(np.hypot(ndimage.gaussian_filter(du, TIKHONOV_AUTO_SIGMA),
                             ndimage.gaussian_filter(dv, TIKHONOV_AUTO_SIGMA))[sel].mean())
     fraction = smooth / change if change > 0 else 0.0
-    kept = nu > 0 and change >= TIKHONOV_AUTO_CHANGE * nu and fraction >= TIKHONOV_AUTO_SMOOTH
+    kept = nu > 0 and change >= min_change * nu and fraction >= min_smooth
     rec = dict(two.info["tikhonov"], auto=True, kept=kept, nu=nu,
                change_over_nu=change / nu if nu > 0 else None, smooth_fraction=fraction,
-               thresholds={"change_over_nu": TIKHONOV_AUTO_CHANGE,
-                           "smooth_fraction": TIKHONOV_AUTO_SMOOTH})
+               thresholds={"change_over_nu": min_change, "smooth_fraction": min_smooth})
     out = two if kept else res
     if not kept:  # the plain estimate, with the tried step's cost
         rec.update(steps=1, tried_change=rec.pop("change"), change=[])
