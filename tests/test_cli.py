@@ -223,6 +223,24 @@ def test_cli_no_repair(tmp_path):
                          "--no-repair", "-q"]) != 0
 
 
+def test_cli_integration(tmp_path):
+    """``--integration`` reaches H&S (the resolved σ recorded in the file: 2 px by default,
+    None for 'none'); the other methods refuse it, and the parser refuses a bad value."""
+    pair = tmp_path / "pair"
+    assert cli.main(["synth", "--flow", "uniform", "--size", "64", "--out", str(pair)]) == 0
+    a, b = str(pair / "frame1.tif"), str(pair / "frame2.tif")
+    out = tmp_path / "r.npz"
+    for flags, want in (([], 2.0), (["--integration", "none"], None),
+                        (["--integration", "3"], 3.0)):
+        assert cli.main(["estimate", a, b, "-o", str(out), "-q", *flags]) == 0
+        assert io.load_flow(out).info["options"]["integration"] == want
+    for method in ("second-order", "cross-correlation"):
+        assert cli.main(["estimate", a, b, "-o", str(out), "--method", method,
+                         "--integration", "2", "-q"]) != 0
+    with pytest.raises(SystemExit):
+        cli.main(["estimate", a, b, "--integration", "-1"])
+
+
 def test_cli_boundary(tmp_path):
     """``--boundary`` reaches H&S, second order and Stokes with the mask (the choice
     recorded in the file); other values are refused by the parser, the method without a

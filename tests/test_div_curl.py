@@ -110,7 +110,9 @@ def test_div_curl_alpha_much_larger_than_beta_recovers_curl_better_than_hs(preco
     sel = (slice(6, -6), slice(6, -6))
     kw = dict(levels=2, scale_space=2, max_displacement=4)
     lam = 5e-3
-    hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=lam, **kw)
+    # the same pointwise data term as div-curl's: the regularisers are compared
+    hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=lam,
+                     integration=None, **kw)
     # same curl weight as H&S' λ, but a 100× stronger divergence penalty
     dcf = ff.estimate(pair.im1, pair.im2, method="div-curl", alpha=100 * lam, beta=lam,
                       preconditioner=preconditioner, **kw)
@@ -130,7 +132,8 @@ def test_div_curl_with_equal_weights_is_close_to_horn_schunck():
     pair = make_pair(shape, disp, ppp=0.08, diameter=3.0, seed=2)
     kw = dict(levels=1, scale_space=0)
     hs = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=5e-3,
-                     tikhonov_steps=1, **kw)  # the same functional: one Tikhonov step
+                     tikhonov_steps=1, integration=None, **kw)  # the same functional: one
+    # Tikhonov step of the pointwise data term
     dcf = ff.estimate(pair.im1, pair.im2, method="div-curl", alpha=5e-3, beta=5e-3, **kw)
     assert dcf.info["preconditioner"] == "grid"  # auto at α = β
     d = np.hypot(hs.u - dcf.u, hs.v - dcf.v)[4:-4, 4:-4].mean()

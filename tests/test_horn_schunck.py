@@ -280,6 +280,20 @@ def test_integrated_data_term_acts_on_the_increment():
     np.testing.assert_allclose(x[:, 1], (v0 + dv).ravel(), atol=1e-8)
 
 
+def test_integration_default_and_bad_values():
+    """The default integrates the data term over σ = DEFAULT_INTEGRATION px, pointwise with
+    smoothness="auto" (GCV needs it); bad values are refused with the fix named."""
+    from femflow.estimators.horn_schunck import DEFAULT_INTEGRATION
+    p = _rotation_pair(2.0, 5)
+    kw = dict(levels=1, scale_space=0, tikhonov_steps=1)
+    assert ff.estimate(p.im1, p.im2, **kw).info["options"]["integration"] == DEFAULT_INTEGRATION
+    auto = ff.estimate(p.im1, p.im2, smoothness="auto", **kw)
+    assert auto.info["options"]["integration"] is None
+    for bad, err in (("gaussian", ValueError), (-1.0, ValueError), (True, TypeError)):
+        with pytest.raises(err, match="integration"):
+            ff.estimate(p.im1, p.im2, integration=bad, **kw)
+
+
 def test_local_integration_does_not_bias_a_clean_rotation():
     """On a clean pair the integrated data term is as accurate as the pointwise one (it
     was 3.6× worse when the window averaged the linearisation point u0 itself)."""

@@ -250,7 +250,8 @@ def test_dim_recording_with_a_hot_spot_keeps_its_accuracy(good):
 
 def test_a_vortex_core_lost_to_large_motion_is_flagged_and_repaired(tmp_path):
     # vortex drift 20 px (seed 3002, docs/robustness.md "What limits the targets"): the core
-    # turns by ≈ 1 rad between the frames and the plain estimate locks there (> 2 px error)
+    # turns by ≈ 1 rad between the frames and the plain estimate of the pointwise data term
+    # locks there (> 2 px error); the default's integrated term does not (below)
     import sys
     from pathlib import Path
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "studies"))
@@ -259,7 +260,7 @@ def test_a_vortex_core_lost_to_large_motion_is_flagged_and_repaired(tmp_path):
     p = rb.vortex_pair(256, 20.0, 3002)
     sel = _interior(p.u.shape, 28)
     with pytest.warns(RuntimeWarning, match="unreliable estimate"):
-        f = ff.estimate(p.im1, p.im2, repair=False)
+        f = ff.estimate(p.im1, p.im2, repair=False, integration=None)
     q = f.info["quality"]
     assert q["plausible"] and q["unreliable_regions"], q
     assert "repair" not in f.info
@@ -274,9 +275,9 @@ def test_a_vortex_core_lost_to_large_motion_is_flagged_and_repaired(tmp_path):
     fig = ff.plot.confidence_figure(f, tmp_path / "c.png")  # outlined in the figure
     assert "unreliable regions outlined" in fig.axes[0].get_title()
     assert (tmp_path / "c.png").stat().st_size > 0
-    # the default re-starts the core from a more confident hypothesis: no region is left
+    # the repair re-starts the core from a more confident hypothesis: no region is left
     # and the error there falls to the energy's floor (0.142 px from the truth)
-    g = ff.estimate(p.im1, p.im2)
+    g = ff.estimate(p.im1, p.im2, integration=None)
     rec = g.info["repair"]
     assert rec["regions"] == 1 and rec["chosen"] == ["second-order"] and rec["kept"], rec
     assert rec["confidence_after"] > 5 * rec["confidence_before"], rec
@@ -287,6 +288,11 @@ def test_a_vortex_core_lost_to_large_motion_is_flagged_and_repaired(tmp_path):
     # and is no worse elsewhere
     assert eg[~lab & sel].mean() < 1.1 * e[~lab & sel].mean()
     assert g.info["levels"] == f.info["levels"] and g.info["options"]["repair"]
+    # the default (integrated data term) follows the core without a repair: 0.101 px
+    h = ff.estimate(p.im1, p.im2)
+    assert h.info["quality"]["unreliable_regions"] == [] and "repair" not in h.info
+    eh = np.hypot(h.u - p.u, h.v - p.v)
+    assert eh[sel].mean() < min(0.12, eg[sel].mean()), (eh[sel].mean(), eg[sel].mean())
 
 
 def test_second_order_repairs_a_lost_vortex_core_from_the_div_curl_estimate():

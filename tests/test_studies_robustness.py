@@ -87,10 +87,12 @@ def test_adaptive_warps_default_catches_a_coarse_level_miss():
     sel = robustness.interior(p.u.shape, 24)
     from femflow.estimators.horn_schunck import THESIS_COARSE_LEVELS
 
-    # the warps alone: the thesis' coarse levels, no repair (the robust coarse levels of
-    # the default also catch this pair with one warp, and so does the repair)
-    auto = ff.estimate(p.im1, p.im2, repair=False, **THESIS_COARSE_LEVELS)
-    one = ff.estimate(p.im1, p.im2, warps=1, repair=False, **THESIS_COARSE_LEVELS)
+    # the warps alone: the thesis' coarse levels and data term, no repair (the robust coarse
+    # levels of the default also catch this pair with one warp, and so do the repair and
+    # the integrated data term)
+    thesis = dict(repair=False, integration=None, **THESIS_COARSE_LEVELS)
+    auto = ff.estimate(p.im1, p.im2, **thesis)
+    one = ff.estimate(p.im1, p.im2, warps=1, **thesis)
     e_auto = robustness._epe(auto.u, auto.v, p.u, p.v, sel)
     e_one = robustness._epe(one.u, one.v, p.u, p.v, sel)
     assert e_auto < 0.8 * e_one and e_auto < 0.13, (e_auto, e_one)
