@@ -124,9 +124,10 @@ THESIS_DERIVATIVES = MappingProxyType(dict(derivative_sigma=1.0))
 #: least-squares fit of a local translation of the particle pattern, which the particles
 #: obey (round particle images do not deform with the flow; a pointwise constraint asks
 #: them to).  Measured on 53 pairs with truth (docs/robustness.md, "The integrated data
-#: term"): ρ = 2 lowers the error on 41 of them (geometric mean 0.89, the 25-px vortex
-#: drift 0.169 -> 0.133 px) and raises it on 10 (worst femflow's own dense turbulence,
-#: +7 to +13 %); ρ = 3 gains more on smooth flows (0.82) and loses up to +23 % there
+#: term", against ``integration=None``): with the Tikhonov rule's thresholds for it (below)
+#: ρ = 2 lowers the error on 51 of them (geometric mean 0.84, the 25-px vortex drift 0.169
+#: -> 0.133 px, femflow's own turbulence −4 to −13 %), worst +5.7 % (a clean rotation);
+#: ρ = 3 gained more on smooth flows and lost up to +23 % on that turbulence
 DEFAULT_INTEGRATION = 2.0
 #: options of :func:`estimate` that give the thesis' pointwise data term
 THESIS_DATA_TERM = MappingProxyType(dict(integration=None))
