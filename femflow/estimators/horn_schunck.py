@@ -194,39 +194,39 @@ def pointwise_data_blocks(lin: Linearisation, weight: np.ndarray, with_b: bool,
 
     Returns ``(blocks (N, c, c), rhs (N, c))`` with ``c = 2`` or ``3``; the
     residual is ``Ix u + Iy v − b − r0`` with ``r0 = Ix u0 + Iy v0 − It``.
-    With ``integration = ρ`` every entry is averaged over a Gaussian window
-    of σ = ρ px (the combined local–global data term of Bruhn, Weickert &
-    Schnörr 2005: the motion tensor ``G_ρ * (∇I ∇Iᵀ)`` — least squares over a
-    neighbourhood, as correlation does, which makes the estimate robust to
-    image noise).
+    With ``integration = ρ`` the constraint on the increment from the
+    linearisation point, ``∇I·(u − u0) + It``, is averaged over a Gaussian
+    window of σ = ρ px (the combined local–global data term of Bruhn, Weickert
+    & Schnörr 2005: the motion tensor ``G_ρ * (∇I ∇Iᵀ)`` — least squares over a
+    neighbourhood, as correlation does): blocks ``G_ρ * (g gᵀ)`` and right-hand
+    side ``G_ρ * (g gᵀ) u0(x) − G_ρ * (g It)``.  Averaging ``g r0`` instead would
+    mix the u0 of the whole window into each node (a bias of the window's
+    texture-weighted mean of u0 against u0(x) wherever u0 varies).
     """
     ix = lin.Ix.ravel()
     iy = lin.Iy.ravel()
-    r0 = (lin.Ix * lin.u0 + lin.Iy * lin.v0 - lin.It).ravel()
     g = np.stack([ix, iy, -np.ones_like(ix)] if with_b else [ix, iy], axis=1)  # ∂ρ/∂(u, v, b)
     gw = g * weight[:, None]
     blocks = gw[:, :, None] * g[:, None, :]
-    rhs = gw * r0[:, None]
-    if integration:
-        # the window averages the constraint on the *increment* from the linearisation
-        # point, ``∇I · (u − u0) + It``: ``G_ρ * (g gᵀ) u0(x) − G_ρ * (g It)``.  Averaging
-        # ``g r0`` instead would mix the u0 of the whole window into each node (a bias of
-        # the window's texture-weighted mean of u0 against u0(x) wherever u0 varies).
-        h, w = lin.shape
-        c = g.shape[1]
-        x0 = np.stack([lin.u0.ravel(), lin.v0.ravel()], axis=1)
+    if not integration:
+        r0 = (lin.Ix * lin.u0 + lin.Iy * lin.v0 - lin.It).ravel()
+        return blocks, gw * r0[:, None]
+    h, w = lin.shape
+    c = g.shape[1]
 
-        def smooth(a):
-            return ndimage.gaussian_filter(a.reshape(h, w), integration, mode="mirror").ravel()
+    def smooth(a):
+        return ndimage.gaussian_filter(a.reshape(h, w), integration, mode="mirror").ravel()
 
-        for i in range(c):
-            for j in range(i, c):
-                e = smooth(blocks[:, i, j])
-                blocks[:, i, j] = e
-                blocks[:, j, i] = e
-        it = lin.It.ravel()
-        for i in range(c):
-            rhs[:, i] = -smooth(gw[:, i] * it) + np.einsum("nj,nj->n", blocks[:, i, :2], x0)
+    for i in range(c):
+        for j in range(i, c):
+            e = smooth(blocks[:, i, j])
+            blocks[:, i, j] = e
+            blocks[:, j, i] = e
+    x0 = np.stack([lin.u0.ravel(), lin.v0.ravel()], axis=1)
+    it = lin.It.ravel()
+    rhs = np.empty_like(gw)
+    for i in range(c):
+        rhs[:, i] = np.einsum("nj,nj->n", blocks[:, i, :2], x0) - smooth(gw[:, i] * it)
     return blocks, rhs
 
 
