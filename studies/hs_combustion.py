@@ -27,11 +27,7 @@ import warnings
 from pathlib import Path
 
 import femflow as ff
-from femflow.estimators.horn_schunck import (
-    THESIS_COARSE_LEVELS,
-    THESIS_DATA_TERM,
-    THESIS_DERIVATIVES,
-)
+from femflow.estimators.horn_schunck import THESIS_HS
 from femflow.imaging.synthetic import scalar_texture_pair
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -77,8 +73,7 @@ def run(*, size: int = 256, seed: int = 0, scale_space: int = 9, amplitude: floa
                 f = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=LAMBDA,
                                 scale_space=scale_space, normalise=None,
                                 noise_weight=False, robust_data=None, warps=1,
-                                **THESIS_COARSE_LEVELS,
-                                **THESIS_DERIVATIVES, **THESIS_DATA_TERM,
+                                **THESIS_HS,
                                 **extra)
             out[key][name] = errors(f.u, f.v, pair.u, pair.v, sel)
         out["settings"]["illumination"] = illum if amp else out["settings"].get("illumination")

@@ -21,11 +21,7 @@ from pathlib import Path
 import numpy as np
 
 import femflow as ff
-from femflow.estimators.horn_schunck import (
-    THESIS_COARSE_LEVELS,
-    THESIS_DATA_TERM,
-    THESIS_DERIVATIVES,
-)
+from femflow.estimators.horn_schunck import THESIS_HS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from correlation_openpiv import write_section  # noqa: E402,F401  (re-exported)
@@ -42,14 +38,14 @@ def variants(scale_space: int = 9, **common) -> dict:
 
     They work on the raw gray values with the thesis' fixed λ and one
     linearisation per scale-space step (``normalise=None``, ``noise_weight=False``,
-    ``robust_data=None``, ``warps=1``, the thesis' coarse levels: ``THESIS_COARSE_LEVELS``,
-    no repair of unreliable regions: ``repair=False``); femflow's default adds a local
-    contrast normalisation, a noise weight, adaptive warps, robust coarse levels and the
-    repair (docs/robustness.md); ``robust_data=None`` pins the quadratic data term.
+    ``robust_data=None``, ``warps=1``, the thesis' coarse levels, derivative filters and
+    pointwise data term: ``THESIS_HS``, no repair of unreliable regions: ``repair=False``);
+    femflow's default adds a local contrast normalisation, a noise weight, adaptive warps,
+    robust coarse levels, the integrated data term and the repair (docs/robustness.md);
+    ``robust_data=None`` pins the quadratic data term.
     """
     base = dict(smoothness=LAMBDA, normalise=None, noise_weight=False, robust_data=None,
-                warps=1, repair=False, **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES,
-                **THESIS_DATA_TERM)
+                warps=1, repair=False, **THESIS_HS)
     base.update(common)
     return {"H&S R": dict(base, scale_space=0),
             "H&S R+S": dict(base, scale_space=scale_space),

@@ -29,11 +29,7 @@ from pathlib import Path
 import numpy as np
 
 import femflow as ff
-from femflow.estimators.horn_schunck import (
-    THESIS_COARSE_LEVELS,
-    THESIS_DATA_TERM,
-    THESIS_DERIVATIVES,
-)
+from femflow.estimators.horn_schunck import THESIS_HS
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from hs_common import DOCS, border_mask, errors, write_section  # noqa: E402
@@ -60,7 +56,7 @@ def run(*, lambdas: tuple = LAMBDAS, size: int = 257, quenot: bool = True,
             warnings.simplefilter("ignore", RuntimeWarning)
             f = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=lam,
                             scale_space=scale_space, noise_weight=False, robust_data=None, warps=1,
-                            **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES, **THESIS_DATA_TERM)
+                            **THESIS_HS)
         rot.append(errors(f.u, f.v, pair.u, pair.v, sel))
     que = None
     if quenot and ff.datasets.data_root(required=False) is not None:
@@ -72,7 +68,7 @@ def run(*, lambdas: tuple = LAMBDAS, size: int = 257, quenot: bool = True,
                 f = ff.estimate(q.im1, q.im2, method="horn-schunck", smoothness=lam,
                                 scale_space=scale_space, max_displacement=14.0,
                                 backwarp=False, noise_weight=False, robust_data=None, warps=1,
-                                **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES, **THESIS_DATA_TERM)
+                                **THESIS_HS)
             que.append(errors(f.u, f.v, q.u, q.v, q.mask))
     return {"lambdas": [float(x) for x in lambdas], "rotation": rot, "quenot": que,
             "settings": dict(size=size, scale_space=scale_space, border=border)}

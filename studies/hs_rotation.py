@@ -41,11 +41,7 @@ import numpy as np
 
 import femflow as ff
 from femflow.estimators.coarse_to_fine import backwarp_midpoint
-from femflow.estimators.horn_schunck import (
-    THESIS_COARSE_LEVELS,
-    THESIS_DATA_TERM,
-    THESIS_DERIVATIVES,
-)
+from femflow.estimators.horn_schunck import THESIS_HS
 from femflow.imaging.synthetic import make_pair
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -94,7 +90,7 @@ def run(*, size: int = 257, seed: int = 0, scale_space: int = 5, border: int = 8
     # the thesis' raw gray values (femflow's default normalisation: docs/robustness.md)
     opts = dict(smoothness=LAMBDA, scale_space=scale_space, normalise=None,
                 noise_weight=False, robust_data=None, warps=1,
-                **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES, **THESIS_DATA_TERM)
+                **THESIS_HS)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         mid = ff.estimate(pair.im1, pair.im2, method="horn-schunck", backwarp=False, **opts)

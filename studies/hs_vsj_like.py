@@ -41,11 +41,7 @@ from pathlib import Path
 import numpy as np
 
 import femflow as ff
-from femflow.estimators.horn_schunck import (
-    THESIS_COARSE_LEVELS,
-    THESIS_DATA_TERM,
-    THESIS_DERIVATIVES,
-)
+from femflow.estimators.horn_schunck import THESIS_HS
 from femflow.imaging.synthetic import make_pair
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -137,8 +133,7 @@ def run(*, cases: tuple = tuple(VSJ_CASES), size: int = 256, seed: int = 0,
                 f = ff.estimate(pair.im1, pair.im2, method="horn-schunck", smoothness=LAMBDA,
                                 scale_space=scale_space, max_displacement=md,
                                 noise_weight=False, robust_data=None, warps=1,
-                                **THESIS_COARSE_LEVELS,
-                                **THESIS_DERIVATIVES, **THESIS_DATA_TERM,
+                                **THESIS_HS,
                                 **extra)
             row[name] = errors(f.u, f.v, pair.u, pair.v, sel)
         out[case] = row

@@ -35,11 +35,7 @@ import numpy as np
 import femflow as ff
 from femflow import flows
 from femflow.estimators import quality
-from femflow.estimators.horn_schunck import (
-    THESIS_COARSE_LEVELS,
-    THESIS_DATA_TERM,
-    THESIS_DERIVATIVES,
-)
+from femflow.estimators.horn_schunck import THESIS_HS
 from femflow.imaging import synthetic as syn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -51,7 +47,7 @@ METHODS = {
     "default, warps=1": dict(warps=1),
     "default, noise_weight=False": dict(noise_weight=False),
     "H&S raw (thesis)": dict(normalise=None, noise_weight=False, robust_data=None, warps=1,
-                             **THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES, **THESIS_DATA_TERM),
+                             **THESIS_HS),
 }
 #: the held-out noise section also shows the default without the noise weight
 NOISE_METHODS = {

@@ -71,7 +71,7 @@ __all__ = ["estimate", "HornSchunckSolver", "pointwise_data_blocks", "fluid_cell
            "DEFAULT_SMOOTHNESS",
            "DEFAULT_BRIGHTNESS", "DEFAULT_COARSE_ROBUST", "DEFAULT_COARSE_SMOOTHNESS",
            "DEFAULT_COARSE_BRIGHTNESS", "DEFAULT_INTEGRATION", "THESIS_COARSE_LEVELS",
-           "THESIS_DERIVATIVES", "THESIS_DATA_TERM"]
+           "THESIS_DERIVATIVES", "THESIS_DATA_TERM", "THESIS_HS"]
 
 #: thesis §4.1.4: λ = 5·10⁻³ (gray values in [0, 1])
 DEFAULT_SMOOTHNESS = 5e-3
@@ -131,6 +131,9 @@ THESIS_DERIVATIVES = MappingProxyType(dict(derivative_sigma=1.0))
 DEFAULT_INTEGRATION = 2.0
 #: options of :func:`estimate` that give the thesis' pointwise data term
 THESIS_DATA_TERM = MappingProxyType(dict(integration=None))
+#: the three together, as the thesis-replication studies pass them: the thesis' coarse
+#: levels, finest-level derivative filters and pointwise data term
+THESIS_HS = MappingProxyType({**THESIS_COARSE_LEVELS, **THESIS_DERIVATIVES, **THESIS_DATA_TERM})
 #: σ (px) of the Gaussian that smooths one Tikhonov step's midpoint field before it becomes
 #: the next step's prior (``tikhonov_steps``).  The unsmoothed prior passes the previous
 #: step's noise on: measured (by hand) on the FLUID DNS pair 0.113 px with one step, 0.088
