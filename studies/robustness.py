@@ -493,6 +493,37 @@ def masks_quenot(variants=("perfect", "noise10", "mixed10"), *, peers: bool = Tr
     return rows
 
 
+def cylinder_pairs(cases, *, size: int = 256):
+    """Pairs past a static, particle-textured cylinder at 0.45·size, 0.5·size.
+
+    ``cases``: ``(label, kind, U, radius/size, δ, noise %, ppp, seed)`` with kind
+    ``"slip"`` (:class:`CylinderPotential`), ``"layer"`` (:class:`CylinderBoundaryLayer`)
+    or ``"stream"`` (:class:`CylinderStreamLayer`).  Yields ``(label, pair, fluid, sel)``
+    with the error taken over the fluid minus a border of 8 + 2U px.
+    """
+    kinds = {"slip": CylinderPotential, "layer": CylinderBoundaryLayer,
+             "stream": CylinderStreamLayer}
+    for label, kind, s, radius, delta, noise, ppp, sd in cases:
+        geo = dict(center=(0.45 * size, 0.5 * size), radius=radius * size, speed=float(s))
+        flow = kinds[kind](**geo) if kind == "slip" else kinds[kind](**geo, delta=delta)
+        p = syn.make_pair((size, size), flow, ppp=ppp, diameter=3.0, diameter_std=0.5,
+                          noise=noise, seed=sd)
+        fluid = flow.mask(p.u.shape)
+        yield label, p, fluid, fluid & interior(fluid.shape, 8 + int(2 * s))
+
+
+def masks_cases(*, speeds=(4.0, 8.0, 12.0), seed=1600, layers=(8.0,), streams=(8.0,)):
+    """The cases of :func:`masks_synthetic` for :func:`cylinder_pairs`."""
+    cases = [(f"U = {s:g} px (max {2 * s:g} px), slip", "slip", s, 0.15, None, 2.0, 0.05,
+              seed + k) for k, s in enumerate(speeds)]
+    cases += [(f"U = {s:g} px (max {2 * s:g} px), boundary layer δ = {d:g} px", "layer", s,
+               0.15, d, 2.0, 0.05, seed + 10 + k) for d in layers for k, s in enumerate(speeds)]
+    cases += [(f"U = {s:g} px (max {2 * s:g} px), boundary layer δ = {d:g} px, "
+               "divergence-free", "stream", s, 0.15, d, 2.0, 0.05, seed + 20 + k)
+              for d in streams for k, s in enumerate(speeds)]
+    return cases
+
+
 def masks_synthetic(*, size=256, speeds=(4.0, 8.0, 12.0), seed=1600, peers: bool = True,
                     layers=(8.0,), streams=(8.0,), methods=None) -> dict:
     """Flow past a static, particle-textured cylinder: slip, and at rest on the wall.
@@ -502,27 +533,80 @@ def masks_synthetic(*, size=256, speeds=(4.0, 8.0, 12.0), seed=1600, peers: bool
     then the same flows with a boundary layer of δ = ``layers`` px
     (:class:`CylinderBoundaryLayer`, seeds ``seed + 10 + k``) and with a
     divergence-free one of δ = ``streams`` px (:class:`CylinderStreamLayer`,
-    seeds ``seed + 20 + k``, added after ``boundary="auto"`` was chosen).  No seed
-    was used to choose a default.
+    seeds ``seed + 20 + k``, added after ``boundary="auto"`` was first chosen; the
+    band-misfit cue that replaced the band confidence was chosen with them in view).
     """
-    rows = {}
-    cases = [(s, None, seed + k, None) for k, s in enumerate(speeds)]
-    cases += [(s, d, seed + 10 + k, CylinderBoundaryLayer) for d in layers
-              for k, s in enumerate(speeds)]
-    cases += [(s, d, seed + 20 + k, CylinderStreamLayer) for d in streams
-              for k, s in enumerate(speeds)]
-    for s, delta, sd, kind in cases:
-        geo = dict(center=(0.45 * size, 0.5 * size), radius=0.15 * size, speed=s)
-        flow = CylinderPotential(**geo) if kind is None else kind(**geo, delta=delta)
-        p = syn.make_pair((size, size), flow, ppp=0.05, diameter=3.0, diameter_std=0.5,
-                          noise=2.0, seed=sd)
-        fluid = flow.mask(p.u.shape)
-        sel = fluid & interior(fluid.shape, 8 + int(2 * s))
-        wall = ("slip" if kind is None else f"boundary layer δ = {delta:g} px"
-                + (", divergence-free" if kind is CylinderStreamLayer else ""))
-        rows[f"U = {s:g} px (max {2 * s:g} px), {wall}"] = _mask_rows(
-            p.im1, p.im2, fluid, p.u, p.v, sel, peers=peers, methods=methods)
-    return rows
+    cases = masks_cases(speeds=speeds, seed=seed, layers=layers, streams=streams)
+    return {label: _mask_rows(p.im1, p.im2, fluid, p.u, p.v, sel, peers=peers, methods=methods)
+            for label, p, fluid, sel in cylinder_pairs(cases, size=size)}
+
+
+#: held-out bodies of the band-misfit wall cue (fixed before it was run on them, seeds 1700+):
+#: other radii, layer thicknesses, noise and seeding than :func:`masks_cases`
+HELDOUT_BODY_CASES = [
+    ("slip, R = 0.10·size, U = 6", "slip", 6, 0.10, None, 2.0, 0.05, 1700),
+    ("boundary layer δ = 4, U = 6", "layer", 6, 0.15, 4.0, 2.0, 0.05, 1701),
+    ("boundary layer δ = 12, U = 6", "layer", 6, 0.15, 12.0, 2.0, 0.05, 1702),
+    ("divergence-free δ = 4, U = 6", "stream", 6, 0.15, 4.0, 2.0, 0.05, 1703),
+    ("divergence-free δ = 12, U = 6", "stream", 6, 0.15, 12.0, 2.0, 0.05, 1704),
+    ("divergence-free δ = 8, R = 0.20·size, U = 6", "stream", 6, 0.20, 8.0, 2.0, 0.05, 1705),
+    ("divergence-free δ = 8, U = 8, 5 % noise", "stream", 8, 0.15, 8.0, 5.0, 0.05, 1706),
+    ("slip, U = 8, 5 % noise", "slip", 8, 0.15, None, 5.0, 0.05, 1707),
+    ("slip, U = 6, 0.02 ppp", "slip", 6, 0.15, None, 2.0, 0.02, 1708),
+    ("divergence-free δ = 8, U = 6, 0.02 ppp", "stream", 6, 0.15, 8.0, 2.0, 0.02, 1709),
+]
+
+
+def masks_heldout(*, size: int = 256, cases=None, methods=None) -> dict:
+    """The held-out bodies (``cases``, default :data:`HELDOUT_BODY_CASES`) with the masks
+    section's first four options (with and without the mask, each wall alone)."""
+    methods = dict(list(MASK_METHODS.items())[:4]) if methods is None else methods
+    cases = HELDOUT_BODY_CASES if cases is None else cases
+    return {label: _mask_rows(p.im1, p.im2, fluid, p.u, p.v, sel, peers=False,
+                              methods=methods)
+            for label, p, fluid, sel in cylinder_pairs(cases, size=size)}
+
+
+def wall_cue(*, size: int = 256, cases=None, annular=(3, 4), quenot: bool = True) -> dict:
+    """What ``boundary="auto"`` compares: each body's band misfit with the free and the
+    at-rest wall and the choice (one H&S step without repair, so the record is the first
+    choice's), on the cylinder ``cases`` (default: the masks section's and the held-out
+    ones), the annular gaps of seeds ``annular`` and the Quénot pairs."""
+    from stokes_analytic import annular_case
+
+    cases = masks_cases() + HELDOUT_BODY_CASES if cases is None else cases
+    pairs = [(label, p.im1, p.im2, fluid) for label, p, fluid, _ in
+             cylinder_pairs(cases, size=size)]
+    for seed in annular:
+        pair, _, _, gap = annular_case(0.6, seed=seed)
+        pairs.append((f"annular gap {pair.u.shape[0]}², seed {seed}", pair.im1, pair.im2, gap))
+    if quenot:
+        from femflow import datasets
+        if datasets.data_root(required=False) is not None:
+            pairs += [(f"Quénot {var}, frames 1→{1 + k}", p.im1, p.im2, base.mask)
+                      for var, k, p, _, _, base in quenot_pairs(("perfect", "noise10",
+                                                                  "mixed10"))]
+    out = {}
+    for label, a, b, fluid in pairs:
+        f, _ = _estimate(a, b, mask=fluid, repair=False, tikhonov_steps=1)
+        out[label] = f.info["boundary"]
+        print(label, out[label], flush=True)
+    return out
+
+
+def wall_cue_markdown(rows: dict) -> str:
+    out = ["Band misfit (mean squared misfit of the contrast-normalised frames warped by the "
+           "estimate, over the fluid within 8 px of the body) with the free wall / the wall "
+           "at rest, and the choice; bodies of fewer than 100 px (corners of the annular gap's "
+           "outer wall) left out.", "",
+           "| pair | body (px) | natural | no-slip | chosen |", "|---|---|---|---|---|"]
+    for name, r in rows.items():
+        for b in r["bodies"]:
+            if b["pixels"] >= 100:
+                m = b["band_misfit"]
+                out.append(f"| {name} | {b['pixels']} | {m['natural']:.3f} | "
+                           f"{m['no-slip']:.3f} | {b['chosen']} |")
+    return "\n".join(out) + "\n"
 
 
 def real_crops(names=None, *, crop: int = 512):
@@ -714,6 +798,7 @@ def noise_markdown(rows: dict) -> str:
 
 
 MARK_MASKS = "robustness-masks"
+MARK_WALL_CUE = "robustness-wall-cue"
 
 
 def masks_moving(*, scale: float = 0.6, seeds=(3, 4), peers: bool = True) -> dict:
@@ -734,6 +819,7 @@ def masks_moving(*, scale: float = 0.6, seeds=(3, 4), peers: bool = True) -> dic
 def run_masks(*, size: int = 256, peers: bool = True, quenot: bool = True) -> dict:
     """The masks section alone (``python studies/robustness.py masks``)."""
     res = {"synthetic": masks_synthetic(size=size, peers=peers),
+           "held-out": masks_heldout(size=size),
            "moving": masks_moving(peers=peers),
            "second-order synthetic": masks_synthetic(size=size, peers=False,
                                                      methods=SECOND_ORDER_MASK_METHODS)}
@@ -762,6 +848,7 @@ def masks_markdown(res: dict) -> str:
                    "border"),
         ("synthetic", "Flow past a static textured cylinder (potential flow with slip, and at "
                       "rest on the wall; 256², seeds 1600+)"),
+        ("held-out", "Held-out bodies of the wall cue (256², seeds 1700+; no peers)"),
         ("moving", "A body that moves: the annular gap (inner cylinder turning with the "
                    "fluid, outer wall at rest), error over the gap"),
         ("second-order quenot", "Second order: the Quénot pairs"),
@@ -1394,6 +1481,7 @@ SECTIONS = {
     "coarse": (coarse_comparison, MARK_COARSE, coarse_markdown),
     "motion": (quenot_motion_check, MARK_MOTION, motion_markdown),
     "masks": (run_masks, MARK_MASKS, masks_markdown),
+    "wall-cue": (wall_cue, MARK_WALL_CUE, wall_cue_markdown),
     "stokes-masks": (run_stokes_masks, MARK_STOKES_MASKS, stokes_masks_markdown),
     "tvl1": (tvl1_comparison, MARK_TVL1, tvl1_markdown),
 }

@@ -221,7 +221,23 @@ def test_masks_study_small():
         1.02 * row["fluid mask, boundary=\"no-slip\""]["epe"], row
     assert row["femflow default, fluid mask"]["epe"] < \
         0.8 * row["fluid mask, boundary=\"natural\""]["epe"], row
+    # the divergence-free boundary layer (where the band confidence picked the free wall):
+    # the band misfit keeps the wall at rest and the mask gains (0.122 against 0.129 px
+    # without it; natural 0.186)
+    row = rows["U = 3 px (max 6 px), boundary layer δ = 5 px, divergence-free"]
+    assert row["femflow default, fluid mask"]["epe"] < row["femflow default, no mask"]["epe"]
+    assert row["femflow default, fluid mask"]["epe"] < \
+        0.8 * row["fluid mask, boundary=\"natural\""]["epe"], row
     assert "Flow past a static" in robustness.masks_markdown({"synthetic": rows})
+    cue = robustness.wall_cue(size=96, cases=robustness.masks_cases(
+        speeds=(3.0,), seed=9, layers=(5.0,), streams=(5.0,)), annular=(), quenot=False)
+    assert [r["chosen"] for r in cue.values()] == ["natural", "no-slip", "no-slip"], cue
+    for r in cue.values():
+        m = r["bodies"][0]["band_misfit"]
+        assert r["chosen"] == min(m, key=m.get) and r["band_misfit"] == m
+    assert "| 657 |" in robustness.wall_cue_markdown(cue)
+    held = robustness.masks_heldout(size=96, cases=robustness.HELDOUT_BODY_CASES[:1])
+    assert set(held["slip, R = 0.10·size, U = 6"]) == set(list(robustness.MASK_METHODS)[:4])
     so = robustness.masks_synthetic(size=96, speeds=(3.0,), seed=9, peers=False, layers=(),
                                     streams=(), methods=robustness.SECOND_ORDER_MASK_METHODS)
     assert set(so["U = 3 px (max 6 px), slip"]) == set(robustness.SECOND_ORDER_MASK_METHODS)
@@ -318,7 +334,7 @@ def test_auto_boundary_picks_the_wall_the_flow_has(wall, method="horn-schunck"):
     rec = fa.info["boundary"]
     assert fa.info["options"]["boundary"] == "auto" and rec["chosen"] == wall, rec
     assert rec["band_px"] == hs.BOUNDARY_BAND
-    assert set(rec["band_confidence"]) == set(hs.BOUNDARIES[1:])
+    assert set(rec["band_misfit"]) == set(hs.BOUNDARIES[1:])
     other = "no-slip" if wall == "natural" else "natural"
     fw = ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary=wall)
     fo = ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary=other)
@@ -328,7 +344,7 @@ def test_auto_boundary_picks_the_wall_the_flow_has(wall, method="horn-schunck"):
     assert ew < eo, (ew, eo)
     # without bodies there is nothing to decide: the natural run, recorded as such
     f = ff.estimate(p.im1, p.im2, method=method)
-    assert f.info["boundary"] == {"chosen": "natural", "band_confidence": None}
+    assert f.info["boundary"] == {"chosen": "natural", "band_misfit": None}
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
@@ -358,7 +374,7 @@ def test_wall_conditions_of_second_order_and_div_curl(method):
             assert err[wall][wall] < err[wall][other], err
         dflt = ff.estimate(p.im1, p.im2, method=method, mask=fluid)
         assert np.array_equal(dflt.u, runs["natural"].u)
-        assert dflt.info["boundary"] == {"chosen": "natural", "band_confidence": None}
+        assert dflt.info["boundary"] == {"chosen": "natural", "band_misfit": None}
         auto = ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary="auto")
         rec = auto.info["boundary"]
         assert rec["chosen"] in ("natural", "no-slip") and len(rec["bodies"]) == 1

@@ -434,3 +434,24 @@ def test_repair_box_pads_the_regions_and_falls_back_to_the_image():
     assert _repair_box(bad, 20.0) == (slice(70, 250), slice(220, 410))  # 4 × 20 px
     bad[10, 10] = bad[390, 590] = True  # regions far apart: the box is most of the image
     assert _repair_box(bad, 3.0) == (slice(0, 400), slice(0, 600))
+
+
+def test_misfit_map_measures_the_warped_frames_disagreement(good):
+    """Ground truth: the rotation pair (seed 101).  At the true field the contrast-normalised
+    frames agree pixel by pixel far better than at no motion and than two unrelated frames
+    (≈ 2: two independent normalised textures); a brighter second pulse does not change it;
+    it is NaN where ``x + u`` leaves the image; shapes must match."""
+    p, _ = good
+    m = _interior(p.im1.shape, 12)
+    true = Q.misfit_map(p.im1, p.im2, p.u, p.v)
+    still = Q.misfit_map(p.im1, p.im2, 0 * p.u, 0 * p.v)
+    other = Q.misfit_map(p.im1, _rotation(103).im2, 0 * p.u, 0 * p.v)
+    assert np.all(np.isfinite(true[m]))
+    assert true[m].mean() < 0.15 * still[m].mean(), (true[m].mean(), still[m].mean())
+    assert 1.5 < other[m].mean() < 2.5, other[m].mean()
+    bright = Q.misfit_map(p.im1, 1.18 * p.im2 + 0.05, p.u, p.v)
+    assert bright[m].mean() == pytest.approx(true[m].mean(), rel=0.1)
+    out = Q.misfit_map(p.im1, p.im2, p.u + 2 * p.im1.shape[1], p.v)
+    assert np.all(np.isnan(out))
+    with pytest.raises(ValueError, match="one shape"):
+        Q.misfit_map(p.im1, p.im2[:-1], p.u, p.v)

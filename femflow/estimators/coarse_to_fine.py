@@ -48,7 +48,7 @@ from ..fem import solvers
 from ..flow import Flow
 from ..imaging import filters, pyramid
 from ..imaging.warp import SplineWarper, warp
-from .quality import confidence_map, quality, unreliable_mask
+from .quality import confidence_map, misfit_map, quality, unreliable_mask
 
 log = logging.getLogger(__name__)
 
@@ -231,16 +231,26 @@ class CoarseToFineResult:
     either given (``confidence``) or computed on first use of :attr:`confidence`
     (``confidence_fn() -> (H, W)``, its time added to ``info["timings"]["confidence"]``):
     a run that is only compared and then discarded, like a dropped iterated-Tikhonov
-    step, does not pay for its map.
+    step, does not pay for its map.  ``misfit_fn() -> (H, W)`` gives :meth:`misfit`, the
+    frames' pixel misfit at the field (what ``boundary="auto"`` compares).
     """
 
     def __init__(self, u: np.ndarray, v: np.ndarray, state: dict, info: dict | None = None,
                  confidence: np.ndarray | None = None, kept: dict | None = None, *,
-                 confidence_fn: Callable[[], np.ndarray] | None = None):
+                 confidence_fn: Callable[[], np.ndarray] | None = None,
+                 misfit_fn: Callable[[], np.ndarray] | None = None):
         self.u, self.v, self.state = u, v, state
         self.info = {} if info is None else info
         self.kept = kept
         self._confidence, self._confidence_fn = confidence, confidence_fn
+        self._misfit_fn = misfit_fn
+
+    def misfit(self) -> np.ndarray:
+        """The frames' pixel misfit at this field (:func:`~femflow.estimators.quality.misfit_map`;
+        a result built without its frames raises ``ValueError``)."""
+        if self._misfit_fn is None:
+            raise ValueError("this result carries no frames to compute a misfit from")
+        return self._misfit_fn()
 
     @property
     def confidence(self) -> np.ndarray | None:
@@ -609,6 +619,7 @@ def coarse_to_fine(
     else:
         u, v = u_mid.copy(), v_mid.copy()
     conf = partial(confidence_map, im1, im2, u, v, mask=mask, midpoint=not backwarp)
+    misfit = partial(misfit_map, im1, im2, u, v, midpoint=not backwarp)
     info = {
         "levels": int(levels),
         "measured_displacement": measured,
@@ -621,7 +632,8 @@ def coarse_to_fine(
         "timings": {"estimate": t_est, "backwarp": time.perf_counter() - t0 - t_est,
                     "confidence": 0.0},  # the map's time is added when it is computed
     }
-    return CoarseToFineResult(u=u, v=v, state=state, info=info, confidence_fn=conf, kept=kept)
+    return CoarseToFineResult(u=u, v=v, state=state, info=info, confidence_fn=conf, kept=kept,
+                              misfit_fn=misfit)
 
 
 def summarise_steps(steps: list[dict]) -> dict:

@@ -478,9 +478,11 @@ def choose_boundary(run, solver, *, levels, max_displacement, initial, progress,
     shared options.  The natural boundary runs every level and keeps the state
     after level 1; the no-slip one runs the finest level from it (the coarse
     levels are the same for both: no-slip acts on the finest level only).  Each
-    body (a connected part of the mask's complement) keeps the condition with
-    the higher mean confidence over the fluid within :data:`BOUNDARY_BAND` px
-    of it (its band: the fluid pixels nearest to it); when the bodies disagree,
+    body (a connected part of the mask's complement) keeps the condition under
+    which the warped frames agree better next to it: the lower mean pixel misfit
+    (:meth:`~femflow.estimators.coarse_to_fine.CoarseToFineResult.misfit`) over
+    the fluid within :data:`BOUNDARY_BAND` px of it (its band: the fluid pixels
+    nearest to it); when the bodies disagree,
     a third finest level holds only the no-slip ones at rest.  The result's
     ``info["boundary"]`` holds the choice and each body's two means; its steps
     are the coarse levels' and its own finest level's, its timings the sum of
@@ -502,15 +504,20 @@ def choose_boundary(run, solver, *, levels, max_displacement, initial, progress,
 
     runs = {"natural": nat, "no-slip": finest()}
     labels, near, n = _body_bands(fluid)
-    count = np.bincount(near.ravel(), minlength=n + 1)
-    sums = {b: np.bincount(near.ravel(), weights=r.confidence.ravel(), minlength=n + 1)
-            for b, r in runs.items()}
     pixels = np.bincount(labels.ravel(), minlength=n + 1)
+    count, sums = None, {}
+    for b, r in runs.items():
+        m = r.misfit()
+        ok = np.isfinite(m) & (near > 0)  # the band pixels whose x + u stays in the image
+        c = np.bincount(near[ok], minlength=n + 1)
+        count = c if count is None else np.minimum(count, c)
+        sums[b] = (np.bincount(near[ok], weights=m[ok], minlength=n + 1), c)
+    means = {b: sm / np.maximum(c, 1) for b, (sm, c) in sums.items()}
     bodies, held = [], []
     for k in np.flatnonzero(count[1:]) + 1:  # bodies with fluid in their band
-        conf = {b: float(sums[b][k] / count[k]) for b in sums}
-        wall = "no-slip" if conf["no-slip"] > conf["natural"] else "natural"
-        bodies.append({"pixels": int(pixels[k]), "band_confidence": conf, "chosen": wall})
+        mis = {b: float(means[b][k]) for b in means}
+        wall = "no-slip" if mis["no-slip"] < mis["natural"] else "natural"
+        bodies.append({"pixels": int(pixels[k]), "band_misfit": mis, "chosen": wall})
         if wall == "no-slip":
             held.append(k)
     if not held:
@@ -527,10 +534,9 @@ def choose_boundary(run, solver, *, levels, max_displacement, initial, progress,
                     **summarise_steps(coarse + info["steps"]))
     every = [*runs.values(), *([res] if chosen == "per body" else [])]
     info["timings"] = {k: sum(r.info["timings"][k] for r in every) for k in nat.info["timings"]}
-    band = max(int(count[1:].sum()), 1)
     info["boundary"] = {"chosen": chosen, "band_px": BOUNDARY_BAND, "bodies": bodies,
-                        "band_confidence": {b: float(v[1:].sum() / band)
-                                            for b, v in sums.items()}}
+                        "band_misfit": {b: float(sm[1:].sum() / max(int(c[1:].sum()), 1))
+                                        for b, (sm, c) in sums.items()}}
     res.info = info
     return res
 
@@ -553,7 +559,7 @@ def solve_with_boundary(run, solver, boundary: str, mask: np.ndarray | None, *, 
     wall = "natural" if boundary == "auto" else boundary
     res = run(replace(solver, boundary=wall), levels=levels,
               max_displacement=max_displacement, initial=initial, progress=progress)
-    res.info["boundary"] = {"chosen": wall, "band_confidence": None}
+    res.info["boundary"] = {"chosen": wall, "band_misfit": None}
     return res
 
 
@@ -653,11 +659,11 @@ def estimate(
         resolve); ``"no-slip"`` holds static bodies at rest on the finest
         level (a resolved viscous boundary layer).  ``"auto"`` (default)
         solves the finest level with both from the same coarse levels (which
-        the condition does not change) and gives each body the one with the
-        higher mean confidence over the fluid within :data:`BOUNDARY_BAND` px
-        of it; ``flow.info["boundary"]`` records the choice per body.  It
-        costs one more finest level when the mask has bodies, two when they
-        disagree (measured in docs/robustness.md, "Masks").
+        the condition does not change) and gives each body the one under which
+        the warped frames agree better (lower mean pixel misfit) over the fluid
+        within :data:`BOUNDARY_BAND` px of it; ``flow.info["boundary"]`` records
+        the choice per body.  It costs one more finest level when the mask has
+        bodies, two when they disagree (measured in docs/robustness.md, "Masks").
     noise_weight : bool
         Weight the finest data term down when the images are noisy against
         the flow's structure (:func:`~femflow.estimators.coarse_to_fine.noise_level`:

@@ -51,9 +51,9 @@ from scipy import ndimage
 from ..imaging import filters
 from ..imaging.warp import warp
 
-__all__ = ["confidence_map", "quality", "CONFIDENCE_SIGMA", "FIELD_SIGMA", "TEXTURE_FLOOR",
-           "LOW_CONFIDENCE", "WARN_MEAN_CONFIDENCE", "REGION_CONFIDENCE", "REGION_AREA",
-           "unreliable_mask", "unreliable_regions"]
+__all__ = ["confidence_map", "misfit_map", "quality", "CONFIDENCE_SIGMA", "FIELD_SIGMA",
+           "TEXTURE_FLOOR", "LOW_CONFIDENCE", "WARN_MEAN_CONFIDENCE", "REGION_CONFIDENCE",
+           "REGION_AREA", "unreliable_mask", "unreliable_regions"]
 
 #: Gaussian window σ (px) of the local correlation and texture
 CONFIDENCE_SIGMA = 4.0
@@ -79,6 +79,51 @@ REGION_AREA = 256
 REGION_LIST = 5
 
 
+def _normalised(im1, im2, u, v):
+    """``(a, b, u, v, s)``: both frames locally contrast-normalised with their common
+    contrast scale ``s`` (0 for featureless frames: ``a, b`` are then the frames), and the
+    field as float arrays (NaN → 0), after checking that all four share one shape."""
+    im1 = np.asarray(im1, dtype=np.float64)
+    im2 = np.asarray(im2, dtype=np.float64)
+    if im1.shape != im2.shape or np.shape(u) != im1.shape or np.shape(v) != im1.shape:
+        raise ValueError(f"frames and field must share one shape, got {im1.shape}, "
+                         f"{im2.shape}, {np.shape(u)}, {np.shape(v)}")
+    u = np.nan_to_num(np.asarray(u, dtype=np.float64))
+    v = np.nan_to_num(np.asarray(v, dtype=np.float64))
+    s = filters.contrast_scale(im1, im2, sigma=NORMALISE_SIGMA)
+    if not s > 0:
+        return im1, im2, u, v, s
+    return (filters.local_contrast(im1, NORMALISE_SIGMA, scale=s),
+            filters.local_contrast(im2, NORMALISE_SIGMA, scale=s), u, v, s)
+
+
+def misfit_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarray, *,
+               midpoint: bool = False) -> np.ndarray:
+    """Squared pixel misfit of the frames warped by the field, ``(Ĩ₂(x + u) − Ĩ₁(x))² / s²``.
+
+    ``Ĩ`` are the locally contrast-normalised frames of :func:`confidence_map` and
+    ``s`` their contrast scale, so the misfit is dimensionless (≈ 2 for two
+    unrelated frames).  Unlike the confidence, the field is *not* smoothed
+    first: the misfit sees pixel-scale structure such as a thin boundary layer,
+    which is what ``boundary="auto"`` compares (the mean over a body's band,
+    :func:`~femflow.estimators.horn_schunck.choose_boundary`).  NaN where
+    ``x + u`` leaves the image; zeros for featureless frames.  ``midpoint``: as
+    in :func:`confidence_map`.
+    """
+    a, b, u, v, s = _normalised(im1, im2, u, v)
+    if not s > 0:
+        return np.zeros(a.shape)
+    if midpoint:
+        a, ok = warp(a, -0.5 * u, -0.5 * v, order=3)
+        bw, ok2 = warp(b, 0.5 * u, 0.5 * v, order=3)
+        ok &= ok2
+    else:
+        bw, ok = warp(b, u, v, order=3)
+    out = np.square((bw - a) / s)
+    out[~ok] = np.nan
+    return out
+
+
 def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarray, *,
                    mask: np.ndarray | None = None, sigma: float = CONFIDENCE_SIGMA,
                    midpoint: bool = False) -> np.ndarray:
@@ -102,18 +147,9 @@ def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarra
     -------
     (H, W) float in [0, 1]
     """
-    im1 = np.asarray(im1, dtype=np.float64)
-    im2 = np.asarray(im2, dtype=np.float64)
-    if im1.shape != im2.shape or np.shape(u) != im1.shape or np.shape(v) != im1.shape:
-        raise ValueError(f"frames and field must share one shape, got {im1.shape}, "
-                         f"{im2.shape}, {np.shape(u)}, {np.shape(v)}")
-    u = np.nan_to_num(np.asarray(u, dtype=np.float64))
-    v = np.nan_to_num(np.asarray(v, dtype=np.float64))
-    s = filters.contrast_scale(im1, im2, sigma=NORMALISE_SIGMA)
+    a, b, u, v, s = _normalised(im1, im2, u, v)
     if not s > 0:
-        return np.zeros(im1.shape)
-    a = filters.local_contrast(im1, NORMALISE_SIGMA, scale=s)
-    b = filters.local_contrast(im2, NORMALISE_SIGMA, scale=s)
+        return np.zeros(a.shape)
     # the field as the frames can confirm it: smoothed over the correlation window, so
     # that a field fitted to noise (which matches any two frames pixel by pixel) cannot
     u0, v0 = u, v
