@@ -423,14 +423,14 @@ MASK_METHODS = {
     "warps=1, no mask": dict(warps=1),
     "warps=1, fluid mask": dict(warps=1, mask=True),
 }
-#: the masks section for second order (its wall conditions: natural by default)
+#: the masks section for second order (its wall conditions: "auto" by default)
 SECOND_ORDER_MASK_METHODS = {
     "second order, no mask": dict(method="second-order"),
-    "second order, fluid mask (natural, default)": dict(method="second-order", mask=True),
+    "second order, fluid mask (auto, default)": dict(method="second-order", mask=True),
+    "second order, fluid mask, boundary=\"natural\"": dict(method="second-order", mask=True,
+                                                          boundary="natural"),
     "second order, fluid mask, boundary=\"no-slip\"": dict(method="second-order", mask=True,
                                                           boundary="no-slip"),
-    "second order, fluid mask, boundary=\"auto\"": dict(method="second-order", mask=True,
-                                                       boundary="auto"),
 }
 
 #: the masks section for Optical Stokes Flow (its wall conditions: natural by default)

@@ -350,12 +350,12 @@ def test_auto_boundary_picks_the_wall_the_flow_has(wall, method="horn-schunck"):
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
 @pytest.mark.parametrize("method", ["second-order", "div-curl"])
 def test_wall_conditions_of_second_order_and_div_curl(method):
-    """Second order and div-curl: the natural wall is the default (their masked estimates
-    unchanged); for second order ``"no-slip"`` is the better condition at a static wall
-    with a resolved, divergence-free boundary layer (96², δ = 5 px, seed 12) and the worse
-    one at a slip wall (div-curl gains from it only on larger pairs, 256²:
-    docs/robustness.md); ``"auto"`` returns, bit for bit, the run of the condition it
-    records."""
+    """Second order and div-curl: for second order ``"no-slip"`` is the better condition
+    at a static wall with a resolved, divergence-free boundary layer (96², δ = 5 px, seed
+    12) and the worse one at a slip wall (div-curl gains from it only on larger pairs,
+    256²: docs/robustness.md); ``"auto"`` (second order's default; div-curl's is the
+    natural wall) returns, bit for bit, the run of the condition it records, and for
+    second order it is the right one on both pairs."""
     size = 96
     centre, radius = (0.45 * size, 0.5 * size), 0.15 * size
     fluid = _disc_fluid((size, size), centre, radius)
@@ -372,13 +372,17 @@ def test_wall_conditions_of_second_order_and_div_curl(method):
         other = "natural" if wall == "no-slip" else "no-slip"
         if method == "second-order" or wall == "natural":
             assert err[wall][wall] < err[wall][other], err
-        dflt = ff.estimate(p.im1, p.im2, method=method, mask=fluid)
-        assert np.array_equal(dflt.u, runs["natural"].u)
-        assert dflt.info["boundary"] == {"chosen": "natural", "band_misfit": None}
         auto = ff.estimate(p.im1, p.im2, method=method, mask=fluid, boundary="auto")
         rec = auto.info["boundary"]
         assert rec["chosen"] in ("natural", "no-slip") and len(rec["bodies"]) == 1
         assert np.array_equal(auto.u, runs[rec["chosen"]].u)
+        dflt = ff.estimate(p.im1, p.im2, method=method, mask=fluid)
+        if method == "second-order":
+            assert rec["chosen"] == wall, (wall, rec)
+            assert np.array_equal(dflt.u, auto.u) and dflt.info["boundary"] == rec
+        else:
+            assert np.array_equal(dflt.u, runs["natural"].u)
+            assert dflt.info["boundary"] == {"chosen": "natural", "band_misfit": None}
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")

@@ -923,10 +923,11 @@ def estimate_div_curl(
         for static bodies whose boundary layer the images resolve (second order, Quénot
         cylinders at twice their motion: 0.227 px without a mask, 0.214 natural, 0.095
         no-slip); ``"auto"`` chooses per body from the frames, as for Horn–Schunck
-        (:func:`~femflow.estimators.horn_schunck.choose_boundary`).  For this method the
-        cue is not reliable enough to be the default: on a held-out divergence-free
-        boundary-layer cylinder it chose the free wall where the wall at rest was better
-        (docs/robustness.md, "Masks").  Without bodies in the mask nothing changes.
+        (:func:`~femflow.estimators.horn_schunck.choose_boundary`).  For div-curl the
+        default stays the free wall: with the band confidence (the cue before the band
+        misfit) the choice was not reliable for it, and the misfit cue has not been
+        measured on a div-curl masks table (docs/robustness.md, "Masks"); second order's
+        default is ``"auto"``.  Without bodies in the mask nothing changes.
     repair : bool
         Where the estimate fails locally (an unreliable region of
         :func:`~femflow.estimators.quality.unreliable_mask`: a vortex core turning
@@ -994,7 +995,7 @@ def estimate_second_order(
     noise_weight: bool = True,
     robust_data: float | None = ROBUST_DATA_EPS2,
     derivative_sigma: float = DERIVATIVE_SIGMA,
-    boundary: str = "natural",
+    boundary: str = "auto",
     repair: bool = True,
     initial: dict | None = None,
     progress=None,
@@ -1041,8 +1042,18 @@ def estimate_second_order(
         1 → 2 (docs/speed.md, "Second order to 2× H&S").
     preconditioner : {"grid", "amg"}
         Preconditioner of the coupled scheme (:class:`SecondOrderSolver`).
-    noise_weight, robust_data, boundary
+    noise_weight, robust_data
         As for :func:`estimate_div_curl`.
+    boundary : {"auto", "natural", "no-slip"}
+        The wall conditions of :func:`estimate_div_curl`; the default here is ``"auto"``,
+        each body's wall chosen from the frames' band misfit
+        (:func:`~femflow.estimators.horn_schunck.choose_boundary`): on the masks study's
+        pairs it chose the better wall on all but one (a thin boundary layer at U = 4,
+        0.0455 against 0.0447 px) and beat the free wall, the previous default, on the
+        Quénot cylinders (1 → 3 perfect 0.157 → 0.085 px) and every boundary layer
+        (docs/robustness.md, "Masks").  For second order a correct mask still loses to
+        no mask next to a wall at rest on most of those pairs (its regulariser is not
+        cut at the bodies).
     repair : bool
         As for :func:`estimate_div_curl`, with the div-curl estimate as the candidate.
 

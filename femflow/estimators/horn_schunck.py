@@ -82,13 +82,13 @@ DEFAULT_BRIGHTNESS = 10.0
 NO_SLIP_WEIGHT = 1.0
 #: conditions at the edge of the fluid mask
 BOUNDARIES = ("auto", "natural", "no-slip")
-#: ``boundary="auto"`` compares the mean confidence of the two wall conditions over the
-#: fluid within this many px of a body, the contrast window's reach (docs/robustness.md,
-#: "Masks": for H&S it picked the right wall on all fifteen pairs of the masks table — the
-#: Quénot cylinders at rest, slip potential flow, two boundary-layer cylinders added as
-#: held-out checks — and per body on the annular gap, a turning cylinder inside a wall at
-#: rest; it missed once on a further divergence-free boundary-layer pair, and it is not
-#: reliable for second order and div-curl, whose default stays "natural")
+#: ``boundary="auto"`` compares the two wall conditions' mean pixel misfit over the fluid
+#: within this many px of a body, the contrast window's reach (docs/robustness.md, "Masks":
+#: for H&S it picked the better wall on every body of the masks table's 17 pairs — the
+#: Quénot cylinders at rest, slip potential flow, boundary-layer cylinders with and without
+#: divergence, the annular gap's turning cylinder inside a wall at rest — where the band
+#: confidence it replaced missed the divergence-free layers; with it the mask beat no mask
+#: on 9 of 10 held-out bodies, 5 of 10 with the confidence)
 BOUNDARY_BAND = 8.0
 #: ε of the coarse levels' robust regulariser, relative to the field's RMS gradient
 #: (docs/robustness.md, "Robust coarse levels": 0.75 and 0.85 made a 16-px vortex drift
