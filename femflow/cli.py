@@ -467,8 +467,8 @@ def _add_method_options(e) -> None:
     e.add_argument("--boundary", choices=("auto", "natural", "no-slip"),
                    help="horn-schunck, second-order, div-curl, stokes: wall condition at the "
                         "bodies of --mask: a free (natural) or an at-rest (no-slip) wall, or auto "
-                        "(the frames choose per body; the default for horn-schunck, natural "
-                        "for the others)")
+                        "(the frames choose per body; the default for horn-schunck and "
+                        "second-order, natural for the others)")
     e.add_argument("--window", type=_ints, help="cross-correlation windows, e.g. 64,32,16")
     e.add_argument("--overlap", type=_ints, help="cross-correlation overlaps, e.g. 32,16,8")
     e.add_argument("--peak-fit", dest="peak_fit", choices=("gaussian", "parabolic", "centroid"),

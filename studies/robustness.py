@@ -597,8 +597,9 @@ def wall_cue(*, size: int = 256, cases=None, annular=(3, 4), quenot: bool = True
 def wall_cue_markdown(rows: dict) -> str:
     out = ["Band misfit (mean squared misfit of the contrast-normalised frames warped by the "
            "estimate, over the fluid within 8 px of the body) with the free wall / the wall "
-           "at rest, and the choice; bodies of fewer than 100 px (corners of the annular gap's "
-           "outer wall) left out.", "",
+           "at rest, and the choice (the annular gap's outer wall is four corner bodies at "
+           "this size, its turning cylinder the body of 11277 px); bodies of fewer than "
+           "100 px left out.", "",
            "| pair | body (px) | natural | no-slip | chosen |", "|---|---|---|---|---|"]
     for name, r in rows.items():
         for b in r["bodies"]:
