@@ -1048,12 +1048,11 @@ def estimate_second_order(
         The wall conditions of :func:`estimate_div_curl`; the default here is ``"auto"``,
         each body's wall chosen from the frames' band misfit
         (:func:`~femflow.estimators.horn_schunck.choose_boundary`): on the masks study's
-        pairs it chose the better wall on all but one (a thin boundary layer at U = 4,
-        0.0455 against 0.0447 px) and beat the free wall, the previous default, on the
-        Quénot cylinders (1 → 3 perfect 0.157 → 0.085 px) and every boundary layer
-        (docs/robustness.md, "Masks").  For second order a correct mask still loses to
-        no mask next to a wall at rest on most of those pairs (its regulariser is not
-        cut at the bodies).
+        15 pairs it is lower than the free wall, the previous default, on 11 (the Quénot
+        cylinders, 1 → 3 perfect 0.157 → 0.085 px, and five of six boundary layers),
+        level on the three slip cylinders, +2 % on one (docs/robustness.md, "Masks").
+        For second order a correct mask still loses to no mask next to most walls at
+        rest (its regulariser is not cut at the bodies).
     repair : bool
         As for :func:`estimate_div_curl`, with the div-curl estimate as the candidate.
 

@@ -97,6 +97,18 @@ def _normalised(im1, im2, u, v):
             filters.local_contrast(im2, NORMALISE_SIGMA, scale=s), u, v, s)
 
 
+def _compared(a, b, u, v, midpoint: bool):
+    """``(a', b', ok)``: the frames as the field puts them on one grid — frame 2 warped by
+    ``u`` (or, for a midpoint field, both by half of it) — and where the samples stay
+    inside the image."""
+    if midpoint:
+        a, ok1 = warp(a, -0.5 * u, -0.5 * v, order=3)
+        bw, ok = warp(b, 0.5 * u, 0.5 * v, order=3)
+        return a, bw, ok & ok1
+    bw, ok = warp(b, u, v, order=3)
+    return a, bw, ok
+
+
 def misfit_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarray, *,
                midpoint: bool = False) -> np.ndarray:
     """Squared pixel misfit of the frames warped by the field, ``(Ĩ₂(x + u) − Ĩ₁(x))² / s²``.
@@ -113,12 +125,7 @@ def misfit_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarray, *
     a, b, u, v, s = _normalised(im1, im2, u, v)
     if not s > 0:
         return np.zeros(a.shape)
-    if midpoint:
-        a, ok = warp(a, -0.5 * u, -0.5 * v, order=3)
-        bw, ok2 = warp(b, 0.5 * u, 0.5 * v, order=3)
-        ok &= ok2
-    else:
-        bw, ok = warp(b, u, v, order=3)
+    a, bw, ok = _compared(a, b, u, v, midpoint)
     out = np.square((bw - a) / s)
     out[~ok] = np.nan
     return out
@@ -155,12 +162,7 @@ def confidence_map(im1: np.ndarray, im2: np.ndarray, u: np.ndarray, v: np.ndarra
     u0, v0 = u, v
     u = ndimage.gaussian_filter(u, FIELD_SIGMA, mode="nearest")
     v = ndimage.gaussian_filter(v, FIELD_SIGMA, mode="nearest")
-    if midpoint:
-        a, ok1 = warp(a, -0.5 * u, -0.5 * v, order=3)
-        bw, ok = warp(b, 0.5 * u, 0.5 * v, order=3)
-        ok &= ok1
-    else:
-        bw, ok = warp(b, u, v, order=3)
+    a, bw, ok = _compared(a, b, u, v, midpoint)
 
     def g(x):
         return ndimage.gaussian_filter(x, sigma, mode="mirror")
