@@ -505,17 +505,17 @@ def choose_boundary(run, solver, *, levels, max_displacement, initial, progress,
     runs = {"natural": nat, "no-slip": finest()}
     labels, near, n = _body_bands(fluid)
     pixels = np.bincount(labels.ravel(), minlength=n + 1)
-    count, sums = None, {}
+    sums = {}  # per wall: each band's summed misfit and pixel count (x + u in the image)
     for b, r in runs.items():
         m = r.misfit()
-        ok = np.isfinite(m) & (near > 0)  # the band pixels whose x + u stays in the image
-        c = np.bincount(near[ok], minlength=n + 1)
-        count = c if count is None else np.minimum(count, c)
-        sums[b] = (np.bincount(near[ok], weights=m[ok], minlength=n + 1), c)
-    means = {b: sm / np.maximum(c, 1) for b, (sm, c) in sums.items()}
+        ok = np.isfinite(m) & (near > 0)
+        sums[b] = (np.bincount(near[ok], weights=m[ok], minlength=n + 1),
+                   np.bincount(near[ok], minlength=n + 1))
     bodies, held = [], []
-    for k in np.flatnonzero(count[1:]) + 1:  # bodies with fluid in their band
-        mis = {b: float(means[b][k]) for b in means}
+    for k in range(1, n + 1):
+        if not all(c[k] for _, c in sums.values()):  # no fluid in its band
+            continue
+        mis = {b: float(sm[k] / c[k]) for b, (sm, c) in sums.items()}
         wall = "no-slip" if mis["no-slip"] < mis["natural"] else "natural"
         bodies.append({"pixels": int(pixels[k]), "band_misfit": mis, "chosen": wall})
         if wall == "no-slip":

@@ -49,7 +49,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..imaging import filters
-from ..imaging.warp import warp
+from ..imaging.warp import symmetric_warp, warp
 
 __all__ = ["confidence_map", "misfit_map", "quality", "CONFIDENCE_SIGMA", "FIELD_SIGMA",
            "TEXTURE_FLOOR", "LOW_CONFIDENCE", "WARN_MEAN_CONFIDENCE", "REGION_CONFIDENCE",
@@ -102,9 +102,7 @@ def _compared(a, b, u, v, midpoint: bool):
     ``u`` (or, for a midpoint field, both by half of it) — and where the samples stay
     inside the image."""
     if midpoint:
-        a, ok1 = warp(a, -0.5 * u, -0.5 * v, order=3)
-        bw, ok = warp(b, 0.5 * u, 0.5 * v, order=3)
-        return a, bw, ok & ok1
+        return symmetric_warp(a, b, u, v, order=3)
     bw, ok = warp(b, u, v, order=3)
     return a, bw, ok
 
